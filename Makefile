@@ -1,0 +1,30 @@
+# The README's two commands: `make demo` (main job on embedded defaults) and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint bench venv clean
+
+$(STAMP): setup.cfg pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch first, pinned: an unpinned torch requirement pulls a multi-GB CUDA build.
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[test,sb3,minari]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	SDL_VIDEODRIVER=dummy $(BIN)/kcpo-gym demo
+
+test: $(STAMP)
+	$(BIN)/ruff check kcpo_gym tests benchmarks
+	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/env_step.py
+
+clean:
+	rm -rf $(VENV) results
