@@ -1,0 +1,137 @@
+"""The ``kcpo-gym`` command. User errors print one line to stderr and exit with code 2."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """Bad input from the command line: reported in one line, exit code 2."""
+
+
+def _cmd_envs(args: argparse.Namespace) -> int:
+    from kcpo_gym.envs import ENV_IDS, system
+
+    head = f"{'id':28s} {'n':>2s} {'m':>2s} {'dt':>5s} {'steps':>5s} {'in-dist box':>16s} " \
+           f"{'OOD box':>16s}  state / control"
+    print(head)
+    print("-" * len(head))
+    for env_id in ENV_IDS:
+        s = system(env_id)
+        ind = "({:g}, {:g})".format(*s.bounds_in_dist_values)
+        ood = "({:g}, {:g})".format(*s.bounds_ood_values)
+        print(f"{env_id:28s} {s.n_state:2d} {s.n_ctrl:2d} {s.dt:5.2f} {s.max_episode_steps:5d} "
+              f"{ind:>16s} {ood:>16s}  ({', '.join(s.state_labels)}) / "
+              f"({', '.join(s.ctrl_labels)})")
+    return 0
+
+
+def _cmd_rollout(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    from kcpo_gym.envs import feedback_controller, system
+    from kcpo_gym.envs.recording import FRAME_FORMATS, random_policy, run_episode, save_frames
+
+    try:
+        sys_ = system(args.env_id)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if os.path.splitext(args.out)[1].lower() not in FRAME_FORMATS:
+        raise UserError(f"--out must end in one of {', '.join(FRAME_FORMATS)}, got {args.out!r}")
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps must be >= 1, got {args.steps}")
+    try:
+        env = gym.make(sys_.env_id, render_mode="rgb_array",
+                       **({"max_episode_steps": args.steps} if args.steps else {}))
+        options = {"u_bounds": tuple(args.u_bounds)} if args.u_bounds else None
+        policy = (feedback_controller(sys_.env_id) if args.policy == "controller"
+                  else random_policy(env, args.seed))
+        steps = args.steps or sys_.max_episode_steps
+        with tqdm(total=steps, desc=f"{sys_.short_name} {args.policy}", unit="step") as bar:
+            ep = run_episode(env, policy, args.seed, args.policy, options, record=True,
+                             on_step=bar.update)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    path = save_frames(ep.frames, args.out, fps=env.metadata["render_fps"])
+    env.close()
+    print(f"{sys_.env_id} {args.policy}: return {ep.episode_return:.3f}, "
+          f"{ep.violating_steps} violating steps, {ep.steps} steps -> {path}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from kcpo_gym.demo import format_table, run_demo
+
+    rows = run_demo(args.out, episodes=args.episodes, seed=args.seed)
+    print(format_table(rows))
+    print(f"\nGIFs written under {args.out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from kcpo_gym import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="kcpo-gym", description="Constrained-control environments, solvers and datasets.")
+    parser.add_argument("--version", action="version", version=f"kcpo-gym {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("envs", help="list the environments")
+    p.set_defaults(func=_cmd_envs)
+
+    p = sub.add_parser("rollout", help="render one episode of a policy to a GIF or PNG frames")
+    p.add_argument("env_id", help="env id, e.g. KCPO/Pendulum-v0 (or its short name)")
+    p.add_argument("--out", required=True, help="output FILE.gif, or FILE.png for PNG frames")
+    p.add_argument("--policy", choices=("controller", "random"), default="controller",
+                   help="feedback controller (default) or uniform random actions in the box")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="episode length (default: the env's)")
+    p.add_argument("--u-bounds", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="the episode's control box (default: the in-dist box)")
+    p.set_defaults(func=_cmd_rollout)
+
+    p = sub.add_parser("demo", help="the main job on embedded defaults")
+    p.add_argument("--out", default="results/demo", help="output folder (default results/demo)")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_demo)
+
+    _add_optional_subcommands(sub)
+    return parser
+
+
+def _add_optional_subcommands(sub) -> None:
+    """Capabilities that bring their own subcommands (``<capability>/cli.py``)."""
+    import importlib
+
+    for module in ("kcpo_gym.data.cli",):
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+            continue
+        mod.add_subparsers(sub)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"kcpo-gym: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("kcpo-gym: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

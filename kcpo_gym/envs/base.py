@@ -1,0 +1,334 @@
+"""The bounds contract, once: a Gymnasium env whose control box can change every episode.
+
+* ``u_bounds=(lo, hi)`` at construction: scalars or length-m sequences; this box is the
+  ``action_space`` and stays fixed for the env's life (vector envs need identical spaces).
+* Each episode has its own box inside the action space: ``reset(options={"u_bounds": ...})``, or
+  drawn by ``u_bounds_sampler``, or (default) the whole action space. The box travels in the
+  observation (``u_lower``, ``u_upper``) and the env enforces it.
+* ``constraint_mode``: ``"clip"`` (default: clip into the box, report), ``"raise"`` (``ValueError``)
+  or ``"allow"`` (apply as given, report). ``info["constraint_violation"]`` is the L∞ distance of the
+  action outside the box (0.0 inside) and ``info["violating_steps"]`` the episode's running count.
+* reward = −c(x_t, u_t) with u_t the applied action; terminated only when the state becomes
+  non-finite (``info["diverged"] = True``); truncation by ``max_episode_steps`` (``gym.make``).
+
+``u_bounds_sampler`` is a callable ``(np_random: Generator) -> (lo, hi)`` or a JSON range spec
+``{"lower": [a, b], "upper": [c, d]}``: per episode and per control, lo ~ U(a, b), hi ~ U(c, d).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from abc import abstractmethod
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from kcpo_gym.envs.system import SCALAR_MATH, ControlSystem, quadratic_stage_cost
+
+CONSTRAINT_MODES = ("clip", "raise", "allow")
+BoundsSampler = Callable[[np.random.Generator], tuple[Any, Any]]
+
+
+def parse_bounds(value: Any, m: int, where: str, name: str = "u_bounds"
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a box ``(lo, hi)``: scalars or length-m sequences, finite, lo < hi elementwise.
+
+    Returns (lo [m], hi [m]) float64. Raises ValueError naming ``where`` (the env) and ``name``.
+    """
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)) or \
+            len(value) != 2:
+        raise ValueError(f"{where}: {name} must be a pair (lo, hi), got {value!r}")
+    out = []
+    for side, v in zip(("lo", "hi"), value):
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: {name} {side} must be numeric, got {v!r}") from None
+        if a.ndim == 0:
+            a = np.full(m, float(a))
+        if a.shape != (m,):
+            raise ValueError(f"{where}: {name} {side} must be a scalar or have length {m}, "
+                             f"got {v!r}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{where}: {name} {side} must be finite, got {v!r}")
+        out.append(a)
+    lo, hi = out
+    if not (lo < hi).all():
+        raise ValueError(f"{where}: {name} needs lo < hi elementwise, got lo={lo.tolist()}, "
+                         f"hi={hi.tolist()}")
+    return lo, hi
+
+
+def _range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
+    keys = set(spec)
+    if keys != {"lower", "upper"}:
+        raise ValueError(f"{where}: u_bounds_sampler spec needs exactly the keys 'lower' and "
+                         f"'upper', got {sorted(keys)}")
+    ranges = {}
+    for k in ("lower", "upper"):
+        r = np.asarray(spec[k], dtype=np.float64)
+        if r.shape != (2,) or not np.isfinite(r).all() or r[0] > r[1]:
+            raise ValueError(f"{where}: u_bounds_sampler {k!r} must be a finite range [a, b] "
+                             f"with a <= b, got {spec[k]!r}")
+        ranges[k] = r
+    if ranges["lower"][1] >= ranges["upper"][0]:
+        raise ValueError(f"{where}: u_bounds_sampler ranges must keep lower < upper, got "
+                         f"{spec!r}")
+
+    def sample(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        lo = rng.uniform(*ranges["lower"], size=m)
+        hi = rng.uniform(*ranges["upper"], size=m)
+        return lo, hi
+
+    return sample
+
+
+class BoxConstrainedEnv(gym.Env):
+    """Base of every kcpo-gym env: subclasses set ``system`` and implement ``_draw``."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+    system: ControlSystem
+    screen_size = 500
+
+    def __init__(self, u_bounds: Any = None, u_bounds_sampler: BoundsSampler | dict | None = None,
+                 constraint_mode: str = "clip", flatten: bool = False,
+                 render_mode: str | None = None, obs_dtype: str = "float32"):
+        sys = self.system
+        where = sys.env_id
+        m, n = sys.n_ctrl, sys.n_state
+        self._where = where
+        lo, hi = sys.bounds_in_dist if u_bounds is None else parse_bounds(u_bounds, m, where)
+        if constraint_mode not in CONSTRAINT_MODES:
+            raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
+                             f"got {constraint_mode!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"{where}: render_mode must be one of "
+                             f"{self.metadata['render_modes']} or None, got {render_mode!r}")
+        if obs_dtype not in ("float32", "float64"):
+            raise ValueError(f"{where}: obs_dtype must be 'float32' or 'float64', "
+                             f"got {obs_dtype!r}")
+        if isinstance(u_bounds_sampler, dict):
+            self._bounds_sampler: BoundsSampler | None = _range_spec_sampler(
+                u_bounds_sampler, m, where)
+        elif u_bounds_sampler is None or callable(u_bounds_sampler):
+            self._bounds_sampler = u_bounds_sampler
+        else:
+            raise ValueError(f"{where}: u_bounds_sampler must be a callable or a range spec "
+                             f"dict, got {u_bounds_sampler!r}")
+        self.constraint_mode = constraint_mode
+        self.render_mode = render_mode
+        self.flatten = bool(flatten)
+        self._dtype = np.dtype(obs_dtype)
+        self._space_lo, self._space_hi = lo, hi
+        self.action_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32),
+                                       dtype=np.float32)
+        box_lo, box_hi = lo.astype(self._dtype), hi.astype(self._dtype)
+        obs = {
+            "state": spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype),
+            "u_lower": spaces.Box(box_lo, box_hi, dtype=self._dtype),
+            "u_upper": spaces.Box(box_lo, box_hi, dtype=self._dtype),
+        }
+        if sys.goal_conditioned:
+            obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype)
+        self.dict_observation_space = spaces.Dict(obs)
+        self.observation_space = (spaces.flatten_space(self.dict_observation_space)
+                                  if self.flatten else self.dict_observation_space)
+        # Per-episode state, as Python floats: step() works on tuples (see envs.system).
+        self._x: tuple[float, ...] = tuple(sys.goal_values)
+        self._goal: tuple[float, ...] = tuple(sys.goal_values)
+        self._lo: tuple[float, ...] = tuple(lo.tolist())
+        self._hi: tuple[float, ...] = tuple(hi.tolist())
+        self._lo_obs = box_lo
+        self._hi_obs = box_hi
+        self._violating_steps = 0
+        self._last_u: tuple[float, ...] = (0.0,) * m
+        self._needs_reset = True
+        self._screen = None
+        self._clock = None
+
+    # -- public helpers ------------------------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        """Current state x [n] float64 (a copy)."""
+        return np.array(self._x, dtype=np.float64)
+
+    @property
+    def episode_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """This episode's box (lo [m], hi [m]) float64."""
+        return np.array(self._lo), np.array(self._hi)
+
+    @property
+    def goal(self) -> np.ndarray:
+        """This episode's goal state [n] float64."""
+        return np.array(self._goal, dtype=np.float64)
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def _episode_box(self, value: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = parse_bounds(value, self.system.n_ctrl, self._where, name)
+        # Tolerate float32 round-off, so a box read back from an observation is accepted.
+        slack_lo = 1e-6 * np.maximum(1.0, np.abs(self._space_lo))
+        slack_hi = 1e-6 * np.maximum(1.0, np.abs(self._space_hi))
+        if (lo < self._space_lo - slack_lo).any() or (hi > self._space_hi + slack_hi).any():
+            raise ValueError(f"{self._where}: {name} lo={lo.tolist()}, hi={hi.tolist()} must lie "
+                             f"inside the action space [{self._space_lo.tolist()}, "
+                             f"{self._space_hi.tolist()}]")
+        return np.maximum(lo, self._space_lo), np.minimum(hi, self._space_hi)
+
+    def _vector(self, value: Any, name: str) -> tuple[float, ...]:
+        n = self.system.n_state
+        try:
+            a = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self._where}: options[{name!r}] must be numeric, "
+                             f"got {value!r}") from None
+        if a.shape != (n,):
+            raise ValueError(f"{self._where}: options[{name!r}] must have shape ({n},), "
+                             f"got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{self._where}: options[{name!r}] must be finite, got {a.tolist()}")
+        return tuple(a.tolist())
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        sys = self.system
+        options = dict(options or {})
+        unknown = set(options) - {"u_bounds", "state", "goal"}
+        if unknown:
+            raise ValueError(f"{self._where}: unknown reset options {sorted(unknown)}; "
+                             f"known: u_bounds, state, goal")
+        if "goal" in options and not sys.goal_conditioned:
+            raise ValueError(f"{self._where}: options['goal'] is only for goal-conditioned envs")
+        drawn = sys.sampler(self.np_random, 1)
+        if sys.goal_conditioned:
+            x0, g0 = drawn[0][0], drawn[1][0]
+        else:
+            x0, g0 = drawn[0], np.asarray(sys.goal_values)
+        self._x = self._vector(options["state"], "state") if "state" in options else \
+            tuple(x0.tolist())
+        self._goal = self._vector(options["goal"], "goal") if "goal" in options else \
+            tuple(np.asarray(g0).tolist())
+        if options.get("u_bounds") is not None:
+            lo, hi = self._episode_box(options["u_bounds"], "options['u_bounds']")
+        elif self._bounds_sampler is not None:
+            lo, hi = self._episode_box(self._bounds_sampler(self.np_random), "u_bounds_sampler")
+        else:
+            lo, hi = self._space_lo, self._space_hi
+        self._lo, self._hi = tuple(lo.tolist()), tuple(hi.tolist())
+        self._lo_obs, self._hi_obs = lo.astype(self._dtype), hi.astype(self._dtype)
+        self._violating_steps = 0
+        self._last_u = (0.0,) * sys.n_ctrl
+        self._needs_reset = False
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), {"u_lower": lo.copy(), "u_upper": hi.copy()}
+
+    def _obs(self):
+        obs = {"state": np.array(self._x, dtype=self._dtype),
+               "u_lower": self._lo_obs.copy(), "u_upper": self._hi_obs.copy()}
+        if self.system.goal_conditioned:
+            obs["goal"] = np.array(self._goal, dtype=self._dtype)
+        if self.flatten:
+            return spaces.flatten(self.dict_observation_space, obs)
+        return obs
+
+    def step(self, action: Any):
+        sys = self.system
+        m = sys.n_ctrl
+        if isinstance(action, np.ndarray) and action.shape == (m,):
+            u = action.tolist()
+        else:
+            a = np.asarray(action, dtype=np.float64)
+            if a.size != m or a.ndim > 1:
+                raise ValueError(f"{self._where}: action must have shape ({m},), got {a.shape}")
+            u = a.reshape(m).tolist()
+        violation = 0.0
+        for i in range(m):
+            ui = u[i]
+            if not math.isfinite(ui):
+                raise ValueError(f"{self._where}: action must be finite, got {u}")
+            lo, hi = self._lo[i], self._hi[i]
+            if ui < lo:
+                violation = max(violation, lo - ui)
+                if self.constraint_mode == "clip":
+                    u[i] = lo
+            elif ui > hi:
+                violation = max(violation, ui - hi)
+                if self.constraint_mode == "clip":
+                    u[i] = hi
+        if violation > 0.0:
+            if self.constraint_mode == "raise":
+                raise ValueError(f"{self._where}: action {u} violates the episode's bounds "
+                                 f"[{list(self._lo)}, {list(self._hi)}] by {violation:.6g}")
+            self._violating_steps += 1
+        x = self._x
+        cost = quadratic_stage_cost(SCALAR_MATH, x, u, self._goal, sys.weight_values,
+                                    sys.ctrl_penalty)
+        x_next = sys.step_fn(SCALAR_MATH, x, u)
+        self._x = x_next
+        self._last_u = tuple(u)
+        info = {"constraint_violation": violation, "violating_steps": self._violating_steps}
+        terminated = False
+        if not all(map(math.isfinite, x_next)):
+            terminated = True
+            info["diverged"] = True
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), -float(cost), terminated, False, info
+
+    # -- rendering -----------------------------------------------------------------------------
+    @abstractmethod
+    def _draw(self, surface, pygame) -> None:
+        """Draw the current state onto a ``screen_size``² pygame surface (white background)."""
+
+    def _draw_control_bar(self, surface, pygame) -> None:
+        """Controls as bars inside the episode's box, red when the request was clipped."""
+        size = self.screen_size
+        m = self.system.n_ctrl
+        for i in range(m):
+            lo, hi, ui = self._lo[i], self._hi[i], self._last_u[i]
+            y = size - 18 - 14 * i
+            left, right = 40, size - 40
+            pygame.draw.rect(surface, (200, 200, 200), (left, y, right - left, 8))
+            frac = 0.5 if hi == lo else min(max((ui - lo) / (hi - lo), 0.0), 1.0)
+            zero = 0.5 if not (lo < 0 < hi) else (0 - lo) / (hi - lo)
+            x0, x1 = left + zero * (right - left), left + frac * (right - left)
+            pygame.draw.rect(surface, (40, 90, 200), (min(x0, x1), y, abs(x1 - x0) + 1, 8))
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode= to make()")
+            return None
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+        import pygame
+
+        size = self.screen_size
+        if self.render_mode == "human" and self._screen is None:
+            pygame.init()
+            pygame.display.init()
+            self._screen = pygame.display.set_mode((size, size))
+            pygame.display.set_caption(self.system.env_id)
+            self._clock = pygame.time.Clock()
+        surface = pygame.Surface((size, size))
+        surface.fill((255, 255, 255))
+        if all(map(math.isfinite, self._x)):
+            self._draw(surface, pygame)
+        self._draw_control_bar(surface, pygame)
+        if self.render_mode == "human":
+            self._screen.blit(surface, (0, 0))
+            pygame.event.pump()
+            pygame.display.flip()
+            self._clock.tick(self.metadata["render_fps"])
+            return None
+        return np.transpose(np.array(pygame.surfarray.pixels3d(surface)), (1, 0, 2)).copy()
+
+    def close(self):
+        if self._screen is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self._screen = None
