@@ -5,9 +5,10 @@
 * Each episode has its own box inside the action space: ``reset(options={"u_bounds": ...})``, or
   drawn by ``u_bounds_sampler``, or (default) the whole action space. The box travels in the
   observation (``u_lower``, ``u_upper``) and the env enforces it.
-* ``constraint_mode``: ``"clip"`` (default: clip into the box, report), ``"raise"`` (``ValueError``)
-  or ``"allow"`` (apply as given, report). ``info["constraint_violation"]`` is the L∞ distance of the
-  action outside the box (0.0 inside) and ``info["violating_steps"]`` the episode's running count.
+* ``constraint_mode``: ``"clip"`` (default: clip into the box, report), ``"raise"``
+  (``ValueError``) or ``"allow"`` (apply as given, report). ``info["constraint_violation"]`` is the
+  L∞ distance of the action outside the box (0.0 inside) and ``info["violating_steps"]`` the
+  episode's running count of violating steps.
 * reward = −c(x_t, u_t) with u_t the applied action; terminated only when the state becomes
   non-finite (``info["diverged"] = True``); truncation by ``max_episode_steps`` (``gym.make``).
 

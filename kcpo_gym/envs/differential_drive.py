@@ -1,7 +1,8 @@
 """Differential-drive robot: state (x, y, θ), controls the wheel speeds (ω_l, ω_r); goal (5, 5, 0).
 
-x' = x + dt (R/2)(ω_l + ω_r) cos θ,  y' = y + dt (R/2)(ω_l + ω_r) sin θ,  θ' = θ + dt (R/L)(ω_r − ω_l)
-with R = 0.5, L = 1, dt = 0.25. The state is integrated (the paper's code returned the displacement).
+x' = x + dt (R/2)(ω_l + ω_r) cos θ,  y' = y + dt (R/2)(ω_l + ω_r) sin θ,
+θ' = θ + dt (R/L)(ω_r − ω_l), with R = 0.5, L = 1, dt = 0.25.
+The state is integrated (the paper's code returned only the displacement).
 """
 
 from __future__ import annotations

@@ -61,7 +61,8 @@ class ReacherEnv(BoxConstrainedEnv):
     def _arm_points(self, th1: float, th2: float, scale: float, c: float):
         l1, l2 = LINK_LENGTHS
         elbow = (c + scale * l1 * np.cos(th1), c - scale * l1 * np.sin(th1))
-        hand = (elbow[0] + scale * l2 * np.cos(th1 + th2), elbow[1] - scale * l2 * np.sin(th1 + th2))
+        hand = (elbow[0] + scale * l2 * np.cos(th1 + th2),
+                elbow[1] - scale * l2 * np.sin(th1 + th2))
         return elbow, hand
 
     def _draw(self, surface, pygame) -> None:

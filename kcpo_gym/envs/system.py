@@ -122,7 +122,8 @@ class ControlSystem:
 
     def _box(self, values: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = values
-        return np.full(self.n_ctrl, lo, dtype=np.float64), np.full(self.n_ctrl, hi, dtype=np.float64)
+        m = self.n_ctrl
+        return np.full(m, lo, dtype=np.float64), np.full(m, hi, dtype=np.float64)
 
     @property
     def bounds_in_dist(self) -> tuple[np.ndarray, np.ndarray]:
@@ -143,7 +144,7 @@ class ControlSystem:
             if a.ndim < 1 or a.shape[-1] != k:
                 raise ValueError(f"{self.env_id}: {name} must have shape [B, {k}], "
                                  f"got {tuple(a.shape)}")
-        if type(x) is not type(u) and not (isinstance(x, torch.Tensor) and isinstance(u, torch.Tensor)):
+        if isinstance(x, torch.Tensor) != isinstance(u, torch.Tensor):
             raise TypeError(f"{self.env_id}: x and u must both be numpy or both torch")
         if tuple(x.shape[:-1]) != tuple(u.shape[:-1]):
             raise ValueError(f"{self.env_id}: batch shapes of x {tuple(x.shape)} and "
@@ -166,7 +167,10 @@ class ControlSystem:
         return np.asarray(goal, dtype=x.dtype)
 
     def stage_cost(self, x: Any, u: Any, goal: Any = None) -> Any:
-        """c(x, u) = ½ Σ wᵢ (xᵢ − goalᵢ)² + ½ ρ ‖u‖². x: [B, n], u: [B, m], goal: [B, n]/[n]/None -> [B]."""
+        """c(x, u) = ½ Σ wᵢ (xᵢ − goalᵢ)² + ½ ρ ‖u‖².
+
+        x: [B, n], u: [B, m], goal: [B, n], [n] or None (the default goal) -> [B].
+        """
         xp = self._check_xu(x, u)
         g = self._goal_like(x, goal)
         if g.shape[-1] != self.n_state:
@@ -186,7 +190,7 @@ class ControlSystem:
 
         goal: [B, n] or [n] or None. Returns C [n+m, n+m] and c [..., n+m] (torch).
         """
-        n, m = self.n_state, self.n_ctrl
+        m = self.n_ctrl
         diag = torch.tensor(list(self.weight_values) + [self.ctrl_penalty] * m, dtype=dtype)
         C = torch.diag(diag)
         g = torch.as_tensor(self.goal_values if goal is None else goal, dtype=dtype)
