@@ -272,13 +272,13 @@ class BoxConstrainedEnv(gym.Env):
         self._x = x_next
         self._last_u = tuple(u)
         info = {"constraint_violation": violation, "violating_steps": self._violating_steps}
-        terminated = False
-        if not all(map(math.isfinite, x_next)):
-            terminated = True
-            info["diverged"] = True
         if self.render_mode == "human":
             self.render()
-        return self._obs(), -float(cost), terminated, False, info
+        if all(map(math.isfinite, x_next)):
+            return self._obs(), -float(cost), False, False, info
+        info["diverged"] = True
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._obs(), -float(cost), True, False, info
 
     # -- rendering -----------------------------------------------------------------------------
     @abstractmethod

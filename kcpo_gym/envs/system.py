@@ -36,9 +36,26 @@ def _tuple_stack(xs: Sequence[float], axis: int = -1) -> tuple[float, ...]:
     return tuple(xs)
 
 
-#: Array namespace over a tuple of Python floats (one system, no batch).
+def _ieee(fn: Callable[[float], float]) -> Callable[[float], float]:
+    """A :mod:`math` function that returns NaN/inf like numpy instead of raising."""
+
+    def wrapped(v: float) -> float:
+        try:
+            return fn(v)
+        except ValueError:
+            return math.nan
+        except OverflowError:
+            return math.inf
+
+    wrapped.__name__ = fn.__name__
+    return wrapped
+
+
+#: Array namespace over a tuple of Python floats (one system, no batch). Like numpy, it yields
+#: NaN/inf for a diverging state rather than raising.
 SCALAR_MATH = SimpleNamespace(
-    sin=math.sin, cos=math.cos, atan2=math.atan2, tanh=math.tanh, exp=math.exp, sqrt=math.sqrt,
+    sin=_ieee(math.sin), cos=_ieee(math.cos), atan2=math.atan2, tanh=math.tanh,
+    exp=_ieee(math.exp), sqrt=_ieee(math.sqrt),
     unstack=_identity_unstack, stack=_tuple_stack,
 )
 
@@ -56,7 +73,8 @@ def quadratic_stage_cost(xp: Any, x: Any, u: Any, goal: Any, weights: Sequence[f
     state_part = 0.0
     for xi, gi, wi in zip(xs, gs, weights):
         if wi:
-            state_part = state_part + wi * (xi - gi) ** 2
+            d = xi - gi
+            state_part = state_part + wi * (d * d)
     ctrl_part = 0.0
     for ui in us:
         ctrl_part = ctrl_part + ui * ui

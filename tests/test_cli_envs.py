@@ -1,0 +1,70 @@
+"""`kcpo-gym envs`, `rollout` and `demo` through the real console entry point."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from kcpo_gym.cli import main
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "kcpo_gym.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_envs_lists_all(capsys):
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    for env_id in ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+                   "KCPO/DifferentialDrive-v0"):
+        assert env_id in out
+    assert "(-100, 100)" in out and "(-0.5, 0.5)" in out
+
+
+def test_rollout_writes_gif(tmp_path):
+    out = tmp_path / "cp.gif"
+    r = run_cli("rollout", "KCPO/CartpoleSwingUp-v0", "--out", str(out), "--steps", "12")
+    assert r.returncode == 0, r.stderr
+    assert "return" in r.stdout and out.exists()
+    img = Image.open(out)
+    assert img.n_frames == 13 and img.size == (500, 500)
+
+
+def test_rollout_png_frames_random_policy(tmp_path):
+    assert main(["rollout", "reacher", "--out", str(tmp_path / "f.png"), "--policy", "random",
+                 "--steps", "3", "--u-bounds", "-0.5", "0.5"]) == 0
+    frames = sorted(tmp_path.glob("f_*.png"))
+    assert len(frames) == 4
+    assert np.asarray(Image.open(frames[0])).shape == (500, 500, 3)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["rollout", "nope", "--out", "x.gif"], "unknown env_id 'nope'"),
+    (["rollout", "pendulum", "--out", "x.mp3"], "--out must end in one of"),
+    (["rollout", "pendulum", "--out", "x.gif", "--u-bounds", "1", "-1"], "needs lo < hi"),
+    (["rollout", "pendulum", "--out", "x.gif", "--u-bounds", "-9", "1"], "inside the action space"),
+    (["rollout", "pendulum", "--out", "x.gif", "--steps", "0"], "--steps must be >= 1"),
+])
+def test_user_errors_one_line_exit_2(tmp_path, args, needle):
+    r = subprocess.run([sys.executable, "-m", "kcpo_gym.cli", *args], capture_output=True,
+                       text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "%|" not in ln]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_argparse_errors_exit_2():
+    r = run_cli("rollout")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    r = run_cli("--help")
+    assert r.returncode == 0 and "rollout" in r.stdout
+
+
+def test_demo_small(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("controller") == 8 and out.count("random") == 8
+    assert len(list(tmp_path.glob("*.gif"))) == 4
