@@ -265,23 +265,26 @@ class ControlSystem:
         if self.goal_conditioned:
             obs["goal"] = g
         xp = array_api_compat.array_namespace(x)
-        xs, us, costs, viols = [x], [], [], []
-        zero = torch.zeros((), dtype=x.dtype)
-        for _ in range(steps):
+        xs, us, requests = [x], [], []
+        for _ in range(steps):  # the recursion; everything else is vectorised over (B, t)
             obs["state"] = x
             u_req = torch.as_tensor(policy_fn(obs), dtype=x.dtype)
             if u_req.shape != (B, self.n_ctrl):
                 raise ValueError(f"policy_fn must return [B, {self.n_ctrl}], got "
                                  f"{tuple(u_req.shape)}")
-            u = torch.minimum(torch.maximum(u_req, lo), hi)
-            viols.append(torch.maximum((u_req - u).abs().amax(dim=1), zero))
-            costs.append(quadratic_stage_cost(xp, x, u, g, self.weight_values, self.ctrl_penalty))
+            u = torch.clamp(u_req, lo, hi)
             x = self.step_fn(xp, x, u)
             xs.append(x)
             us.append(u)
+            requests.append(u_req)
         X = torch.stack(xs, dim=1)
-        U = torch.stack(us, dim=1) if us else x.new_zeros(B, 0, self.n_ctrl)
-        cost = torch.stack(costs, dim=1) if costs else x.new_zeros(B, 0)
-        viol = torch.stack(viols, dim=1) if viols else x.new_zeros(B, 0)
+        if not us:
+            empty = x.new_zeros(B, 0)
+            return RolloutResult(X, x.new_zeros(B, 0, self.n_ctrl), empty, empty,
+                                 x.new_zeros(B), ~torch.isfinite(x).all(dim=1))
+        U = torch.stack(us, dim=1)
+        viol = (torch.stack(requests, dim=1) - U).abs().amax(dim=2)
+        cost = quadratic_stage_cost(xp, X[:, :-1], U, g[:, None], self.weight_values,
+                                    self.ctrl_penalty)
         diverged = ~torch.isfinite(X).all(dim=2).all(dim=1)
         return RolloutResult(X, U, cost, viol, cost.sum(dim=1), diverged)
