@@ -360,3 +360,17 @@ def test_ppo_smoke():
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_float32_bound_is_not_a_violation():
+    env = make("KCPO/Reacher-v0", constraint_mode="raise", obs_dtype="float64")
+    obs, _ = env.reset(seed=0, options={"u_bounds": (-0.1, 0.3)})
+    u = np.array([-0.1, 0.3], dtype=np.float32)  # float32(-0.1) < -0.1 by 1.5e-9
+    assert float(u[0]) < -0.1
+    x = env.unwrapped.state
+    obs, _, _, _, info = env.step(u)
+    assert info["constraint_violation"] == 0.0 and info["violating_steps"] == 0
+    expected = system("KCPO/Reacher-v0").dynamics(x[None], np.array([[-0.1, 0.3]]))[0]
+    np.testing.assert_array_equal(obs["state"], expected)  # snapped onto the float64 bound
+    with pytest.raises(ValueError, match="violates"):
+        env.step(np.array([-0.1001, 0.0], dtype=np.float32))

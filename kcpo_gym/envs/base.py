@@ -88,6 +88,14 @@ def _range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
     return sample
 
 
+def _float32_slack(lo: np.ndarray, hi: np.ndarray) -> tuple[float, ...]:
+    """Per-control tolerance for float32 round-off of the bounds: an action that equals a bound
+    in float32 (e.g. read from the float32 observation) is not a violation; it is snapped onto the
+    float64 bound."""
+    scale = np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+    return tuple((4 * float(np.finfo(np.float32).eps) * scale).tolist())
+
+
 class BoxConstrainedEnv(gym.Env):
     """Base of every kcpo-gym env: subclasses set ``system`` and implement ``_draw``."""
 
@@ -143,6 +151,7 @@ class BoxConstrainedEnv(gym.Env):
         self._goal: tuple[float, ...] = tuple(sys.goal_values)
         self._lo: tuple[float, ...] = tuple(lo.tolist())
         self._hi: tuple[float, ...] = tuple(hi.tolist())
+        self._slack = _float32_slack(lo, hi)
         self._lo_obs = box_lo
         self._hi_obs = box_hi
         self._violating_steps = 0
@@ -219,6 +228,7 @@ class BoxConstrainedEnv(gym.Env):
         else:
             lo, hi = self._space_lo, self._space_hi
         self._lo, self._hi = tuple(lo.tolist()), tuple(hi.tolist())
+        self._slack = _float32_slack(lo, hi)
         self._lo_obs, self._hi_obs = lo.astype(self._dtype), hi.astype(self._dtype)
         self._violating_steps = 0
         self._last_u = (0.0,) * sys.n_ctrl
@@ -247,19 +257,26 @@ class BoxConstrainedEnv(gym.Env):
                 raise ValueError(f"{self._where}: action must have shape ({m},), got {a.shape}")
             u = a.reshape(m).tolist()
         violation = 0.0
+        clip = self.constraint_mode == "clip"
         for i in range(m):
             ui = u[i]
             if not math.isfinite(ui):
                 raise ValueError(f"{self._where}: action must be finite, got {u}")
             lo, hi = self._lo[i], self._hi[i]
             if ui < lo:
-                violation = max(violation, lo - ui)
-                if self.constraint_mode == "clip":
-                    u[i] = lo
+                if lo - ui <= self._slack[i]:
+                    u[i] = lo  # float32 round-off of the bound, not a violation
+                else:
+                    violation = max(violation, lo - ui)
+                    if clip:
+                        u[i] = lo
             elif ui > hi:
-                violation = max(violation, ui - hi)
-                if self.constraint_mode == "clip":
+                if ui - hi <= self._slack[i]:
                     u[i] = hi
+                else:
+                    violation = max(violation, ui - hi)
+                    if clip:
+                        u[i] = hi
         if violation > 0.0:
             if self.constraint_mode == "raise":
                 raise ValueError(f"{self._where}: action {u} violates the episode's bounds "
