@@ -1,0 +1,436 @@
+"""The kcpo-gym expert-dataset schema: the one definition of the HDF5 layout (format_version 1).
+
+Every dataset file written or read by kcpo-gym follows this layout; :mod:`kcpo_gym.data.dataset`
+writes and reads it, and nothing else in the package describes it a second time.
+
+Layout
+------
+::
+
+    / (root) attributes
+        format            str   "kcpo-gym-dataset"
+        format_version    int   1
+        dataset_id        str   e.g. "pendulum/boxddp-T10-v0"
+        env_id            str   e.g. "KCPO/Pendulum-v0"
+        horizon           int   T, the planning horizon
+        n_state           int   n, the state dimension
+        n_ctrl            int   m, the control dimension
+        expert            str   JSON object {"name": str, "parameters": {...}}
+        seed              int   the protocol seed
+        kcpo_gym_version  str   version of kcpo-gym that wrote the file
+        created           str   UTC ISO 8601 time stamp, e.g. "2026-01-01T00:00:00Z"
+        (further scalar attributes -- str, int, float, bool -- may follow; readers keep them)
+
+    /<split>  for split in train, val, test, val_ood, test_ood (at least one present)
+        x_init      [N, n]      float64  initial states x_0
+        u_lower     [N, m]      float64  per-sample lower control bound
+        u_upper     [N, m]      float64  per-sample upper control bound
+        goal        [N, n]      float64  goal state (goal-conditioned envs such as Reacher only;
+                                         present in every split or in none)
+        x           [N, T+1, n] float64  expert plan states, x[:, 0] == x_init
+        u           [N, T, m]   float64  expert plan controls, u_lower <= u <= u_upper
+        cost        [N]         float64  expert plan cost
+        converged   [N]         bool     the expert's convergence flag
+        iterations  [N]         int64    the expert's iteration count
+
+Horizon convention (SPEC section 3): x_{t+1} = f(x_t, u_t) for t = 0..T-1, so a plan has T+1 states
+and T controls. Bounds are stored per sample, so datasets with mixed bounds need no new format.
+
+Storage
+-------
+The file uses the HDF5 1.10 file format (``libver=("v110", "v110")``; readable by HDF5 >= 1.10,
+h5py >= 3). Every array is gzip-compressed (level 4, with the shuffle filter) and carries an HDF5
+Fletcher-32 checksum, so a flipped byte inside the data is detected on read. Arrays are chunked
+along the sample axis (a chunk holds whole samples; see :func:`chunk_shape`). Object time stamps are
+not recorded, so writing the same arrays with the same metadata (including ``created``) gives a
+byte-identical file.
+
+Validation
+----------
+:func:`validate_split` and :func:`validate_metadata` check everything above -- field names, shapes
+consistent with n, m and T, dtypes, finiteness, ``u_lower < u_upper``, ``u`` inside its bounds
+(within :data:`BOUND_TOLERANCE`) and ``x[:, 0] == x_init`` -- and raise :class:`ValueError` naming
+the split and field. The same checks run when a file is written and when it is read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "SPLITS",
+    "IN_DIST_SPLITS",
+    "OOD_SPLITS",
+    "FIELDS",
+    "REQUIRED_FIELDS",
+    "OPTIONAL_FIELDS",
+    "ROOT_ATTRS",
+    "FLOAT_FIELDS",
+    "BOUND_TOLERANCE",
+    "DATASET_ID_PATTERN",
+    "field_shape",
+    "chunk_shape",
+    "validate_dataset_id",
+    "validate_metadata",
+    "validate_split",
+    "validate_splits",
+    "encode_expert",
+    "decode_expert",
+]
+
+#: Value of the root attribute ``format``.
+FORMAT = "kcpo-gym-dataset"
+#: The format version this package writes, and the newest it reads.
+FORMAT_VERSION = 1
+
+#: Split names, in file order.
+SPLITS: tuple[str, ...] = ("train", "val", "test", "val_ood", "test_ood")
+#: Splits planned with the in-distribution bounds.
+IN_DIST_SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: Splits planned with the out-of-distribution bounds (same initial states as their in-dist twin).
+OOD_SPLITS: tuple[str, ...] = ("val_ood", "test_ood")
+
+#: Field names, in file order.
+FIELDS: tuple[str, ...] = (
+    "x_init",
+    "u_lower",
+    "u_upper",
+    "goal",
+    "x",
+    "u",
+    "cost",
+    "converged",
+    "iterations",
+)
+OPTIONAL_FIELDS: tuple[str, ...] = ("goal",)
+REQUIRED_FIELDS: tuple[str, ...] = tuple(f for f in FIELDS if f not in OPTIONAL_FIELDS)
+#: Fields stored as float64 (states, controls, bounds, goal, cost); all must be finite.
+FLOAT_FIELDS: tuple[str, ...] = ("x_init", "u_lower", "u_upper", "goal", "x", "u", "cost")
+
+#: Root attributes every file carries (all of them required on read).
+ROOT_ATTRS: tuple[str, ...] = (
+    "format",
+    "format_version",
+    "dataset_id",
+    "env_id",
+    "horizon",
+    "n_state",
+    "n_ctrl",
+    "expert",
+    "seed",
+    "kcpo_gym_version",
+    "created",
+)
+
+#: How far (absolute, scaled by ``1 + |bound|``) a control may lie outside its bounds, and how far
+#: ``x[:, 0]`` may differ from ``x_init``, before validation rejects the plan.
+BOUND_TOLERANCE = 1e-9
+
+#: Dataset ids look like ``<env-slug>/<name>``, e.g. ``pendulum/boxddp-T10-v0``.
+DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+_ISO8601 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)$")
+
+#: Target size of one compressed chunk before compression (bytes); see :func:`chunk_shape`.
+CHUNK_BYTES = 64 * 1024
+
+
+def field_shape(field: str, n_samples: int, horizon: int, n_state: int, n_ctrl: int) -> tuple:
+    """The required shape of ``field`` for N samples, horizon T, n states and m controls."""
+    shapes = {
+        "x_init": (n_samples, n_state),
+        "u_lower": (n_samples, n_ctrl),
+        "u_upper": (n_samples, n_ctrl),
+        "goal": (n_samples, n_state),
+        "x": (n_samples, horizon + 1, n_state),
+        "u": (n_samples, horizon, n_ctrl),
+        "cost": (n_samples,),
+        "converged": (n_samples,),
+        "iterations": (n_samples,),
+    }
+    try:
+        return shapes[field]
+    except KeyError:
+        raise ValueError(f"unknown field {field!r}; fields are {', '.join(FIELDS)}") from None
+
+
+def field_dtype(field: str) -> np.dtype:
+    """The stored dtype of ``field``."""
+    if field in FLOAT_FIELDS:
+        return np.dtype(np.float64)
+    if field == "converged":
+        return np.dtype(np.bool_)
+    if field == "iterations":
+        return np.dtype(np.int64)
+    raise ValueError(f"unknown field {field!r}; fields are {', '.join(FIELDS)}")
+
+
+def chunk_shape(shape: tuple, itemsize: int) -> tuple:
+    """Chunk shape for an array of ``shape``: whole samples, about :data:`CHUNK_BYTES` per chunk."""
+    per_sample = itemsize * math.prod(shape[1:])
+    rows = max(1, min(shape[0], CHUNK_BYTES // max(1, per_sample)))
+    return (rows, *shape[1:])
+
+
+def validate_dataset_id(dataset_id: Any) -> str:
+    """Check a dataset id (``<env-slug>/<name>``) and return it."""
+    if not isinstance(dataset_id, str) or not DATASET_ID_PATTERN.match(dataset_id):
+        raise ValueError(
+            f"dataset_id: {dataset_id!r} is not a valid dataset id "
+            "(expected '<env-slug>/<name>', e.g. 'pendulum/boxddp-T10-v0')"
+        )
+    return dataset_id
+
+
+def encode_expert(expert: Any) -> str:
+    """The JSON text stored in the ``expert`` attribute; checks ``{"name": str, "parameters":
+    {}}``."""
+    if isinstance(expert, str):
+        expert = decode_expert(expert)
+    if not isinstance(expert, Mapping):
+        raise ValueError(
+            "expert: expected a dict {'name': str, 'parameters': dict}, "
+            f"got {type(expert).__name__}"
+        )
+    name, params = expert.get("name"), expert.get("parameters", {})
+    if not isinstance(name, str) or not name:
+        raise ValueError("expert: 'name' must be a non-empty string")
+    if not isinstance(params, Mapping):
+        raise ValueError("expert: 'parameters' must be a dict")
+    try:
+        return json.dumps(dict(expert), sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"expert: not JSON-serialisable ({exc})") from None
+
+
+def decode_expert(text: Any) -> dict:
+    """Decode the ``expert`` attribute (JSON text) into a dict."""
+    if isinstance(text, bytes):
+        text = text.decode("utf-8")
+    if not isinstance(text, str):
+        raise ValueError(f"expert: expected JSON text, got {type(text).__name__}")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"expert: not valid JSON ({exc})") from None
+    if not isinstance(value, dict) or not isinstance(value.get("name"), str):
+        raise ValueError("expert: expected a JSON object with a string 'name'")
+    value.setdefault("parameters", {})
+    return value
+
+
+def _int_attr(meta: Mapping, key: str, minimum: int) -> int:
+    value = meta.get(key)
+    if isinstance(value, np.integer):
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{key}: expected an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{key}: expected an integer >= {minimum}, got {value}")
+    return value
+
+
+def _str_attr(meta: Mapping, key: str) -> str:
+    value = meta.get(key)
+    if isinstance(value, bytes):
+        value = value.decode("utf-8")
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{key}: expected a non-empty string, got {value!r}")
+    return value
+
+
+def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """Check a complete set of root attributes and return it normalised.
+
+    ``expert`` may be a dict or its JSON text; the result holds the dict. Extra keys must be scalars
+    (str, int, float, bool).
+    """
+    missing = [k for k in ROOT_ATTRS if k not in meta]
+    if missing:
+        raise ValueError(f"missing metadata: {', '.join(missing)}")
+    out: dict[str, Any] = {}
+    fmt = _str_attr(meta, "format")
+    if fmt != FORMAT:
+        raise ValueError(f"format: expected {FORMAT!r}, got {fmt!r}")
+    out["format"] = fmt
+    version = _int_attr(meta, "format_version", 1)
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"format_version {version} is newer than this reader supports "
+            f"(format_version {FORMAT_VERSION}); upgrade kcpo-gym"
+        )
+    out["format_version"] = version
+    out["dataset_id"] = validate_dataset_id(_str_attr(meta, "dataset_id"))
+    out["env_id"] = _str_attr(meta, "env_id")
+    out["horizon"] = _int_attr(meta, "horizon", 1)
+    out["n_state"] = _int_attr(meta, "n_state", 1)
+    out["n_ctrl"] = _int_attr(meta, "n_ctrl", 1)
+    expert = meta["expert"]
+    out["expert"] = decode_expert(encode_expert(expert))
+    out["seed"] = _int_attr(meta, "seed", 0)
+    out["kcpo_gym_version"] = _str_attr(meta, "kcpo_gym_version")
+    created = _str_attr(meta, "created")
+    if not _ISO8601.match(created):
+        raise ValueError(
+            "created: expected a UTC ISO 8601 time stamp like '2026-01-01T00:00:00Z', "
+            f"got {created!r}"
+        )
+    out["created"] = created
+    for key, value in meta.items():
+        if key in out:
+            continue
+        if isinstance(value, bytes):
+            value = value.decode("utf-8")
+        elif isinstance(value, np.generic):
+            value = value.item()
+        if not isinstance(value, (str, int, float, bool)):
+            raise ValueError(
+                f"{key}: extra metadata must be a str, int, float or bool, "
+                f"got {type(value).__name__} "
+                "(put structured information into expert['parameters'])"
+            )
+        out[key] = value
+    return out
+
+
+def _as_array(value: Any, where: str) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # torch tensor, without importing torch
+        value = value.detach().cpu().numpy()
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # noqa: BLE001 - anything that is not array-like
+        raise ValueError(f"{where}: not an array ({exc})") from None
+    if arr.dtype == object:
+        raise ValueError(f"{where}: not a numeric array (dtype object)")
+    return arr
+
+
+def validate_split(
+    name: str,
+    fields: Mapping[str, Any],
+    *,
+    horizon: int,
+    n_state: int,
+    n_ctrl: int,
+) -> dict[str, np.ndarray]:
+    """Check one split's arrays against the schema and return them with their stored dtypes.
+
+    Float fields may come in any real floating or integer dtype (they are converted to float64);
+    ``converged`` must be boolean and ``iterations`` integer. Raises ``ValueError`` naming the split
+    and field for a missing or unknown field, a wrong shape or dtype, a non-finite value, ``u_lower
+    >= u_upper``, a control outside its bounds, or ``x[:, 0] != x_init``.
+    """
+    if name not in SPLITS:
+        raise ValueError(f"split {name!r}: unknown split; splits are {', '.join(SPLITS)}")
+    if not isinstance(fields, Mapping):
+        raise ValueError(f"split {name!r}: expected a dict of arrays, got {type(fields).__name__}")
+    unknown = sorted(set(fields) - set(FIELDS))
+    if unknown:
+        raise ValueError(
+            f"split {name!r}: unknown field(s) {', '.join(map(repr, unknown))}; "
+            f"fields are {', '.join(FIELDS)}"
+        )
+    missing = [f for f in REQUIRED_FIELDS if f not in fields]
+    if missing:
+        raise ValueError(f"split {name!r}: missing field(s) {', '.join(missing)}")
+
+    arrays: dict[str, np.ndarray] = {}
+    n_samples: int | None = None
+    for field in FIELDS:
+        if field not in fields:
+            continue
+        where = f"split {name!r}, field {field!r}"
+        arr = _as_array(fields[field], where)
+        if arr.ndim == 0:
+            raise ValueError(f"{where}: expected an array with a sample axis, got a scalar")
+        if n_samples is None:
+            n_samples = arr.shape[0]
+            if n_samples < 1:
+                raise ValueError(f"{where}: a split needs at least one sample, got 0")
+        want = field_shape(field, n_samples, horizon, n_state, n_ctrl)
+        if arr.shape != want:
+            raise ValueError(
+                f"{where}: expected shape {list(want)} (N={n_samples}, T={horizon}, n={n_state}, "
+                f"m={n_ctrl}), got {list(arr.shape)}"
+            )
+        dtype = field_dtype(field)
+        kind = arr.dtype.kind
+        if dtype.kind == "f":
+            if kind not in "fiu":
+                raise ValueError(f"{where}: expected a real float array, got dtype {arr.dtype}")
+            arr = np.ascontiguousarray(arr, dtype=np.float64)
+            if not np.isfinite(arr).all():
+                bad = int((~np.isfinite(arr)).sum())
+                raise ValueError(f"{where}: {bad} non-finite value(s) (NaN or inf)")
+        elif dtype.kind == "b":
+            if kind != "b":
+                raise ValueError(f"{where}: expected a bool array, got dtype {arr.dtype}")
+            arr = np.ascontiguousarray(arr, dtype=np.bool_)
+        else:
+            if kind not in "iu":
+                raise ValueError(f"{where}: expected an integer array, got dtype {arr.dtype}")
+            if arr.size and (arr.min() < 0 or (kind == "u" and arr.max() > np.iinfo(np.int64).max)):
+                raise ValueError(f"{where}: expected non-negative iteration counts")
+            arr = np.ascontiguousarray(arr, dtype=np.int64)
+        arrays[field] = arr
+
+    lo, hi, u = arrays["u_lower"], arrays["u_upper"], arrays["u"]
+    if not (lo < hi).all():
+        i = int(np.argwhere(~(lo < hi))[0][0])
+        raise ValueError(
+            f"split {name!r}, field 'u_lower': u_lower must be < u_upper elementwise "
+            f"(sample {i}: {lo[i].tolist()} vs {hi[i].tolist()})"
+        )
+    tol_lo = BOUND_TOLERANCE * (1.0 + np.abs(lo))[:, None, :]
+    tol_hi = BOUND_TOLERANCE * (1.0 + np.abs(hi))[:, None, :]
+    outside = (u < lo[:, None, :] - tol_lo) | (u > hi[:, None, :] + tol_hi)
+    if outside.any():
+        i, t, j = (int(v) for v in np.argwhere(outside)[0])
+        raise ValueError(
+            f"split {name!r}, field 'u': {int(outside.sum())} control(s) outside "
+            f"[u_lower, u_upper] (first: sample {i}, step {t}, component {j}: "
+            f"{u[i, t, j]!r} not in [{lo[i, j]!r}, {hi[i, j]!r}])"
+        )
+    x0, xi = arrays["x"][:, 0], arrays["x_init"]
+    if not (np.abs(x0 - xi) <= BOUND_TOLERANCE * (1.0 + np.abs(xi))).all():
+        raise ValueError(f"split {name!r}, field 'x': x[:, 0] must equal x_init")
+    return arrays
+
+
+def validate_splits(
+    splits: Mapping[str, Mapping[str, Any]],
+    *,
+    horizon: int,
+    n_state: int,
+    n_ctrl: int,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Validate every split (see :func:`validate_split`); ``goal`` must be in all splits or none."""
+    if not isinstance(splits, Mapping) or not splits:
+        raise ValueError(f"splits: expected a non-empty dict of splits ({', '.join(SPLITS)})")
+    unknown = sorted(set(splits) - set(SPLITS))
+    if unknown:
+        raise ValueError(
+            f"splits: unknown split(s) {', '.join(map(repr, unknown))}; "
+            f"splits are {', '.join(SPLITS)}"
+        )
+    out = {
+        name: validate_split(name, splits[name], horizon=horizon, n_state=n_state, n_ctrl=n_ctrl)
+        for name in SPLITS
+        if name in splits
+    }
+    with_goal = {name for name, arrays in out.items() if "goal" in arrays}
+    if with_goal and with_goal != set(out):
+        without = sorted(set(out) - with_goal)
+        raise ValueError(
+            f"split {without[0]!r}, field 'goal': missing, but other splits have a goal "
+            "(goal must be present in every split or in none)"
+        )
+    return out
