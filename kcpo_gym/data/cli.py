@@ -282,6 +282,104 @@ def run_verify(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
+# datasets generate
+
+
+def _configure_generate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("ids", nargs="*", metavar="ID",
+                   help="dataset id(s), e.g. pendulum/boxddp-T10-v0 (other horizons: -T20-)")
+    p.add_argument("--all", action="store_true",
+                   help="every default id (the four envs at T=10 and T=20)")
+    p.add_argument("--publish", metavar="DIR", default=None,
+                   help="write into DIR and add/refresh the entries of DIR/manifest.json "
+                        "(maintainers: DIR=datasets); default: the cache's generated/ folder")
+    p.add_argument("--seed", type=int, default=0, help="protocol seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+@command
+def run_generate(args: argparse.Namespace) -> int:
+    """Run the Box-DDP expert by the SPEC protocol and write the dataset(s); resumable."""
+    import time
+
+    from kcpo_gym.experts.generation import (
+        default_dataset_ids,
+        generate_dataset,
+        parse_dataset_id,
+    )
+
+    from .dataset import open_dataset
+    from .manifest import default_file_name, load_manifest, make_entry, write_manifest
+    from .registry import generated_dir
+
+    ids = list(args.ids) + (default_dataset_ids() if args.all else [])
+    if not ids:
+        raise ValueError("name at least one dataset id, or --all")
+    for dataset_id in ids:
+        parse_dataset_id(dataset_id)  # bad ids fail before any work
+    out_dir = Path(args.publish) if args.publish else generated_dir()
+    for dataset_id in dict.fromkeys(ids):
+        start = time.perf_counter()
+        path = generate_dataset(dataset_id, out_dir / default_file_name(dataset_id),
+                                seed=args.seed, progress=not args.no_progress)
+        took = time.perf_counter() - start
+        with open_dataset(path) as ds:
+            summary = ds.summary()
+        conv = min(s["converged_fraction"] for s in summary.values())
+        print(f"{dataset_id}: {path} ({path.stat().st_size / 1024:.0f} KiB, {took:.1f} s, "
+              f"min converged fraction {conv:.3f})")
+        if args.publish:
+            manifest_file = out_dir / "manifest.json"
+            data = (load_manifest(manifest_file).to_json() if manifest_file.exists()
+                    else {"format": "kcpo-gym-manifest", "manifest_version": 1, "datasets": {}})
+            key, entry = make_entry(path, stats=summary,
+                                    description=f"Box-DDP expert plans, {dataset_id}")
+            data["datasets"][key] = entry
+            write_manifest(manifest_file, data)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------------
+# datasets export-minari
+
+
+def _configure_export_minari(p: argparse.ArgumentParser) -> None:
+    p.add_argument("target", metavar="ID-or-PATH", help="a dataset id or a dataset file")
+    p.add_argument("--minari-id", default=None,
+                   help="Minari dataset id (default kcpo-gym/<env>-<name>, "
+                        "e.g. kcpo-gym/pendulum-boxddp-T10-v0)")
+    p.add_argument("--splits", nargs="+", default=["test", "test_ood"],
+                   help="splits whose initial states and bounds start the episodes")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per split (default 10)")
+    p.add_argument("--steps", type=int, default=None, help="episode length (default the env's)")
+    p.add_argument("--force", action="store_true", help="replace an existing Minari dataset")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+@command
+def run_export_minari(args: argparse.Namespace) -> int:
+    """Closed-loop expert episodes as a Minari dataset (``minari.load_dataset`` opens it)."""
+    try:
+        import minari  # noqa: F401
+    except ModuleNotFoundError:
+        raise ValueError("Minari is not installed: pip install 'kcpo-gym[minari]'") from None
+    from .dataset import open_dataset
+    from .minari_export import export_minari
+    from .registry import load
+
+    if args.episodes < 1 or (args.steps is not None and args.steps < 1):
+        raise ValueError("--episodes and --steps must be >= 1")
+    ds = (open_dataset(args.target) if os.path.exists(args.target) else load(args.target))
+    with ds:
+        out = export_minari(ds, args.minari_id, splits=args.splits, episodes=args.episodes,
+                            max_episode_steps=args.steps, overwrite=args.force,
+                            progress=not args.no_progress)
+    print(f"{out.spec.dataset_id}: {out.total_episodes} episodes, {out.total_steps} steps "
+          f"(minari.load_dataset({out.spec.dataset_id!r}))")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------------
 # registration
 
 
@@ -303,6 +401,10 @@ COMMANDS: dict[str, Command] = {
             _configure_verify,
             run_verify,
         ),
+        Command("generate", "run the Box-DDP expert and write dataset(s) (resumable)",
+                _configure_generate, run_generate),
+        Command("export-minari", "export closed-loop expert episodes as a Minari dataset",
+                _configure_export_minari, run_export_minari),
     )
 }
 

@@ -46,8 +46,13 @@ def random_policy(env: gym.Env, seed: int) -> Policy:
 def run_episode(env: gym.Env, policy: Policy, seed: int, policy_name: str = "policy",
                 options: dict | None = None, record: bool = False,
                 on_step: Callable[[], None] | None = None) -> Episode:
-    """One episode from ``reset(seed=seed, options=options)`` to termination or truncation."""
+    """One episode from ``reset(seed=seed, options=options)`` to termination or truncation.
+
+    ``policy(obs) -> action``; a policy with a ``reset()`` method is reset first (e.g. to drop a
+    receding-horizon warm start)."""
     start = time.perf_counter()
+    if callable(getattr(policy, "reset", None)):
+        policy.reset()
     obs, _ = env.reset(seed=seed, options=options)
     frames = [env.render()] if record else []
     total, steps, diverged, info = 0.0, 0, False, {"violating_steps": 0}
