@@ -1,0 +1,531 @@
+"""``box_ddp``: batched control-limited iLQR (Box-DDP, Tassa, Mansard & Todorov 2014).
+
+Problem (per batch element ``i``)::
+
+    min_u  Σ_{t<T} ½ τ_tᵀ C_t τ_t + c_tᵀ τ_t + ½ x_Tᵀ C_f x_T + c_fᵀ x_T,    τ_t = (x_t, u_t)
+    s.t.   x₀ given,  x_{t+1} = dynamics(x_t, u_t),  lo_t ≤ u_t ≤ hi_t.
+
+``dynamics(x [K, n], u [K, m]) -> [K, n]`` is any differentiable batched torch function whose rows
+are independent (each output row depends only on its own input row).  A goal enters through ``c``:
+``½(τ−τ*)ᵀC(τ−τ*) = ½τᵀCτ − (Cτ*)ᵀτ + const``; the reported ``cost`` omits such constants.
+
+Iteration (all elements in parallel, each with its own state):
+
+1. First-order linearisation ``A_t = ∂f/∂x``, ``B_t = ∂f/∂u`` along the current plan by one
+   autograd pass over all ``N·T`` (state, control) pairs at once (``n`` output rows replicated).
+2. Backward pass (Gauss–Newton: the cost is already quadratic): ``Q``-function per step and a box QP
+   ``min_δ ½δᵀQ_uuδ + Q_uᵀδ`` s.t. ``lo − u ≤ δ ≤ hi − u`` solved exactly (closed-form
+   enumeration for ``m ≤ 2``, :func:`~kcpo_gym.control.boxqp.solve_box_qp` otherwise); feedback
+   gains on the free controls only, ``K_F = −Q_uu,FF⁻¹ Q_ux,F``, clamped rows get zero gain.
+   ``Q_uu`` is regularised by ``μ_i I`` (Levenberg–Marquardt, per element: ×10 after a failed
+   line search, ÷10 after a success).
+3. Forward pass with a parallel line search: the candidates ``α ∈ {1, ½, ¼, …, 2⁻⁹}`` are rolled out
+   together, ``u = clip(ū + αk + K(x − x̄), lo, hi)``; each element takes its lowest-cost candidate
+   among those satisfying the Armijo condition ``J(α) ≤ J + 10⁻⁴·ΔJ_model(α)``.
+
+Stopping rule (per element; finished elements are removed from the batch and no longer change):
+**converged** when the undamped step (``α = 1``, feedback included) changes the controls by at
+most ``tol·max(1, ‖u‖₂)`` (Euclidean norm over the whole plan) — the Box-DDP fixed point, a KKT
+point of the problem — or when an accepted step lowers the cost by at most ``tol²·max(1, |J|)``
+while the model predicts no larger decrease.  Elements that reach ``max_iter`` or cannot make
+progress (``μ > 10¹⁰``) stop with ``converged = False`` and keep their best (lowest-cost) plan.
+
+``kkt_residual`` is ``max |u − clip(u − ∇_u J, lo, hi)|`` with the exact gradient of the true cost
+(one autograd pass through a rollout at the returned plan).  Computation is in float64; results come
+back in the promoted dtype of the array inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from kcpo_gym.control import _inputs as inp
+from kcpo_gym.control.boxqp import solve_box_qp
+
+__all__ = ["box_ddp", "BoxDDPResult"]
+
+_ALPHAS = tuple(2.0**-i for i in range(10))
+_ARMIJO = 1e-4
+_MU_MAX = 1e10
+_MU_MIN = 1e-6
+
+
+class BoxDDPResult(NamedTuple):
+    """Result of :func:`box_ddp`.
+
+    Attributes:
+        x: ``[N, T+1, n]`` states of the returned plan (``x[:, t+1] = dynamics(x[:, t], u[:, t])``).
+        u: ``[N, T, m]`` controls, inside ``[u_lower, u_upper]``.
+        converged: ``[N]`` bool (stopping rule in the module docstring).
+        kkt_residual: ``[N]`` projected-gradient residual of the true problem at ``u``.
+        active: ``[N, T, m]`` bool, controls at a bound.
+        iterations: ``[N]`` int64, iterations used by each element.
+        cost: ``[N]`` cost of the returned plan.
+    """
+
+    x: Tensor
+    u: Tensor
+    converged: Tensor
+    kkt_residual: Tensor
+    active: Tensor
+    iterations: Tensor
+    cost: Tensor
+
+    @property
+    def num_unconverged(self) -> int:
+        return int((~self.converged).sum())
+
+
+def _sel(t: Tensor, idx: Tensor) -> Tensor:
+    """Rows ``idx`` of a tensor whose batch dim may be a broadcast 1."""
+    return t if t.shape[0] == 1 else t[idx]
+
+
+def _rollout(dynamics, x0: Tensor, u: Tensor) -> Tensor:
+    xs = [x0]
+    x = x0
+    for t in range(u.shape[1]):
+        x = dynamics(x, u[:, t])
+        xs.append(x)
+    return torch.stack(xs, 1)
+
+
+def _cost(x: Tensor, u: Tensor, C: Tensor, c: Tensor, Cf: Tensor, cf: Tensor) -> Tensor:
+    """J for ``x [K, T+1, n]``, ``u [K, T, m]``; ``C [KB, TB, n+m, n+m]`` etc. → ``[K]``."""
+    tau = torch.cat([x[:, :-1], u], -1)
+    Ct = (C @ tau.unsqueeze(-1)).squeeze(-1)
+    stage = (tau * (0.5 * Ct + c)).sum((-1, -2))
+    xT = x[:, -1]
+    term = (xT * (0.5 * (Cf @ xT.unsqueeze(-1)).squeeze(-1) + cf)).sum(-1)
+    return stage + term
+
+
+def _check_dyn_output(y: Any, K: int, n: int) -> Tensor:
+    if not isinstance(y, Tensor):
+        raise TypeError(f"dynamics must return a torch.Tensor, got {type(y).__name__}")
+    if tuple(y.shape) != (K, n):
+        raise ValueError(f"dynamics must return shape [{K},{n}], got {list(y.shape)}")
+    return y
+
+
+def _linearize(dynamics, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    """Row Jacobians of ``dynamics`` at ``x [R, n]``, ``u [R, m]`` → ``[R,n,n]``, ``[R,n,m]``.
+
+    One forward and one backward pass on ``n`` stacked copies (copy ``i`` carries output ``i``).
+    """
+    R, n = x.shape
+    m = u.shape[1]
+    with torch.enable_grad():
+        xr = x.detach().repeat(n, 1).requires_grad_(True)
+        ur = u.detach().repeat(n, 1).requires_grad_(True)
+        y = dynamics(xr, ur)
+        _check_dyn_output(y, R * n, n)
+        sel = y.view(n, R, n).diagonal(0, 0, 2)  # [R, n]: copy i, output i
+        gx, gu = torch.autograd.grad(sel.sum(), (xr, ur), allow_unused=True)
+    gx = torch.zeros_like(xr) if gx is None else gx
+    gu = torch.zeros_like(ur) if gu is None else gu
+    return gx.view(n, R, n).transpose(0, 1), gu.view(n, R, m).transpose(0, 1)
+
+
+def _box_qp_small(Quu: Tensor, Qu: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """Exact ``min ½δᵀQuuδ + Quᵀδ, lo ≤ δ ≤ hi`` for ``[K, m, m]``; returns ``(δ, Kinv)``.
+
+    ``Kinv [K, m, m]`` is ``Q_uu,FF⁻¹`` on the free set, zero elsewhere (so that the feedback
+    gain is ``−Kinv Q_ux``).  Closed form for m ≤ 2, the batched box-QP solver otherwise.
+    """
+    K, m = Qu.shape
+    if m == 1:
+        a = Quu[:, 0, 0]
+        g = Qu[:, 0]
+        d0 = -g / a
+        free = (d0 > lo[:, 0]) & (d0 < hi[:, 0])
+        d = torch.minimum(torch.maximum(d0, lo[:, 0]), hi[:, 0])
+        return d.unsqueeze(-1), (free.to(a.dtype) / a).view(K, 1, 1)
+    if m == 2:
+        a, b, dd = Quu[:, 0, 0], 0.5 * (Quu[:, 0, 1] + Quu[:, 1, 0]), Quu[:, 1, 1]
+        g0, g1 = Qu[:, 0], Qu[:, 1]
+        l0, l1, h0, h1 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
+        det = a * dd - b * b
+        # Candidates: [free, free], [free, l1], [free, h1], [l0, free], [h0, free], 4 corners.
+        c0 = torch.stack(
+            [
+                (b * g1 - dd * g0) / det,
+                -(g0 + b * l1) / a,
+                -(g0 + b * h1) / a,
+                l0,
+                h0,
+                l0,
+                l0,
+                h0,
+                h0,
+            ],
+            1,
+        )
+        c1 = torch.stack(
+            [
+                (b * g0 - a * g1) / det,
+                l1,
+                h1,
+                -(g1 + b * l0) / dd,
+                -(g1 + b * h0) / dd,
+                l1,
+                h1,
+                l1,
+                h1,
+            ],
+            1,
+        )
+        tol0 = 1e-12 * (1.0 + h0.abs() + l0.abs()).unsqueeze(1)
+        tol1 = 1e-12 * (1.0 + h1.abs() + l1.abs()).unsqueeze(1)
+        feas = (
+            (c0 >= l0.unsqueeze(1) - tol0)
+            & (c0 <= h0.unsqueeze(1) + tol0)
+            & (c1 >= l1.unsqueeze(1) - tol1)
+            & (c1 <= h1.unsqueeze(1) + tol1)
+        )
+        J = (
+            0.5
+            * (a.unsqueeze(1) * c0 * c0 + 2 * b.unsqueeze(1) * c0 * c1 + dd.unsqueeze(1) * c1 * c1)
+            + g0.unsqueeze(1) * c0
+            + g1.unsqueeze(1) * c1
+        )
+        J = torch.where(feas, J, torch.full_like(J, float("inf")))
+        best = J.argmin(1, keepdim=True)
+        d = torch.stack([c0.gather(1, best).squeeze(1), c1.gather(1, best).squeeze(1)], 1)
+        d = torch.minimum(torch.maximum(d, lo), hi)
+        best = best.squeeze(1)
+        both = (best == 0).to(a.dtype) / det
+        only0 = ((best == 1) | (best == 2)).to(a.dtype) / a
+        only1 = ((best == 3) | (best == 4)).to(a.dtype) / dd
+        Kinv = torch.stack(
+            [
+                torch.stack([both * dd + only0, -both * b], -1),
+                torch.stack([-both * b, both * a + only1], -1),
+            ],
+            -2,
+        )
+        return d, Kinv
+    d, at_lo, at_hi, _, _, _ = solve_box_qp(Quu, Qu, lo, hi)
+    free = ~(at_lo | at_hi)
+    ff = free.unsqueeze(-1) & free.unsqueeze(-2)
+    Mm = Quu * ff.to(Quu.dtype)
+    Mm.diagonal(0, -2, -1).add_((~free).to(Quu.dtype))
+    Kinv = torch.linalg.inv(Mm) * ff.to(Quu.dtype)
+    return d, Kinv
+
+
+def _backward_pass(
+    A: Tensor,
+    B: Tensor,
+    x: Tensor,
+    u: Tensor,
+    C: Tensor,
+    c: Tensor,
+    Cf: Tensor,
+    cf: Tensor,
+    lo: Tensor,
+    hi: Tensor,
+    mu: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Box-DDP backward pass on ``K`` elements.
+
+    ``A [K,T,n,n]``, ``B [K,T,n,m]``, ``x [K,T+1,n]``, ``u [K,T,m]``; returns feed-forward
+    ``k [K,T,m]``, gains ``Kg [K,T,m,n]`` and the model decrease coefficients ``dV1, dV2 [K]``
+    (``ΔJ_model(α) = α dV1 + α² dV2``).
+    """
+    K, T, n, _ = A.shape
+    m = B.shape[-1]
+    F = torch.cat([A, B], -1)  # [K, T, n, n+m]
+    tau = torch.cat([x[:, :-1], u], -1)
+    l_tau = ((C @ tau.unsqueeze(-1)).squeeze(-1) + c).expand(K, T, n + m)  # ∇ℓ_t
+    Cx = C.expand(K, T, n + m, n + m)
+    xT = x[:, -1]
+    Vx = (Cf @ xT.unsqueeze(-1)).squeeze(-1).expand(K, n) + cf
+    Vxx = Cf.expand(K, n, n)
+    dlo = lo - u
+    dhi = hi - u
+    eye = torch.eye(m, dtype=A.dtype, device=A.device)
+    ks: list[Tensor] = [u] * T
+    Ks: list[Tensor] = [u] * T
+    dv1 = torch.zeros(K, dtype=A.dtype, device=A.device)
+    dv2 = torch.zeros_like(dv1)
+    for t in range(T - 1, -1, -1):
+        Ft = F[:, t]
+        FV = Ft.transpose(-1, -2) @ Vxx  # [K, n+m, n]
+        Qtt = torch.baddbmm(Cx[:, t], FV, Ft)
+        Qt = l_tau[:, t] + (Ft.transpose(-1, -2) @ Vx.unsqueeze(-1)).squeeze(-1)
+        Quu = Qtt[:, n:, n:] + mu.view(K, 1, 1) * eye
+        Qux = Qtt[:, n:, :n]
+        Qu = Qt[:, n:]
+        k, Kinv = _box_qp_small(Quu, Qu, dlo[:, t], dhi[:, t])
+        Kg = -(Kinv @ Qux)  # [K, m, n]
+        ks[t], Ks[t] = k, Kg
+        # V = Q-function minimised over δu (exact form for the box-QP solution).
+        kQ = (Quu @ k.unsqueeze(-1)).squeeze(-1)
+        dv1 = dv1 + (k * Qu).sum(-1)
+        dv2 = dv2 + 0.5 * (k * kQ).sum(-1)
+        g = kQ + Qu  # zero on the free set
+        QuxT = Qux.transpose(-1, -2)
+        Vx = (
+            Qt[:, :n]
+            + (QuxT @ k.unsqueeze(-1)).squeeze(-1)
+            + (Kg.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)
+        )
+        Vxx = Qtt[:, :n, :n] + QuxT @ Kg
+        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
+    return torch.stack(ks, 1), torch.stack(Ks, 1), dv1, dv2
+
+
+def _line_search(dynamics, x0, x, u, k, Kg, lo, hi, C, c, Cf, cf):
+    """Roll out all step sizes at once → candidate ``(x, u, J)`` as ``[S, K, ...]``."""
+    K, T, m = u.shape
+    n = x0.shape[-1]
+    S = len(_ALPHAS)
+    al = torch.tensor(_ALPHAS, dtype=u.dtype, device=u.device).view(S, 1, 1)
+    xs = [x0.unsqueeze(0).expand(S, K, n).reshape(S * K, n)]
+    us = []
+    xc = xs[0]
+    lo_s = lo.unsqueeze(0)
+    hi_s = hi.unsqueeze(0)
+    for t in range(T):
+        dx = xc.view(S, K, n) - x[:, t].unsqueeze(0)
+        ut = (
+            u[:, t].unsqueeze(0)
+            + al * k[:, t].unsqueeze(0)
+            + (Kg[:, t] @ dx.unsqueeze(-1)).squeeze(-1)
+        )
+        ut = torch.minimum(torch.maximum(ut, lo_s[:, :, t]), hi_s[:, :, t])
+        us.append(ut)
+        xc = dynamics(xc, ut.reshape(S * K, m))
+        xs.append(xc)
+    xn = torch.stack(xs, 1).view(S, K, T + 1, n)
+    un = torch.stack(us, 2)  # [S, K, T, m]
+    J = _cost(
+        xn.reshape(S * K, T + 1, n),
+        un.reshape(S * K, T, m),
+        C.repeat(S, 1, 1, 1) if C.shape[0] != 1 else C,
+        c.repeat(S, 1, 1) if c.shape[0] != 1 else c,
+        Cf.repeat(S, 1, 1) if Cf.shape[0] != 1 else Cf,
+        cf.repeat(S, 1) if cf.shape[0] != 1 else cf,
+    ).view(S, K)
+    return xn, un, J
+
+
+def box_ddp(
+    dynamics: Callable[[Tensor, Tensor], Tensor],
+    x0: Tensor,
+    C: Tensor,
+    c: Tensor,
+    u_lower: Tensor | float,
+    u_upper: Tensor | float,
+    horizon: int | None = None,
+    C_final: Tensor | None = None,
+    c_final: Tensor | None = None,
+    u_init: Tensor | None = None,
+    max_iter: int = 500,
+    tol: float = 1e-4,
+) -> BoxDDPResult:
+    """Batched Box-DDP on nonlinear dynamics (see the module docstring for the method).
+
+    Args:
+        dynamics: ``f(x [K, n], u [K, m]) -> [K, n]`` (torch, differentiable, row-independent).
+        x0: ``[N, n]`` (or ``[n]``) initial states.
+        C: ``[N, T, n+m, n+m]`` / ``[N, n+m, n+m]`` / ``[n+m, n+m]`` PSD stage cost, PD control
+            block; ``m = C.shape[-1] − n``.
+        c: ``[N, T, n+m]`` / ``[N, n+m]`` / ``[n+m]``.
+        u_lower, u_upper: scalar, ``[m]``, ``[N, m]`` or ``[N, T, m]``; ``lo < hi``.
+        horizon: ``T`` (needed unless an argument has a time dimension).
+        C_final, c_final: terminal cost ``[N, n, n]``/``[n, n]``, ``[N, n]``/``[n]`` (default 0).
+        u_init: warm start ``[N, T, m]`` / ``[T, m]`` (clipped into the box); default zeros
+            (clipped).
+        max_iter: iteration cap per element (≥ 1).
+        tol: stopping tolerance (> 0), see the module docstring.
+
+    Returns:
+        :class:`BoxDDPResult` (``x, u, converged, kkt_residual, active, iterations, cost``).
+    """
+    if not callable(dynamics):
+        raise TypeError(f"dynamics must be callable, got {type(dynamics).__name__}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0 or tol != tol:
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    tol = float(tol)
+    for req, val in (("x0", x0), ("C", C), ("c", c), ("u_lower", u_lower), ("u_upper", u_upper)):
+        if val is None:
+            raise TypeError(f"{req} is required, got None")
+    x0t = inp.to_tensor("x0", x0)
+    dev = x0t.device
+    raw = {
+        "C": C,
+        "c": c,
+        "u_lower": u_lower,
+        "u_upper": u_upper,
+        "C_final": C_final,
+        "c_final": c_final,
+        "u_init": u_init,
+    }
+    ts = {k: (inp.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
+    arrays = [x0t] + [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
+    out_dtype = inp.result_dtype(*arrays)
+    inp.check_finite("x0", x0t)
+    for k, t in ts.items():
+        if t is not None:
+            inp.check_finite(k, t)
+    if x0t.ndim not in (1, 2):
+        raise ValueError(f"x0 must have shape [n] or [N,n], got {list(x0t.shape)}")
+    n = x0t.shape[-1]
+    Ct = ts["C"]
+    if Ct.ndim < 2 or Ct.shape[-1] <= n:
+        raise ValueError(
+            f"C must have shape [..., n+m, n+m] with n={n} and m >= 1, got {list(Ct.shape)}"
+        )
+    m = Ct.shape[-1] - n
+    xb = inp.batch_vector("x0", x0t, n)
+    Cc = inp.time_matrix("C", Ct, n + m, n + m)
+    cc = inp.time_vector("c", ts["c"], n + m)
+    lo = inp.bound("u_lower", ts["u_lower"], m)
+    hi = inp.bound("u_upper", ts["u_upper"], m)
+    Cf = inp.batch_matrix("C_final", ts["C_final"], n, n) if ts["C_final"] is not None else None
+    cf = inp.batch_vector("c_final", ts["c_final"], n) if ts["c_final"] is not None else None
+    ui = ts["u_init"]
+    if ui is not None:
+        if ui.ndim not in (2, 3) or ui.shape[-1] != m:
+            raise ValueError(f"u_init must have shape [T,{m}] or [N,T,{m}], got {list(ui.shape)}")
+        ui = ui.unsqueeze(0) if ui.ndim == 2 else ui
+    N = inp.common_batch(
+        {
+            "C": Cc,
+            "c": cc,
+            "u_lower": lo,
+            "u_upper": hi,
+            "C_final": Cf,
+            "c_final": cf,
+            "u_init": ui,
+        },
+        xb.shape[0],
+    )
+    T = inp.common_horizon(
+        {
+            "C": (Cc, Ct.ndim == 4),
+            "c": (cc, ts["c"].ndim == 3),
+            "u_lower": (lo, ts["u_lower"].ndim == 3),
+            "u_upper": (hi, ts["u_upper"].ndim == 3),
+            "u_init": (ui, ui is not None),
+        },
+        horizon,
+    )
+    if ui is not None and ui.shape[1] != T:
+        raise ValueError(f"u_init has horizon {ui.shape[1]} but the horizon is {T}")
+    f64 = torch.float64
+    lo64 = lo.to(f64).expand(N, T, m).contiguous()
+    hi64 = hi.to(f64).expand(N, T, m).contiguous()
+    if not bool((lo64 < hi64).all()):
+        bad = torch.nonzero(~(lo64 < hi64))[0].tolist()
+        raise ValueError(
+            f"u_lower must be < u_upper elementwise; violated at {bad} (batch, time, ctrl)"
+        )
+    from kcpo_gym.control.lq import prepare_cost
+
+    with torch.no_grad():
+        C64 = prepare_cost(Cc.to(f64), cc, n, Ct.dtype)
+        c64 = cc.to(f64)
+        Cf64 = Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev)
+        Cf64 = 0.5 * (Cf64 + Cf64.transpose(-1, -2))
+        cf64 = cf.to(f64) if cf is not None else torch.zeros(1, n, dtype=f64, device=dev)
+        X0 = xb.to(f64).expand(N, n).contiguous()
+        U = (
+            ui.to(f64).expand(N, T, m)
+            if ui is not None
+            else torch.zeros(N, T, m, dtype=f64, device=dev)
+        )
+        U = torch.minimum(torch.maximum(U, lo64), hi64).contiguous()
+        return _solve(dynamics, X0, U, C64, c64, Cf64, cf64, lo64, hi64, max_iter, tol, out_dtype)
+
+
+def _solve(dynamics, X0, U, C, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) -> BoxDDPResult:
+    N, T, m = U.shape
+    n = X0.shape[-1]
+    dev = X0.device
+    X = _rollout(dynamics, X0, U)
+    _check_dyn_output(X[:, 1], N, n)
+    if not bool(torch.isfinite(X).all()):
+        raise ValueError("x0/u_init: the initial rollout of dynamics is not finite")
+    J = _cost(X, U, C, c, Cf, cf)
+    mu = torch.zeros(N, dtype=U.dtype, device=dev)
+    done = torch.zeros(N, dtype=torch.bool, device=dev)
+    conv = torch.zeros(N, dtype=torch.bool, device=dev)
+    iters = torch.zeros(N, dtype=torch.long, device=dev)
+    S = len(_ALPHAS)
+    for _ in range(max_iter):
+        idx = torch.nonzero(~done).flatten()
+        K = idx.numel()
+        if K == 0:
+            break
+        x, u, Jk, muk = X[idx], U[idx], J[idx], mu[idx]
+        lok, hik = lo[idx], hi[idx]
+        Ck, ck, Cfk, cfk = _sel(C, idx), _sel(c, idx), _sel(Cf, idx), _sel(cf, idx)
+        iters[idx] += 1
+        A, B = _linearize(dynamics, x[:, :T].reshape(K * T, n), u.reshape(K * T, m))
+        A = A.reshape(K, T, n, n)
+        B = B.reshape(K, T, n, m)
+        k, Kg, dv1, dv2 = _backward_pass(A, B, x, u, Ck, ck, Cfk, cfk, lok, hik, muk)
+        xn, un, Jn = _line_search(dynamics, x[:, 0], x, u, k, Kg, lok, hik, Ck, ck, Cfk, cfk)
+        al = torch.tensor(_ALPHAS, dtype=u.dtype, device=dev).view(S, 1)
+        model = al * dv1 + al * al * dv2  # ≤ 0
+        ok = torch.isfinite(Jn) & (Jn <= Jk + _ARMIJO * model) & (Jn < Jk)
+        Jsel = torch.where(ok, Jn, torch.full_like(Jn, float("inf")))
+        best = Jsel.argmin(0)
+        accept = ok.any(0)
+        rows = torch.arange(K, device=dev)
+        step1 = (un[0] - u).flatten(1).norm(dim=1)
+        unorm = u.flatten(1).norm(dim=1)
+        stationary = step1 <= tol * torch.clamp(unorm, min=1.0)
+        Jb = Jn[best, rows]
+        dJ = Jk - Jb
+        tiny = (
+            accept
+            & (dJ <= tol * tol * torch.clamp(Jk.abs(), min=1.0))
+            & (-model[0] <= tol * tol * torch.clamp(Jk.abs(), min=1.0))
+        )
+        # Update accepted elements.
+        acc_idx = idx[accept]
+        if acc_idx.numel():
+            ba = best[accept]
+            ra = rows[accept]
+            X[acc_idx] = xn[ba, ra]
+            U[acc_idx] = un[ba, ra]
+            J[acc_idx] = Jb[accept]
+        mu_new = torch.where(
+            accept,
+            torch.where(muk / 10 < _MU_MIN, torch.zeros_like(muk), muk / 10),
+            torch.clamp(muk * 10, min=_MU_MIN),
+        )
+        mu[idx] = mu_new
+        fin = stationary | tiny
+        stuck = (~accept) & (mu_new > _MU_MAX)
+        conv[idx] = fin
+        done[idx] = fin | stuck
+    # Exact projected-gradient residual of the true problem at the returned plan.
+    with torch.enable_grad():
+        Ug = U.clone().requires_grad_(True)
+        Jg = _cost(_rollout(dynamics, X0, Ug), Ug, C, c, Cf, cf)
+        (grad,) = torch.autograd.grad(Jg.sum(), Ug)
+    kkt = (U - torch.minimum(torch.maximum(U - grad, lo), hi)).flatten(1).abs().amax(1)
+    finite = torch.isfinite(X).flatten(1).all(1) & torch.isfinite(J)
+    conv = conv & finite
+    su = 1e-10 * (1.0 + torch.maximum(lo.abs(), hi.abs()))
+    active = (U <= lo + su) | (U >= hi - su)
+    return BoxDDPResult(
+        x=X.to(out_dtype),
+        u=U.to(out_dtype),
+        converged=conv,
+        kkt_residual=kkt.to(out_dtype),
+        active=active,
+        iterations=iters,
+        cost=J.to(out_dtype),
+    )
