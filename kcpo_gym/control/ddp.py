@@ -89,7 +89,7 @@ def _rollout(dynamics, x0: Tensor, u: Tensor) -> Tensor:
     xs = [x0]
     x = x0
     for t in range(u.shape[1]):
-        x = dynamics(x, u[:, t])
+        x = _check_dyn_output(dynamics(x, u[:, t]), *x0.shape)
         xs.append(x)
     return torch.stack(xs, 1)
 
@@ -432,7 +432,9 @@ def box_ddp(
     from kcpo_gym.control.lq import prepare_cost
 
     with torch.no_grad():
-        C64 = prepare_cost(Cc.to(f64), cc, n, Ct.dtype)
+        Csym = Cc.to(f64)
+        Csym = 0.5 * (Csym + Csym.transpose(-1, -2))  # the cost as given (symmetric part)
+        Cmodel = prepare_cost(Csym, cc, n, Ct.dtype)  # + documented control-block regularisation
         c64 = cc.to(f64)
         Cf64 = Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev)
         Cf64 = 0.5 * (Cf64 + Cf64.transpose(-1, -2))
@@ -444,15 +446,17 @@ def box_ddp(
             else torch.zeros(N, T, m, dtype=f64, device=dev)
         )
         U = torch.minimum(torch.maximum(U, lo64), hi64).contiguous()
-        return _solve(dynamics, X0, U, C64, c64, Cf64, cf64, lo64, hi64, max_iter, tol, out_dtype)
+        return _solve(
+            dynamics, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol, out_dtype
+        )
 
 
-def _solve(dynamics, X0, U, C, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) -> BoxDDPResult:
+def _solve(dynamics, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) -> BoxDDPResult:
+    """Box-DDP iterations; ``C`` is the true stage cost, ``Cm`` the regularised model of it."""
     N, T, m = U.shape
     n = X0.shape[-1]
     dev = X0.device
     X = _rollout(dynamics, X0, U)
-    _check_dyn_output(X[:, 1], N, n)
     if not bool(torch.isfinite(X).all()):
         raise ValueError("x0/u_init: the initial rollout of dynamics is not finite")
     J = _cost(X, U, C, c, Cf, cf)
@@ -469,11 +473,12 @@ def _solve(dynamics, X0, U, C, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) -> B
         x, u, Jk, muk = X[idx], U[idx], J[idx], mu[idx]
         lok, hik = lo[idx], hi[idx]
         Ck, ck, Cfk, cfk = _sel(C, idx), _sel(c, idx), _sel(Cf, idx), _sel(cf, idx)
+        Cmk = _sel(Cm, idx)
         iters[idx] += 1
         A, B = _linearize(dynamics, x[:, :T].reshape(K * T, n), u.reshape(K * T, m))
         A = A.reshape(K, T, n, n)
         B = B.reshape(K, T, n, m)
-        k, Kg, dv1, dv2 = _backward_pass(A, B, x, u, Ck, ck, Cfk, cfk, lok, hik, muk)
+        k, Kg, dv1, dv2 = _backward_pass(A, B, x, u, Cmk, ck, Cfk, cfk, lok, hik, muk)
         xn, un, Jn = _line_search(dynamics, x[:, 0], x, u, k, Kg, lok, hik, Ck, ck, Cfk, cfk)
         al = torch.tensor(_ALPHAS, dtype=u.dtype, device=dev).view(S, 1)
         model = al * dv1 + al * al * dv2  # ≤ 0

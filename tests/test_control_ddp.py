@@ -1,0 +1,264 @@
+"""Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp``.
+
+The pendulum and cart-pole swing-up equations of SPEC §2 are written out here (independently of
+``kcpo_gym.envs``) so these tests check the solver, not the environments.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kcpo_gym.control import box_ddp, box_lq
+
+F64 = torch.float64
+
+
+def pendulum(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """SPEC §2 pendulum: x = (cos θ, sin θ, θ̇), g=10, m=1, l=1, dt=0.05."""
+    g, m, l, dt = 10.0, 1.0, 1.0, 0.05
+    th = torch.atan2(x[:, 1], x[:, 0])
+    thdot = x[:, 2] + dt * (3 * g / (2 * l) * torch.sin(th) + 3.0 / (m * l * l) * u[:, 0])
+    th = th + dt * thdot
+    return torch.stack([torch.cos(th), torch.sin(th), thdot], -1)
+
+
+def cartpole(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """SPEC §2 cart-pole swing-up: x = (x, ẋ, cos θ, sin θ, θ̇), explicit Euler, dt=0.05."""
+    g, mc, mp, l, dt = 9.8, 1.0, 0.1, 0.5, 0.05
+    M = mc + mp
+    pos, vel, c, s, thdot = x.unbind(-1)
+    th = torch.atan2(s, c)
+    st, ct = torch.sin(th), torch.cos(th)
+    a = (u[:, 0] + mp * l * thdot**2 * st) / M
+    thacc = (g * st - ct * a) / (l * (4.0 / 3.0 - mp * ct**2 / M))
+    xacc = a - mp * l * thacc * ct / M
+    th = th + dt * thdot
+    return torch.stack([pos + dt * vel, vel + dt * xacc, torch.cos(th), torch.sin(th),
+                        thdot + dt * thacc], -1)
+
+
+def quad_cost(weights, goal, rho):
+    """C, c for ½ Σ w (x − goal)² + ½ ρ‖u‖² (constant dropped)."""
+    w = torch.tensor(list(weights) + [rho], dtype=F64)
+    C = torch.diag(w)
+    c = -w * torch.tensor(list(goal) + [0.0], dtype=F64)
+    return C, c
+
+
+def pendulum_problem(N, seed):
+    rng = np.random.default_rng(seed)
+    th = rng.uniform(-np.pi / 2, np.pi / 2, N)
+    thd = rng.uniform(-1, 1, N)
+    x0 = torch.as_tensor(np.stack([np.cos(th), np.sin(th), thd], -1), dtype=F64)
+    C, c = quad_cost((1.0, 1.0, 0.1), (1.0, 0.0, 0.0), 1e-3)
+    return x0, C, c
+
+
+def cartpole_problem(N, seed):
+    rng = np.random.default_rng(seed)
+    pos, vel = rng.uniform(-0.5, 0.5, N), rng.uniform(-0.5, 0.5, N)
+    th, thd = rng.uniform(-np.pi, np.pi, N), rng.uniform(-1, 1, N)
+    x0 = torch.as_tensor(np.stack([pos, vel, np.cos(th), np.sin(th), thd], -1), dtype=F64)
+    C, c = quad_cost((0.1, 0.1, 1.0, 1.0, 0.1), (0.0, 0.0, 1.0, 0.0, 0.0), 1e-3)
+    return x0, C, c
+
+
+def rollout(dyn, x0, u):
+    xs = [x0]
+    for t in range(u.shape[1]):
+        xs.append(dyn(xs[-1], u[:, t]))
+    return torch.stack(xs, 1)
+
+
+def total_cost(x, u, C, c, Cf, cf):
+    tau = torch.cat([x[:, :-1], u], -1)
+    J = (0.5 * tau * (tau @ C.T) + tau * c).sum((-1, -2))
+    xT = x[:, -1]
+    return J + (0.5 * xT * (xT @ Cf.T) + xT * cf).sum(-1)
+
+
+CASES = [
+    # name, dynamics, problem, bounds, horizon, tol
+    ("pendulum-T10", pendulum, pendulum_problem, 2.0, 10, 1e-3),
+    ("pendulum-T20-ood", pendulum, pendulum_problem, 1.0, 20, 1e-3),
+    ("cartpole-T10", cartpole, cartpole_problem, 10.0, 10, 1e-4),
+    ("cartpole-T20-ood", cartpole, cartpole_problem, 5.0, 20, 1e-4),
+]
+
+
+@pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
+def solved(request):
+    name, dyn, make, ub, T, tol = request.param
+    x0, C, c = make(48, seed=len(name))
+    n = x0.shape[1]
+    Cf, cf = C[:n, :n], c[:n]
+    sol = box_ddp(dyn, x0, C, c, -ub, ub, horizon=T, C_final=Cf, c_final=cf, tol=tol)
+    return dict(dyn=dyn, x0=x0, C=C, c=c, Cf=Cf, cf=cf, ub=ub, T=T, tol=tol, sol=sol)
+
+
+def test_shapes_flags_and_bounds(solved):
+    sol, x0, T, ub = solved["sol"], solved["x0"], solved["T"], solved["ub"]
+    N, n = x0.shape
+    assert sol.x.shape == (N, T + 1, n) and sol.u.shape == (N, T, 1)
+    assert sol.converged.dtype == torch.bool and bool(sol.converged.all())
+    assert sol.iterations.shape == (N,) and sol.iterations.dtype == torch.int64
+    assert sol.cost.shape == (N,) and sol.kkt_residual.shape == (N,)
+    assert bool((sol.u >= -ub).all() and (sol.u <= ub).all())
+    assert bool(torch.equal(sol.active, (sol.u == -ub) | (sol.u == ub)))
+    # Per-element stopping: elements take different numbers of iterations.
+    assert int(sol.iterations.min()) < int(sol.iterations.max())
+    assert int(sol.iterations.max()) <= 500
+
+
+def test_states_follow_dynamics_and_cost_is_reported(solved):
+    sol, dyn = solved["sol"], solved["dyn"]
+    x = rollout(dyn, solved["x0"], sol.u)
+    torch.testing.assert_close(sol.x, x, rtol=0, atol=1e-12)
+    J = total_cost(x, sol.u, solved["C"], solved["c"], solved["Cf"], solved["cf"])
+    torch.testing.assert_close(sol.cost, J, rtol=1e-12, atol=1e-10)
+
+
+def test_cost_no_worse_than_zero_control_and_random_sequences(solved):
+    sol, dyn, ub, T = solved["sol"], solved["dyn"], solved["ub"], solved["T"]
+    x0 = solved["x0"]
+    N = x0.shape[0]
+    args = (solved["C"], solved["c"], solved["Cf"], solved["cf"])
+    zero = torch.zeros(N, T, 1, dtype=F64)
+    assert bool((sol.cost <= total_cost(rollout(dyn, x0, zero), zero, *args) + 1e-12).all())
+    gen = torch.Generator().manual_seed(0)
+    R = 256
+    U = (2 * torch.rand(R, N, T, 1, generator=gen, dtype=F64) - 1) * ub
+    U[: R // 4] = torch.sign(U[: R // 4]) * ub  # bang-bang sequences too
+    Ur = U.reshape(R * N, T, 1)
+    xr = rollout(dyn, x0.repeat(R, 1), Ur)
+    Jr = total_cost(xr, Ur, *args).view(R, N)
+    assert bool((sol.cost <= Jr.min(0).values + 1e-9).all())
+
+
+def test_first_order_stationarity(solved):
+    """The returned plan is a KKT point of the true problem (projected gradient ≈ 0)."""
+    sol, dyn = solved["sol"], solved["dyn"]
+    U = sol.u.clone().requires_grad_(True)
+    J = total_cost(rollout(dyn, solved["x0"], U), U, solved["C"], solved["c"], solved["Cf"],
+                   solved["cf"])
+    (g,) = torch.autograd.grad(J.sum(), U)
+    ub = solved["ub"]
+    res = (U.detach() - torch.clamp(U.detach() - g, -ub, ub)).abs().flatten(1).amax(1)
+    torch.testing.assert_close(sol.kkt_residual, res, rtol=1e-6, atol=1e-12)
+    assert float(res.max()) < 50 * solved["tol"] * ub
+
+
+def test_elements_do_not_hold_each_other_back():
+    """Solving an element alone or inside a batch gives the same plan and iteration count."""
+    x0, C, c = pendulum_problem(12, seed=3)
+    Cf, cf = C[:3, :3], c[:3]
+    batch = box_ddp(pendulum, x0, C, c, -2.0, 2.0, horizon=10, C_final=Cf, c_final=cf, tol=1e-3)
+    for i in (0, 5, 11):
+        one = box_ddp(pendulum, x0[i : i + 1], C, c, -2.0, 2.0, horizon=10, C_final=Cf,
+                      c_final=cf, tol=1e-3)
+        torch.testing.assert_close(one.u[0], batch.u[i], rtol=0, atol=1e-12)
+        assert int(one.iterations[0]) == int(batch.iterations[i])
+
+
+def test_warm_start_from_solution_stops_immediately():
+    x0, C, c = cartpole_problem(16, seed=5)
+    Cf, cf = C[:5, :5], c[:5]
+    first = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=10, C_final=Cf, c_final=cf,
+                    tol=1e-4)
+    again = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=10, C_final=Cf, c_final=cf,
+                    tol=1e-4, u_init=first.u)
+    assert int(again.iterations.max()) <= 2
+    assert bool((again.cost <= first.cost + 1e-12).all())
+    torch.testing.assert_close(again.u, first.u, rtol=0, atol=1e-2 * 10.0)
+
+
+def test_max_iter_cap_flags_unconverged():
+    x0, C, c = cartpole_problem(8, seed=9)
+    sol = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=20, C_final=C[:5, :5],
+                  c_final=c[:5], tol=1e-12, max_iter=2)
+    assert bool((sol.iterations <= 2).all())
+    assert not bool(sol.converged.any()) and sol.num_unconverged == 8
+    assert bool(torch.isfinite(sol.u).all()) and bool((sol.u.abs() <= 10.0).all())
+
+
+# --------------------------------------------------------------------------------------------
+# Linear dynamics: Box-DDP must reach the exact box-LQ optimum (m = 2 and the generic m = 3 path)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_linear_dynamics_match_box_lq(m):
+    rng = np.random.default_rng(40 + m)
+    N, T, n = 10, 12, 4
+    A = torch.as_tensor(rng.standard_normal((n, n)), dtype=F64)
+    A = A / torch.linalg.matrix_norm(A, 2) * 0.95
+    B = torch.as_tensor(rng.standard_normal((n, m)), dtype=F64)
+    L = torch.as_tensor(np.tril(rng.standard_normal((n + m, n + m))), dtype=F64)
+    C = L @ L.T + 0.1 * torch.eye(n + m, dtype=F64)
+    c = torch.as_tensor(rng.standard_normal(n + m), dtype=F64)
+    x0 = torch.as_tensor(3 * rng.standard_normal((N, n)), dtype=F64)
+    lo = torch.as_tensor(-rng.uniform(0.1, 0.5, (N, T, m)), dtype=F64)
+    hi = torch.as_tensor(rng.uniform(0.1, 0.5, (N, T, m)), dtype=F64)
+    Cf = C[:n, :n]
+    cf = c[:n]
+
+    def dyn(x, u):
+        return x @ A.T + u @ B.T
+
+    exact = box_lq(x0, A, B, C, c, lo, hi, C_final=Cf, c_final=cf)
+    sol = box_ddp(dyn, x0, C, c, lo, hi, horizon=T, C_final=Cf, c_final=cf, tol=1e-10)
+    assert bool(sol.converged.all())
+    assert bool(exact.active.any())
+    torch.testing.assert_close(sol.u, exact.u, rtol=0, atol=1e-6)
+    torch.testing.assert_close(sol.x, exact.x, rtol=0, atol=1e-6)
+
+
+def test_float32_inputs_return_float32():
+    x0, C, c = pendulum_problem(6, seed=1)
+    sol = box_ddp(pendulum, x0.float(), C.float(), c.float(), -2.0, 2.0, horizon=8,
+                  C_final=C[:3, :3].float(), c_final=c[:3].float(), tol=1e-3)
+    assert sol.u.dtype == torch.float32 and sol.x.dtype == torch.float32
+    assert sol.cost.dtype == torch.float32
+    assert bool(sol.converged.all())
+
+
+def test_per_time_bounds_and_goal_through_c():
+    """Per-time boxes; a goal angle is encoded in c (½(x−g)ᵀW(x−g) = ½xᵀWx − (Wg)ᵀx + const)."""
+    x0, C, _ = pendulum_problem(5, seed=2)
+    goal = torch.tensor([math.cos(0.5), math.sin(0.5), 0.0], dtype=F64)
+    w = torch.diag(C)[:3]
+    c = torch.cat([-w * goal, torch.zeros(1, dtype=F64)])
+    T = 15
+    hi = torch.linspace(0.5, 2.0, T, dtype=F64).view(1, T, 1).expand(5, T, 1)
+    sol = box_ddp(pendulum, x0, C, c, -hi, hi, C_final=C[:3, :3], c_final=c[:3], tol=1e-4)
+    assert sol.u.shape == (5, T, 1)
+    assert bool((sol.u.abs() <= hi).all())
+    assert bool(sol.converged.all())
+
+
+@pytest.mark.parametrize("kw,exc,match", [
+    (dict(u_lower=2.0), ValueError, "u_lower"),
+    (dict(x0=torch.full((4, 3), float("nan"), dtype=F64)), ValueError, "x0"),
+    (dict(C=torch.eye(3, dtype=F64)), ValueError, "C"),
+    (dict(c=torch.ones(5, dtype=F64)), ValueError, "c"),
+    (dict(u_init=torch.zeros(4, 7, 1, dtype=F64)), ValueError, "u_init"),
+    (dict(u_init=torch.zeros(4, 10, 2, dtype=F64)), ValueError, "u_init"),
+    (dict(max_iter=0), ValueError, "max_iter"),
+    (dict(tol=-1.0), ValueError, "tol"),
+    (dict(tol=float("nan")), ValueError, "tol"),
+    (dict(horizon=None), ValueError, "horizon"),
+    (dict(dynamics="pendulum"), TypeError, "dynamics"),
+    (dict(dynamics=lambda x, u: x[:, :2]), ValueError, "dynamics"),
+    (dict(C=torch.diag(torch.tensor([1.0, 1.0, 1.0, -1.0], dtype=F64))), ValueError, "C"),
+    (dict(x0="x"), TypeError, "x0"),
+])
+def test_bad_input(kw, exc, match):
+    x0, C, c = pendulum_problem(4, seed=0)
+    args = dict(dynamics=pendulum, x0=x0, C=C, c=c, u_lower=-2.0, u_upper=2.0, horizon=10)
+    args.update(kw)
+    with pytest.raises(exc, match=match):
+        box_ddp(**args)
