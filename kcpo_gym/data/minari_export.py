@@ -18,6 +18,30 @@ from tqdm import tqdm
 from kcpo_gym.data.dataset import Dataset
 
 
+def _record_episode(env: gym.Env, expert: Any, episode_id: int, seed: int, options: dict) -> Any:
+    """One closed-loop expert episode as a Minari ``EpisodeBuffer`` (T+1 observations, T steps)."""
+    import numpy as np
+    from minari.data_collector import EpisodeBuffer
+
+    obs, _ = env.reset(seed=seed, options=options)
+    expert.reset()
+    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    done = False
+    while not done:
+        action = expert.act(obs)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(float(reward))
+        terms.append(bool(terminated))
+        truncs.append(bool(truncated))
+        done = terminated or truncated
+    stacked = {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return EpisodeBuffer(id=episode_id, seed=seed, observations=stacked,
+                         actions=np.stack(actions), rewards=rewards, terminations=terms,
+                         truncations=truncs, infos={})
+
+
 def default_minari_id(dataset_id: str) -> str:
     """``"pendulum/boxddp-T10-v0"`` -> ``"kcpo-gym/pendulum-boxddp-T10-v0"``."""
     env, name = dataset_id.split("/", 1)
@@ -49,23 +73,23 @@ def export_minari(ds: Dataset, minari_id: str | None = None,
     expert = BoxDDPExpert(ds.env_id, horizon=ds.horizon, tol=params.get("tol"),
                           max_iter=params.get("max_iter"))
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    env = minari.DataCollector(gym.make(ds.env_id, **kwargs), record_infos=False)
+    env = gym.make(ds.env_id, **kwargs)
     plan = [(split, i) for split in splits
             for i in range(ds.counts[split] if episodes is None else min(episodes,
                                                                          ds.counts[split]))]
-    for split, i in tqdm(plan, desc=f"minari {minari_id}", unit="ep", disable=not progress):
+    buffers = []
+    for k, (split, i) in enumerate(tqdm(plan, desc=f"minari {minari_id}", unit="ep",
+                                        disable=not progress)):
         s = ds[split]
         options = {"state": s["x_init"][i], "u_bounds": (s["u_lower"][i], s["u_upper"][i])}
         if "goal" in s:
             options["goal"] = s["goal"][i]
-        obs, _ = env.reset(seed=i, options=options)
-        expert.reset()
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(expert.act(obs))
-            done = terminated or truncated
-    dataset = env.create_dataset(
+        buffers.append(_record_episode(env, expert, k, int(i), options))
+    # Minari's DataCollector needs jax to append steps; whole episodes go in directly.
+    dataset = minari.create_dataset_from_buffers(
         dataset_id=minari_id,
+        buffer=buffers,
+        env=env,
         algorithm_name=f"{expert.name} (receding horizon, T={expert.horizon})",
         author="kcpo-gym",
         code_permalink="https://pypi.org/project/kcpo-gym/",

@@ -1,0 +1,73 @@
+"""`kcpo-gym datasets generate` and `export-minari` (Minari round trip)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import kcpo_gym.data as kd
+from kcpo_gym.cli import main
+from kcpo_gym.experts import generation
+
+SMALL = {"train": 6, "val": 3, "test": 3}
+
+
+@pytest.fixture
+def small_protocol(monkeypatch, tmp_path):
+    monkeypatch.setattr(generation, "DEFAULT_COUNTS", SMALL)
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    return tmp_path
+
+
+def test_generate_publish_writes_file_and_manifest(small_protocol, capsys):
+    out = small_protocol / "pub"
+    assert main(["datasets", "generate", "pendulum/boxddp-T10-v0", "--publish", str(out),
+                 "--no-progress"]) == 0
+    assert "pendulum/boxddp-T10-v0" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    entry = manifest["datasets"]["pendulum/boxddp-T10-v0"]
+    path = out / entry["file"]
+    assert entry["size"] == path.stat().st_size
+    assert entry["sha256"] == kd.manifest.sha256_file(path)
+    assert entry["splits"] == {"train": 6, "val": 3, "test": 3, "val_ood": 3, "test_ood": 3}
+    assert entry["bounds"]["ood"] == {"lower": [-1.0], "upper": [1.0]}
+    assert entry["stats"]["train"]["converged_fraction"] == 1.0
+    kd.manifest.load_manifest(out / "manifest.json")  # validates
+
+
+def test_generate_user_errors(small_protocol, capsys):
+    assert main(["datasets", "generate"]) == 2
+    assert main(["datasets", "generate", "pendulum/boxddp-T10-v9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("error" in line for line in err)
+
+
+def test_export_minari_round_trip(small_protocol, capsys):
+    import minari
+
+    src = generation.generate_dataset("reacher/boxddp-T10-v0", small_protocol / "r.h5",
+                                      progress=False)
+    assert main(["datasets", "export-minari", str(src), "--episodes", "2", "--steps", "6",
+                 "--no-progress"]) == 0
+    assert "kcpo-gym/reacher-boxddp-T10-v0" in capsys.readouterr().out
+    mds = minari.load_dataset("kcpo-gym/reacher-boxddp-T10-v0")
+    assert mds.total_episodes == 4 and mds.total_steps == 24
+    with kd.open_dataset(src) as ds:
+        episodes = list(mds.iterate_episodes())
+        for ep, (split, i) in zip(episodes, [("test", 0), ("test", 1), ("test_ood", 0),
+                                             ("test_ood", 1)]):
+            s = ds[split]
+            np.testing.assert_allclose(ep.observations["state"][0], s["x_init"][i], rtol=1e-6)
+            np.testing.assert_allclose(ep.observations["goal"][0], s["goal"][i], rtol=1e-6)
+            lo, hi = s["u_lower"][i], s["u_upper"][i]
+            assert np.allclose(ep.observations["u_upper"], hi)
+            assert (ep.actions >= lo - 1e-6).all() and (ep.actions <= hi + 1e-6).all()
+    env = mds.recover_environment()
+    assert env.spec.id == "KCPO/Reacher-v0"
+    # exists: refused without --force, replaced with it
+    assert main(["datasets", "export-minari", str(src), "--episodes", "1", "--steps", "2",
+                 "--no-progress"]) == 2
+    assert main(["datasets", "export-minari", str(src), "--episodes", "1", "--steps", "2",
+                 "--no-progress", "--force"]) == 0
+    assert minari.load_dataset("kcpo-gym/reacher-boxddp-T10-v0").total_episodes == 2
