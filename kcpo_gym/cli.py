@@ -66,10 +66,15 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from kcpo_gym.demo import format_table, run_demo
+    from kcpo_gym.demo import dataset_rows, format_dataset_table, format_table, run_demo
 
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     rows = run_demo(args.out, episodes=args.episodes, seed=args.seed)
+    print("Closed-loop episodes (mean return over episodes; expert: Box-DDP MPC, T=10)")
     print(format_table(rows))
+    print("\nExpert datasets (T=10): test split in-dist vs test_ood")
+    print(format_dataset_table(dataset_rows()))
     print(f"\nGIFs written under {args.out}/")
     return 0
 

@@ -1,8 +1,10 @@
 """The main job on embedded defaults (``kcpo-gym demo``, ``make demo``).
 
-Runs every env under its feedback controller and under random actions inside the bounds (in-dist
-and OOD boxes), prints a per-env table (return, violating steps, wall time) and writes one GIF per
-env under ``results/demo/``. Later stages add the dataset summary and the quick leaderboard.
+Runs every env under its feedback controller, under random actions inside the bounds and under the
+Box-DDP expert (closed loop, receding horizon), with the in-dist and the OOD box; prints a per-env
+table (return, violating steps, wall time), writes one GIF per env under ``results/demo/``, and
+summarises each shipped expert dataset (converged fraction, mean expert cost, share of controls
+at a bound in-dist vs OOD).
 """
 
 from __future__ import annotations
@@ -16,29 +18,57 @@ from tqdm import tqdm
 from kcpo_gym.envs import ENV_IDS, feedback_controller, system
 from kcpo_gym.envs.recording import random_policy, run_episode, save_frames
 
+POLICIES = ("controller", "random", "expert")
+
+
+def _policy(name: str, env: gym.Env, env_id: str, seed: int):
+    if name == "controller":
+        return feedback_controller(env_id)
+    if name == "random":
+        return random_policy(env, seed)
+    from kcpo_gym.experts import BoxDDPExpert
+
+    return ExpertPolicy(BoxDDPExpert(env_id))
+
+
+class ExpertPolicy:
+    """Closed-loop expert as an episode policy: ``reset()`` forgets the warm start."""
+
+    def __init__(self, expert):
+        self.expert = expert
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def __call__(self, obs):
+        return self.expert.act(obs)
+
 
 def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int = 0,
-             record: bool = True) -> list[dict]:
+             record: bool = True, policies: tuple[str, ...] = POLICIES,
+             expert_episodes: int = 1) -> list[dict]:
     """Returns one row per (env, policy, bounds): mean return, violating steps, wall time."""
     out_dir = Path(out_dir)
     rows = []
-    total = len(ENV_IDS) * 2 * 2 * episodes
-    with tqdm(total=total, desc="demo episodes", unit="ep", leave=False) as bar:
+    per_env = sum(expert_episodes if p == "expert" else episodes for p in policies)
+    with tqdm(total=len(ENV_IDS) * 2 * per_env, desc="demo episodes", unit="ep",
+              leave=False) as bar:
         for env_id in ENV_IDS:
             sys = system(env_id)
             for bounds_name, box in (("in-dist", sys.bounds_in_dist), ("ood", sys.bounds_ood)):
                 options = {"u_bounds": box}
-                for policy_name in ("controller", "random"):
+                for policy_name in policies:
                     env = gym.make(env_id, render_mode="rgb_array")
-                    policy = (feedback_controller(env_id) if policy_name == "controller"
-                              else random_policy(env, seed))
+                    policy = _policy(policy_name, env, env_id, seed)
                     eps = []
-                    for k in range(episodes):
+                    n_eps = expert_episodes if policy_name == "expert" else episodes
+                    for k in range(n_eps):
                         want_gif = record and k == 0 and bounds_name == "in-dist" \
-                            and policy_name == "controller"
+                            and policy_name in ("controller", "expert")
                         ep = run_episode(env, policy, seed + k, policy_name, options, want_gif)
                         if want_gif:
-                            save_frames(ep.frames, out_dir / f"{sys.short_name}.gif",
+                            save_frames(ep.frames,
+                                        out_dir / f"{sys.short_name}-{policy_name}.gif",
                                         fps=env.metadata["render_fps"])
                         eps.append(ep)
                         bar.update()
@@ -51,6 +81,36 @@ def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int 
                         "wall_s": sum(e.wall_time_s for e in eps),
                     })
     return rows
+
+
+def dataset_rows(horizon: int = 10) -> list[dict]:
+    """Per env, from the shipped (or cached) default dataset: converged fraction, mean expert
+    plan cost and the share of controls at a bound, in-dist (test) vs OOD (test_ood)."""
+    from kcpo_gym.data import load
+    from kcpo_gym.experts import dataset_id_for
+
+    rows = []
+    for env_id in ENV_IDS:
+        with load(dataset_id_for(env_id, horizon)) as ds:
+            s = ds.summary()
+            rows.append({
+                "dataset": ds.dataset_id, "source": ds.source,
+                "converged": min(v["converged_fraction"] for v in s.values()),
+                "cost_in": s["test"]["mean_cost"], "cost_ood": s["test_ood"]["mean_cost"],
+                "at_bound_in": s["test"]["at_bound_fraction"],
+                "at_bound_ood": s["test_ood"]["at_bound_fraction"],
+            })
+    return rows
+
+
+def format_dataset_table(rows: list[dict]) -> str:
+    head = f"{'dataset':34s} {'converged':>9s} {'cost in-dist':>12s} {'cost OOD':>9s} " \
+           f"{'at bound in':>11s} {'at bound OOD':>12s}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['dataset']:34s} {r['converged']:9.3f} {r['cost_in']:12.3f} "
+                     f"{r['cost_ood']:9.3f} {r['at_bound_in']:11.1%} {r['at_bound_ood']:12.1%}")
+    return "\n".join(lines)
 
 
 def format_table(rows: list[dict]) -> str:

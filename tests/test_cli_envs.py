@@ -67,4 +67,9 @@ def test_demo_small(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--episodes", "1"]) == 0
     out = capsys.readouterr().out
     assert out.count("controller") == 8 and out.count("random") == 8
-    assert len(list(tmp_path.glob("*.gif"))) == 4
+    assert out.count(" expert ") == 8
+    for dataset_id in ("pendulum/boxddp-T10-v0", "cartpole-swingup/boxddp-T10-v0",
+                       "reacher/boxddp-T10-v0", "differential-drive/boxddp-T10-v0"):
+        assert dataset_id in out
+    assert len(list(tmp_path.glob("*-controller.gif"))) == 4
+    assert len(list(tmp_path.glob("*-expert.gif"))) == 4
