@@ -25,6 +25,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_step.py
+	$(BIN)/python benchmarks/datasets.py --horizons 10 20
+	$(BIN)/python benchmarks/control.py
 
 clean:
 	rm -rf $(VENV) results

@@ -17,3 +17,15 @@ def test_usage_example_runs_and_matches_its_comments():
     assert ns["info"]["violating_steps"] == 1
     assert ns["x"].shape == (1000, 5) and ns["cost"].shape == (1000,)
     assert ns["env"].action_space.low[0] == -5
+
+
+def test_datasets_example_runs_offline(monkeypatch, tmp_path):
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    block = python_blocks()[1].replace('kd.open_dataset("any/file.h5")', "ds.close()")
+    ns: dict = {}
+    exec(compile(block, "README.md", "exec"), ns)
+    ds = ns["ds"]
+    assert ds.source == "shipped"
+    assert ns["kd"].load("cartpole-swingup/boxddp-T10-v0")["train"]["u"].shape == (1000, 10, 1)
+    assert ns["kd"].load("cartpole-swingup/boxddp-T10-v0")["test_ood"]["x"].shape == (100, 11, 5)
