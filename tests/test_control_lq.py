@@ -354,7 +354,7 @@ def _margins(sol, args, u_lo, u_hi):
 
 def _gradcheck_problem(seed, time_varying, want_active, f_mode):
     rng = np.random.default_rng(seed)
-    N, T, n, m = 2, 3, 3, 2
+    N, T, n, m = 2, 3, 2, 2
     shp = (N, T) if time_varying else (N,)
     t = lambda a: torch.as_tensor(a, dtype=F64).requires_grad_(True)  # noqa: E731
     x0 = t(rng.standard_normal((N, n)))
@@ -390,11 +390,11 @@ def test_gradcheck_all_inputs(time_varying, want_active):
         with torch.no_grad():
             sol = _lq_from_factors(*inputs)
         x0, A, B, f, L, c, Lf, cf, lo, hi = inputs
-        C = L.tril() @ L.tril().transpose(-1, -2) + 0.2 * torch.eye(5, dtype=F64)
+        C = L.tril() @ L.tril().transpose(-1, -2) + 0.2 * torch.eye(4, dtype=F64)
         Cf = Lf.tril() @ Lf.tril().transpose(-1, -2)
         d_free, lam, _ = _margins(sol, (x0, A, B, f, C, c, Cf, cf), lo.detach(), hi.detach())
         n_act = int(sol.active.sum())
-        if want_active and not (2 <= n_act <= 8):
+        if want_active and not (2 <= n_act <= 7):
             continue
         if not want_active and n_act:
             continue
@@ -588,3 +588,39 @@ def test_wrong_types_raise_type_error(name, value):
     kw[name] = value
     with pytest.raises(TypeError, match=name):
         box_lq(**kw)
+
+
+def test_only_symmetric_parts_of_costs_matter():
+    rng = np.random.default_rng(31)
+    prob = Problem(rng, 5, 6, 3, 2, bound_mode="time")
+    args = dict(prob.args)
+    base = box_lq(**args)
+    skewC = torch.as_tensor(rng.standard_normal((5, 5)), dtype=F64)
+    skewF = torch.as_tensor(rng.standard_normal((3, 3)), dtype=F64)
+    args["C"] = args["C"] + (skewC - skewC.T)
+    args["C_final"] = args["C_final"] + (skewF - skewF.T)
+    sol = box_lq(**args)
+    torch.testing.assert_close(sol.u, base.u, rtol=1e-9, atol=1e-10)
+
+
+def test_box_qp_direct_matches_reference_and_gradcheck():
+    from kcpo_gym.control import box_qp
+
+    rng = np.random.default_rng(41)
+    N, M = 4, 6
+    L = torch.as_tensor(np.tril(rng.standard_normal((N, M, M))) + 3 * np.eye(M), dtype=F64)
+    q = torch.as_tensor(4 * rng.standard_normal((N, M)), dtype=F64)
+    lo = torch.full((N, M), -1.0, dtype=F64)
+    hi = torch.full((N, M), 0.5, dtype=F64)
+    u, active, conv, kkt = box_qp(L @ L.mT, q, lo, hi)
+    assert bool(conv.all()) and bool(active.any()) and not bool(active.all())
+    for i in range(N):
+        x = cp.Variable(M)
+        Hn = (L[i] @ L[i].T).numpy()
+        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(Hn)) + q[i].numpy() @ x),
+                   [x >= -1.0, x <= 0.5]).solve(solver=cp.CLARABEL, tol_gap_abs=1e-13,
+                                                tol_gap_rel=1e-13, tol_feas=1e-13)
+        assert np.abs(u[i].numpy() - x.value).max() < 1e-6
+    inputs = tuple(t.clone().requires_grad_(True) for t in (L, q, lo, hi))
+    assert torch.autograd.gradcheck(lambda L, q, lo, hi: box_qp(L @ L.mT, q, lo, hi)[0], inputs,
+                                    eps=1e-6, atol=1e-6, rtol=1e-5)

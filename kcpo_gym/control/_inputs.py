@@ -57,6 +57,16 @@ def check_finite(name: str, t: Tensor) -> None:
         raise ValueError(f"{name} contains NaN or inf")
 
 
+def check_all_finite(named: dict[str, Tensor | None]) -> None:
+    """One fused check over all inputs; on failure, name the first offending argument."""
+    ts = [t.detach().reshape(-1).to(torch.float64) for t in named.values() if t is not None]
+    if ts and bool(torch.isfinite(torch.cat(ts)).all()):
+        return
+    for k, t in named.items():
+        if t is not None:
+            check_finite(k, t)
+
+
 def result_dtype(*tensors: Tensor | None) -> torch.dtype:
     """float64 if any floating input is float64, else float32."""
     for t in tensors:

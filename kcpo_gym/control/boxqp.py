@@ -16,12 +16,11 @@ Algorithm
    ones, take the multipliers ``λ = −(H u + q)`` and update the sets (a free control that leaves
    the box becomes active; an active control stays while its multiplier has the right sign,
    ``λ ≥ 0`` at the upper bound, ``λ ≤ 0`` at the lower bound, else it is released).  An element
-   is finished when its sets do not change; it then satisfies the KKT conditions.  Only
-   unfinished elements are processed.
-   Each fixed-set solve is a *small* dense solve: with ``k = min(|active|, |free|)``, either the
-   Schur complement on the active set
-   (``u = u₀ − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ (u₀ − b)_A``, reusing ``L``)
-   or the free block ``H_FF`` itself, so an iteration costs a ``k×k`` factorisation, not ``M×M``.
+   is finished when its sets do not change; it then satisfies the KKT conditions.  All sets
+   are iterated together (at most ``PDAS_MAX_ITER`` sweeps).  Each fixed-set solve is small: if
+   every element has at most ``_KCAP`` active controls, the Schur complement on the active set
+   reusing ``L``, ``u = u₀ − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ (u₀ − b)_A`` with multipliers ``λ_A = ν``
+   (a ``k×k`` factorisation); otherwise one masked Cholesky of the free block.
 3. Verification on all elements with the true gradient ``g = H u + q``.  Elements that fail (PDAS
    cycling, which is possible on non-M-matrices, or round-off) are polished with a full masked
    Cholesky solve and, if still failing, solved by projected Newton with an Armijo search along the
@@ -38,12 +37,19 @@ exactly onto it and treated as **active**, whatever its multiplier (so a control
 with zero multiplier is active).  Its derivative is the one-sided derivative in which that control
 stays at its bound: its gradient flows to the bound, not to ``H``/``q``.
 
-Backward (implicit differentiation, active set fixed)
-------------------------------------------------------
-With free set ``F`` and active set ``A``: ``u_A = bound``, ``H_FF u_F = −(q_F + H_FA u_A)``.  For an
-output cotangent ``ū``: ``d_F = −H_FF⁻¹ ū_F``, ``d_A = 0``; ``∂/∂q = d``,
-``∂/∂H = ½(d uᵀ + u dᵀ)`` (symmetrised: ``H`` is used as a symmetric matrix) and
-``∂/∂bound = (ū + H d)_A`` for the bound each active control sits on.  Elements with
+Implicit differentiation (active set fixed)
+-------------------------------------------
+With free set ``F`` and active set ``A``: ``u_A = bound``, ``H_FF u_F = −(q_F + H_FA u_A)``.
+
+- :class:`BoxQPFunction` (``box_qp``): for an output cotangent ``ū``, ``d_F = −H_FF⁻¹ ū_F``,
+  ``d_A = 0``; ``∂/∂q = d``, ``∂/∂H = ½(d uᵀ + u dᵀ)`` (``H`` is used as a symmetric matrix) and
+  ``∂/∂bound = (ū + H d)_A`` for the bound each active control sits on.
+- :class:`ImplicitCorrection` (used by ``box_lq``): a zero-valued term whose backward applies
+  ``−H_FF⁻¹`` to the cotangent, so that ``u = u_sub + correction(∇J(u_sub; θ))`` carries the
+  same derivative for any parameters ``θ`` that ``∇J`` is written in.
+
+The solve ``H_FF⁻¹ v`` in the backward reuses ``L`` through the same Schur complement (a masked
+Cholesky for elements with more than ``_KCAP`` active controls).  Elements with
 ``converged == False`` receive **zero** gradient (detached); callers count them.
 """
 
@@ -52,7 +58,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["solve_box_qp", "BoxQPFunction", "box_qp"]
+__all__ = ["solve_box_qp", "BoxQPFunction", "box_qp", "ImplicitCorrection"]
 
 PDAS_MAX_ITER = 30
 PN_MAX_ITER = 200
@@ -90,97 +96,66 @@ def _first_k(mask: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return order, valid
 
 
-def _schur_active(L: Tensor, Z: Tensor, act: Tensor, k: int) -> Tensor:
-    """Given ``Z = H⁻¹ r`` (``[K, M, c]``), return ``W = Z − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ Z_A``.
+def _schur_rhs(L: Tensor, r: Tensor, act: Tensor, k: int) -> Tensor:
+    """``w`` with ``w_A = 0`` and ``(H w)_F = r_F`` (``r [K, M]``), via ``L`` and a ``k×k`` solve.
 
-    ``W_A = 0`` and ``(H W)_F = r_F``; uses only ``L`` and a ``k×k`` factorisation (``k ≥ |A|``).
+    ``w = z − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ z_A`` with ``z = H⁻¹ r̃`` (``r̃ = r`` on ``F``, 0 on ``A``);
+    needs ``|A| ≤ k``.  One pair of triangular solves with ``k + 1`` right-hand sides.
     """
     K, M = act.shape
+    free = (~act).to(r.dtype)
     idx, valid = _first_k(act, k)
-    vf = valid.to(L.dtype)
-    E = torch.zeros(K, M, k, dtype=L.dtype, device=L.device)
-    E.scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
-    PA = _chol_solve(L, E)  # [K, M, k] = H⁻¹ E_A
+    vf = valid.to(r.dtype)
+    R = r.new_zeros(K, M, k + 1)
+    R[:, :, 0] = r * free
+    R[:, :, 1:].scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
+    Z = _chol_solve(L, R)  # [H⁻¹ r̃ | H⁻¹ E_A]
+    PA = Z[:, :, 1:]
     PAA = torch.gather(PA, 1, idx.unsqueeze(-1).expand(K, k, k))
     PAA = PAA * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
     PAA.diagonal(0, -2, -1).add_(1.0 - vf)
-    ZA = torch.gather(Z, 1, idx.unsqueeze(-1).expand(K, k, Z.shape[-1])) * vf.unsqueeze(-1)
-    LA, _ = torch.linalg.cholesky_ex(PAA)
-    nu = torch.cholesky_solve(ZA, LA)
-    W = Z - torch.bmm(PA, nu)
-    return W * (~act).to(W.dtype).unsqueeze(-1)
+    zA = (torch.gather(Z[:, :, 0], 1, idx) * vf).unsqueeze(-1)
+    nu = torch.cholesky_solve(zA, torch.linalg.cholesky_ex(PAA)[0])
+    return (Z[:, :, 0] - torch.bmm(PA, nu).squeeze(-1)) * free
 
 
-def _solve_free_block(H: Tensor, R: Tensor, act: Tensor, k: int) -> Tensor:
-    """``W`` with ``W_A = 0``, ``H_FF W_F = R_F`` via the gathered ``k×k`` block (``k ≥ |F|``)."""
-    K, M = act.shape
-    free = ~act
-    idx, valid = _first_k(free, k)
-    vf = valid.to(H.dtype)
-    Hr = torch.gather(H, 1, idx.unsqueeze(-1).expand(K, k, M))
-    HFF = torch.gather(Hr, 2, idx.unsqueeze(1).expand(K, k, k))
-    HFF = HFF * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
-    HFF.diagonal(0, -2, -1).add_(1.0 - vf)
-    RF = torch.gather(R, 1, idx.unsqueeze(-1).expand(K, k, R.shape[-1])) * vf.unsqueeze(-1)
-    LF, _ = torch.linalg.cholesky_ex(HFF)
-    WF = torch.cholesky_solve(RF, LF) * vf.unsqueeze(-1)
-    W = torch.zeros(K, M, R.shape[-1], dtype=H.dtype, device=H.device)
-    W.scatter_add_(1, idx.unsqueeze(-1).expand(K, k, R.shape[-1]), WF)
-    return W
+_KCAP = 8  # largest active set handled by the Schur-complement path
 
 
-_KCAP = 8  # largest Schur / free block solved by the small dense path
+def _schur_solve(L: Tensor, u0: Tensor, b: Tensor, act: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """``u = argmin ½uᵀHu + qᵀu`` s.t. ``u_A = b_A`` via the ``k×k`` Schur complement on ``A``.
 
-
-def _split(act: Tensor) -> tuple[tuple[Tensor, int], tuple[Tensor, int], Tensor]:
-    """Partition elements by the cheaper fixed-set solve.
-
-    Returns ``((idx_A, k_A), (idx_F, k_F), idx_full)``: Schur complement on the active set
-    (``|A| ≤ |F|``, ``|A| ≤ _KCAP``), gathered free block (``|F| < |A|``, ``|F| ≤ _KCAP``), and
-    the rest (full masked Cholesky).
+    ``u = u₀ − H⁻¹E_A ν`` with ``(E_AᵀH⁻¹E_A) ν = (u₀ − b)_A``; the multipliers are
+    ``λ = −(H u + q) = E_A ν``.  Needs ``|A| ≤ k`` for every element.  Returns ``(u, λ)``.
     """
-    nA = act.sum(-1)
-    nF = act.shape[-1] - nA
-    small = torch.minimum(nA, nF) <= _KCAP
-    useA = small & (nA <= nF)
-    useF = small & (nA > nF)
-    iA = torch.nonzero(useA).flatten()
-    iF = torch.nonzero(useF).flatten()
-    iR = torch.nonzero(~small).flatten()
-    kA = int(nA[iA].max()) if iA.numel() else 0
-    kF = int(nF[iF].max()) if iF.numel() else 0
-    return (iA, kA), (iF, kF), iR
+    K, M = act.shape
+    idx, valid = _first_k(act, k)
+    vf = valid.to(u0.dtype)
+    E = u0.new_zeros(K, M, k).scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
+    PA = _chol_solve(L, E)  # H⁻¹ E_A, [K, M, k]
+    PAA = torch.gather(PA, 1, idx.unsqueeze(-1).expand(K, k, k))
+    PAA = PAA * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
+    PAA.diagonal(0, -2, -1).add_(1.0 - vf)
+    r = (torch.gather(u0 - b, 1, idx) * vf).unsqueeze(-1)
+    nu = torch.cholesky_solve(r, torch.linalg.cholesky_ex(PAA)[0])  # [K, k, 1]
+    u = torch.where(act, b, u0 - torch.bmm(PA, nu).squeeze(-1))
+    lam = u0.new_zeros(K, M).scatter_(1, idx, nu.squeeze(-1) * vf)
+    return u, lam
 
 
-def _fixed_set_solve(H: Tensor, L: Tensor, q: Tensor, u0: Tensor, b: Tensor, act: Tensor) -> Tensor:
-    """Minimiser of ½uᵀHu + qᵀu with ``u_A = b_A`` (``u₀ = −H⁻¹q``, ``H = L Lᵀ``)."""
-    u = u0.clone()
-    (iA, kA), (iF, kF), iR = _split(act)
-    if iA.numel() and kA > 0:
-        a = act[iA]
-        # u = u0 − H⁻¹E_A ν with (E_AᵀH⁻¹E_A) ν = (u0 − b)_A.
-        idx, valid = _first_k(a, kA)
-        vf = valid.to(H.dtype)
-        K, M = a.shape
-        E = torch.zeros(K, M, kA, dtype=H.dtype, device=H.device)
-        E.scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
-        PA = _chol_solve(L[iA], E)
-        PAA = torch.gather(PA, 1, idx.unsqueeze(-1).expand(K, kA, kA))
-        PAA = PAA * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
-        PAA.diagonal(0, -2, -1).add_(1.0 - vf)
-        rA = (torch.gather(u0[iA] - b[iA], 1, idx) * vf).unsqueeze(-1)
-        LA, _ = torch.linalg.cholesky_ex(PAA)
-        nu = torch.cholesky_solve(rA, LA)
-        u[iA] = u0[iA] - torch.bmm(PA, nu).squeeze(-1)
-    if iF.numel():
-        Hs, a, bs = H[iF], act[iF], b[iF]
-        bA = bs * a.to(bs.dtype)
-        rhs = -(q[iF] + _bmv(Hs, bA))
-        w = _solve_free_block(Hs, rhs.unsqueeze(-1), a, max(kF, 1)).squeeze(-1)
-        u[iF] = w + bA
-    if iR.numel():
-        u[iR] = _masked_solve(H[iR], q[iR], b[iR], act[iR])
-    return torch.where(act, b, u)
+def _fixed_set_solve(
+    H: Tensor, L: Tensor, q: Tensor, u0: Tensor, b: Tensor, act: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Minimiser of ½uᵀHu + qᵀu with ``u_A = b_A`` and its multipliers ``λ = −(Hu + q)``.
+
+    Schur complement on the active set (``u₀ = −H⁻¹q``, ``H = L Lᵀ``) when every element has at
+    most ``_KCAP`` active controls, else one masked Cholesky of the free block for all elements.
+    """
+    kA = int(act.sum(-1).max())
+    if kA <= _KCAP:
+        return _schur_solve(L, u0, b, act, max(kA, 1))
+    u = _masked_solve(H, q, b, act)
+    return u, -(_bmv(H, u) + q)
 
 
 def _masked_solve(H: Tensor, q: Tensor, b: Tensor, act: Tensor) -> Tensor:
@@ -248,54 +223,41 @@ def solve_box_qp(
     if bool((info != 0).any()):
         bad = torch.nonzero(info != 0).flatten()[:5].tolist()
         raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
+    N = q.shape[0]
     u0 = -_chol_solve(L, q.unsqueeze(-1)).squeeze(-1)
-    u = u0.clone()
+    u = u0
     su_all = _bound_scale(lo, hi)
-    lower = u0 < lo
-    upper = u0 > hi
-    need = (lower | upper).any(-1)
+    # Active-set state: +1 at the upper bound, −1 at the lower bound, 0 free.
+    st = (u0 > hi).to(torch.int8) - (u0 < lo).to(torch.int8)
+    need = (st != 0).any(-1)
     if bool(need.any()):
-        pending = torch.nonzero(need).flatten()
-        Hs, Ls, qs, u0s, los, his = (
-            H[pending],
-            L[pending],
-            q[pending],
-            u0[pending],
-            lo[pending],
-            hi[pending],
-        )
-        lower, upper = lower[pending], upper[pending]
-        tol_u = (_TOL_U * su_all[pending]).unsqueeze(-1)
+        u = u0.clone()
+        pend = torch.nonzero(need).flatten()
+        full = pend.numel() == N
+        sel = (lambda t: t) if full else (lambda t: t[pend])  # noqa: E731
+        Hs, Ls, qs, u0s, los, his, st = map(sel, (H, L, q, u0, lo, hi, st))
+        tol_u = (_TOL_U * sel(su_all)).unsqueeze(-1)
+        gs = Hs.abs().amax((-1, -2)).unsqueeze(-1) * u0s.abs().amax(-1, keepdim=True)
+        tol_g = _TOL_G * (1.0 + qs.abs().amax(-1, keepdim=True) + gs)
         dH = Hs.diagonal(0, -2, -1)
         for _ in range(PDAS_MAX_ITER):
-            act = lower | upper
-            b = torch.where(lower, los, his)
-            us = _fixed_set_solve(Hs, Ls, qs, u0s, b, act)
-            lam = -(_bmv(Hs, us) + qs)
-            tol_g = _TOL_G * (1.0 + qs.abs().amax(-1) + dH.abs().amax(-1) * us.abs().amax(-1))
-            tol_g = tol_g.unsqueeze(-1)
-            pred = us + lam / dH
-            free = ~act
-            keep_u = upper & (lam >= -tol_g)
-            keep_l = lower & (lam <= tol_g)
-            new_upper = (free & (us > his + tol_u)) | keep_u | (lower & ~keep_l & (pred > his))
-            new_lower = (free & (us < los - tol_u)) | keep_l | (upper & ~keep_u & (pred < los))
-            stable = ((new_upper == upper) & (new_lower == lower)).all(-1)
-            u[pending] = us
-            if bool(stable.all()):
-                break
-            keep = torch.nonzero(~stable).flatten()
-            pending = pending[keep]
-            Hs, Ls, qs, u0s, los, his = (
-                Hs[keep],
-                Ls[keep],
-                qs[keep],
-                u0s[keep],
-                los[keep],
-                his[keep],
+            act = st != 0
+            b = torch.where(st < 0, los, his)
+            us, lam = _fixed_set_solve(Hs, Ls, qs, u0s, b, act)
+            # Active: keep while the multiplier has the right sign (λ ≥ 0 upper, λ ≤ 0 lower);
+            # released or free controls go to the bound their (predicted) value violates.
+            keep = act & (st * lam >= -tol_g)
+            cand = torch.where(act & ~keep, us + lam / dH, us)
+            new = torch.where(
+                keep, st, (cand > his + tol_u).to(torch.int8) - (cand < los - tol_u).to(torch.int8)
             )
-            tol_u, dH = tol_u[keep], dH[keep]
-            lower, upper = new_lower[keep], new_upper[keep]
+            if bool((new == st).all()):
+                break
+            st = new
+        if full:
+            u = us
+        else:
+            u[pend] = us
 
     # Tie rule: controls at a bound (within tolerance) are snapped onto it and active.
     tol_u = (_TOL_U * su_all).unsqueeze(-1)
@@ -324,7 +286,7 @@ def solve_box_qp(
         up = torch.where(al, lb, torch.where(au, hb, up))
         u[bad], at_lower[bad], at_upper[bad] = up, al, au
         kkt[bad] = _kkt_residual(Hb, qb, lb, hb, up)
-    finite = torch.isfinite(u).all(-1) & torch.isfinite(kkt)
+    finite = torch.isfinite(kkt)
     if not bool(finite.all()):
         # Never hand back NaN: box midpoint, flagged unconverged.
         u = torch.where(finite.unsqueeze(-1), u, 0.5 * (lo + hi))
@@ -334,19 +296,26 @@ def solve_box_qp(
 
 
 def _free_solve_backward(H: Tensor, L: Tensor, rhs: Tensor, act: Tensor) -> Tensor:
-    """``d`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` for each element (cheaper method each)."""
-    d = torch.zeros_like(rhs)
-    (iA, kA), (iF, kF), iR = _split(act)
-    if iA.numel():
-        a = act[iA]
-        r = (rhs[iA] * (~a).to(rhs.dtype)).unsqueeze(-1)
-        Z = _chol_solve(L[iA], r)
-        if kA > 0:
-            Z = _schur_active(L[iA], Z, a, kA)
-        d[iA] = Z.squeeze(-1)
-    if iF.numel():
-        d[iF] = _solve_free_block(H[iF], rhs[iF].unsqueeze(-1), act[iF], max(kF, 1)).squeeze(-1)
-    if iR.numel():
+    """``d`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` for each element.
+
+    Schur complement on the active set (reusing ``L``) for the whole batch; elements with more
+    than ``_KCAP`` active controls are then redone with a masked Cholesky of their free block.
+    """
+    nA = act.sum(-1)
+    big = nA > _KCAP
+    anybig = bool(big.any())
+    if anybig:
+        act_s = act & ~big.unsqueeze(-1)
+        k = int(nA.masked_fill(big, 0).max())
+    else:
+        act_s = act
+        k = int(nA.max())
+    if k > 0:
+        d = _schur_rhs(L, rhs, act_s, k)
+    else:
+        d = _chol_solve(L, rhs.unsqueeze(-1)).squeeze(-1)
+    if anybig:
+        iR = torch.nonzero(big).flatten()
         d[iR] = _masked_solve(H[iR], -rhs[iR], torch.zeros_like(rhs[iR]), act[iR])
     return d * (~act).to(d.dtype)
 
@@ -391,3 +360,29 @@ def box_qp(H: Tensor, q: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor
     """
     u, at_lo, at_hi, conv, kkt = BoxQPFunction.apply(H, q, lo, hi)
     return u, at_lo | at_hi, conv, kkt
+
+
+class ImplicitCorrection(torch.autograd.Function):
+    """Zero-valued term carrying the implicit derivative of a box-QP solution.
+
+    For ``u* = argmin_{lo≤u≤hi} J(u; θ)`` with active set ``A`` fixed, the surrogate
+    ``u = u_sub + ImplicitCorrection(∇J(u_sub; θ), …)`` with ``u_sub = where(A, bound(θ), u*)`` has
+    the value ``u*`` and the derivative of the implicit function theorem:
+    ``du_F = −H_FF⁻¹ (H_FA du_A + ∂_θ ∇_F J)``, ``du_A = d bound``.  The forward returns zeros; the
+    backward maps ``ū`` to ``−M ū`` with ``M = H_FF⁻¹`` on the free set and 0 on the active set.
+    Elements with ``converged == False`` get zero.
+
+    ``forward(g [N,M], H [N,M,M], L [N,M,M] (Cholesky of H), active [N,M] bool, converged [N])``.
+    """
+
+    @staticmethod
+    def forward(ctx, g, H, L, active, conv):  # type: ignore[override]
+        ctx.save_for_backward(H, L, active, conv)
+        return torch.zeros_like(g)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gu):  # type: ignore[override]
+        H, L, active, conv = ctx.saved_tensors
+        gu = gu * conv.to(gu.dtype).unsqueeze(-1)
+        return -_free_solve_backward(H, L, gu, active), None, None, None, None

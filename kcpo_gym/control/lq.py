@@ -5,13 +5,27 @@ Solves, batched over ``N`` problems::
     min_u  Σ_{t<T} ½ τ_tᵀ C_t τ_t + c_tᵀ τ_t + ½ x_Tᵀ C_f x_T + c_fᵀ x_T,    τ_t = (x_t, u_t)
     s.t.   x₀ given,  x_{t+1} = A_t x_t + B_t u_t + f_t  (t < T),  lo_t ≤ u_t ≤ hi_t.
 
-Method: the problem is condensed into a box QP in ``U = (u₀, …, u_{T-1})`` (``H [N, Tm, Tm]``,
-``q [N, Tm]``, built with differentiable torch ops, see :mod:`kcpo_gym.control._condense`), which is
-solved exactly by :mod:`kcpo_gym.control.boxqp` (unconstrained Cholesky, then a primal-dual
-active-set method with a projected-Newton fallback, terminating on stable active sets and a verified
-KKT residual).  The QP solve is a custom autograd function differentiated implicitly with the active
-set fixed; the states are rolled out from ``u`` with differentiable ops, so gradients reach ``x0, A,
-B, f, C, c, C_final, c_final, u_lower, u_upper``.
+Method
+------
+1. *Condense* (no autograd): ``x = x̄ + G U`` with ``U = (u₀, …, u_{T-1})``, so the problem is a box
+   QP ``min ½UᵀHU + qᵀU`` with ``H [N, Tm, Tm]`` from a ``T``-step backward recursion and
+   ``q = ∇J(0)`` from the adjoint of ``G`` (:mod:`kcpo_gym.control._condense`; time-invariant
+   ``A, B`` use ``A^j B`` by doubling and no Python loop over ``T`` except the recursion).
+2. *Solve exactly* (:mod:`kcpo_gym.control.boxqp`): Cholesky of ``H``, unconstrained solution,
+   primal-dual active-set iterations warm-started from the clipped solution, a projected-Newton
+   fallback; converged when the active sets are stable **and** the scaled KKT residual is below
+   ``1e-9·(1 + max|bound|)`` (the residual is returned).  Agreement with an independent QP
+   solver is within 1e-6 (tests).
+3. *Differentiate implicitly*: ``u = u_sub + c`` where ``u_sub`` is the solution with its active
+   controls replaced by the (differentiable) bounds and ``c`` is a zero-valued correction whose
+   backward applies ``−H_FF⁻¹`` to ``∇_F J(u_sub; θ)`` (:class:`~kcpo_gym.control.boxqp.
+   ImplicitCorrection`).  ``∇J`` and the returned states ``x = x̄ + G u`` are written with
+   differentiable torch ops in ``θ = (x0, A, B, f, C, c, C_final, c_final)``, so gradients w.r.t.
+   all of them and the bounds equal the implicit-function-theorem derivative with the active set
+   fixed; the autograd graph holds only O(T) vector work, never the condensed matrix.
+
+Tie rule: a control at a bound is active (see :mod:`kcpo_gym.control.boxqp`), so its gradient
+goes to that bound.
 
 Precision: all computation is in float64; results are returned in the promoted dtype of the array
 inputs (float32 if every tensor input is float32, float64 if any is float64).  Masks are bool.
@@ -37,8 +51,8 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _inputs as inp
-from kcpo_gym.control._condense import condense
-from kcpo_gym.control.boxqp import BoxQPFunction
+from kcpo_gym.control._condense import Trajectory, cost_gradient, hessian
+from kcpo_gym.control.boxqp import ImplicitCorrection, solve_box_qp
 
 __all__ = ["box_lq", "BoxLQResult"]
 
@@ -67,19 +81,31 @@ class BoxLQResult(NamedTuple):
         return int((~self.converged).sum())
 
 
+class _ContiguousGrad(torch.autograd.Function):
+    """Identity whose backward makes the incoming gradient contiguous.
+
+    Losses such as ``x.sum()`` send stride-0 (expanded) gradients, on which torch's batched
+    matmul falls back to a per-matrix loop; one small copy here avoids that downstream.
+    """
+
+    @staticmethod
+    def forward(ctx, x):  # type: ignore[override]
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):  # type: ignore[override]
+        return g.contiguous()
+
+
 def _reg_rel(dtype: torch.dtype) -> float:
     return 1e-12 if dtype == torch.float64 else 1e-6
 
 
 def prepare_cost(C: Tensor, c: Tensor, n: int, C_dtype: torch.dtype) -> Tensor:
     """Symmetrise ``C`` and add the documented regularisation to its control block; check PD."""
-    m = C.shape[-1] - n
     C = 0.5 * (C + C.transpose(-1, -2))
-    scale = C.detach().abs().amax((-1, -2)).clamp(min=1.0)
-    eps = _reg_rel(C_dtype) * scale
-    e = torch.zeros(n + m, dtype=C.dtype, device=C.device)
-    e[n:] = 1.0
-    C = C + (eps.unsqueeze(-1) * e).diag_embed()
+    eps = _reg_rel(C_dtype) * C.detach().abs().amax((-1, -2)).clamp(min=1.0)
+    C.diagonal(0, -2, -1)[..., n:].add_(eps.unsqueeze(-1))
     R = C[..., n:, n:].detach()
     _, info = torch.linalg.cholesky_ex(R)
     if bool((info != 0).any()):
@@ -126,9 +152,7 @@ def parse_lq_args(
     ts["x0"] = x0t
     arrays = [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
     out_dtype = inp.result_dtype(*arrays)
-    for k, t in ts.items():
-        if t is not None:
-            inp.check_finite(k, t)
+    inp.check_all_finite(ts)
     if x0t.ndim not in (1, 2):
         raise ValueError(f"x0 must have shape [n] or [N,n], got {list(x0t.shape)}")
     n = x0t.shape[-1]
@@ -190,7 +214,9 @@ def parse_lq_args(
         "f": ft.to(f64) if ft is not None else None,
         "C": Cr,
         "c": ct.to(f64),
-        "Cf": Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev),
+        "Cf": (0.5 * (Cf + Cf.transpose(-1, -2))).to(f64)
+        if Cf is not None
+        else torch.zeros(1, n, n, dtype=f64, device=dev),
         "cf": cf.to(f64) if cf is not None else torch.zeros(1, n, dtype=f64, device=dev),
         "lo": lo64,
         "hi": hi64,
@@ -244,23 +270,47 @@ def box_lq(
     """
     p = parse_lq_args(x0, A, B, C, c, u_lower, u_upper, f, C_final, c_final, horizon)
     N, T, m = p["N"], p["T"], p["m"]
-    H, q, rollout = condense(p["x0"], p["A"], p["B"], p["f"], p["C"], p["c"], p["Cf"], p["cf"], T)
-    lo = p["lo"].reshape(N, T * m)
-    hi = p["hi"].reshape(N, T * m)
-    try:
-        u, at_lo, at_hi, conv, kkt = BoxQPFunction.apply(H.contiguous(), q, lo, hi)
-    except torch.linalg.LinAlgError as exc:
-        raise ValueError(
-            f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and C_final "
-            "must be positive semidefinite"
-        ) from None
+    Cr, cr, Cf, cf = p["C"], p["c"], p["Cf"], p["cf"]
+    lo = p["lo"]
+    hi = p["hi"]
+    need_grad = torch.is_grad_enabled() and any(
+        isinstance(t, Tensor) and t.requires_grad
+        for t in (p["x0"], p["A"], p["B"], p["f"], Cr, cr, Cf, cf, lo, hi)
+    )
+    # Differentiable linear maps U -> x and their adjoint (cheap: O(T) vector work).
+    with torch.set_grad_enabled(need_grad):
+        traj = Trajectory(p["x0"], p["A"], p["B"], p["f"], T)
+    with torch.no_grad():
+        q = cost_gradient(traj, None, Cr, cr, Cf, cf).reshape(N, T * m)
+        H = hessian(traj, Cr, Cf)
+        try:
+            u, at_lo, at_hi, conv, kkt, L = solve_box_qp(
+                H, q, lo.reshape(N, T * m), hi.reshape(N, T * m)
+            )
+        except torch.linalg.LinAlgError as exc:
+            raise ValueError(
+                f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
+                "C_final must be positive semidefinite"
+            ) from None
     U = u.view(N, T, m)
-    x = rollout(U)
+    at_lo = at_lo.view(N, T, m)
+    at_hi = at_hi.view(N, T, m)
+    active = at_lo | at_hi
+    if need_grad:
+        # Implicit differentiation: U_sub = bound on the active set (differentiable in the
+        # bounds), u* elsewhere; the zero-valued correction carries -H_FF⁻¹ ∂(∇_F J).
+        ok = conv.view(N, 1, 1)
+        Usub = torch.where(ok & at_lo, lo, torch.where(ok & at_hi, hi, U))
+        xs = traj.roll(Usub)
+        g = cost_gradient(traj, Usub, Cr, cr, Cf, cf, x=xs).reshape(N, T * m)
+        corr = ImplicitCorrection.apply(g, H, L, active.reshape(N, T * m), conv).view(N, T, m)
+        U = _ContiguousGrad.apply(Usub + corr)
+        # States of U = Usub + corr: the correction is zero-valued, so the maps need no gradient
+        # through G·corr (only corr does).
+        x = _ContiguousGrad.apply(xs + traj.response(corr, detach_maps=True))
+    else:
+        x = traj.roll(U)
     dt = p["dtype"]
     return BoxLQResult(
-        x=x.to(dt),
-        u=U.to(dt),
-        converged=conv,
-        kkt_residual=kkt.to(dt),
-        active=(at_lo | at_hi).view(N, T, m),
+        x=x.to(dt), u=U.to(dt), converged=conv, kkt_residual=kkt.to(dt), active=active
     )

@@ -1,0 +1,297 @@
+"""Box-LQ layer benchmark: ``kcpo_gym.control.box_lq`` against mpc.pytorch on the same problems.
+
+    python benchmarks/control.py              # full table, writes benchmarks/results/control.*
+    python benchmarks/control.py --quick      # fewer repeats (smoke run)
+    python benchmarks/control.py --no-mpc     # ours only
+
+Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, one thread, float64.
+Problems have the KCPO shape (SPEC §5): block-rotation ``A`` (shared over time), random ``B``,
+``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``, terminal cost = the state block of
+``C``/``c``, box ±1.  Forward = solve; forward+backward = solve, ``(u.sum() + x.sum()).backward()``
+w.r.t. ``x0, A, B, C, c``.
+
+mpc.pytorch (PyPI ``mpc==0.0.6``) pins numpy<2 and breaks on current torch (``.byte()`` masks), so
+it runs in its own venv, ``benchmarks/.bench-venv`` (git-ignored): created on first use, it sees
+this interpreter's packages (torch, numpy) through a ``.pth`` file, gets ``mpc==0.0.6 --no-deps``,
+``.byte()`` → ``.bool()`` patched in ``mpc/util.py`` and ``mpc/pnqp.py`` and ``mpc/__pycache__``
+deleted.  The mpc side runs there as a subprocess on the serialised problems.
+
+Horizon mapping: our horizon-T problem (T controls, terminal cost on ``x_T``) is exactly
+mpc.pytorch's (T+1)-stage problem whose last stage is ``blockdiag(C_f, I)`` with ``c = (c_f, 0)``
+(the extra control is decoupled; its optimum is 0).  mpc.pytorch runs with its defaults
+(``lqr_iter=10``, ``eps=1e-7``) and ``exit_unconverged=False``; its error is the largest
+``|u_mpc − u_exact|`` over all elements and configurations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+BENCH_VENV = HERE / ".bench-venv"
+CONFIGS = [(T, N, n, m) for T in (10, 20) for N in (1, 100) for (n, m) in ((6, 1), (8, 2))]
+TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 10.0, "ratio": 50.0}  # T=20, N=100, 1 core (SPEC §8)
+
+
+# --------------------------------------------------------------------------------------------
+# Problems
+# --------------------------------------------------------------------------------------------
+
+
+def make_problem(T: int, N: int, n: int, m: int, seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    d = torch.float64
+    dt = 0.05
+    a = torch.rand(N, n // 2, generator=g, dtype=d) - 0.5
+    b = 6.0 * torch.rand(N, n // 2, generator=g, dtype=d) - 3.0
+    r = torch.exp(a * dt)
+    A = torch.zeros(N, n, n, dtype=d)
+    for k in range(n // 2):  # KCPO's block-diagonal Koopman operator
+        cb, sb = torch.cos(b[:, k] * dt), torch.sin(b[:, k] * dt)
+        A[:, 2 * k, 2 * k], A[:, 2 * k, 2 * k + 1] = r[:, k] * cb, -r[:, k] * sb
+        A[:, 2 * k + 1, 2 * k], A[:, 2 * k + 1, 2 * k + 1] = r[:, k] * sb, r[:, k] * cb
+    B = torch.randn(N, n, m, generator=g, dtype=d)
+    L = torch.randn(N, n + m, n + m, generator=g, dtype=d).tril()
+    C = L @ L.transpose(-1, -2) + 1e-3 * torch.eye(n + m, dtype=d)
+    c = torch.randn(N, n + m, generator=g, dtype=d)
+    x0 = 2.0 * torch.randn(N, n, generator=g, dtype=d)
+    return {"T": T, "x0": x0, "A": A, "B": B, "C": C, "c": c}
+
+
+# --------------------------------------------------------------------------------------------
+# Timing
+# --------------------------------------------------------------------------------------------
+
+
+def sample_times(fn, repeats: int, warmup: int = 2) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def ours(p: dict, repeats: int) -> dict:
+    from kcpo_gym.control import box_lq
+
+    T, n = p["T"], p["x0"].shape[1]
+
+    def fwd():
+        return box_lq(p["x0"], p["A"], p["B"], p["C"], p["c"], -1.0, 1.0, horizon=T,
+                      C_final=p["C"][:, :n, :n], c_final=p["c"][:, :n])
+
+    leaves = {k: p[k].clone().requires_grad_(True) for k in ("x0", "A", "B", "C", "c")}
+
+    def fwdbwd():
+        s = box_lq(leaves["x0"], leaves["A"], leaves["B"], leaves["C"], leaves["c"], -1.0, 1.0,
+                   horizon=T, C_final=leaves["C"][:, :n, :n], c_final=leaves["c"][:, :n])
+        (s.u.sum() + s.x.sum()).backward()
+
+    sol = fwd()
+    return {"fwd": sample_times(fwd, repeats), "fwdbwd": sample_times(fwdbwd, repeats),
+            "u": sol.u, "converged": bool(sol.converged.all()),
+            "active_frac": float(sol.active.double().mean())}
+
+
+def _mpc_one(mpc, p: dict, repeats: int) -> dict:
+    """mpc.pytorch on one problem: timings and its controls (see the module docstring)."""
+    T, x0, A, B, C, c = p["T"], p["x0"], p["A"], p["B"], p["C"], p["c"]
+    N, n = x0.shape
+    m = B.shape[-1]
+    Tm = T + 1
+    lo = -torch.ones(Tm, N, m, dtype=x0.dtype)
+    hi = torch.ones(Tm, N, m, dtype=x0.dtype)
+
+    def tensors(x0, A, B, C, c):
+        F = torch.cat([A, B], -1).unsqueeze(0).expand(T, N, n, n + m)
+        Cl = torch.zeros(N, n + m, n + m, dtype=C.dtype)
+        Cl[:, :n, :n] = C[:, :n, :n]
+        Cl[:, n:, n:] = torch.eye(m, dtype=C.dtype)
+        Cm = torch.cat([C.unsqueeze(0).expand(T, N, n + m, n + m), Cl.unsqueeze(0)], 0)
+        cl = torch.cat([c[:, :n], torch.zeros(N, m, dtype=c.dtype)], -1)
+        cm = torch.cat([c.unsqueeze(0).expand(T, N, n + m), cl.unsqueeze(0)], 0)
+        return x0, Cm, cm, F
+
+    def solve(x0, Cm, cm, F):
+        ctrl = mpc.MPC(n, m, Tm, u_lower=lo, u_upper=hi, lqr_iter=10, verbose=-1,
+                       exit_unconverged=False, n_batch=N)
+        return ctrl(x0, mpc.QuadCost(Cm, cm), mpc.LinDx(F, None))
+
+    def fwd():
+        with torch.no_grad():
+            return solve(*tensors(x0, A, B, C, c))
+
+    leaves = [t.clone().requires_grad_(True) for t in (x0, A, B, C, c)]
+
+    def fwdbwd():
+        xs, us, _ = solve(*tensors(*leaves))
+        (us[:T].sum() + xs.sum()).backward()
+
+    _, us, _ = fwd()
+    return {"fwd": sample_times(fwd, repeats, warmup=1),
+            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1),
+            "u": us[:T].transpose(0, 1).contiguous()}
+
+
+def mpc_worker(problems_path: str, out_path: str, repeats: int) -> None:
+    """Runs inside the bench venv: mpc.pytorch on the serialised problems."""
+    torch.set_num_threads(1)
+    import mpc as mpc_pkg
+    from mpc import mpc
+
+    problems = torch.load(problems_path)
+    results = [_mpc_one(mpc, p, repeats) for p in problems]
+    torch.save({"results": results, "mpc_file": mpc_pkg.__file__}, out_path)
+
+
+def ensure_bench_venv() -> Path:
+    """Create/patch ``benchmarks/.bench-venv`` with mpc==0.0.6 (see the module docstring)."""
+    py = BENCH_VENV / "bin" / "python"
+    marker = BENCH_VENV / ".mpc-patched"
+    if marker.exists() and py.exists():
+        return py
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(BENCH_VENV)], check=True)
+    site = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True, capture_output=True, text=True,
+    ).stdout.strip()
+    here_site = [p for p in sys.path if p.endswith("site-packages") and Path(p).is_dir()]
+    Path(site, "_kcpo_bench_parent.pth").write_text("\n".join(here_site) + "\n")
+    # pip from this interpreter installs into the bench venv only (--target), mpc without deps.
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
+                    site, "mpc==0.0.6"], check=True)
+    pkg = Path(site) / "mpc"
+    for name in ("util.py", "pnqp.py"):
+        f = pkg / name
+        f.write_text(f.read_text().replace(".byte()", ".bool()"))
+    cache = pkg / "__pycache__"
+    if cache.exists():
+        for f in cache.iterdir():
+            f.unlink()
+        cache.rmdir()
+    marker.write_text("mpc==0.0.6, .byte() -> .bool() in util.py, pnqp.py\n")
+    return py
+
+
+def run_mpc(problems: list[dict], repeats: int) -> tuple[list[dict], str]:
+    py = ensure_bench_venv()
+    with tempfile.TemporaryDirectory() as tmp:
+        pin, pout = os.path.join(tmp, "problems.pt"), os.path.join(tmp, "mpc.pt")
+        torch.save(problems, pin)
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        subprocess.run([str(py), __file__, "--mpc-worker", pin, pout, str(repeats)], check=True,
+                       env=env)
+        out = torch.load(pout)
+    return out["results"], out["mpc_file"]
+
+
+# --------------------------------------------------------------------------------------------
+# Main
+# --------------------------------------------------------------------------------------------
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats")
+    ap.add_argument("--no-mpc", action="store_true", help="skip mpc.pytorch")
+    ap.add_argument("--mpc-worker", nargs=3, metavar=("PROBLEMS", "OUT", "REPEATS"),
+                    help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.mpc_worker:
+        mpc_worker(args.mpc_worker[0], args.mpc_worker[1], int(args.mpc_worker[2]))
+        return
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(HERE))
+    from common import machine, write_results
+
+    problems = [make_problem(T, N, n, m, seed=1000 + i) for i, (T, N, n, m) in enumerate(CONFIGS)]
+    reps_ours = 10 if args.quick else 40
+    reps_mpc = 2 if args.quick else 7
+    # Ours before and after the mpc run; medians over both halves (the machine is shared).
+    first = [ours(p, reps_ours // 2) for p in problems]
+    mres, mfile = ([], None) if args.no_mpc else run_mpc(problems, reps_mpc)
+    second = [ours(p, reps_ours - reps_ours // 2) for p in problems]
+    rows = []
+    worst_err = 0.0
+    for i, (T, N, n, m) in enumerate(CONFIGS):
+        fw = first[i]["fwd"] + second[i]["fwd"]
+        fb = first[i]["fwdbwd"] + second[i]["fwdbwd"]
+        row = {"T": T, "N": N, "n": n, "m": m,
+               "ours_fwd_ms": 1e3 * statistics.median(fw), "ours_fwd_min_ms": 1e3 * min(fw),
+               "ours_fwdbwd_ms": 1e3 * statistics.median(fb),
+               "ours_fwdbwd_min_ms": 1e3 * min(fb),
+               "ours_converged": first[i]["converged"],
+               "active_fraction": first[i]["active_frac"]}
+        if mres:
+            mr = mres[i]
+            err = float((mr["u"] - first[i]["u"]).abs().max())
+            worst_err = max(worst_err, err)
+            row.update({"mpc_fwd_ms": 1e3 * statistics.median(mr["fwd"]),
+                        "mpc_fwdbwd_ms": 1e3 * statistics.median(mr["fwdbwd"]),
+                        "mpc_u_error": err})
+            row["ratio_fwd"] = row["mpc_fwd_ms"] / row["ours_fwd_ms"]
+            row["ratio_fwdbwd"] = row["mpc_fwdbwd_ms"] / row["ours_fwdbwd_ms"]
+        rows.append(row)
+        line = (f"T={T:2d} N={N:3d} n={n} m={m}: ours fwd {row['ours_fwd_ms']:7.3f} ms, "
+                f"fwd+bwd {row['ours_fwdbwd_ms']:7.3f} ms")
+        if mres:
+            line += (f" | mpc fwd {row['mpc_fwd_ms']:8.2f} ms, fwd+bwd {row['mpc_fwdbwd_ms']:8.2f}"
+                     f" ms | ratio {row['ratio_fwd']:6.1f}x / {row['ratio_fwdbwd']:6.1f}x"
+                     f" | mpc |du| {row['mpc_u_error']:.1e}")
+        print(line, flush=True)
+    tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"]) == (20, 100, 8, 2))
+    met = {"fwd_ms": tgt["ours_fwd_ms"] <= TARGETS["fwd_ms"],
+           "fwdbwd_ms": tgt["ours_fwdbwd_ms"] <= TARGETS["fwdbwd_ms"]}
+    t20 = [r for r in rows if r["T"] == 20 and r["N"] == 100]
+    if mres:
+        met["ratio_fwd"] = all(r["ratio_fwd"] >= TARGETS["ratio"] for r in t20)
+        met["ratio_fwdbwd"] = all(r["ratio_fwdbwd"] >= TARGETS["ratio"] for r in t20)
+    print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst_err:.3e}" if mres else "")
+    print("targets (T=20, N=100, (8,2)):", json.dumps(met))
+    mach = machine()
+    payload = {"command": "python benchmarks/control.py" + (" --quick" if args.quick else ""),
+               "dtype": "float64", "threads": 1, "repeats_ours": reps_ours,
+               "repeats_mpc": reps_mpc if mres else 0, "mpc": "mpc==0.0.6 (patched)"
+               if mres else None, "mpc_file": mfile, "rows": rows,
+               "mpc_worst_u_error": worst_err if mres else None, "targets": TARGETS,
+               "targets_met": met}
+    md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
+          f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
+          "float64. Medians (ms).", "",
+          "| T | N | n | m | ours fwd | ours fwd+bwd | mpc fwd | mpc fwd+bwd | ratio fwd |"
+          " ratio fwd+bwd | mpc max abs u err |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if mres:
+            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['ours_fwd_ms']:.3f} | "
+                      f"{r['ours_fwdbwd_ms']:.3f} | {r['mpc_fwd_ms']:.1f} | "
+                      f"{r['mpc_fwdbwd_ms']:.1f} | {r['ratio_fwd']:.0f}x | "
+                      f"{r['ratio_fwdbwd']:.0f}x | {r['mpc_u_error']:.1e} |")
+        else:
+            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['ours_fwd_ms']:.3f} | "
+                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – |")
+    md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
+           f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
+           f"mpc.pytorch: `{json.dumps(met)}`.", ""]
+    if mres:
+        md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
+                  f"iterations (box ±1): {worst_err:.3e}.")
+    path = write_results("control", payload, "\n".join(md) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
