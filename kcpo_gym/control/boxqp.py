@@ -17,22 +17,23 @@ Algorithm
    the box becomes active; an active control stays while its multiplier has the right sign,
    ``λ ≥ 0`` at the upper bound, ``λ ≤ 0`` at the lower bound, else it is released).  An element
    is finished when its sets do not change; it then satisfies the KKT conditions.  All sets
-   are iterated together (at most ``PDAS_MAX_ITER`` sweeps).  Each fixed-set solve is small: if
-   every element has at most ``_KCAP`` active controls, the Schur complement on the active set
-   reusing ``L``, ``u = u₀ − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ (u₀ − b)_A`` with multipliers ``λ_A = ν``
-   (a ``k×k`` factorisation); otherwise one masked Cholesky of the free block.
+   are iterated together (at most ``PDAS_MAX_ITER`` sweeps; once at most half of them are
+   unfinished, only those).  Each fixed-set solve is small: if every element has at most
+   ``k ≤ max(8, M/2)`` active controls, the Schur complement on the active set reusing ``L``,
+   ``u = u₀ − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ (u₀ − b)_A`` with multipliers ``λ_A = ν`` (a ``k×k``
+   factorisation); otherwise one masked Cholesky of the free block.
 3. Verification on all elements with the true gradient ``g = H u + q``.  Elements that fail (PDAS
    cycling, which is possible on non-M-matrices, or round-off) are polished with a full masked
    Cholesky solve and, if still failing, solved by projected Newton with an Armijo search along the
    projection arc (Bertsekas 1982), which converges globally and identifies the active set finitely.
 
 Convergence criterion (``converged``): the scaled KKT residual
-``r = max_i |uᵢ − clip(uᵢ − gᵢ/Hᵢᵢ, loᵢ, hiᵢ)|`` satisfies ``r ≤ 1e-9·(1 + max|lo|, |hi|)``.
-``r`` is returned per element (``kkt_residual``).
+``r = max_i |uᵢ − clip(uᵢ − gᵢ/Hᵢᵢ, loᵢ, hiᵢ)|`` satisfies ``r ≤ 1e-9·s`` with
+``s = 1 + max(|lo|, |hi|)`` over the batch.  ``r`` is returned per element (``kkt_residual``).
 
 Tie rule
 --------
-After convergence a control that lies at a bound (within ``1e-10·(1 + max|lo|, |hi|)``) is snapped
+After convergence a control that lies at a bound (within ``1e-10·s``) is snapped
 exactly onto it and treated as **active**, whatever its multiplier (so a control exactly at a bound
 with zero multiplier is active).  Its derivative is the one-sided derivative in which that control
 stays at its bound: its gradient flows to the bound, not to ``H``/``q``.
@@ -143,32 +144,38 @@ def _schur_solve(L: Tensor, u0: Tensor, b: Tensor, act: Tensor, k: int) -> tuple
     return u, lam
 
 
+def _kcap(M: int) -> int:
+    """Largest active set solved through the Schur complement (beyond it: masked Cholesky)."""
+    return max(_KCAP, M // 2)
+
+
 def _fixed_set_solve(
     H: Tensor, L: Tensor, q: Tensor, u0: Tensor, b: Tensor, act: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Minimiser of ½uᵀHu + qᵀu with ``u_A = b_A`` and its multipliers ``λ = −(Hu + q)``.
 
-    Schur complement on the active set (``u₀ = −H⁻¹q``, ``H = L Lᵀ``) when every element has at
-    most ``_KCAP`` active controls, else one masked Cholesky of the free block for all elements.
+    Schur complement on the active set (``u₀ = −H⁻¹q``, ``H = L Lᵀ``, a ``k×k`` solve with
+    ``k = max |A|``) when ``k ≤ max(_KCAP, M/2)``, else one masked Cholesky of the free block.
     """
     kA = int(act.sum(-1).max())
-    if kA <= _KCAP:
+    if kA <= _kcap(act.shape[-1]):
         return _schur_solve(L, u0, b, act, max(kA, 1))
     u = _masked_solve(H, q, b, act)
     return u, -(_bmv(H, u) + q)
 
 
 def _masked_solve(H: Tensor, q: Tensor, b: Tensor, act: Tensor) -> Tensor:
-    """Same as :func:`_fixed_set_solve` by a full masked Cholesky (robust polish)."""
-    free = ~act
-    ff = free.unsqueeze(-1) & free.unsqueeze(-2)
-    Mm = H * ff.to(H.dtype)
-    Mm.diagonal(0, -2, -1).add_(act.to(H.dtype))
-    bA = b * act.to(b.dtype)
-    rhs = -(q + _bmv(H, bA)) * free.to(H.dtype)
-    Lm, _ = torch.linalg.cholesky_ex(Mm)
-    uF = _chol_solve(Lm, rhs.unsqueeze(-1)).squeeze(-1)
-    return torch.where(act, b, uF)
+    """Same as :func:`_fixed_set_solve` by one Cholesky of ``H`` masked to the free set.
+
+    ``M = H_FF ⊕ I_A`` and ``M u = (−(q + H b_A)_F ; b_A)`` give ``u_A = b_A`` directly.
+    """
+    af = act.to(H.dtype)
+    ff = 1.0 - af
+    Mm = H * (ff.unsqueeze(-1) * ff.unsqueeze(-2))
+    Mm.diagonal(0, -2, -1).add_(af)
+    bA = b * af
+    rhs = torch.where(act, b, -(q + _bmv(H, bA)))
+    return _chol_solve(torch.linalg.cholesky_ex(Mm)[0], rhs.unsqueeze(-1)).squeeze(-1)
 
 
 def _projected_newton(H: Tensor, q: Tensor, lo: Tensor, hi: Tensor, u: Tensor, max_iter: int):
@@ -226,47 +233,40 @@ def solve_box_qp(
     N = q.shape[0]
     u0 = -_chol_solve(L, q.unsqueeze(-1)).squeeze(-1)
     u = u0
-    su_all = _bound_scale(lo, hi)
+    scale = 1.0 + float(torch.maximum(lo.abs().amax(), hi.abs().amax()))  # batch bound scale
+    tol = _TOL_U * scale
     # Active-set state: +1 at the upper bound, −1 at the lower bound, 0 free.
     st = (u0 > hi).to(torch.int8) - (u0 < lo).to(torch.int8)
-    need = (st != 0).any(-1)
-    if bool(need.any()):
-        u = u0.clone()
-        pend = torch.nonzero(need).flatten()
-        full = pend.numel() == N
-        sel = (lambda t: t) if full else (lambda t: t[pend])  # noqa: E731
+    if bool(st.any()):
+        pend = torch.nonzero(st.any(-1)).flatten()
+        sel = (lambda t: t) if pend.numel() == N else (lambda t: t[pend])  # noqa: E731
         Hs, Ls, qs, u0s, los, his, st = map(sel, (H, L, q, u0, lo, hi, st))
-        tol_u = (_TOL_U * sel(su_all)).unsqueeze(-1)
-        gs = Hs.abs().amax((-1, -2)).unsqueeze(-1) * u0s.abs().amax(-1, keepdim=True)
-        tol_g = _TOL_G * (1.0 + qs.abs().amax(-1, keepdim=True) + gs)
+        lo_t, hi_t = los - tol, his + tol
         dH = Hs.diagonal(0, -2, -1)
+        u = u0.clone()
         for _ in range(PDAS_MAX_ITER):
             act = st != 0
-            b = torch.where(st < 0, los, his)
-            us, lam = _fixed_set_solve(Hs, Ls, qs, u0s, b, act)
-            # Active: keep while the multiplier has the right sign (λ ≥ 0 upper, λ ≤ 0 lower);
-            # released or free controls go to the bound their (predicted) value violates.
-            keep = act & (st * lam >= -tol_g)
-            cand = torch.where(act & ~keep, us + lam / dH, us)
-            new = torch.where(
-                keep, st, (cand > his + tol_u).to(torch.int8) - (cand < los - tol_u).to(torch.int8)
-            )
-            if bool((new == st).all()):
+            us, lam = _fixed_set_solve(Hs, Ls, qs, u0s, torch.where(st < 0, los, his), act)
+            # PDAS update with c = 1/Hᵢᵢ: the predicted point u + λ/Hᵢᵢ decides the set (an
+            # active control with a multiplier of the wrong sign is released, a free control
+            # outside the box becomes active).
+            p = us + lam / dH
+            new = (p > hi_t).to(torch.int8) - (p < lo_t).to(torch.int8)
+            unstable = (new != st).any(-1)
+            nu = int(unstable.sum())
+            u[pend] = us
+            if nu == 0:
                 break
             st = new
-        if full:
-            u = us
-        else:
-            u[pend] = us
-
-    # Tie rule: controls at a bound (within tolerance) are snapped onto it and active.
-    tol_u = (_TOL_U * su_all).unsqueeze(-1)
-    u = torch.minimum(torch.maximum(u, lo), hi)
-    at_lower = u <= lo + tol_u
-    at_upper = (u >= hi - tol_u) & ~at_lower
-    u = torch.where(at_lower, lo, torch.where(at_upper, hi, u))
+            if 2 * nu <= unstable.numel():  # carry on with the unfinished elements only
+                keep = torch.nonzero(unstable).flatten()
+                pend, st = pend[keep], st[keep]
+                Hs, Ls, qs, u0s, los, his = (t[keep] for t in (Hs, Ls, qs, u0s, los, his))
+                lo_t, hi_t, dH = lo_t[keep], hi_t[keep], dH[keep]
+    u, at_lower, at_upper = _snap(u, lo, hi, tol)
     kkt = _kkt_residual(H, q, lo, hi, u)
-    ok = kkt <= _TOL_KKT * su_all
+    tol_kkt = _TOL_KKT * scale
+    ok = kkt <= tol_kkt
     if not bool(ok.all()):
         bad = torch.nonzero(~ok).flatten()
         Hb, qb, lb, hb = H[bad], q[bad], lo[bad], hi[bad]
@@ -275,46 +275,62 @@ def solve_box_qp(
         act_b = at_lower[bad] | at_upper[bad]
         up = _masked_solve(Hb, qb, torch.where(at_lower[bad], lb, hb), act_b)
         up = torch.minimum(torch.maximum(up, lb), hb)
-        su_b = su_all[bad]
-        if not bool((_kkt_residual(Hb, qb, lb, hb, up) <= _TOL_KKT * su_b).all()):
+        if not bool((_kkt_residual(Hb, qb, lb, hb, up) <= tol_kkt).all()):
             up = _projected_newton(
                 Hb, qb, lb, hb, torch.where(torch.isfinite(up), up, ub), PN_MAX_ITER
             )
-        tb = (_TOL_U * su_b).unsqueeze(-1)
-        al = up <= lb + tb
-        au = (up >= hb - tb) & ~al
-        up = torch.where(al, lb, torch.where(au, hb, up))
+        up, al, au = _snap(up, lb, hb, tol)
         u[bad], at_lower[bad], at_upper[bad] = up, al, au
         kkt[bad] = _kkt_residual(Hb, qb, lb, hb, up)
-    finite = torch.isfinite(kkt)
-    if not bool(finite.all()):
-        # Never hand back NaN: box midpoint, flagged unconverged.
-        u = torch.where(finite.unsqueeze(-1), u, 0.5 * (lo + hi))
-        kkt = torch.where(finite, kkt, torch.full_like(kkt, float("inf")))
-    converged = finite & (kkt <= _TOL_KKT * su_all)
-    return u, at_lower, at_upper, converged, kkt, L
+        finite = torch.isfinite(kkt)
+        if not bool(finite.all()):
+            # Never hand back NaN: box midpoint, flagged unconverged.
+            u = torch.where(finite.unsqueeze(-1), u, 0.5 * (lo + hi))
+            kkt = torch.where(finite, kkt, torch.full_like(kkt, float("inf")))
+        ok = kkt <= tol_kkt
+    return u, at_lower, at_upper, ok, kkt, L
+
+
+def _snap(u: Tensor, lo: Tensor, hi: Tensor, tol: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Tie rule: clip, then controls within ``tol`` of a bound are put on it and marked active."""
+    u = torch.clamp(u, lo, hi)
+    at_lower = u <= lo + tol
+    at_upper = (u >= hi - tol) & ~at_lower
+    return torch.where(at_lower, lo, torch.where(at_upper, hi, u)), at_lower, at_upper
 
 
 def _free_solve_backward(H: Tensor, L: Tensor, rhs: Tensor, act: Tensor) -> Tensor:
     """``d`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` for each element.
 
-    Schur complement on the active set (reusing ``L``) for the whole batch; elements with more
-    than ``_KCAP`` active controls are then redone with a masked Cholesky of their free block.
+    Schur complement on the active set reusing ``L``: one group with ``|A| ≤ 4`` (the usual
+    case) and, if present, a second group with larger ``|A|`` (so a few elements with many active
+    controls do not make the whole batch solve with many right-hand sides); elements with more
+    than ``max(_KCAP, M/2)`` active controls use a masked Cholesky of their free block.
     """
     nA = act.sum(-1)
-    big = nA > _KCAP
-    anybig = bool(big.any())
-    if anybig:
-        act_s = act & ~big.unsqueeze(-1)
-        k = int(nA.masked_fill(big, 0).max())
-    else:
-        act_s = act
-        k = int(nA.max())
-    if k > 0:
-        d = _schur_rhs(L, rhs, act_s, k)
-    else:
-        d = _chol_solve(L, rhs.unsqueeze(-1)).squeeze(-1)
-    if anybig:
+    kmax = int(nA.max())
+    if kmax <= 4:
+        d = (
+            _schur_rhs(L, rhs, act, kmax)
+            if kmax > 0
+            else _chol_solve(L, rhs.unsqueeze(-1)).squeeze(-1)
+        )
+        return d * (~act).to(d.dtype)
+    d = torch.zeros_like(rhs)
+    small = nA <= 4
+    big = nA > _kcap(act.shape[-1])
+    mid = ~small & ~big
+    for grp in (small, mid):
+        idx = torch.nonzero(grp).flatten()
+        if idx.numel():
+            k = int(nA[idx].max())
+            Lg, rg, ag = L[idx], rhs[idx], act[idx]
+            d[idx] = (
+                _schur_rhs(Lg, rg, ag, k)
+                if k > 0
+                else _chol_solve(Lg, rg.unsqueeze(-1)).squeeze(-1)
+            )
+    if bool(big.any()):
         iR = torch.nonzero(big).flatten()
         d[iR] = _masked_solve(H[iR], -rhs[iR], torch.zeros_like(rhs[iR]), act[iR])
     return d * (~act).to(d.dtype)
