@@ -4,11 +4,12 @@
     python benchmarks/control.py --quick      # fewer repeats (smoke run)
     python benchmarks/control.py --no-mpc     # ours only
 
-Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, one thread, float64.
-Problems have the KCPO shape (SPEC §5): block-rotation ``A`` (shared over time), random ``B``,
-``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``, terminal cost = the state block of
-``C``/``c``, box ±1.  Forward = solve; forward+backward = solve, ``(u.sum() + x.sum()).backward()``
-w.r.t. ``x0, A, B, C, c``.
+Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, one thread, float64,
+plus two "saturated" problems (T=20, N=100, x0 five times larger: ~40% of the controls at a
+bound).  Problems have the KCPO shape (SPEC §5): block-rotation ``A`` (shared over time), random
+``B``, ``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``, ``x0 ~ N(0, 2²)``, terminal cost =
+the state block of ``C``/``c``, box ±1.  Forward = solve; forward+backward = solve and
+``(u.sum() + x.sum()).backward()`` w.r.t. ``x0, A, B, C, c``.
 
 mpc.pytorch (PyPI ``mpc==0.0.6``) pins numpy<2 and breaks on current torch (``.byte()`` masks), so
 it runs in its own venv, ``benchmarks/.bench-venv`` (git-ignored): created on first use, it sees
@@ -39,7 +40,10 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 BENCH_VENV = HERE / ".bench-venv"
-CONFIGS = [(T, N, n, m) for T in (10, 20) for N in (1, 100) for (n, m) in ((6, 1), (8, 2))]
+# (T, N, n, m, x0 scale): the main grid (a few % of the controls active), then two "saturated"
+# problems (x0 five times larger, ~40% of the controls at a bound).
+CONFIGS = [(T, N, n, m, 2.0) for T in (10, 20) for N in (1, 100) for (n, m) in ((6, 1), (8, 2))]
+CONFIGS += [(20, 100, 6, 1, 10.0), (20, 100, 8, 2, 10.0)]
 TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 10.0, "ratio": 50.0}  # T=20, N=100, 1 core (SPEC §8)
 
 
@@ -48,7 +52,7 @@ TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 10.0, "ratio": 50.0}  # T=20, N=100, 1 co
 # --------------------------------------------------------------------------------------------
 
 
-def make_problem(T: int, N: int, n: int, m: int, seed: int) -> dict[str, torch.Tensor]:
+def make_problem(T: int, N: int, n: int, m: int, seed: int, x0_scale: float = 2.0) -> dict:
     g = torch.Generator().manual_seed(seed)
     d = torch.float64
     dt = 0.05
@@ -64,7 +68,7 @@ def make_problem(T: int, N: int, n: int, m: int, seed: int) -> dict[str, torch.T
     L = torch.randn(N, n + m, n + m, generator=g, dtype=d).tril()
     C = L @ L.transpose(-1, -2) + 1e-3 * torch.eye(n + m, dtype=d)
     c = torch.randn(N, n + m, generator=g, dtype=d)
-    x0 = 2.0 * torch.randn(N, n, generator=g, dtype=d)
+    x0 = x0_scale * torch.randn(N, n, generator=g, dtype=d)
     return {"T": T, "x0": x0, "A": A, "B": B, "C": C, "c": c}
 
 
@@ -217,7 +221,8 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     from common import machine, write_results
 
-    problems = [make_problem(T, N, n, m, seed=1000 + i) for i, (T, N, n, m) in enumerate(CONFIGS)]
+    problems = [make_problem(T, N, n, m, seed=1000 + i, x0_scale=sc)
+                for i, (T, N, n, m, sc) in enumerate(CONFIGS)]
     reps_ours = 10 if args.quick else 40
     reps_mpc = 2 if args.quick else 7
     # Ours before and after the mpc run; medians over both halves (the machine is shared).
@@ -226,10 +231,11 @@ def main() -> None:
     second = [ours(p, reps_ours - reps_ours // 2) for p in problems]
     rows = []
     worst_err = 0.0
-    for i, (T, N, n, m) in enumerate(CONFIGS):
+    worst_sat = 0.0
+    for i, (T, N, n, m, sc) in enumerate(CONFIGS):
         fw = first[i]["fwd"] + second[i]["fwd"]
         fb = first[i]["fwdbwd"] + second[i]["fwdbwd"]
-        row = {"T": T, "N": N, "n": n, "m": m,
+        row = {"T": T, "N": N, "n": n, "m": m, "x0_scale": sc,
                "ours_fwd_ms": 1e3 * statistics.median(fw), "ours_fwd_min_ms": 1e3 * min(fw),
                "ours_fwdbwd_ms": 1e3 * statistics.median(fb),
                "ours_fwdbwd_min_ms": 1e3 * min(fb),
@@ -238,57 +244,67 @@ def main() -> None:
         if mres:
             mr = mres[i]
             err = float((mr["u"] - first[i]["u"]).abs().max())
-            worst_err = max(worst_err, err)
+            if sc == 2.0:
+                worst_err = max(worst_err, err)
+            else:
+                worst_sat = max(worst_sat, err)
             row.update({"mpc_fwd_ms": 1e3 * statistics.median(mr["fwd"]),
                         "mpc_fwdbwd_ms": 1e3 * statistics.median(mr["fwdbwd"]),
                         "mpc_u_error": err})
             row["ratio_fwd"] = row["mpc_fwd_ms"] / row["ours_fwd_ms"]
             row["ratio_fwdbwd"] = row["mpc_fwdbwd_ms"] / row["ours_fwdbwd_ms"]
         rows.append(row)
-        line = (f"T={T:2d} N={N:3d} n={n} m={m}: ours fwd {row['ours_fwd_ms']:7.3f} ms, "
-                f"fwd+bwd {row['ours_fwdbwd_ms']:7.3f} ms")
+        line = (f"T={T:2d} N={N:3d} n={n} m={m} x0x{sc:g} act {row['active_fraction']:.2f}: ours"
+                f" fwd {row['ours_fwd_ms']:7.3f} ms, fwd+bwd {row['ours_fwdbwd_ms']:7.3f} ms")
         if mres:
             line += (f" | mpc fwd {row['mpc_fwd_ms']:8.2f} ms, fwd+bwd {row['mpc_fwdbwd_ms']:8.2f}"
                      f" ms | ratio {row['ratio_fwd']:6.1f}x / {row['ratio_fwdbwd']:6.1f}x"
                      f" | mpc |du| {row['mpc_u_error']:.1e}")
         print(line, flush=True)
-    tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"]) == (20, 100, 8, 2))
+    tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"], r["x0_scale"]) ==
+               (20, 100, 8, 2, 2.0))
     met = {"fwd_ms": tgt["ours_fwd_ms"] <= TARGETS["fwd_ms"],
            "fwdbwd_ms": tgt["ours_fwdbwd_ms"] <= TARGETS["fwdbwd_ms"]}
-    t20 = [r for r in rows if r["T"] == 20 and r["N"] == 100]
+    t20 = [r for r in rows if r["T"] == 20 and r["N"] == 100 and r["x0_scale"] == 2.0]
     if mres:
         met["ratio_fwd"] = all(r["ratio_fwd"] >= TARGETS["ratio"] for r in t20)
         met["ratio_fwdbwd"] = all(r["ratio_fwdbwd"] >= TARGETS["ratio"] for r in t20)
-    print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst_err:.3e}" if mres else "")
+    if mres:
+        print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst_err:.3e} (main grid), "
+              f"{worst_sat:.3e} (saturated)")
     print("targets (T=20, N=100, (8,2)):", json.dumps(met))
     mach = machine()
     payload = {"command": "python benchmarks/control.py" + (" --quick" if args.quick else ""),
                "dtype": "float64", "threads": 1, "repeats_ours": reps_ours,
                "repeats_mpc": reps_mpc if mres else 0, "mpc": "mpc==0.0.6 (patched)"
                if mres else None, "mpc_file": mfile, "rows": rows,
-               "mpc_worst_u_error": worst_err if mres else None, "targets": TARGETS,
+               "mpc_worst_u_error": worst_err if mres else None,
+               "mpc_worst_u_error_saturated": worst_sat if mres else None, "targets": TARGETS,
                "targets_met": met}
     md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
           f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
           "float64. Medians (ms).", "",
-          "| T | N | n | m | ours fwd | ours fwd+bwd | mpc fwd | mpc fwd+bwd | ratio fwd |"
-          " ratio fwd+bwd | mpc max abs u err |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| T | N | n | m | x0 scale | active | ours fwd | ours fwd+bwd | mpc fwd | mpc fwd+bwd |"
+          " ratio fwd | ratio fwd+bwd | mpc max abs u err |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if mres:
-            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['ours_fwd_ms']:.3f} | "
+            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
+                      f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
                       f"{r['ours_fwdbwd_ms']:.3f} | {r['mpc_fwd_ms']:.1f} | "
                       f"{r['mpc_fwdbwd_ms']:.1f} | {r['ratio_fwd']:.0f}x | "
                       f"{r['ratio_fwdbwd']:.0f}x | {r['mpc_u_error']:.1e} |")
         else:
-            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['ours_fwd_ms']:.3f} | "
+            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
+                      f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
                       f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – |")
     md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
            f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
            f"mpc.pytorch: `{json.dumps(met)}`.", ""]
     if mres:
         md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
-                  f"iterations (box ±1): {worst_err:.3e}.")
+                  f"iterations (box ±1): {worst_err:.3e} on the main grid, {worst_sat:.3e} on the "
+                  "saturated problems.")
     path = write_results("control", payload, "\n".join(md) + "\n")
     print(f"wrote {path}")
 

@@ -48,8 +48,21 @@ def _chol_factor(rng: np.random.Generator, shape: tuple[int, ...], k: int, n: in
 class Problem:
     """One batch of box-LQ problems: the arguments for ``box_lq`` and per-element full arrays."""
 
-    def __init__(self, rng, N, T, n, m, *, A_mode="batch", C_mode="batch", f_mode="none",
-                 terminal=True, bound_mode="batch", tight=False):
+    def __init__(
+        self,
+        rng,
+        N,
+        T,
+        n,
+        m,
+        *,
+        A_mode="batch",
+        C_mode="batch",
+        f_mode="none",
+        terminal=True,
+        bound_mode="batch",
+        tight=False,
+    ):
         self.N, self.T, self.n, self.m = N, T, n, m
         shp = {"shared": (), "batch": (N,), "time": (N, T)}
         A = _stable(rng, shp[A_mode], n)
@@ -73,15 +86,34 @@ class Problem:
             lo, hi = lo.min((0, 1)), hi.max((0, 1))
         elif bound_mode == "batch":
             lo, hi = lo.min(1), hi.max(1)
-        self.np = {"x0": x0, "A": A, "B": B, "L": L, "c": c, "f": f, "Lf": Lf, "cf": cf,
-                   "lo": lo, "hi": hi}
+        self.np = {
+            "x0": x0,
+            "A": A,
+            "B": B,
+            "L": L,
+            "c": c,
+            "f": f,
+            "Lf": Lf,
+            "cf": cf,
+            "lo": lo,
+            "hi": hi,
+        }
         C = L @ np.swapaxes(L, -1, -2)
         Cf = Lf @ np.swapaxes(Lf, -1, -2) if terminal else None
         t = lambda a: None if a is None else torch.as_tensor(a, dtype=F64)  # noqa: E731
-        self.args = dict(x0=t(x0), A=t(A), B=t(B), C=t(C), c=t(c),
-                         u_lower=t(lo) if not isinstance(lo, float) else lo,
-                         u_upper=t(hi) if not isinstance(hi, float) else hi,
-                         f=t(f), C_final=t(Cf), c_final=t(cf), horizon=T)
+        self.args = dict(
+            x0=t(x0),
+            A=t(A),
+            B=t(B),
+            C=t(C),
+            c=t(c),
+            u_lower=t(lo) if not isinstance(lo, float) else lo,
+            u_upper=t(hi) if not isinstance(hi, float) else hi,
+            f=t(f),
+            C_final=t(Cf),
+            c_final=t(cf),
+            horizon=T,
+        )
 
     def element(self, i: int) -> dict[str, np.ndarray]:
         """Full per-element arrays [T, ...] for the reference."""
@@ -98,14 +130,20 @@ class Problem:
             return a[i]
 
         p = self.np
-        lo = np.broadcast_to(np.asarray(full(p["lo"], 1) if np.ndim(p["lo"]) else p["lo"]),
-                             (T, m))
-        hi = np.broadcast_to(np.asarray(full(p["hi"], 1) if np.ndim(p["hi"]) else p["hi"]),
-                             (T, m))
-        return {"x0": p["x0"][i], "A": full(p["A"], 2), "B": full(p["B"], 2),
-                "L": full(p["L"], 2), "c": full(p["c"], 1), "f": full(p["f"], 1),
-                "Lf": None if p["Lf"] is None else p["Lf"][i],
-                "cf": None if p["cf"] is None else p["cf"][i], "lo": lo, "hi": hi}
+        lo = np.broadcast_to(np.asarray(full(p["lo"], 1) if np.ndim(p["lo"]) else p["lo"]), (T, m))
+        hi = np.broadcast_to(np.asarray(full(p["hi"], 1) if np.ndim(p["hi"]) else p["hi"]), (T, m))
+        return {
+            "x0": p["x0"][i],
+            "A": full(p["A"], 2),
+            "B": full(p["B"], 2),
+            "L": full(p["L"], 2),
+            "c": full(p["c"], 1),
+            "f": full(p["f"], 1),
+            "Lf": None if p["Lf"] is None else p["Lf"][i],
+            "cf": None if p["cf"] is None else p["cf"][i],
+            "lo": lo,
+            "hi": hi,
+        }
 
 
 @functools.cache
@@ -113,11 +151,18 @@ def _reference(T: int, n: int, m: int):
     """DPP-compiled reference QP with states as variables: returns (problem, params, X, U)."""
     X = cp.Variable((T + 1, n))
     U = cp.Variable((T, m))
-    P = {"x0": cp.Parameter(n), "A": [cp.Parameter((n, n)) for _ in range(T)],
-         "B": [cp.Parameter((n, m)) for _ in range(T)], "f": [cp.Parameter(n) for _ in range(T)],
-         "L": [cp.Parameter((n + m, n + m)) for _ in range(T)],
-         "c": [cp.Parameter(n + m) for _ in range(T)], "Lf": cp.Parameter((n, n)),
-         "cf": cp.Parameter(n), "lo": cp.Parameter((T, m)), "hi": cp.Parameter((T, m))}
+    P = {
+        "x0": cp.Parameter(n),
+        "A": [cp.Parameter((n, n)) for _ in range(T)],
+        "B": [cp.Parameter((n, m)) for _ in range(T)],
+        "f": [cp.Parameter(n) for _ in range(T)],
+        "L": [cp.Parameter((n + m, n + m)) for _ in range(T)],
+        "c": [cp.Parameter(n + m) for _ in range(T)],
+        "Lf": cp.Parameter((n, n)),
+        "cf": cp.Parameter(n),
+        "lo": cp.Parameter((T, m)),
+        "hi": cp.Parameter((T, m)),
+    }
     cons = [X[0] == P["x0"], U >= P["lo"], U <= P["hi"]]
     obj = 0
     for t in range(T):
@@ -143,8 +188,14 @@ def reference_solve(e: dict[str, np.ndarray], T: int, n: int, m: int) -> tuple[n
     P["cf"].value = np.zeros(n) if e["cf"] is None else e["cf"]
     P["lo"].value = np.ascontiguousarray(e["lo"])
     P["hi"].value = np.ascontiguousarray(e["hi"])
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13,
-               tol_ktratio=1e-10, max_iter=400)
+    prob.solve(
+        solver=cp.CLARABEL,
+        tol_gap_abs=1e-13,
+        tol_gap_rel=1e-13,
+        tol_feas=1e-13,
+        tol_ktratio=1e-10,
+        max_iter=400,
+    )
     assert prob.status == cp.OPTIMAL, prob.status
     return X.value, U.value, prob.value
 
@@ -177,8 +228,9 @@ def check_against_reference(prob: Problem, sol: BoxLQResult, tol: float = 1e-6) 
         assert np.all(u >= e["lo"]) and np.all(u <= e["hi"])
         for t in range(T):
             ft = 0.0 if e["f"] is None else e["f"][t]
-            np.testing.assert_allclose(x[t + 1], e["A"][t] @ x[t] + e["B"][t] @ u[t] + ft,
-                                       rtol=1e-10, atol=1e-10)
+            np.testing.assert_allclose(
+                x[t + 1], e["A"][t] @ x[t] + e["B"][t] @ u[t] + ft, rtol=1e-10, atol=1e-10
+            )
         np.testing.assert_allclose(x[0], e["x0"], rtol=0, atol=0)
         assert stage_cost(x, u, e) <= Jr + 1e-7 * max(1.0, abs(Jr))
         at_bound = (u == e["lo"]) | (u == e["hi"])
@@ -207,13 +259,29 @@ FAMILIES = [
 ]
 
 
-@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: "T{}n{}m{}-A{}-C{}-f{}-{}{}".format(
-    f[0], f[1], f[2], f[3], f[4], f[5], f[7], "-tight" if f[8] else ""))
+@pytest.mark.parametrize(
+    "family",
+    FAMILIES,
+    ids=lambda f: "T{}n{}m{}-A{}-C{}-f{}-{}{}".format(
+        f[0], f[1], f[2], f[3], f[4], f[5], f[7], "-tight" if f[8] else ""
+    ),
+)
 def test_matches_reference_qp(family):
     T, n, m, A_mode, C_mode, f_mode, terminal, bound_mode, tight = family
     rng = np.random.default_rng(zlib.crc32(repr(family).encode()))
-    prob = Problem(rng, 24, T, n, m, A_mode=A_mode, C_mode=C_mode, f_mode=f_mode,
-                   terminal=terminal, bound_mode=bound_mode, tight=tight)
+    prob = Problem(
+        rng,
+        24,
+        T,
+        n,
+        m,
+        A_mode=A_mode,
+        C_mode=C_mode,
+        f_mode=f_mode,
+        terminal=terminal,
+        bound_mode=bound_mode,
+        tight=tight,
+    )
     sol = box_lq(**prob.args)
     check_against_reference(prob, sol)
     if tight:
@@ -257,20 +325,58 @@ def test_broadcast_forms_agree():
     lo_m = torch.full((m,), -0.5, dtype=F64)
     hi_m = torch.full((m,), 0.4, dtype=F64)
     forms = [
-        dict(A=A.expand(N, n, n), B=B.expand(N, n, m), C=C.expand(N, n + m, n + m),
-             c=c.expand(N, n + m), u_lower=lo_m, u_upper=hi_m, f=f.expand(N, n), horizon=T),
-        dict(A=A.expand(N, T, n, n), B=B.expand(N, T, n, m), C=C.expand(N, T, n + m, n + m),
-             c=c.expand(N, T, n + m), u_lower=lo_m.expand(N, T, m), u_upper=hi_m.expand(N, T, m),
-             f=f.expand(N, T, n)),  # horizon inferred
-        dict(A=A, B=B, C=C.expand(1, T, n + m, n + m), c=c, u_lower=lo_m.expand(N, m),
-             u_upper=hi_m.expand(N, m), f=f),  # horizon from C's time dim
-        dict(A=A, B=B, C=C, c=c, u_lower=torch.tensor(-0.5, dtype=F64),
-             u_upper=torch.tensor(0.4, dtype=F64), f=f.expand(1, T, n)),
+        dict(
+            A=A.expand(N, n, n),
+            B=B.expand(N, n, m),
+            C=C.expand(N, n + m, n + m),
+            c=c.expand(N, n + m),
+            u_lower=lo_m,
+            u_upper=hi_m,
+            f=f.expand(N, n),
+            horizon=T,
+        ),
+        dict(
+            A=A.expand(N, T, n, n),
+            B=B.expand(N, T, n, m),
+            C=C.expand(N, T, n + m, n + m),
+            c=c.expand(N, T, n + m),
+            u_lower=lo_m.expand(N, T, m),
+            u_upper=hi_m.expand(N, T, m),
+            f=f.expand(N, T, n),
+        ),  # horizon inferred
+        dict(
+            A=A,
+            B=B,
+            C=C.expand(1, T, n + m, n + m),
+            c=c,
+            u_lower=lo_m.expand(N, m),
+            u_upper=hi_m.expand(N, m),
+            f=f,
+        ),  # horizon from C's time dim
+        dict(
+            A=A,
+            B=B,
+            C=C,
+            c=c,
+            u_lower=torch.tensor(-0.5, dtype=F64),
+            u_upper=torch.tensor(0.4, dtype=F64),
+            f=f.expand(1, T, n),
+        ),
     ]
     for kw in forms:
-        sol = box_lq(x0, kw["A"], kw["B"], kw["C"], kw["c"], kw["u_lower"], kw["u_upper"],
-                     f=kw["f"], C_final=Cf.expand(N, n, n), c_final=cf.expand(N, n),
-                     horizon=kw.get("horizon"))
+        sol = box_lq(
+            x0,
+            kw["A"],
+            kw["B"],
+            kw["C"],
+            kw["c"],
+            kw["u_lower"],
+            kw["u_upper"],
+            f=kw["f"],
+            C_final=Cf.expand(N, n, n),
+            c_final=cf.expand(N, n),
+            horizon=kw.get("horizon"),
+        )
         torch.testing.assert_close(sol.u, base.u, rtol=1e-9, atol=1e-10)
         torch.testing.assert_close(sol.x, base.x, rtol=1e-9, atol=1e-10)
         assert torch.equal(sol.active, base.active)
@@ -281,8 +387,19 @@ def test_single_unbatched_x0_and_defaults():
     x0, A, B, C, c = _small(rng, 1)
     sol = box_lq(x0[0], A, B, C, c, -1.0, 1.0, horizon=4)
     assert sol.u.shape == (1, 4, 2) and sol.x.shape == (1, 5, 3)
-    sol2 = box_lq(x0, A, B, C, c, -1.0, 1.0, horizon=4, C_final=torch.zeros(3, 3, dtype=F64),
-                  c_final=torch.zeros(3, dtype=F64), f=torch.zeros(3, dtype=F64))
+    sol2 = box_lq(
+        x0,
+        A,
+        B,
+        C,
+        c,
+        -1.0,
+        1.0,
+        horizon=4,
+        C_final=torch.zeros(3, 3, dtype=F64),
+        c_final=torch.zeros(3, dtype=F64),
+        f=torch.zeros(3, dtype=F64),
+    )
     torch.testing.assert_close(sol.u, sol2.u, rtol=1e-12, atol=1e-12)
 
 
@@ -297,8 +414,9 @@ def test_float32_inputs_give_float32_close_to_float64():
     assert s32.kkt_residual.dtype == torch.float32
     assert bool(s32.converged.all())
     # Internal float64: the float32 answer is the float64 optimum of the rounded data.
-    ref = box_lq(**{k: (v.float().double() if isinstance(v, torch.Tensor) else v)
-                    for k, v in a64.items()})
+    ref = box_lq(
+        **{k: (v.float().double() if isinstance(v, torch.Tensor) else v) for k, v in a64.items()}
+    )
     torch.testing.assert_close(s32.u.double(), ref.u, rtol=0, atol=2e-6)
     torch.testing.assert_close(s32.u.double(), s64.u, rtol=0, atol=1e-3)
     lo, hi = a32["u_lower"], a32["u_upper"]
@@ -385,8 +503,9 @@ def test_gradcheck_all_inputs(time_varying, want_active):
     # Deterministic search for a seed whose solution is away from kinks (finite differences
     # must not change the active set), then gradcheck w.r.t. all ten inputs at once.
     for seed in range(50):
-        inputs = _gradcheck_problem(seed, time_varying, want_active, "time" if seed % 2 else
-                                    "shared")
+        inputs = _gradcheck_problem(
+            seed, time_varying, want_active, "time" if seed % 2 else "shared"
+        )
         with torch.no_grad():
             sol = _lq_from_factors(*inputs)
         x0, A, B, f, L, c, Lf, cf, lo, hi = inputs
@@ -469,9 +588,16 @@ def _torch_cost(U, x0, A, B, C, c, Cf, cf, f):
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(N=st.integers(1, 4), T=st.integers(1, 7), n=st.integers(1, 5), m=st.integers(1, 3),
-       seed=st.integers(0, 2**32 - 1), scale=st.floats(0.05, 20.0),
-       width=st.floats(1e-3, 5.0), offset=st.floats(-2.0, 2.0))
+@given(
+    N=st.integers(1, 4),
+    T=st.integers(1, 7),
+    n=st.integers(1, 5),
+    m=st.integers(1, 3),
+    seed=st.integers(0, 2**32 - 1),
+    scale=st.floats(0.05, 20.0),
+    width=st.floats(1e-3, 5.0),
+    offset=st.floats(-2.0, 2.0),
+)
 def test_property_kkt_and_global_optimality(N, T, n, m, seed, scale, width, offset):
     rng = np.random.default_rng(seed)
     t = lambda a: torch.as_tensor(a, dtype=F64)  # noqa: E731
@@ -523,27 +649,30 @@ def _valid():
     return dict(x0=x0, A=A, B=B, C=C, c=c, u_lower=-1.0, u_upper=1.0, horizon=4)
 
 
-@pytest.mark.parametrize("name,value,match", [
-    ("u_lower", 1.0, "u_lower"),
-    ("u_upper", -1.0, "u_lower"),
-    ("u_lower", torch.tensor([1.0, -1.0], dtype=F64), "u_lower"),
-    ("x0", torch.full((2, 3), float("nan"), dtype=F64), "x0"),
-    ("A", torch.full((3, 3), float("inf"), dtype=F64), "A"),
-    ("c", torch.tensor([0.0, 0.0, 0.0, float("nan"), 0.0], dtype=F64), "c"),
-    ("u_upper", float("inf"), "u_upper"),
-    ("A", torch.eye(4, dtype=F64), "A"),
-    ("B", torch.ones(4, 2, dtype=F64), "B"),
-    ("C", torch.eye(4, dtype=F64), "C"),
-    ("c", torch.ones(4, dtype=F64), "c"),
-    ("x0", torch.ones(2, 3, 1, dtype=F64), "x0"),
-    ("A", torch.eye(3, dtype=F64).expand(5, 3, 3), "A"),
-    ("u_lower", torch.zeros(2, 5, 2, dtype=F64) - 1, "u_lower"),
-    ("u_lower", torch.zeros(3, dtype=F64) - 1, "u_lower"),
-    ("f", torch.ones(4, dtype=F64), "f"),
-    ("C_final", torch.eye(2, dtype=F64), "C_final"),
-    ("c_final", torch.ones(2, 5, dtype=F64), "c_final"),
-    ("horizon", 0, "horizon"),
-])
+@pytest.mark.parametrize(
+    "name,value,match",
+    [
+        ("u_lower", 1.0, "u_lower"),
+        ("u_upper", -1.0, "u_lower"),
+        ("u_lower", torch.tensor([1.0, -1.0], dtype=F64), "u_lower"),
+        ("x0", torch.full((2, 3), float("nan"), dtype=F64), "x0"),
+        ("A", torch.full((3, 3), float("inf"), dtype=F64), "A"),
+        ("c", torch.tensor([0.0, 0.0, 0.0, float("nan"), 0.0], dtype=F64), "c"),
+        ("u_upper", float("inf"), "u_upper"),
+        ("A", torch.eye(4, dtype=F64), "A"),
+        ("B", torch.ones(4, 2, dtype=F64), "B"),
+        ("C", torch.eye(4, dtype=F64), "C"),
+        ("c", torch.ones(4, dtype=F64), "c"),
+        ("x0", torch.ones(2, 3, 1, dtype=F64), "x0"),
+        ("A", torch.eye(3, dtype=F64).expand(5, 3, 3), "A"),
+        ("u_lower", torch.zeros(2, 5, 2, dtype=F64) - 1, "u_lower"),
+        ("u_lower", torch.zeros(3, dtype=F64) - 1, "u_lower"),
+        ("f", torch.ones(4, dtype=F64), "f"),
+        ("C_final", torch.eye(2, dtype=F64), "C_final"),
+        ("c_final", torch.ones(2, 5, dtype=F64), "c_final"),
+        ("horizon", 0, "horizon"),
+    ],
+)
 def test_bad_input_raises_value_error_naming_argument(name, value, match):
     kw = _valid()
     kw[name] = value
@@ -579,10 +708,17 @@ def test_missing_horizon_and_mismatched_horizons():
         box_lq(**kw)
 
 
-@pytest.mark.parametrize("name,value", [
-    ("x0", "abc"), ("A", object()), ("u_lower", "low"), ("C", None), ("x0", torch.ones(2, 3) > 0),
-    ("horizon", 2.5),
-])
+@pytest.mark.parametrize(
+    "name,value",
+    [
+        ("x0", "abc"),
+        ("A", object()),
+        ("u_lower", "low"),
+        ("C", None),
+        ("x0", torch.ones(2, 3) > 0),
+        ("horizon", 2.5),
+    ],
+)
 def test_wrong_types_raise_type_error(name, value):
     kw = _valid()
     kw[name] = value
@@ -617,10 +753,64 @@ def test_box_qp_direct_matches_reference_and_gradcheck():
     for i in range(N):
         x = cp.Variable(M)
         Hn = (L[i] @ L[i].T).numpy()
-        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(Hn)) + q[i].numpy() @ x),
-                   [x >= -1.0, x <= 0.5]).solve(solver=cp.CLARABEL, tol_gap_abs=1e-13,
-                                                tol_gap_rel=1e-13, tol_feas=1e-13)
+        cp.Problem(
+            cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(Hn)) + q[i].numpy() @ x),
+            [x >= -1.0, x <= 0.5],
+        ).solve(solver=cp.CLARABEL, tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13)
         assert np.abs(u[i].numpy() - x.value).max() < 1e-6
     inputs = tuple(t.clone().requires_grad_(True) for t in (L, q, lo, hi))
-    assert torch.autograd.gradcheck(lambda L, q, lo, hi: box_qp(L @ L.mT, q, lo, hi)[0], inputs,
-                                    eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(
+        lambda L, q, lo, hi: box_qp(L @ L.mT, q, lo, hi)[0], inputs, eps=1e-6, atol=1e-6, rtol=1e-5
+    )
+
+
+def _kcpo_like(N, T, n, m, seed, x0_scale):
+    """Block-rotation A, C = LLᵀ + 1e-3 I (the benchmark's problems)."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.rand(N, n // 2, generator=g, dtype=F64) - 0.5
+    b = 6.0 * torch.rand(N, n // 2, generator=g, dtype=F64) - 3.0
+    r, dt = torch.exp(a * 0.05), 0.05
+    A = torch.zeros(N, n, n, dtype=F64)
+    for k in range(n // 2):
+        cb, sb = torch.cos(b[:, k] * dt), torch.sin(b[:, k] * dt)
+        A[:, 2 * k, 2 * k], A[:, 2 * k, 2 * k + 1] = r[:, k] * cb, -r[:, k] * sb
+        A[:, 2 * k + 1, 2 * k], A[:, 2 * k + 1, 2 * k + 1] = r[:, k] * sb, r[:, k] * cb
+    B = torch.randn(N, n, m, generator=g, dtype=F64)
+    L = torch.randn(N, n + m, n + m, generator=g, dtype=F64).tril()
+    c = torch.randn(N, n + m, generator=g, dtype=F64)
+    x0 = x0_scale * torch.randn(N, n, generator=g, dtype=F64)
+    return x0, A, B, L, c
+
+
+def test_saturated_problems_where_pdas_cycles_are_still_exact(monkeypatch):
+    """Heavily saturated, strongly coupled problems: PDAS cycles on some elements, which then go
+    through the projected-Newton fallback; all must still match the reference."""
+    x0, A, B, L, c = _kcpo_like(100, 20, 8, 2, 1009, 10.0)
+    C = L @ L.mT + 1e-3 * torch.eye(10, dtype=F64)
+    calls = []
+    orig = boxqp_mod._projected_newton
+
+    def spy(H, *a):
+        calls.append(H.shape[0])
+        return orig(H, *a)
+
+    monkeypatch.setattr(boxqp_mod, "_projected_newton", spy)
+    sol = box_lq(x0, A, B, C, c, -1.0, 1.0, horizon=20, C_final=C[:, :8, :8], c_final=c[:, :8])
+    assert calls and bool(sol.converged.all())
+    assert sol.active.double().mean() > 0.2
+    Lf = torch.linalg.cholesky(C[:, :8, :8])
+    for i in range(100):
+        e = {
+            "x0": x0[i].numpy(),
+            "A": A[i].expand(20, 8, 8).numpy(),
+            "B": B[i].expand(20, 8, 2).numpy(),
+            "f": None,
+            "L": torch.linalg.cholesky(C[i]).expand(20, 10, 10).numpy(),
+            "c": c[i].expand(20, 10).numpy(),
+            "Lf": Lf[i].numpy(),
+            "cf": c[i, :8].numpy(),
+            "lo": -np.ones((20, 2)),
+            "hi": np.ones((20, 2)),
+        }
+        _, Ur, _ = reference_solve(e, 20, 8, 2)
+        assert np.abs(sol.u[i].numpy() - Ur).max() <= 1e-6

@@ -61,7 +61,7 @@ from torch import Tensor
 
 __all__ = ["solve_box_qp", "BoxQPFunction", "box_qp", "ImplicitCorrection"]
 
-PDAS_MAX_ITER = 30
+PDAS_MAX_ITER = 12
 PN_MAX_ITER = 200
 _TOL_U = 1e-10  # snapping / set-update tolerance on controls, relative to 1 + max|bound|
 _TOL_G = 1e-10  # multiplier sign tolerance, relative to the gradient scale
@@ -193,7 +193,10 @@ def _projected_newton(H: Tensor, q: Tensor, lo: Tensor, hi: Tensor, u: Tensor, m
             break
         eps = torch.clamp(res, max=1e-3).unsqueeze(-1)
         binding = ((u <= lo + eps) & (g > 0)) | ((u >= hi - eps) & (g < 0))
-        d = _masked_solve(H, g, torch.zeros_like(u), binding)  # Newton step on the free set
+        # Newton step on the free set, diagonally scaled gradient step on the ε-binding set
+        # (the projection then puts those controls exactly on their bound).
+        d = _masked_solve(H, g, torch.zeros_like(u), binding)
+        d = torch.where(binding, -g / H.diagonal(0, -2, -1), d)
         cand = torch.minimum(
             torch.maximum(u.unsqueeze(1) + alphas.view(1, -1, 1) * d.unsqueeze(1), lo.unsqueeze(1)),
             hi.unsqueeze(1),
