@@ -562,7 +562,8 @@ def test_unconverged_elements_are_flagged_counted_and_detached(monkeypatch):
     args["c"] = args["c"].clone().requires_grad_(True)
     monkeypatch.setattr(boxqp_mod, "_TOL_KKT", -1.0)  # nothing can pass verification
     monkeypatch.setattr(boxqp_mod, "PN_MAX_ITER", 3)
-    sol = box_lq(**args)
+    with pytest.warns(RuntimeWarning, match="4 of 4 elements did not converge"):
+        sol = box_lq(**args)
     assert not bool(sol.converged.any()) and sol.num_unconverged == 4
     assert bool(torch.isfinite(sol.u).all()) and bool(torch.isfinite(sol.x).all())
     lo, hi = args["u_lower"], args["u_upper"]

@@ -39,12 +39,15 @@ condensed Hessian is positive definite); if the condensed Hessian is not positiv
 ``ValueError`` names ``C``/``C_final``.
 
 Unconverged elements (never expected for valid input; possible only through extreme
-ill-conditioning) are flagged in ``converged``, counted by :attr:`BoxLQResult.num_unconverged`,
-hold the best feasible iterate, and receive **zero gradient** (detached).  NaN is never returned.
+ill-conditioning) are flagged in ``converged``, counted by :attr:`BoxLQResult.num_unconverged`
+and in a ``RuntimeWarning``, hold the best feasible iterate, and receive **zero gradient**
+(detached: ``u`` is constant for them, ``x`` is the rollout of that ``u``).  NaN is never
+returned.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import torch
@@ -311,6 +314,13 @@ def box_lq(
     else:
         x = traj.roll(U)
     dt = p["dtype"]
+    if not bool(conv.all()):
+        warnings.warn(
+            f"box_lq: {int((~conv).sum())} of {N} elements did not converge (flagged in "
+            "`converged`; they hold the best feasible iterate and get zero gradient)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return BoxLQResult(
         x=x.to(dt), u=U.to(dt), converged=conv, kkt_residual=kkt.to(dt), active=active
     )
