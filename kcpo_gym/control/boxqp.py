@@ -17,15 +17,16 @@ Algorithm
    the box becomes active; an active control stays while its multiplier has the right sign,
    ``λ ≥ 0`` at the upper bound, ``λ ≤ 0`` at the lower bound, else it is released).  An element
    is finished when its sets do not change; it then satisfies the KKT conditions.  All sets
-   are iterated together (at most ``PDAS_MAX_ITER`` sweeps; once at most half of them are
-   unfinished, only those).  Each fixed-set solve is small: if every element has at most
-   ``k ≤ max(8, M/2)`` active controls, the Schur complement on the active set reusing ``L``,
+   are iterated together, finished ones dropping out (at most ``PDAS_MAX_ITER`` sweeps).  Each
+   fixed-set solve is small: if every element has at most ``k ≤ max(8, M/2)`` active controls,
+   the Schur complement on the active set reusing ``L``,
    ``u = u₀ − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ (u₀ − b)_A`` with multipliers ``λ_A = ν`` (a ``k×k``
    factorisation); otherwise one masked Cholesky of the free block.
-3. Verification on all elements with the true gradient ``g = H u + q``.  Elements that fail (PDAS
-   cycling, which is possible on non-M-matrices, or round-off) are polished with a full masked
-   Cholesky solve and, if still failing, solved by projected Newton with an Armijo search along the
-   projection arc (Bertsekas 1982), which converges globally and identifies the active set finitely.
+3. Verification on all elements with the true gradient ``g = H u + q``.  Elements that fail
+   (PDAS cycling, seen on strongly coupled, heavily saturated problems, or round-off) are
+   polished with a full masked Cholesky solve and, if still failing, solved by projected Newton
+   with an Armijo search along the projection arc (Bertsekas 1982), which converges globally and
+   identifies the active set finitely.
 
 Convergence criterion (``converged``): the scaled KKT residual
 ``r = max_i |uᵢ − clip(uᵢ − gᵢ/Hᵢᵢ, loᵢ, hiᵢ)|`` satisfies ``r ≤ 1e-9·s`` with
@@ -261,7 +262,7 @@ def solve_box_qp(
             if nu == 0:
                 break
             st = new
-            if 2 * nu <= unstable.numel():  # carry on with the unfinished elements only
+            if nu < unstable.numel():  # carry on with the unfinished elements only
                 keep = torch.nonzero(unstable).flatten()
                 pend, st = pend[keep], st[keep]
                 Hs, Ls, qs, u0s, los, his = (t[keep] for t in (Hs, Ls, qs, u0s, los, his))
