@@ -115,7 +115,7 @@ def generate_splits(env_id: str, horizon: int = 10, seed: int = 0,
     requests = _plan_requests(env_id, seed, counts, bounds_in_dist, bounds_ood)
     key = hashlib.sha256(json.dumps({
         "env": expert.env_id, "seed": seed, "counts": counts, "expert": expert.parameters,
-        "bounds": [[r[3][0].tolist(), r[4][0].tolist()] for r in requests],
+        "bounds": [[r[3][:1].tolist(), r[4][:1].tolist()] for r in requests],
         "chunk": chunk_size}, sort_keys=True).encode()).hexdigest()[:16]
     parts = None
     if parts_dir is not None:
