@@ -272,29 +272,30 @@ def hessian(traj: Trajectory, C: Tensor, Cf: Tensor) -> Tensor:
             WB[t] = Y[..., n:]
             if t > 0:
                 W = torch.bmm(Att(t), Y[..., :n]) + _at(Q, t)
-    BW = torch.stack(WB, 1).transpose(-1, -2)  # [N, T, m, n] = B_tᵀ W_{t+1}
     if traj.invariant:
-        KD = torch.bmm(BW.reshape(N, T * m, n), AB0).view(N, T, m, n + m)
-    else:
-        KD = BW @ AB.expand(N, T, n, n + m)
-    KD = KD + _tslice(SR, 0, T)  # [K_t | D_t]
-    if traj.invariant:
+        # [K_t | D_t]ᵀ = [A | B]ᵀ W_{t+1} B + [S_t | R_t]ᵀ, all t in one matmul with the columns
+        # (t, a) of [W_1 B | … | W_T B].
+        KDt = torch.bmm(AB0.transpose(-1, -2), torch.cat(WB, -1)).view(N, n + m, T, m)
+        KDt = KDt + _tslice(SR, 0, T).permute(0, 3, 1, 2)  # [N, n+m, T, m]
         if T > 1:
-            K = KD[:, 1:, :, :n].reshape(N, (T - 1) * m, n)
+            K = KDt[:, :n, 1:].reshape(N, n, (T - 1) * m).transpose(-1, -2)  # rows (t-1, a)
             Pc = traj.P[:, : T - 1].permute(0, 2, 1, 3).reshape(N, n, (T - 1) * m)
             KP = torch.bmm(K, Pc)  # [(t-1, a), (j, b)] = K_t A^j B
             idx = _h_index_invariant(T, m, KP.device)
             H = torch.gather(KP.reshape(N, -1), 1, idx.expand(N, idx.numel()))
             H = H.view(N, T * m, T * m)
         else:
-            H = KD.new_zeros(N, m, m)
+            H = KDt.new_zeros(N, m, m)
+        D = KDt[:, n:].permute(0, 3, 1, 2)  # [N, a, b, T] = D_t[a, b]
     else:
+        BW = torch.stack(WB, 1).transpose(-1, -2)  # [N, T, m, n] = B_tᵀ W_{t+1}
+        KD = BW @ AB.expand(N, T, n, n + m) + _tslice(SR, 0, T)  # [K_t | D_t]
         Hrows = [KD.new_zeros(N, m, T * m)]
         for t in range(1, T):
             Hrows.append(F.pad(torch.bmm(KD[:, t, :, :n], traj.rows[t - 1]), (0, (T - t) * m)))
         Hl = torch.stack(Hrows, 1).reshape(N, T * m, T * m)
         H = Hl + Hl.transpose(-1, -2)
+        D = KD[..., n:].permute(0, 2, 3, 1)
     Hd = H.view(N, T, m, T, m).diagonal(0, 1, 3)  # [N, m, m, T] view of the diagonal blocks
-    D = KD[..., n:].permute(0, 2, 3, 1)
     Hd.copy_(0.5 * (D + D.transpose(1, 2)))
     return H
