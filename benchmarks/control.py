@@ -249,16 +249,21 @@ def main() -> None:
             else:
                 worst_sat = max(worst_sat, err)
             row.update({"mpc_fwd_ms": 1e3 * statistics.median(mr["fwd"]),
+                        "mpc_fwd_min_ms": 1e3 * min(mr["fwd"]),
                         "mpc_fwdbwd_ms": 1e3 * statistics.median(mr["fwdbwd"]),
+                        "mpc_fwdbwd_min_ms": 1e3 * min(mr["fwdbwd"]),
                         "mpc_u_error": err})
             row["ratio_fwd"] = row["mpc_fwd_ms"] / row["ours_fwd_ms"]
             row["ratio_fwdbwd"] = row["mpc_fwdbwd_ms"] / row["ours_fwdbwd_ms"]
+            row["ratio_fwd_min"] = row["mpc_fwd_min_ms"] / row["ours_fwd_min_ms"]
+            row["ratio_fwdbwd_min"] = row["mpc_fwdbwd_min_ms"] / row["ours_fwdbwd_min_ms"]
         rows.append(row)
         line = (f"T={T:2d} N={N:3d} n={n} m={m} x0x{sc:g} act {row['active_fraction']:.2f}: ours"
                 f" fwd {row['ours_fwd_ms']:7.3f} ms, fwd+bwd {row['ours_fwdbwd_ms']:7.3f} ms")
         if mres:
             line += (f" | mpc fwd {row['mpc_fwd_ms']:8.2f} ms, fwd+bwd {row['mpc_fwdbwd_ms']:8.2f}"
-                     f" ms | ratio {row['ratio_fwd']:6.1f}x / {row['ratio_fwdbwd']:6.1f}x"
+                     f" ms | ratio {row['ratio_fwd']:6.1f}x / {row['ratio_fwdbwd']:6.1f}x (min"
+                     f" {row['ratio_fwd_min']:.0f}x / {row['ratio_fwdbwd_min']:.0f}x)"
                      f" | mpc |du| {row['mpc_u_error']:.1e}")
         print(line, flush=True)
     tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"], r["x0_scale"]) ==
@@ -283,21 +288,24 @@ def main() -> None:
                "targets_met": met}
     md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
           f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
-          "float64. Medians (ms).", "",
+          "float64. Medians (ms); our samples are taken before and after the mpc run. The "
+          "machine is shared and its speed drifts by up to 2x, so the ratio of the per-side "
+          "minima is given too.", "",
           "| T | N | n | m | x0 scale | active | ours fwd | ours fwd+bwd | mpc fwd | mpc fwd+bwd |"
-          " ratio fwd | ratio fwd+bwd | mpc max abs u err |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          " ratio fwd | ratio fwd+bwd | ratio of minima fwd / fwd+bwd | mpc max abs u err |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if mres:
             md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
                       f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
                       f"{r['ours_fwdbwd_ms']:.3f} | {r['mpc_fwd_ms']:.1f} | "
                       f"{r['mpc_fwdbwd_ms']:.1f} | {r['ratio_fwd']:.0f}x | "
-                      f"{r['ratio_fwdbwd']:.0f}x | {r['mpc_u_error']:.1e} |")
+                      f"{r['ratio_fwdbwd']:.0f}x | {r['ratio_fwd_min']:.0f}x / "
+                      f"{r['ratio_fwdbwd_min']:.0f}x | {r['mpc_u_error']:.1e} |")
         else:
             md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
                       f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
-                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – |")
+                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – | – |")
     md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
            f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
            f"mpc.pytorch: `{json.dumps(met)}`.", ""]
