@@ -22,14 +22,15 @@ def cartpole_dynamics(xp: Any, x: Any, u: Any) -> Any:
     """x: [..., 5] (x, ẋ, cos θ, sin θ, θ̇), u: [..., 1] force -> x' [..., 5]."""
     pos, vel, cos_th, sin_th, thdot = xp.unstack(x, axis=-1)
     (force,) = xp.unstack(u, axis=-1)
-    th = xp.atan2(sin_th, cos_th)
-    sin_t, cos_t = xp.sin(th), xp.cos(th)
+    # θ = atan2(sin θ, cos θ) without atan2 (slow on tensors): normalise, then add angles.
+    r = xp.sqrt(cos_th * cos_th + sin_th * sin_th)
+    cos_t, sin_t = cos_th / r, sin_th / r
     a = (force + M_POLE * LENGTH * thdot * thdot * sin_t) / M_TOTAL
     thacc = (G * sin_t - cos_t * a) / (LENGTH * (4.0 / 3.0 - M_POLE * cos_t * cos_t / M_TOTAL))
     xacc = a - M_POLE * LENGTH * thacc * cos_t / M_TOTAL
-    th_next = th + DT * thdot
-    return xp.stack([pos + DT * vel, vel + DT * xacc, xp.cos(th_next), xp.sin(th_next),
-                     thdot + DT * thacc], axis=-1)
+    cd, sd = xp.cos(DT * thdot), xp.sin(DT * thdot)
+    return xp.stack([pos + DT * vel, vel + DT * xacc, cos_t * cd - sin_t * sd,
+                     sin_t * cd + cos_t * sd, thdot + DT * thacc], axis=-1)
 
 
 def sample_cartpole_states(rng: np.random.Generator, n: int) -> np.ndarray:

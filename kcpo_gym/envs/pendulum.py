@@ -20,11 +20,12 @@ def pendulum_dynamics(xp: Any, x: Any, u: Any) -> Any:
     """x: [..., 3] (cos θ, sin θ, θ̇), u: [..., 1] torque -> x' [..., 3]."""
     cos_th, sin_th, thdot = xp.unstack(x, axis=-1)
     (torque,) = xp.unstack(u, axis=-1)
-    th = xp.atan2(sin_th, cos_th)
-    thdot_next = thdot + DT * (3.0 * G / (2.0 * LENGTH) * xp.sin(th)
-                               + 3.0 / (MASS * LENGTH**2) * torque)
-    th_next = th + DT * thdot_next
-    return xp.stack([xp.cos(th_next), xp.sin(th_next), thdot_next], axis=-1)
+    # θ = atan2(sin θ, cos θ) without atan2 (slow on tensors): normalise, then add angles.
+    r = xp.sqrt(cos_th * cos_th + sin_th * sin_th)
+    c, s = cos_th / r, sin_th / r
+    thdot_next = thdot + DT * (3.0 * G / (2.0 * LENGTH) * s + 3.0 / (MASS * LENGTH**2) * torque)
+    cd, sd = xp.cos(DT * thdot_next), xp.sin(DT * thdot_next)
+    return xp.stack([c * cd - s * sd, s * cd + c * sd, thdot_next], axis=-1)
 
 
 def sample_pendulum_states(rng: np.random.Generator, n: int) -> np.ndarray:
