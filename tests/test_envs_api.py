@@ -251,6 +251,7 @@ def test_bad_reacher_goal():
     (np.array([np.inf], np.float32), "action must be finite"),
     (np.zeros(2, np.float32), r"action must have shape \(1,\)"),
     (np.zeros((1, 1, 1)), r"action must have shape \(1,\)"),
+    (["fast"], r"action must be numeric"),
 ])
 def test_bad_actions(action, match):
     env = make("KCPO/Pendulum-v0")

@@ -169,6 +169,8 @@ def test_initial_state_sampler(env_id):
     ((np.zeros((2, 3)), np.zeros((3, 1))), "batch shapes"),
     (([1.0, 0, 0], np.zeros(1)), "x must be a numpy array or torch tensor"),
     ((np.zeros((2, 3)), torch.zeros(2, 1)), "must both be numpy or both torch"),
+    ((np.zeros((2, 3), dtype=int), np.zeros((2, 1))), "x must have a floating dtype"),
+    ((torch.zeros(2, 3), torch.zeros(2, 1, dtype=torch.int64)), "u must have a floating dtype"),
 ])
 def test_dynamics_bad_input(bad, match):
     with pytest.raises((ValueError, TypeError), match=match):

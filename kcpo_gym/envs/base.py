@@ -252,7 +252,10 @@ class BoxConstrainedEnv(gym.Env):
         if isinstance(action, np.ndarray) and action.shape == (m,):
             u = action.tolist()
         else:
-            a = np.asarray(action, dtype=np.float64)
+            try:
+                a = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{self._where}: action must be numeric, got {action!r}") from None
             if a.size != m or a.ndim > 1:
                 raise ValueError(f"{self._where}: action must have shape ({m},), got {a.shape}")
             u = a.reshape(m).tolist()

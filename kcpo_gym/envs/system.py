@@ -159,6 +159,10 @@ class ControlSystem:
             if not (isinstance(a, (np.ndarray, torch.Tensor))):
                 raise TypeError(f"{self.env_id}: {name} must be a numpy array or torch tensor, "
                                 f"got {type(a).__name__}")
+            floating = a.is_floating_point() if isinstance(a, torch.Tensor) else \
+                np.issubdtype(a.dtype, np.floating)
+            if not floating:
+                raise TypeError(f"{self.env_id}: {name} must have a floating dtype, got {a.dtype}")
             if a.ndim < 1 or a.shape[-1] != k:
                 raise ValueError(f"{self.env_id}: {name} must have shape [B, {k}], "
                                  f"got {tuple(a.shape)}")
