@@ -9,6 +9,7 @@ the result; its ``env_spec`` re-creates the env.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -86,16 +87,20 @@ def export_minari(ds: Dataset, minari_id: str | None = None,
             options["goal"] = s["goal"][i]
         buffers.append(_record_episode(env, expert, k, int(i), options))
     # Minari's DataCollector needs jax to append steps; whole episodes go in directly.
-    dataset = minari.create_dataset_from_buffers(
-        dataset_id=minari_id,
-        buffer=buffers,
-        env=env,
-        algorithm_name=f"{expert.name} (receding horizon, T={expert.horizon})",
-        author="kcpo-gym",
-        code_permalink="https://pypi.org/project/kcpo-gym/",
-        description=(f"Closed-loop {expert.name} episodes from the initial states and per-episode "
-                     f"control bounds of {ds.dataset_id} (splits: {', '.join(splits)}); bounds "
-                     "passed through reset options and observed as u_lower/u_upper."),
-    )
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*author_email.*")  # no contact address to give
+        dataset = minari.create_dataset_from_buffers(
+            dataset_id=minari_id,
+            buffer=buffers,
+            env=env.spec,
+            eval_env=env.spec,
+            algorithm_name=f"{expert.name} (receding horizon, T={expert.horizon})",
+            author="kcpo-gym",
+            code_permalink="https://pypi.org/project/kcpo-gym/",
+            description=(f"Closed-loop {expert.name} episodes from the initial states and "
+                         f"per-episode control bounds of {ds.dataset_id} (splits: "
+                         f"{', '.join(splits)}); bounds passed through reset options and "
+                         "observed as u_lower/u_upper."),
+        )
     env.close()
     return dataset
