@@ -150,23 +150,8 @@ def _kcap(M: int) -> int:
     return max(_KCAP, M // 2)
 
 
-def _fixed_set_solve(
-    H: Tensor, L: Tensor, q: Tensor, u0: Tensor, b: Tensor, act: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Minimiser of ½uᵀHu + qᵀu with ``u_A = b_A`` and its multipliers ``λ = −(Hu + q)``.
-
-    Schur complement on the active set (``u₀ = −H⁻¹q``, ``H = L Lᵀ``, a ``k×k`` solve with
-    ``k = max |A|``) when ``k ≤ max(_KCAP, M/2)``, else one masked Cholesky of the free block.
-    """
-    kA = int(act.sum(-1).max())
-    if kA <= _kcap(act.shape[-1]):
-        return _schur_solve(L, u0, b, act, max(kA, 1))
-    u = _masked_solve(H, q, b, act)
-    return u, -(_bmv(H, u) + q)
-
-
 def _masked_solve(H: Tensor, q: Tensor, b: Tensor, act: Tensor) -> Tensor:
-    """Same as :func:`_fixed_set_solve` by one Cholesky of ``H`` masked to the free set.
+    """Minimiser of ½uᵀHu + qᵀu with ``u_A = b_A``, by one Cholesky of ``H`` masked to the free set.
 
     ``M = H_FF ⊕ I_A`` and ``M u = (−(q + H b_A)_F ; b_A)`` give ``u_A = b_A`` directly.
     """
@@ -230,42 +215,51 @@ def solve_box_qp(
     Raises:
         torch.linalg.LinAlgError: if some ``H`` is not positive definite (callers translate).
     """
-    L, info = torch.linalg.cholesky_ex(H)
+    # Upper factor (cheaper in LAPACK's column-major layout); L = Uᵀ is a view.
+    U, info = torch.linalg.cholesky_ex(H, upper=True)
     if bool((info != 0).any()):
         bad = torch.nonzero(info != 0).flatten()[:5].tolist()
         raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
-    N = q.shape[0]
+    L = U.mT
     u0 = -_chol_solve(L, q.unsqueeze(-1)).squeeze(-1)
     u = u0
     scale = 1.0 + float(torch.maximum(lo.abs().amax(), hi.abs().amax()))  # batch bound scale
     tol = _TOL_U * scale
     # Active-set state: +1 at the upper bound, −1 at the lower bound, 0 free.
     st = (u0 > hi).to(torch.int8) - (u0 < lo).to(torch.int8)
-    if bool(st.any()):
-        pend = torch.nonzero(st.any(-1)).flatten()
-        sel = (lambda t: t) if pend.numel() == N else (lambda t: t[pend])  # noqa: E731
-        Hs, Ls, qs, u0s, los, his, st = map(sel, (H, L, q, u0, lo, hi, st))
+    pend = torch.nonzero(st.any(-1)).flatten()
+    if pend.numel():
+        # Only the unfinished elements are carried (shrunk after every sweep); H and q are
+        # indexed only for the (rare) masked-Cholesky solves.
+        Ls, u0s, los, his, st = (t[pend] for t in (L, u0, lo, hi, st))
+        dH = H.diagonal(0, -2, -1)[pend]
         lo_t, hi_t = los - tol, his + tol
-        dH = Hs.diagonal(0, -2, -1)
         u = u0.clone()
+        kcap = _kcap(H.shape[-1])
         for _ in range(PDAS_MAX_ITER):
             act = st != 0
-            us, lam = _fixed_set_solve(Hs, Ls, qs, u0s, torch.where(st < 0, los, his), act)
+            b_ = torch.where(st < 0, los, his)
+            kA = int(act.sum(-1).max())
+            if kA <= kcap:
+                us, lam = _schur_solve(Ls, u0s, b_, act, kA)
+            else:
+                Hp, qp = H[pend], q[pend]
+                us = _masked_solve(Hp, qp, b_, act)
+                lam = -(_bmv(Hp, us) + qp)
             # PDAS update with c = 1/Hᵢᵢ: the predicted point u + λ/Hᵢᵢ decides the set (an
             # active control with a multiplier of the wrong sign is released, a free control
             # outside the box becomes active).
             p = us + lam / dH
             new = (p > hi_t).to(torch.int8) - (p < lo_t).to(torch.int8)
             unstable = (new != st).any(-1)
-            nu = int(unstable.sum())
-            u[pend] = us
-            if nu == 0:
+            u.index_copy_(0, pend, us)
+            keep = torch.nonzero(unstable).flatten()
+            if keep.numel() == 0:
                 break
             st = new
-            if nu < unstable.numel():  # carry on with the unfinished elements only
-                keep = torch.nonzero(unstable).flatten()
+            if keep.numel() < unstable.numel():  # carry on with the unfinished elements only
                 pend, st = pend[keep], st[keep]
-                Hs, Ls, qs, u0s, los, his = (t[keep] for t in (Hs, Ls, qs, u0s, los, his))
+                Ls, u0s, los, his = (t[keep] for t in (Ls, u0s, los, his))
                 lo_t, hi_t, dH = lo_t[keep], hi_t[keep], dH[keep]
     u, at_lower, at_upper = _snap(u, lo, hi, tol)
     kkt = _kkt_residual(H, q, lo, hi, u)
