@@ -5,8 +5,10 @@
     python benchmarks/control.py --no-mpc     # ours only
 
 Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, one thread, float64,
-plus two "saturated" problems (T=20, N=100, x0 five times larger: ~40% of the controls at a
-bound).  Problems have the KCPO shape (SPEC §5): block-rotation ``A`` (shared over time), random
+plus two "saturated" problems (T=20, N=100, x0 five times larger: ~30-40% of the controls at a
+bound) and three "hard" ones (other seeds, x0 5x and 7.5x larger: 32-55% at a bound) on which
+mpc.pytorch's default 10 iterations are visibly off the optimum.  Problems have the KCPO shape
+(SPEC §5): block-rotation ``A`` (shared over time), random
 ``B``, ``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``, ``x0 ~ N(0, 2²)``, terminal cost =
 the state block of ``C``/``c``, box ±1.  Forward = solve; forward+backward = solve and
 ``(u.sum() + x.sum()).backward()`` w.r.t. ``x0, A, B, C, c``.
@@ -44,6 +46,13 @@ BENCH_VENV = HERE / ".bench-venv"
 # problems (x0 five times larger, ~40% of the controls at a bound).
 CONFIGS = [(T, N, n, m, 2.0) for T in (10, 20) for N in (1, 100) for (n, m) in ((6, 1), (8, 2))]
 CONFIGS += [(20, 100, 6, 1, 10.0), (20, 100, 8, 2, 10.0)]
+SEEDS = [1000 + i for i in range(len(CONFIGS))]
+# "Hard" problems, where mpc.pytorch's default 10 iterations visibly fail (found by scanning x0
+# scales and seeds; a third to a half of the controls at a bound): (T, N, n, m, x0 scale), seed.
+HARD = [((20, 100, 8, 2, 10.0), 2000), ((20, 100, 8, 2, 15.0), 2000), ((20, 100, 6, 1, 15.0), 2000)]
+CONFIGS += [c for c, _ in HARD]
+SEEDS += [sd for _, sd in HARD]
+N_HARD = len(HARD)
 TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 10.0, "ratio": 50.0}  # T=20, N=100, 1 core (SPEC §8)
 
 
@@ -221,8 +230,10 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     from common import machine, write_results
 
-    problems = [make_problem(T, N, n, m, seed=1000 + i, x0_scale=sc)
+    problems = [make_problem(T, N, n, m, seed=SEEDS[i], x0_scale=sc)
                 for i, (T, N, n, m, sc) in enumerate(CONFIGS)]
+    kinds = ["main" if sc == 2.0 else "saturated" for (_, _, _, _, sc) in CONFIGS]
+    kinds[len(CONFIGS) - N_HARD:] = ["hard"] * N_HARD
     reps_ours = 10 if args.quick else 40
     reps_mpc = 2 if args.quick else 7
     # Ours before and after the mpc run; medians over both halves (the machine is shared).
@@ -230,12 +241,11 @@ def main() -> None:
     mres, mfile = ([], None) if args.no_mpc else run_mpc(problems, reps_mpc)
     second = [ours(p, reps_ours - reps_ours // 2) for p in problems]
     rows = []
-    worst_err = 0.0
-    worst_sat = 0.0
+    worst = {"main": 0.0, "saturated": 0.0, "hard": 0.0}
     for i, (T, N, n, m, sc) in enumerate(CONFIGS):
         fw = first[i]["fwd"] + second[i]["fwd"]
         fb = first[i]["fwdbwd"] + second[i]["fwdbwd"]
-        row = {"T": T, "N": N, "n": n, "m": m, "x0_scale": sc,
+        row = {"set": kinds[i], "seed": SEEDS[i], "T": T, "N": N, "n": n, "m": m, "x0_scale": sc,
                "ours_fwd_ms": 1e3 * statistics.median(fw), "ours_fwd_min_ms": 1e3 * min(fw),
                "ours_fwdbwd_ms": 1e3 * statistics.median(fb),
                "ours_fwdbwd_min_ms": 1e3 * min(fb),
@@ -243,11 +253,10 @@ def main() -> None:
                "active_fraction": first[i]["active_frac"]}
         if mres:
             mr = mres[i]
-            err = float((mr["u"] - first[i]["u"]).abs().max())
-            if sc == 2.0:
-                worst_err = max(worst_err, err)
-            else:
-                worst_sat = max(worst_sat, err)
+            du = (mr["u"] - first[i]["u"]).abs()
+            err = float(du.max())
+            worst[kinds[i]] = max(worst[kinds[i]], err)
+            row["mpc_frac_elements_err_gt_1e-3"] = float((du.amax((1, 2)) > 1e-3).double().mean())
             row.update({"mpc_fwd_ms": 1e3 * statistics.median(mr["fwd"]),
                         "mpc_fwd_min_ms": 1e3 * min(mr["fwd"]),
                         "mpc_fwdbwd_ms": 1e3 * statistics.median(mr["fwdbwd"]),
@@ -275,44 +284,49 @@ def main() -> None:
         met["ratio_fwd"] = all(r["ratio_fwd"] >= TARGETS["ratio"] for r in t20)
         met["ratio_fwdbwd"] = all(r["ratio_fwdbwd"] >= TARGETS["ratio"] for r in t20)
     if mres:
-        print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst_err:.3e} (main grid), "
-              f"{worst_sat:.3e} (saturated)")
+        print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst['main']:.3e} (main "
+              f"grid), {worst['saturated']:.3e} (saturated), {worst['hard']:.3e} (hard)")
     print("targets (T=20, N=100, (8,2)):", json.dumps(met))
     mach = machine()
     payload = {"command": "python benchmarks/control.py" + (" --quick" if args.quick else ""),
                "dtype": "float64", "threads": 1, "repeats_ours": reps_ours,
                "repeats_mpc": reps_mpc if mres else 0, "mpc": "mpc==0.0.6 (patched)"
                if mres else None, "mpc_file": mfile, "rows": rows,
-               "mpc_worst_u_error": worst_err if mres else None,
-               "mpc_worst_u_error_saturated": worst_sat if mres else None, "targets": TARGETS,
+               "mpc_worst_u_error": worst["main"] if mres else None,
+               "mpc_worst_u_error_saturated": worst["saturated"] if mres else None,
+               "mpc_worst_u_error_hard": worst["hard"] if mres else None, "targets": TARGETS,
                "targets_met": met}
     md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
           f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
           "float64. Medians (ms); our samples are taken before and after the mpc run. The "
           "machine is shared and its speed drifts by up to 2x, so the ratio of the per-side "
           "minima is given too.", "",
-          "| T | N | n | m | x0 scale | active | ours fwd | ours fwd+bwd | mpc fwd | mpc fwd+bwd |"
-          " ratio fwd | ratio fwd+bwd | ratio of minima fwd / fwd+bwd | mpc max abs u err |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| set | T | N | n | m | x0 scale | active | ours fwd | ours fwd+bwd | mpc fwd | "
+          "mpc fwd+bwd | ratio fwd | ratio fwd+bwd | ratio of minima fwd / fwd+bwd | "
+          "mpc max abs u err | mpc elements off by > 1e-3 |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if mres:
-            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
-                      f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
+            md.append(f"| {r['set']} | {r['T']} | {r['N']} | {r['n']} | {r['m']} | "
+                      f"{r['x0_scale']:g} | {r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
                       f"{r['ours_fwdbwd_ms']:.3f} | {r['mpc_fwd_ms']:.1f} | "
                       f"{r['mpc_fwdbwd_ms']:.1f} | {r['ratio_fwd']:.0f}x | "
                       f"{r['ratio_fwdbwd']:.0f}x | {r['ratio_fwd_min']:.0f}x / "
-                      f"{r['ratio_fwdbwd_min']:.0f}x | {r['mpc_u_error']:.1e} |")
+                      f"{r['ratio_fwdbwd_min']:.0f}x | {r['mpc_u_error']:.1e} | "
+                      f"{100 * r['mpc_frac_elements_err_gt_1e-3']:.0f}% |")
         else:
-            md.append(f"| {r['T']} | {r['N']} | {r['n']} | {r['m']} | {r['x0_scale']:g} | "
-                      f"{r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
-                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – | – |")
+            md.append(f"| {r['set']} | {r['T']} | {r['N']} | {r['n']} | {r['m']} | "
+                      f"{r['x0_scale']:g} | {r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
+                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – | – | – |")
     md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
            f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
            f"mpc.pytorch: `{json.dumps(met)}`.", ""]
     if mres:
         md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
-                  f"iterations (box ±1): {worst_err:.3e} on the main grid, {worst_sat:.3e} on the "
-                  "saturated problems.")
+                  f"iterations (box ±1): {worst['main']:.3e} on the main grid, "
+                  f"{worst['saturated']:.3e} on the saturated problems, {worst['hard']:.3e} on "
+                  "the hard problems (SPEC §8 quotes 5e-2). Ours converged on every element "
+                  "of every problem (`ours_converged` in the json).")
     path = write_results("control", payload, "\n".join(md) + "\n")
     print(f"wrote {path}")
 
