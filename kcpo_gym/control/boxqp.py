@@ -129,6 +129,8 @@ def _schur_solve(L: Tensor, u0: Tensor, b: Tensor, act: Tensor, k: int) -> tuple
 
     ``u = u₀ − H⁻¹E_A ν`` with ``(E_AᵀH⁻¹E_A) ν = (u₀ − b)_A``; the multipliers are
     ``λ = −(H u + q) = E_A ν``.  Needs ``|A| ≤ k`` for every element.  Returns ``(u, λ)``.
+    Padding slots (elements with fewer than ``k`` active controls) get an identity row and
+    column and a zero right-hand side, so their ``ν`` is exactly 0.
     """
     K, M = act.shape
     idx, valid = _first_k(act, k)
@@ -136,13 +138,16 @@ def _schur_solve(L: Tensor, u0: Tensor, b: Tensor, act: Tensor, k: int) -> tuple
     E = u0.new_zeros(K, M, k).scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
     PA = _chol_solve(L, E)  # H⁻¹ E_A, [K, M, k]
     PAA = torch.gather(PA, 1, idx.unsqueeze(-1).expand(K, k, k))
-    PAA = PAA * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
-    PAA.diagonal(0, -2, -1).add_(1.0 - vf)
+    PAA = torch.where(valid.unsqueeze(-1) & valid.unsqueeze(-2), PAA, _eye(k, PAA))
     r = (torch.gather(u0 - b, 1, idx) * vf).unsqueeze(-1)
     nu = torch.cholesky_solve(r, torch.linalg.cholesky_ex(PAA)[0])  # [K, k, 1]
     u = torch.where(act, b, u0 - torch.bmm(PA, nu).squeeze(-1))
-    lam = u0.new_zeros(K, M).scatter_(1, idx, nu.squeeze(-1) * vf)
+    lam = u0.new_zeros(K, M).scatter_(1, idx, nu.squeeze(-1))  # idx is a permutation slice
     return u, lam
+
+
+def _eye(k: int, like: Tensor) -> Tensor:
+    return torch.eye(k, dtype=like.dtype, device=like.device)
 
 
 def _kcap(M: int) -> int:
@@ -229,14 +234,14 @@ def solve_box_qp(
     st = (u0 > hi).to(torch.int8) - (u0 < lo).to(torch.int8)
     pend = torch.nonzero(st.any(-1)).flatten()
     if pend.numel():
-        # Only the unfinished elements are carried (shrunk after every sweep); H and q are
-        # indexed only for the (rare) masked-Cholesky solves.
-        Ls, u0s, los, his, st = (t[pend] for t in (L, u0, lo, hi, st))
-        dH = H.diagonal(0, -2, -1)[pend]
-        lo_t, hi_t = los - tol, his + tol
+        # Only the unfinished elements are carried (shrunk after every sweep, one index op for
+        # all vectors); H and q are indexed only for the (rare) masked-Cholesky solves.
+        V = torch.stack([u0, lo, hi, lo - tol, hi + tol, H.diagonal(0, -2, -1)], 1)[pend]
+        Ls, st = L[pend], st[pend]
         u = u0.clone()
         kcap = _kcap(H.shape[-1])
         for _ in range(PDAS_MAX_ITER):
+            u0s, los, his, lo_t, hi_t, dH = V.unbind(1)
             act = st != 0
             b_ = torch.where(st < 0, los, his)
             kA = int(act.sum(-1).max())
@@ -258,9 +263,7 @@ def solve_box_qp(
                 break
             st = new
             if keep.numel() < unstable.numel():  # carry on with the unfinished elements only
-                pend, st = pend[keep], st[keep]
-                Ls, u0s, los, his = (t[keep] for t in (Ls, u0s, los, his))
-                lo_t, hi_t, dH = lo_t[keep], hi_t[keep], dH[keep]
+                pend, st, V, Ls = pend[keep], st[keep], V[keep], Ls[keep]
     u, at_lower, at_upper = _snap(u, lo, hi, tol)
     kkt = _kkt_residual(H, q, lo, hi, u)
     tol_kkt = _TOL_KKT * scale
