@@ -102,20 +102,19 @@ def _schur_rhs(L: Tensor, r: Tensor, act: Tensor, k: int) -> Tensor:
     """``w`` with ``w_A = 0`` and ``(H w)_F = r_F`` (``r [K, M]``), via ``L`` and a ``k×k`` solve.
 
     ``w = z − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ z_A`` with ``z = H⁻¹ r̃`` (``r̃ = r`` on ``F``, 0 on ``A``);
-    needs ``|A| ≤ k``.  One pair of triangular solves with ``k + 1`` right-hand sides.
+    needs ``|A| ≤ k``.  One pair of triangular solves with ``k + 1`` right-hand sides; padding
+    slots get an identity row/column and a zero right-hand side.
     """
     K, M = act.shape
     free = (~act).to(r.dtype)
     idx, valid = _first_k(act, k)
     vf = valid.to(r.dtype)
-    R = r.new_zeros(K, M, k + 1)
-    R[:, :, 0] = r * free
+    R = torch.cat([(r * free).unsqueeze(-1), r.new_zeros(K, M, k)], -1)
     R[:, :, 1:].scatter_(1, idx.unsqueeze(1), vf.unsqueeze(1))
     Z = _chol_solve(L, R)  # [H⁻¹ r̃ | H⁻¹ E_A]
     PA = Z[:, :, 1:]
     PAA = torch.gather(PA, 1, idx.unsqueeze(-1).expand(K, k, k))
-    PAA = PAA * (vf.unsqueeze(-1) * vf.unsqueeze(-2))
-    PAA.diagonal(0, -2, -1).add_(1.0 - vf)
+    PAA = torch.where(valid.unsqueeze(-1) & valid.unsqueeze(-2), PAA, _eye(k, PAA))
     zA = (torch.gather(Z[:, :, 0], 1, idx) * vf).unsqueeze(-1)
     nu = torch.cholesky_solve(zA, torch.linalg.cholesky_ex(PAA)[0])
     return (Z[:, :, 0] - torch.bmm(PA, nu).squeeze(-1)) * free
@@ -303,23 +302,22 @@ def _snap(u: Tensor, lo: Tensor, hi: Tensor, tol: float) -> tuple[Tensor, Tensor
 def _free_solve_backward(H: Tensor, L: Tensor, rhs: Tensor, act: Tensor) -> Tensor:
     """``d`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` for each element.
 
-    Schur complement on the active set reusing ``L``: one group with ``|A| ≤ 4`` (the usual
-    case) and, if present, a second group with larger ``|A|`` (so a few elements with many active
-    controls do not make the whole batch solve with many right-hand sides); elements with more
-    than ``max(_KCAP, M/2)`` active controls use a masked Cholesky of their free block.
+    Schur complement on the active set reusing ``L``, all elements in one batch with ``k`` the
+    largest active set (the usual case: few actives); if some element has more than
+    ``max(_KCAP, M/2)`` active controls, the others are split into ``|A| ≤ 4`` and the rest (so a
+    few elements with many active controls do not make the whole batch solve with many
+    right-hand sides) and those elements use a masked Cholesky of their free block.
     """
     nA = act.sum(-1)
     kmax = int(nA.max())
-    if kmax <= 4:
-        d = (
-            _schur_rhs(L, rhs, act, kmax)
-            if kmax > 0
-            else _chol_solve(L, rhs.unsqueeze(-1)).squeeze(-1)
-        )
-        return d * (~act).to(d.dtype)
+    kcap = _kcap(act.shape[-1])
+    if kmax == 0:
+        return _chol_solve(L, rhs.unsqueeze(-1)).squeeze(-1)
+    if kmax <= kcap:
+        return _schur_rhs(L, rhs, act, kmax)
     d = torch.zeros_like(rhs)
     small = nA <= 4
-    big = nA > _kcap(act.shape[-1])
+    big = nA > kcap
     mid = ~small & ~big
     for grp in (small, mid):
         idx = torch.nonzero(grp).flatten()
@@ -331,9 +329,8 @@ def _free_solve_backward(H: Tensor, L: Tensor, rhs: Tensor, act: Tensor) -> Tens
                 if k > 0
                 else _chol_solve(Lg, rg.unsqueeze(-1)).squeeze(-1)
             )
-    if bool(big.any()):
-        iR = torch.nonzero(big).flatten()
-        d[iR] = _masked_solve(H[iR], -rhs[iR], torch.zeros_like(rhs[iR]), act[iR])
+    iR = torch.nonzero(big).flatten()
+    d[iR] = _masked_solve(H[iR], -rhs[iR], torch.zeros_like(rhs[iR]), act[iR])
     return d * (~act).to(d.dtype)
 
 
