@@ -119,6 +119,51 @@ def ours(p: dict, repeats: int) -> dict:
             "active_frac": float(sol.active.double().mean())}
 
 
+def stage_profile(p: dict, repeats: int) -> dict:
+    """Median ms of each stage of ``box_lq`` (forward) and of the backward pass alone, at one
+    problem: what bounds the time (the targets are missed; SPEC §8 asks for the profile)."""
+    from kcpo_gym.control import boxqp, lq
+    from kcpo_gym.control._condense import Trajectory, cost_gradient, hessian
+
+    T, (N, n), m = p["T"], p["x0"].shape, p["B"].shape[-1]
+    st: dict[str, list[float]] = {k: [] for k in ("parse", "trajectory", "q", "hessian",
+                                                   "box_qp", "states")}
+    for i in range(repeats + 2):
+        t0 = time.perf_counter()
+        a = lq.parse_lq_args(p["x0"], p["A"], p["B"], p["C"], p["c"], -1.0, 1.0, None,
+                             p["C"][:, :n, :n], p["c"][:, :n], T)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            tr = Trajectory(a["x0"], a["A"], a["B"], a["f"], T)
+            t2 = time.perf_counter()
+            q = cost_gradient(tr, None, a["C"], a["c"], a["Cf"], a["cf"]).reshape(N, T * m)
+            t3 = time.perf_counter()
+            H = hessian(tr, a["C"], a["Cf"])
+            t4 = time.perf_counter()
+            u = boxqp.solve_box_qp(H, q, a["lo"].reshape(N, T * m), a["hi"].reshape(N, T * m))[0]
+            t5 = time.perf_counter()
+            tr.roll(u.view(N, T, m))
+            t6 = time.perf_counter()
+        if i >= 2:
+            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
+                st[k].append(1e3 * dt)
+    out = {k: statistics.median(v) for k, v in st.items()}
+    from kcpo_gym.control import box_lq
+
+    leaves = {k: p[k].clone().requires_grad_(True) for k in ("x0", "A", "B", "C", "c")}
+    bw = []
+    for i in range(repeats + 2):
+        s = box_lq(leaves["x0"], leaves["A"], leaves["B"], leaves["C"], leaves["c"], -1.0, 1.0,
+                   horizon=T, C_final=leaves["C"][:, :n, :n], c_final=leaves["c"][:, :n])
+        loss = s.u.sum() + s.x.sum()
+        t0 = time.perf_counter()
+        loss.backward()
+        if i >= 2:
+            bw.append(1e3 * (time.perf_counter() - t0))
+    out["backward_only"] = statistics.median(bw)
+    return out
+
+
 def _mpc_one(mpc, p: dict, repeats: int) -> dict:
     """mpc.pytorch on one problem: timings and its controls (see the module docstring)."""
     T, x0, A, B, C, c = p["T"], p["x0"], p["A"], p["B"], p["C"], p["c"]
@@ -240,6 +285,10 @@ def main() -> None:
     first = [ours(p, reps_ours // 2) for p in problems]
     mres, mfile = ([], None) if args.no_mpc else run_mpc(problems, reps_mpc)
     second = [ours(p, reps_ours - reps_ours // 2) for p in problems]
+    i_tgt = CONFIGS.index((20, 100, 8, 2, 2.0))
+    profile = stage_profile(problems[i_tgt], reps_ours)
+    print("stage profile (T=20, N=100, (8,2)), median ms:",
+          json.dumps({k: round(v, 3) for k, v in profile.items()}))
     rows = []
     worst = {"main": 0.0, "saturated": 0.0, "hard": 0.0}
     for i, (T, N, n, m, sc) in enumerate(CONFIGS):
@@ -294,7 +343,8 @@ def main() -> None:
                if mres else None, "mpc_file": mfile, "rows": rows,
                "mpc_worst_u_error": worst["main"] if mres else None,
                "mpc_worst_u_error_saturated": worst["saturated"] if mres else None,
-               "mpc_worst_u_error_hard": worst["hard"] if mres else None, "targets": TARGETS,
+               "mpc_worst_u_error_hard": worst["hard"] if mres else None,
+               "stage_profile_ms": profile, "targets": TARGETS,
                "targets_met": met}
     md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
           f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
@@ -321,6 +371,12 @@ def main() -> None:
     md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
            f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
            f"mpc.pytorch: `{json.dumps(met)}`.", ""]
+    md += ["What bounds the time at T=20, N=100, (n, m)=(8, 2) (median ms per stage of the "
+           "forward, then the backward pass alone): "
+           + ", ".join(f"{k} {v:.2f}" for k, v in profile.items())
+           + ". `box_qp` is the batched Cholesky of the 40×40 condensed Hessian, the "
+           "unconstrained solve, the PDAS sweeps (Schur complements on the active set) and the "
+           "KKT check; every stage is a few dozen small batched torch ops at 10-60 µs each.", ""]
     if mres:
         md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
                   f"iterations (box ±1): {worst['main']:.3e} on the main grid, "
