@@ -1,5 +1,40 @@
 import os
+import types
+
+import pytest
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+DATA_ID = "pendulum/boxddp-T10-v0"
+
+
+@pytest.fixture
+def isolated_data(tmp_path, monkeypatch):
+    """Isolated dataset locations: a shipped dir holding only a manifest with one synthetic
+    published entry (``DATA_ID``), a remote dir holding its file, and an empty home/cache."""
+    from kcpo_gym.data import registry as reg
+    from kcpo_gym.data.manifest import write_manifest
+    from kcpo_gym.data.testing import make_published_dataset, manifest_with
+
+    remote = tmp_path / "remote"
+    remote.mkdir()
+    path, entry = make_published_dataset(remote, DATA_ID, seed=1)
+    shipped = tmp_path / "shipped"
+    write_manifest(shipped / "manifest.json", manifest_with({DATA_ID: entry}))
+    monkeypatch.setattr(reg, "shipped_dirs", lambda: [shipped])
+    home = tmp_path / "home"
+    monkeypatch.setenv("KCPO_GYM_HOME", str(home))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    previous = reg.set_generator(None)
+    yield types.SimpleNamespace(
+        remote=remote,
+        file=path,
+        entry=entry,
+        shipped=shipped,
+        home=home,
+        cache=home / "datasets" / entry["file"],
+        generated=home / "datasets" / "generated" / entry["file"],
+    )
+    reg.set_generator(previous)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import types
 
 import numpy as np
 import pytest
@@ -16,7 +15,6 @@ from kcpo_gym.data import registry as reg
 from kcpo_gym.data.manifest import write_manifest
 from kcpo_gym.data.testing import (
     ServerFaults,
-    make_published_dataset,
     manifest_with,
     serve_directory,
     synthetic_metadata,
@@ -28,26 +26,10 @@ ID = "pendulum/boxddp-T10-v0"
 
 
 @pytest.fixture
-def env(tmp_path, monkeypatch):
-    remote = tmp_path / "remote"
-    remote.mkdir()
-    path, entry = make_published_dataset(remote, ID, seed=1)
-    shipped = tmp_path / "shipped"
-    write_manifest(shipped / "manifest.json", manifest_with({ID: entry}))
-    monkeypatch.setattr(reg, "shipped_dirs", lambda: [shipped])
-    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+def env(isolated_data, monkeypatch):
     # no generator unless a test registers one (the real experts must not run here)
     monkeypatch.setattr(reg, "GENERATOR_MODULE", "_kcpo_no_such_pkg_.generation")
-    previous = reg.set_generator(None)
-    yield types.SimpleNamespace(
-        remote=remote,
-        file=path,
-        entry=entry,
-        shipped=shipped,
-        cache=tmp_path / "home" / "datasets" / entry["file"],
-    )
-    reg.set_generator(previous)
+    return isolated_data
 
 
 def _gen(seed=1, perturb=0.0):

@@ -14,7 +14,6 @@ from kcpo_gym.data import registry as reg
 from kcpo_gym.data.manifest import write_manifest
 from kcpo_gym.data.testing import (
     ServerFaults,
-    make_published_dataset,
     manifest_with,
     serve_directory,
     synthetic_metadata,
@@ -26,28 +25,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture
-def env(tmp_path, monkeypatch):
+def env(isolated_data):
     """Isolated locations: shipped dir (manifest only), remote dir (the file), empty home."""
-    remote = tmp_path / "remote"
-    remote.mkdir()
-    path, entry = make_published_dataset(remote, ID, seed=1)
-    shipped = tmp_path / "shipped"
-    write_manifest(shipped / "manifest.json", manifest_with({ID: entry}))
-    monkeypatch.setattr(reg, "shipped_dirs", lambda: [shipped])
-    home = tmp_path / "home"
-    monkeypatch.setenv("KCPO_GYM_HOME", str(home))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    previous = reg.set_generator(None)
-    yield types.SimpleNamespace(
-        remote=remote,
-        file=path,
-        entry=entry,
-        shipped=shipped,
-        home=home,
-        cache=home / "datasets" / entry["file"],
-        generated=home / "datasets" / "generated" / entry["file"],
-    )
-    reg.set_generator(previous)
+    return isolated_data
 
 
 def _generator(calls, seed=7, dataset_id=None):
