@@ -30,14 +30,19 @@ EXPERT_DEFAULTS: dict[str, dict[str, float | int]] = {
 }
 
 
-def _as_batch(name: str, value: Any, shape_tail: tuple[int, ...], N: int | None) -> torch.Tensor:
+def _as_batch(name: str, value: Any, shape_tail: tuple[int, ...], N: int | None,
+              scalar_ok: bool = False) -> torch.Tensor:
+    """value as float64 [N, *shape_tail]: [*shape_tail] (and, if scalar_ok, a scalar) is shared
+    by the batch; N=None takes the batch size from value."""
     t = torch.as_tensor(np.asarray(value, dtype=np.float64) if not isinstance(value, torch.Tensor)
                         else value, dtype=torch.float64)
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} contains NaN or inf")
+    if scalar_ok and t.ndim == 0:
+        t = t.expand(shape_tail)
     if t.ndim == len(shape_tail):
         t = t.unsqueeze(0)
-    if t.ndim == 0 or tuple(t.shape[1:]) != shape_tail and not (t.ndim == 1 and not shape_tail):
+    if tuple(t.shape[1:]) != shape_tail:
         raise ValueError(f"{name} must have shape [N, {', '.join(map(str, shape_tail))}], "
                          f"got {tuple(t.shape)}")
     if N is not None and t.shape[0] not in (1, N):
@@ -94,10 +99,8 @@ class BoxDDPExpert:
         n, m, T = sys.n_state, sys.n_ctrl, self.horizon
         x0 = _as_batch("x0", x0, (n,), None)
         N = x0.shape[0]
-        lo = _as_batch("u_lower", torch.as_tensor(u_lower, dtype=torch.float64).expand(m)
-                       if np.ndim(u_lower) == 0 else u_lower, (m,), N)
-        hi = _as_batch("u_upper", torch.as_tensor(u_upper, dtype=torch.float64).expand(m)
-                       if np.ndim(u_upper) == 0 else u_upper, (m,), N)
+        lo = _as_batch("u_lower", u_lower, (m,), N, scalar_ok=True)
+        hi = _as_batch("u_upper", u_upper, (m,), N, scalar_ok=True)
         if not bool((lo < hi).all()):
             raise ValueError("u_lower must be < u_upper elementwise")
         g = None if goal is None else _as_batch("goal", goal, (n,), N)

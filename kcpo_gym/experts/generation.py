@@ -21,13 +21,11 @@ import os
 import re
 import shutil
 import tempfile
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from kcpo_gym.envs import ENV_IDS, system
@@ -182,22 +180,3 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *, seed: int = 0,
         pass  # verifies what was written
     shutil.rmtree(parts_dir, ignore_errors=True)
     return path
-
-
-def timed_generation(dataset_ids: Sequence[str], out_dir: str | os.PathLike,
-                     progress: bool = True) -> dict[str, float]:
-    """Generate several datasets into ``out_dir``; returns seconds per id."""
-    times = {}
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    for dataset_id in dataset_ids:
-        t = time.perf_counter()
-        generate_dataset(dataset_id, Path(out_dir) / default_file_name(dataset_id),
-                         progress=progress)
-        times[dataset_id] = time.perf_counter() - t
-    return times
-
-
-def default_file_name(dataset_id: str) -> str:
-    from kcpo_gym.data.manifest import default_file_name as name
-
-    return name(dataset_id)
