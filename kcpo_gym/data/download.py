@@ -28,7 +28,7 @@ import sys
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -163,6 +163,21 @@ def _open_http(url: str, offset: int, timeout: float) -> Any:
         raise _Transient(f"no response ({type(exc).__name__}: {exc})") from None
 
 
+def _write_part(part: Path, resumed: bool, src: BinaryIO, bar: _Bar, limit: int | None,
+                transient: tuple[type[BaseException], ...], what: Callable[[BaseException], str]
+                ) -> int:
+    """Copy ``src`` into ``part`` (appending when resuming), flushed to disk even on failure; a
+    ``transient`` error while copying becomes a retryable :class:`_Transient` saying ``what``."""
+    with open(part, "ab" if resumed else "wb") as fh:
+        try:
+            return _copy(src, fh, bar, limit)
+        except transient as exc:
+            raise _Transient(what(exc)) from None
+        finally:
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
 def _transfer_http(
     url: str, part: Path, expected: int | None, timeout: float, bar_on: bool, desc: str
 ) -> bool:
@@ -187,15 +202,11 @@ def _transfer_http(
         )
         bar = _Bar(bar_on, total, offset, desc)
         try:
-            with open(part, "ab" if resumed else "wb") as fh:
-                limit = None if expected is None else expected - offset
-                try:
-                    got = _copy(resp, fh, bar, limit)
-                except (TimeoutError, OSError, http.client.HTTPException) as exc:
-                    raise _Transient(f"connection lost ({type(exc).__name__}: {exc})") from None
-                finally:
-                    fh.flush()
-                    os.fsync(fh.fileno())
+            got = _write_part(
+                part, resumed, resp, bar, None if expected is None else expected - offset,
+                (TimeoutError, OSError, http.client.HTTPException),
+                lambda exc: f"connection lost ({type(exc).__name__}: {exc})",
+            )
         finally:
             bar.close()
         overlong = expected is not None and offset + got > expected
@@ -225,14 +236,8 @@ def _transfer_file(url: str, part: Path, expected: int | None, bar_on: bool, des
             offset = 0
         bar = _Bar(bar_on, expected if expected is not None else size, offset, desc)
         try:
-            with open(part, "ab" if resumed else "wb") as fh:
-                try:
-                    _copy(fin, fh, bar, None if expected is None else expected - offset)
-                except OSError as exc:
-                    raise _Transient(f"read failed ({exc})") from None
-                finally:
-                    fh.flush()
-                    os.fsync(fh.fileno())
+            _write_part(part, resumed, fin, bar, None if expected is None else expected - offset,
+                        (OSError,), lambda exc: f"read failed ({exc})")
         finally:
             bar.close()
     return resumed
