@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from kcpo_gym.control import BoxLQResult, box_lq
 from kcpo_gym.control import boxqp as boxqp_mod
+from kcpo_gym.control import _qp_kernels as qp_kernels
 
 F64 = torch.float64
 
@@ -817,24 +818,17 @@ def test_saturated_problems_where_pdas_cycles_are_still_exact(monkeypatch):
         assert np.abs(sol.u[i].numpy() - Ur).max() <= 1e-6
 
 
-def test_gradcheck_batch_mixing_few_some_and_many_active(monkeypatch):
-    """One batch whose elements have few (≤ 4), some and more than max(8, M/2) active controls:
-    the backward solves them in separate groups (Schur complements, masked Cholesky), and the
-    gradient must still match finite differences for every element."""
+def test_gradcheck_batch_mixing_few_some_and_many_active():
+    """One batch whose elements have few (Schur complement through L), some and many (Cholesky
+    of the free block) active controls: the backward solves each element by its own path, and
+    the gradient must still match finite differences for every element."""
     x0, A, B, L, c = _kcpo_like(3, 20, 4, 2, 5, 1.0)
     x0 = x0 * torch.tensor([[30.0], [8.0], [1.0]], dtype=F64)
     C = L @ L.mT + 1e-3 * torch.eye(6, dtype=F64)
     sol = box_lq(x0, A, B, C, c, -1.0, 1.0, horizon=20)
     n_act = sol.active.sum((1, 2)).tolist()
-    assert n_act[0] > 20 and 4 < n_act[1] <= 20 and n_act[2] <= 4, n_act
-    sizes = []
-    orig = boxqp_mod._masked_solve
-
-    def spy(H, *a):
-        sizes.append(H.shape[0])
-        return orig(H, *a)
-
-    monkeypatch.setattr(boxqp_mod, "_masked_solve", spy)
+    schur_max = qp_kernels._SCHUR_MAX_BWD
+    assert n_act[0] > 20 and schur_max < n_act[1] <= 20 and 0 < n_act[2] <= schur_max, n_act
 
     def fn(x0, c, lo, hi):
         s = box_lq(x0, A, B, C, c, lo, hi, horizon=20)
@@ -844,4 +838,3 @@ def test_gradcheck_batch_mixing_few_some_and_many_active(monkeypatch):
     hi = torch.full((3, 20, 2), 1.0, dtype=F64, requires_grad=True)
     inputs = (x0.clone().requires_grad_(True), c.clone().requires_grad_(True), lo, hi)
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
-    assert 1 in sizes  # the saturated element alone took the masked-Cholesky path

@@ -9,18 +9,20 @@ With the free response ``x̄`` (``u ≡ 0``) and the control-to-state blocks
 ``G[t, s] = A_{t-1}⋯A_{s+1} B_s`` (``t > s``), ``x = x̄ + G U`` and
 ``J(U) = ½ Uᵀ H U + qᵀ U + const``.
 
-:class:`Trajectory` holds the (differentiable) linear maps ``U ↦ x`` (:meth:`Trajectory.roll`) and
-its adjoint ``v ↦ Gᵀ v`` (:meth:`Trajectory.adj`); :func:`cost_gradient` gives ``∇_U J`` from them,
-so ``q = ∇J(0)``.  For time-invariant ``A, B`` both are Toeplitz/Hankel products with
-``P_j = A^j B`` (computed by doubling, no Python loop over T); otherwise T-step recursions.
-
-:func:`hessian` builds ``H [N, Tm, Tm]`` (no autograd) from ``W_T = C_f``,
-``W_t = Q_t + A_tᵀ W_{t+1} A_t`` (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``):
+:func:`condensed_qp` builds ``H [N, Tm, Tm]`` and ``q = ∇J(0)`` per element (compiled) from
+``W_T = C_f``, ``W_t = Q_t + A_tᵀ W_{t+1} A_t`` (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``):
 
 - diagonal blocks ``H[t, t] = R_t + B_tᵀ W_{t+1} B_t``;
 - below the diagonal ``H[t, s] = K_t G[t, s]`` with ``K_t = S_t + B_tᵀ W_{t+1} A_t`` (``t > s``),
 
-``O(T² n m²)`` per element instead of the ``O(T³ n² m)`` of forming ``Gᵀ Q G``.
+``O(T² n m²)`` per element instead of the ``O(T³ n² m)`` of forming ``Gᵀ Q G``;
+:func:`rollout_states` gives the states of a control sequence.
+
+:class:`Trajectory` holds the batched torch linear maps ``U ↦ x`` (:meth:`Trajectory.roll`), its
+adjoint ``v ↦ Gᵀ v`` (:meth:`Trajectory.adj`) and the costate recursion
+(:meth:`Trajectory.costates`) that the backward of ``box_lq`` uses.  For time-invariant ``A, B``
+the maps are Toeplitz/Hankel products with ``P_j = A^j B`` (computed by doubling, no Python loop
+over T); otherwise T-step recursions.
 
 Shapes (``NB ∈ {1, N}``, ``TB ∈ {1, T}`` broadcast): ``x0 [N, n]``; ``A [NB, TB, n, n]``;
 ``B [NB, TB, n, m]``; ``f [NB, TB, n]`` or None; ``C [NB, TB, n+m, n+m]`` (symmetric);
@@ -31,9 +33,11 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
+
+from kcpo_gym.control import _qp_kernels
 
 
 def _at(X: Tensor, t: int) -> Tensor:
@@ -41,24 +45,16 @@ def _at(X: Tensor, t: int) -> Tensor:
     return X[:, 0] if X.shape[1] == 1 else X[:, t]
 
 
-def _tslice(X: Tensor, start: int, stop: int) -> Tensor:
-    return X if X.shape[1] == 1 else X[:, start:stop]
-
-
 @lru_cache(maxsize=64)
-def _shift_roll(T: int, m: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """0/1 ``[T·m, (T+1)·T·m]``: ``U_flat @ S`` lays out ``u_{t-1-j}`` at ``(t, j, b)``.
-
-    Row ``t`` of the result multiplies ``[P_0; …; P_{T-1}]`` to give ``x_t − x̄_t`` (zero for
-    ``t = 0`` and wherever ``j ≥ t``), so the state map is one matmul without slicing.
-    """
-    t = torch.arange(-1, T).view(T + 1, 1, 1, 1, 1)
-    j = torch.arange(T).view(1, T, 1, 1, 1)
-    b = torch.arange(m).view(1, 1, m, 1, 1)
-    s = torch.arange(T).view(1, 1, 1, T, 1)
-    bb = torch.arange(m).view(1, 1, 1, 1, m)
-    S = ((s == t - j) & (b == bb)).to(dtype).reshape((T + 1) * T * m, T * m)
-    return S.T.contiguous().to(device)
+def _roll_index(T: int, m: int, device: torch.device) -> Tensor:
+    """Index ``[(T+1)·T·m]`` into ``[U_flat | 0]``: position ``(t, j, b)`` takes ``u_{t-1-j}[b]``
+    (the zero slot ``T·m`` where ``j ≥ t``), so that row ``t`` times ``[P_0; …; P_{T-1}]`` is
+    ``x_t − x̄_t`` and the state map is one gather and one matmul."""
+    t = torch.arange(T + 1).view(T + 1, 1, 1)
+    j = torch.arange(T).view(1, T, 1)
+    b = torch.arange(m).view(1, 1, m)
+    idx = torch.where(j < t, (t - 1 - j) * m + b, torch.full_like(t - j + b, T * m))
+    return idx.reshape(-1).to(device)
 
 
 @lru_cache(maxsize=64)
@@ -68,20 +64,6 @@ def _shift_adj(T: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     k = torch.arange(T).view(1, T, 1)
     s = torch.arange(T).view(1, 1, T)
     return (k == s + j).to(dtype).reshape(T * T, T).to(device)
-
-
-@lru_cache(maxsize=64)
-def _h_index_invariant(T: int, m: int, device: torch.device) -> Tensor:
-    """Gather map for H from ``KP [(T-1)m, (T-1)m]`` (diagonal blocks map to 0, filled later)."""
-    t = torch.arange(T).view(T, 1, 1, 1)
-    a = torch.arange(m).view(1, m, 1, 1)
-    s = torch.arange(T).view(1, 1, T, 1)
-    b = torch.arange(m).view(1, 1, 1, m)
-    w = (T - 1) * m
-    low = ((t - 1) * m + a) * w + (t - 1 - s) * m + b
-    up = ((s - 1) * m + b) * w + (s - 1 - t) * m + a
-    idx = torch.where(t > s, low, torch.where(t < s, up, torch.zeros_like(low)))
-    return idx.reshape(T * m * T * m).to(device)
 
 
 class Trajectory:
@@ -143,7 +125,7 @@ class Trajectory:
         # Layouts for the Toeplitz (roll) and Hankel (adj) products.
         self._Pt = self.P.transpose(-1, -2).reshape(N, T * m, n)  # rows (j, b): P_jᵀ
         self._Pbj = pw[:, :, :T, :m].permute(0, 3, 2, 1).reshape(N, m * T, n)  # rows (b, j)
-        self._Sr = _shift_roll(T, m, x0.dtype, x0.device)
+        self._ridx = _roll_index(T, m, x0.device)
         self._Sa = _shift_adj(T, x0.dtype, x0.device)
 
     # -- time-varying A or B --------------------------------------------------------------
@@ -177,7 +159,8 @@ class Trajectory:
         N, n, m, T = self.N, self.n, self.m, self.T
         if self.invariant:
             Pt = self._Pt.detach() if detach_maps else self._Pt
-            Ug = (U.reshape(N, T * m) @ self._Sr).view(N, T + 1, T * m)  # u_{t-1-j} at (t, j)
+            Upad = torch.cat([U.reshape(N, T * m), U.new_zeros(N, 1)], 1)
+            Ug = torch.gather(Upad, 1, self._ridx.expand(N, -1)).view(N, T + 1, T * m)
             return torch.bmm(Ug, Pt)  # Σ_j P_j u_{t-1-j}
         rows = [r.detach() for r in self.rows] if detach_maps else self.rows
         dxs = [
@@ -206,96 +189,63 @@ class Trajectory:
                 ).squeeze(-1)
         return torch.stack(ys, 1)
 
+    def costates(self, v: Tensor) -> Tensor:
+        """Costates ``λ_T = v_T``, ``λ_t = v_t + A_tᵀ λ_{t+1}``: ``v, λ [N, T+1, n, r]``."""
+        N, n, T = self.N, self.n, self.T
+        lam = v[:, T]
+        out = [lam] * (T + 1)
+        for t in range(T - 1, -1, -1):
+            lam = torch.baddbmm(v[:, t], _at(self.A, t).expand(N, n, n).transpose(-1, -2), lam)
+            out[t] = lam
+        return torch.stack(out, 1)
 
-def cost_gradient(
-    traj: Trajectory,
-    U: Tensor | None,
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().to("cpu", torch.float64).contiguous().numpy()
+
+
+def condensed_qp(
+    x0: Tensor,
+    A: Tensor,
+    B: Tensor,
+    f: Tensor | None,
     C: Tensor,
     c: Tensor,
     Cf: Tensor,
     cf: Tensor,
-    x: Tensor | None = None,
-) -> Tensor:
-    """``∇_U J`` at ``U [N, T, m]`` (None: zero controls) → ``[N, T, m]`` (differentiable).
+    T: int,
+) -> tuple[Tensor, Tensor]:
+    """``H [N, Tm, Tm]`` and ``q = ∇J(0) [N, Tm]`` of the condensed box QP (no autograd).
 
-    ``x``: the states of ``U`` if already rolled out.
+    Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed per element
+    by the compiled :func:`kcpo_gym.control._qp_kernels.condense` (a ``T``-step backward sweep
+    ``W_t = Q_t + A_tᵀ W_{t+1} A_t`` and the blocks ``K_t A^{t-s-1} B``),
+    ``O(T n² (n+m) + T² n m²)`` per element.
     """
-    N, n, m, T = traj.N, traj.n, traj.m, traj.T
-    if x is None:
-        x = traj.roll(U)
-    u = U if U is not None else x.new_zeros(N, T, m)
-    tau = torch.cat([x[:, :T], u], -1)  # [N, T, n+m]
-    if C.shape[1] == 1:
-        lt = torch.bmm(tau, C[:, 0].expand(N, n + m, n + m))  # C symmetric: τ C = (C τ)ᵀ
-    else:
-        lt = (C @ tau.unsqueeze(-1)).squeeze(-1)
-    lt = lt + _tslice(c, 0, T)
-    lf = torch.bmm(Cf.expand(N, n, n), x[:, T].unsqueeze(-1)).squeeze(-1) + cf
-    v = torch.cat([lt[:, 1:, :n], lf.unsqueeze(1)], 1)
-    return lt[..., n:] + traj.adj(v)
+    N, n = x0.shape
+    m = B.shape[-1]
+    fz = f if f is not None else x0.new_zeros(1, 1, n)
+    H = np.empty((T * m, T * m, N))
+    q = np.empty((T * m, N))
+    _qp_kernels.condense(
+        _batch_last(x0, N, 1), _batch_last(A, N, 2), _batch_last(B, N, 2), _batch_last(fz, N, 2),
+        _batch_last(C, N, 2), _batch_last(c, N, 2), _batch_last(Cf, N, 1), _batch_last(cf, N, 1),
+        H, q,
+    )
+    Hf = np.ascontiguousarray(H.transpose(2, 0, 1))
+    return torch.from_numpy(Hf).to(x0.device), torch.from_numpy(q.T.copy()).to(x0.device)
 
 
-def hessian(traj: Trajectory, C: Tensor, Cf: Tensor) -> Tensor:
-    """Condensed Hessian ``H [N, Tm, Tm]`` (call under ``torch.no_grad``)."""
-    N, n, m, T = traj.N, traj.n, traj.m, traj.T
-    A, B = traj.A, traj.B
-    Q = C[..., :n, :n]
-    SR = C[..., n:, :]  # [S_t | R_t]
-    NB, TB = max(A.shape[0], B.shape[0]), max(A.shape[1], B.shape[1])
-    AB = torch.cat([A.expand(NB, TB, n, n), B.expand(NB, TB, n, m)], -1)
-    if traj.invariant:
-        # Time-invariant A: recursion on Y_t = W_t [A | B], one batched matmul per step, since
-        # Y_t = Q_t [A | B] + (W_{t+1} A)ᵀ [A² | AB] (W symmetric), W_{t+1} A = Y_{t+1}[:, :, :n].
-        AB0 = AB[:, 0].expand(N, n, n + m).contiguous()
-        A0 = AB0[..., :n]
-        A2AB = torch.bmm(A0, AB0)  # [A² | AB]
-        Y = torch.bmm(Cf.expand(N, n, n), AB0)  # Y_T
-        if Q.shape[1] == 1:
-            QAB0 = (Q[:, 0] @ AB0).expand(N, n, n + m)
-            QAB = lambda t: QAB0  # noqa: E731
-        else:
-            QABs = Q @ AB0.unsqueeze(1)  # [N, T, n, n+m]
-            QAB = lambda t: QABs[:, t]  # noqa: E731
-        WB: list[Tensor] = [Y] * T
-        WB[T - 1] = Y[..., n:]
-        for t in range(T - 1, 0, -1):  # Y holds Y_{t+1}; compute Y_t
-            Y = torch.baddbmm(QAB(t), Y[..., :n].transpose(-1, -2), A2AB)
-            WB[t - 1] = Y[..., n:]
-    else:
-        ABt = lambda t: _at(AB, t).expand(N, n, n + m)  # noqa: E731
-        Att = lambda t: _at(A, t).transpose(-1, -2).expand(N, n, n)  # noqa: E731
-        # Backward recursion W_t = Q_t + A_tᵀ W_{t+1} A_t, keeping W_{t+1} B_t (2 bmm per step).
-        W = Cf.expand(N, n, n)
-        WB = [W] * T
-        for t in range(T - 1, -1, -1):
-            Y = torch.bmm(W, ABt(t))  # [W A_t | W B_t]
-            WB[t] = Y[..., n:]
-            if t > 0:
-                W = torch.bmm(Att(t), Y[..., :n]) + _at(Q, t)
-    if traj.invariant:
-        # [K_t | D_t]ᵀ = [A | B]ᵀ W_{t+1} B + [S_t | R_t]ᵀ, all t in one matmul with the columns
-        # (t, a) of [W_1 B | … | W_T B].
-        KDt = torch.bmm(AB0.transpose(-1, -2), torch.cat(WB, -1)).view(N, n + m, T, m)
-        KDt = KDt + _tslice(SR, 0, T).permute(0, 3, 1, 2)  # [N, n+m, T, m]
-        if T > 1:
-            K = KDt[:, :n, 1:].reshape(N, n, (T - 1) * m).transpose(-1, -2)  # rows (t-1, a)
-            Pc = traj.P[:, : T - 1].permute(0, 2, 1, 3).reshape(N, n, (T - 1) * m)
-            KP = torch.bmm(K, Pc)  # [(t-1, a), (j, b)] = K_t A^j B
-            idx = _h_index_invariant(T, m, KP.device)
-            H = torch.gather(KP.reshape(N, -1), 1, idx.expand(N, idx.numel()))
-            H = H.view(N, T * m, T * m)
-        else:
-            H = KDt.new_zeros(N, m, m)
-        D = KDt[:, n:].permute(0, 3, 1, 2)  # [N, a, b, T] = D_t[a, b]
-    else:
-        BW = torch.stack(WB, 1).transpose(-1, -2)  # [N, T, m, n] = B_tᵀ W_{t+1}
-        KD = BW @ AB.expand(N, T, n, n + m) + _tslice(SR, 0, T)  # [K_t | D_t]
-        Hrows = [KD.new_zeros(N, m, T * m)]
-        for t in range(1, T):
-            Hrows.append(F.pad(torch.bmm(KD[:, t, :, :n], traj.rows[t - 1]), (0, (T - t) * m)))
-        Hl = torch.stack(Hrows, 1).reshape(N, T * m, T * m)
-        H = Hl + Hl.transpose(-1, -2)
-        D = KD[..., n:].permute(0, 2, 3, 1)
-    Hd = H.view(N, T, m, T, m).diagonal(0, 1, 3)  # [N, m, m, T] view of the diagonal blocks
-    Hd.copy_(0.5 * (D + D.transpose(1, 2)))
-    return H
+def _batch_last(t: Tensor, N: int, lead: int) -> np.ndarray:
+    """``[NB, *rest]`` (``NB ∈ {1, N}``) → C-contiguous float64 ``[*rest, N]``."""
+    a = t.detach().to("cpu", torch.float64).expand(N, *t.shape[1:]).numpy()
+    return np.ascontiguousarray(np.moveaxis(a, 0, -1))
+
+
+def rollout_states(x0: Tensor, A: Tensor, B: Tensor, f: Tensor | None, U: Tensor) -> Tensor:
+    """States ``x [N, T+1, n]`` of controls ``U [N, T, m]`` (compiled, no autograd)."""
+    N, n = x0.shape
+    fz = f if f is not None else x0.new_zeros(1, 1, n)
+    x = np.empty((N, U.shape[1] + 1, n))
+    _qp_kernels.rollout(_np(x0), _np(A), _np(B), _np(fz), _np(U), x)
+    return torch.from_numpy(x).to(x0.device)

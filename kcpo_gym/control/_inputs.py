@@ -57,11 +57,23 @@ def check_finite(name: str, t: Tensor) -> None:
         raise ValueError(f"{name} contains NaN or inf")
 
 
+_NUMPY_OK = (torch.float32, torch.float64)
+
+
 def check_all_finite(named: dict[str, Tensor | None]) -> None:
-    """One fused check over all inputs; on failure, name the first offending argument."""
-    ts = [t.detach().reshape(-1).to(torch.float64) for t in named.values() if t is not None]
-    if ts and bool(torch.isfinite(torch.cat(ts)).all()):
-        return
+    """Check all inputs for NaN/inf; on failure, name the first offending argument.
+
+    CPU float32/float64 tensors are checked through numpy views (a few µs each, against tens of
+    µs for the torch reduction); others with one fused torch check.
+    """
+    ts = [t.detach() for t in named.values() if t is not None]
+    if all(t.device.type == "cpu" and t.dtype in _NUMPY_OK for t in ts):
+        if all(np.isfinite(t.numpy()).all() for t in ts):
+            return
+    elif ts:
+        flat = torch.cat([t.reshape(-1).to(torch.float64) for t in ts])
+        if bool(torch.isfinite(flat).all()):
+            return
     for k, t in named.items():
         if t is not None:
             check_finite(k, t)

@@ -54,8 +54,8 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _inputs as inp
-from kcpo_gym.control._condense import Trajectory, cost_gradient, hessian
-from kcpo_gym.control.boxqp import ImplicitCorrection, solve_box_qp
+from kcpo_gym.control._condense import Trajectory, condensed_qp, rollout_states
+from kcpo_gym.control.boxqp import free_solve, solve_box_qp
 
 __all__ = ["box_lq", "BoxLQResult"]
 
@@ -272,20 +272,37 @@ def box_lq(
         TypeError: non-numeric inputs.
     """
     p = parse_lq_args(x0, A, B, C, c, u_lower, u_upper, f, C_final, c_final, horizon)
-    N, T, m = p["N"], p["T"], p["m"]
-    Cr, cr, Cf, cf = p["C"], p["c"], p["Cf"], p["cf"]
-    lo = p["lo"]
-    hi = p["hi"]
+    args = (p["x0"], p["A"], p["B"], p["f"], p["C"], p["c"], p["Cf"], p["cf"], p["lo"], p["hi"])
     need_grad = torch.is_grad_enabled() and any(
-        isinstance(t, Tensor) and t.requires_grad
-        for t in (p["x0"], p["A"], p["B"], p["f"], Cr, cr, Cf, cf, lo, hi)
+        isinstance(t, Tensor) and t.requires_grad for t in args
     )
-    # Differentiable linear maps U -> x and their adjoint (cheap: O(T) vector work).
-    with torch.set_grad_enabled(need_grad):
-        traj = Trajectory(p["x0"], p["A"], p["B"], p["f"], T)
+    if need_grad:
+        x, U, conv, kkt, active = _BoxLQFunction.apply(*args)
+    else:
+        x, U, conv, kkt, active = _solve(*args)[:5]
+    N = p["N"]
+    if not bool(conv.all()):
+        warnings.warn(
+            f"box_lq: {int((~conv).sum())} of {N} elements did not converge (flagged in "
+            "`converged`; they hold the best feasible iterate and get zero gradient)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    dt = p["dtype"]
+    return BoxLQResult(
+        x=x.to(dt), u=U.to(dt), converged=conv, kkt_residual=kkt.to(dt), active=active
+    )
+
+
+def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi):
+    """Forward solve on canonical float64 inputs (see :func:`parse_lq_args`), no autograd.
+
+    Returns ``(x [N,T+1,n], U [N,T,m], converged [N], kkt [N], active [N,T,m], at_lo, at_hi,
+    H, L)``.
+    """
+    N, T, m = lo.shape
     with torch.no_grad():
-        q = cost_gradient(traj, None, Cr, cr, Cf, cf).reshape(N, T * m)
-        H = hessian(traj, Cr, Cf)
+        H, q = condensed_qp(x0, A, B, f, C, c, Cf, cf, T)
         try:
             u, at_lo, at_hi, conv, kkt, L = solve_box_qp(
                 H, q, lo.reshape(N, T * m), hi.reshape(N, T * m)
@@ -295,32 +312,124 @@ def box_lq(
                 f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
                 "C_final must be positive semidefinite"
             ) from None
-    U = u.view(N, T, m)
-    at_lo = at_lo.view(N, T, m)
-    at_hi = at_hi.view(N, T, m)
-    active = at_lo | at_hi
-    if need_grad:
-        # Implicit differentiation: U_sub = bound on the active set (differentiable in the
-        # bounds), u* elsewhere; the zero-valued correction carries -H_FF⁻¹ ∂(∇_F J).
-        ok = conv.view(N, 1, 1)
-        Usub = torch.where(ok & at_lo, lo, torch.where(ok & at_hi, hi, U))
-        xs = traj.roll(Usub)
-        g = cost_gradient(traj, Usub, Cr, cr, Cf, cf, x=xs).reshape(N, T * m)
-        corr = ImplicitCorrection.apply(g, H, L, active.reshape(N, T * m), conv).view(N, T, m)
-        U = _ContiguousGrad.apply(Usub + corr)
-        # States of U = Usub + corr: the correction is zero-valued, so the maps need no gradient
-        # through G·corr (only corr does).
-        x = _ContiguousGrad.apply(xs + traj.response(corr, detach_maps=True))
+        U = u.view(N, T, m)
+        at_lo = at_lo.view(N, T, m)
+        at_hi = at_hi.view(N, T, m)
+        x = rollout_states(x0, A, B, f, U)
+    return x, U, conv, kkt, at_lo | at_hi, at_lo, at_hi, H, L
+
+
+def _sum_to(g: Tensor, shape: torch.Size) -> Tensor:
+    """Sum the broadcast (size-1 in ``shape``) leading dims of ``g`` away."""
+    dims = [i for i, (a, b) in enumerate(zip(g.shape, shape)) if b == 1 and a != 1]
+    return g.sum(dims, keepdim=True) if dims else g
+
+
+class _BoxLQFunction(torch.autograd.Function):
+    """``(x, u) = box_lq(θ)`` with the implicit-differentiation backward of the whole layer.
+
+    Inputs are the canonical float64 tensors of :func:`parse_lq_args` (``f`` may be None).  For
+    output cotangents ``(x̄, ū)`` the backward solves the sensitivity LQ problem at the solution
+    with the active set fixed, ``min ½ Σ wτᵀ C wτ + ūᵀ w_u + x̄ᵀ w_x`` s.t. ``w_x₀ = 0``,
+    ``w_x,t+1 = A w_x,t + B w_u,t``, ``w_u = 0`` on the active set (one free-set solve with the
+    saved Cholesky factor of the condensed Hessian), takes its costates ``w_λ`` and the forward
+    costates ``λ`` (``λ_T = C_f x_T + c_f``, ``λ_t = ∂J/∂x_t + A_tᵀ λ_{t+1}``), and returns the
+    derivatives of the Lagrangian in the direction ``w``:
+    ``∂C_t = ½(wτ_t τ_tᵀ + τ_t wτ_tᵀ)``, ``∂c_t = wτ_t``, ``∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ``,
+    ``∂B_t = λ_{t+1} w_u,tᵀ + w_λ,t+1 u_tᵀ``, ``∂f_t = w_λ,t+1``, ``∂x₀ = w_λ,0``, and for an
+    active control the multiplier of the sensitivity problem goes to the bound it sits on.
+    Unconverged elements get zero for every input.
+    """
+
+    @staticmethod
+    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi):  # type: ignore[override]
+        x, U, conv, kkt, active, at_lo, at_hi, H, L = _solve(x0, A, B, f, C, c, Cf, cf, lo, hi)
+        ctx.save_for_backward(x0, A, B, f, C, c, Cf, cf)
+        ctx.H, ctx.L = H, L
+        ctx.sol = (x, U, conv, active, at_lo, at_hi)
+        ctx.shapes = [t.shape if t is not None else None for t in (x0, A, B, f, C, c, Cf, cf)]
+        ctx.mark_non_differentiable(conv, kkt, active)
+        return x, U, conv, kkt, active
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gx, gU, _gc, _gk, _ga):  # type: ignore[override]
+        x0, A, B, f, C, c, Cf, cf = ctx.saved_tensors
+        x, U, conv, active, at_lo, at_hi = ctx.sol
+        sh, need = ctx.shapes, ctx.needs_input_grad
+        N, T, m = U.shape
+        n = x.shape[-1]
+        traj = Trajectory(x0, A, B, f, T)
+        ok = conv.to(x.dtype).view(N, 1, 1)
+        # (Products also make stride-0 cotangents such as those of x.sum() contiguous, on which
+        # batched matmul would fall back to a loop over matrices.)
+        gx = x.new_zeros(N, T + 1, n) if gx is None else gx * ok
+        gU = U.new_zeros(N, T, m) if gU is None else gU * ok
+        # Sensitivity problem: w_u = −H_FF⁻¹ (ū + Gᵀ x̄)_F, zero on the active set.
+        gtot = (gU + traj.adj(gx[:, 1:])).reshape(N, T * m)
+        wu = -free_solve(ctx.H, ctx.L, gtot, active.reshape(N, T * m)).view(N, T, m)
+        wx = traj.response(wu)  # [N, T+1, n], wx[:, 0] = 0
+        # τ_t = (x_t, u_t) of the solution and of w, t < T, stacked on the last axis.
+        tau = torch.stack([torch.cat([x[:, :T], U], -1), torch.cat([wx[:, :T], wu], -1)], -1)
+        if C.shape[1] == 1:  # shared over time: one bmm over (t, k)
+            Ctau = torch.bmm(C[:, 0].expand(N, n + m, n + m),
+                             tau.permute(0, 2, 1, 3).reshape(N, n + m, 2 * T))
+            Ctau = Ctau.view(N, n + m, T, 2).transpose(1, 2)  # [N, T, n+m, 2] (C symmetric)
+        else:
+            Ctau = C.expand(N, T, n + m, n + m) @ tau
+        xT = torch.stack([x[:, T], wx[:, T]], -1)  # [N, n, 2]
+        CfxT = torch.bmm(Cf.expand(N, n, n), xT)
+        # ∂J/∂x_t of the problem (col 0) and of the sensitivity objective (col 1), t = 0..T.
+        v = torch.cat([Ctau[:, :, :n], CfxT.unsqueeze(1)], 1)
+        v[..., 0] += torch.cat([c[..., :n].expand(N, T, n), cf.expand(N, n).unsqueeze(1)], 1)
+        v[..., 1] += gx
+        lam = traj.costates(v)  # [N, T+1, n, 2]: (λ, w_λ)
+        lam1 = lam[:, 1:]  # at t+1 for t < T
+        grads: list[Tensor | None] = [None] * 10
+        if need[0]:
+            grads[0] = _sum_to(lam[:, 0, :, 1], sh[0])
+        if need[1]:  # ∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ
+            grads[1] = _outer(lam1, torch.stack([wx[:, :T], x[:, :T]], -1), sh[1])
+        if need[2]:  # ∂B_t = λ_{t+1} w_u,tᵀ + w_λ,t+1 u_tᵀ
+            grads[2] = _outer(lam1, torch.stack([wu, U], -1), sh[2])
+        if need[3]:  # ∂f_t = w_λ,t+1
+            grads[3] = _sum_time(lam1[..., 1], sh[3])
+        if need[4]:  # ∂C_t = ½(wτ τᵀ + τ wτᵀ)
+            g = _outer(tau[..., 1:], tau[..., :1], sh[4])
+            grads[4] = 0.5 * (g + g.transpose(-1, -2))
+        if need[5]:
+            grads[5] = _sum_time(tau[..., 1], sh[5])
+        if need[6]:
+            g = wx[:, T].unsqueeze(-1) * x[:, T].unsqueeze(-2)
+            grads[6] = _sum_to(0.5 * (g + g.transpose(-1, -2)), sh[6])
+        if need[7]:
+            grads[7] = _sum_to(wx[:, T], sh[7])
+        if need[8] or need[9]:
+            # Multipliers of the sensitivity problem on the active controls, (H w + ū + Gᵀx̄)_A.
+            Bt = B.expand(N, T, n, m).transpose(-1, -2)
+            r = Ctau[:, :, n:, 1] + gU + (Bt @ lam1[..., 1:]).squeeze(-1)
+            grads[8] = r * at_lo.to(r.dtype) if need[8] else None
+            grads[9] = r * at_hi.to(r.dtype) if need[9] else None
+        return tuple(grads)
+
+
+def _sum_time(g: Tensor, shape: torch.Size) -> Tensor:
+    """``g [N, T, ...]`` reduced to a canonical ``[NB, TB, ...]`` shape."""
+    if shape[1] == 1:
+        g = g.sum(1, keepdim=True)
+    return _sum_to(g, shape)
+
+
+def _outer(a: Tensor, b: Tensor, shape: torch.Size) -> Tensor:
+    """``Σ_k a[..., k] ⊗ b[..., k]`` for ``a [N, T, p, k]``, ``b [N, T, q, k]``, reduced to
+    the canonical ``[NB, TB, p, q]`` shape (shared over time: one matmul over ``(t, k)``)."""
+    N, T, p, k = a.shape
+    q = b.shape[2]
+    if shape[1] == 1:
+        g = torch.bmm(
+            a.transpose(1, 2).reshape(N, p, T * k).contiguous(),
+            b.permute(0, 1, 3, 2).reshape(N, T * k, q).contiguous(),
+        ).unsqueeze(1)
     else:
-        x = traj.roll(U)
-    dt = p["dtype"]
-    if not bool(conv.all()):
-        warnings.warn(
-            f"box_lq: {int((~conv).sum())} of {N} elements did not converge (flagged in "
-            "`converged`; they hold the best feasible iterate and get zero gradient)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    return BoxLQResult(
-        x=x.to(dt), u=U.to(dt), converged=conv, kkt_residual=kkt.to(dt), active=active
-    )
+        g = a @ b.transpose(-1, -2)
+    return _sum_to(g, shape)

@@ -1,0 +1,527 @@
+"""Compiled per-element kernels of the exact batched box QP (numba, CPU, float64).
+
+``min ½ uᵀ H u + qᵀ u  s.t. lo ≤ u ≤ hi`` for ``H [N, M, M]`` symmetric positive definite.
+Each kernel is one compiled loop over the batch; inside an element everything is small dense
+linear algebra on ``M = T·m ≤ a few hundred`` variables.  Compiled code is used here because the
+active-set iterations are a few dozen tiny operations per element, which as batched torch ops
+cost their dispatch overhead (≈10 µs each) many times over; the flops are negligible.
+
+Conventions: ``L`` is the lower Cholesky factor of ``H`` (row-major, from LAPACK); ``state`` is
+``int8``, ``+1`` at the upper bound, ``−1`` at the lower bound, ``0`` free.  The algorithm and the
+tolerances are documented in :mod:`kcpo_gym.control.boxqp`, which calls these kernels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Reassociation and fused multiply-add let LLVM vectorise the dot products; NaN/inf semantics are
+# kept (no "nnan"/"ninf"), since the kernels test for them.
+_FAST = {"reassoc", "contract"}
+_SCHUR_MAX = 8  # forward: Schur complement (cached columns of H⁻¹) up to this many actives
+_SCHUR_MAX_BWD = 3  # backward: beyond this a Cholesky of the free block is cheaper
+
+
+@njit(cache=True, fastmath=_FAST)
+def _chol(A, L, idx, f):  # pragma: no cover - compiled
+    """Lower Cholesky of ``A[idx[:f]][:, idx[:f]]`` into ``L[:f, :f]``; False if not PD."""
+    for i in range(f):
+        ii = idx[i]
+        for j in range(i + 1):
+            s = A[ii, idx[j]]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@njit(cache=True, fastmath=_FAST)
+def _chol_solve(L, b, x, f):  # pragma: no cover - compiled
+    """``x[:f] = (L Lᵀ)⁻¹ b[:f]`` with ``L [:f, :f]`` lower."""
+    for i in range(f):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    # Lᵀ x = y column by column: row i of L is contiguous (an axpy, not a strided dot).
+    for i in range(f - 1, -1, -1):
+        xi = x[i] / L[i, i]
+        x[i] = xi
+        for k in range(i):
+            x[k] -= xi * L[i, k]
+
+
+@njit(cache=True, fastmath=_FAST)
+def _free_block_solve(H, q, b, st, u, lam, idx, Lf, rhs, y):  # pragma: no cover - compiled
+    """``u`` minimising ½uᵀHu + qᵀu with ``u_A = b_A`` by a Cholesky of ``H_FF``; ``lam`` the
+    multipliers ``−(Hu + q)`` on ``A`` (0 on ``F``).  False if ``H_FF`` is not PD."""
+    M = q.shape[0]
+    f = 0
+    for i in range(M):
+        if st[i] == 0:
+            idx[f] = i
+            f += 1
+        else:
+            u[i] = b[i]
+    for a in range(f):
+        i = idx[a]
+        s = -q[i]
+        for j in range(M):
+            if st[j] != 0:
+                s -= H[i, j] * b[j]
+        rhs[a] = s
+    if f > 0:
+        if not _chol(H, Lf, idx, f):
+            return False
+        _chol_solve(Lf, rhs, y, f)
+        for a in range(f):
+            u[idx[a]] = y[a]
+    for i in range(M):
+        if st[i] == 0:
+            lam[i] = 0.0
+        else:
+            s = q[i]
+            for j in range(M):
+                s += H[i, j] * u[j]
+            lam[i] = -s
+    return True
+
+
+@njit(cache=True, fastmath=_FAST)
+def _hinv_column(L, j, Z, have, M):  # pragma: no cover - compiled
+    """Column ``j`` of ``H⁻¹`` into row ``Z[j]`` (``H⁻¹`` is symmetric; once per ``j``, ``have``
+    marks the computed ones)."""
+    if have[j]:
+        return
+    y = Z[j]
+    for i in range(j):
+        y[i] = 0.0
+    y[j] = 1.0 / L[j, j]
+    for i in range(j + 1, M):
+        s = 0.0
+        for k in range(j, i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(M - 1, -1, -1):
+        yi = y[i] / L[i, i]
+        y[i] = yi
+        for k in range(i):
+            y[k] -= yi * L[i, k]
+    have[j] = True
+
+
+@njit(cache=True, fastmath=_FAST)
+def _kkt(H, q, lo, hi, u):  # pragma: no cover - compiled
+    """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/H_ii, lo_i, hi_i)|``, ``g = Hu + q``."""
+    M = q.shape[0]
+    r = 0.0
+    for i in range(M):
+        g = q[i]
+        for j in range(M):
+            g += H[i, j] * u[j]
+        d = abs(u[i] - min(max(u[i] - g / H[i, i], lo[i]), hi[i]))
+        if d != d:
+            return np.nan
+        r = max(r, d)
+    return r
+
+
+@njit(cache=True, fastmath=_FAST)
+def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
+    """Tie rule: clip, then controls within ``tol`` of a bound are put on it (state ±1)."""
+    for i in range(u.shape[0]):
+        v = min(max(u[i], lo[i]), hi[i])
+        if v <= lo[i] + tol:
+            u[i] = lo[i]
+            st[i] = -1
+        elif v >= hi[i] - tol:
+            u[i] = hi[i]
+            st[i] = 1
+        else:
+            u[i] = v
+            st[i] = 0
+
+
+@njit(cache=True, fastmath=_FAST)
+def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pragma: no cover
+    """Primal-dual active set per element, then snap, verify and polish.
+
+    Writes ``u_out [N, M]``, ``st_out [N, M]`` (tie rule applied) and ``kkt_out [N]``.
+    """
+    N, M = q.shape
+    u0 = np.empty(M)
+    u = np.empty(M)
+    lam = np.empty(M)
+    b = np.empty(M)
+    st = np.zeros(M, np.int8)
+    new = np.zeros(M, np.int8)
+    Z = np.empty((M, M))
+    have = np.zeros(M, np.bool_)
+    act = np.empty(M, np.int64)
+    S = np.empty((_SCHUR_MAX, _SCHUR_MAX))
+    Ls = np.empty((_SCHUR_MAX, _SCHUR_MAX))
+    r = np.empty(max(M, _SCHUR_MAX))
+    nu = np.empty(max(M, _SCHUR_MAX))
+    kidx = np.arange(_SCHUR_MAX)
+    idx = np.empty(M, np.int64)
+    Lf = np.empty((M, M))
+    rhs = np.empty(M)
+    y = np.empty(M)
+    for e in range(N):
+        He, Le, qe, le, he = H[e], L[e], q[e], lo[e], hi[e]
+        for i in range(M):
+            r[i] = -qe[i]
+        _chol_solve(Le, r, u0, M)
+        nact = 0
+        for i in range(M):
+            st[i] = 1 if u0[i] > he[i] else (-1 if u0[i] < le[i] else 0)
+            nact += st[i] != 0
+            u[i] = u0[i]
+        have[:] = False
+        it = 0
+        while nact > 0 and it < max_iter:
+            it += 1
+            k = 0
+            for i in range(M):
+                b[i] = he[i] if st[i] > 0 else le[i]
+                if st[i] != 0:
+                    act[k] = i
+                    k += 1
+            if k <= _SCHUR_MAX:
+                # u = u0 − H⁻¹E_A ν with (E_Aᵀ H⁻¹ E_A) ν = (u0 − b)_A; λ = E_A ν.
+                for a in range(k):
+                    _hinv_column(Le, act[a], Z, have, M)
+                for a in range(k):
+                    r[a] = u0[act[a]] - b[act[a]]
+                    for c in range(k):
+                        S[a, c] = Z[act[a], act[c]]
+                if not _chol(S, Ls, kidx, k):
+                    break
+                _chol_solve(Ls, r, nu, k)
+                for i in range(M):
+                    u[i] = u0[i]
+                    lam[i] = 0.0
+                for a in range(k):
+                    za, na = Z[act[a]], nu[a]
+                    for i in range(M):
+                        u[i] -= za[i] * na
+                for a in range(k):
+                    u[act[a]] = b[act[a]]
+                    lam[act[a]] = nu[a]
+            elif not _free_block_solve(He, qe, b, st, u, lam, idx, Lf, rhs, y):
+                break
+            # PDAS update with c = 1/H_ii: the predicted point u + λ/H_ii decides the set.
+            changed = False
+            nact = 0
+            for i in range(M):
+                p = u[i] + lam[i] / He[i, i]
+                new[i] = 1 if p > he[i] + tol_u else (-1 if p < le[i] - tol_u else 0)
+                changed |= new[i] != st[i]
+                nact += new[i] != 0
+                st[i] = new[i]
+            if not changed:
+                break
+        _snap(u, le, he, st, tol_u)
+        res = _kkt(He, qe, le, he, u)
+        if not res <= tol_kkt:
+            # Polish: one exact solve on the snapped active set.
+            for i in range(M):
+                b[i] = he[i] if st[i] > 0 else le[i]
+            if _free_block_solve(He, qe, b, st, y, lam, idx, Lf, rhs, r):
+                _snap(y, le, he, new, tol_u)
+                res2 = _kkt(He, qe, le, he, y)
+                if res2 <= tol_kkt or not res2 >= res:
+                    res = res2
+                    u[:] = y
+                    st[:] = new
+        for i in range(M):
+            u_out[e, i] = u[i]
+            st_out[e, i] = st[i]
+        kkt_out[e] = res
+
+
+@njit(cache=True, fastmath=_FAST)
+def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
+    """Tie rule and KKT residual for every element (after the projected-Newton fallback)."""
+    for e in range(q.shape[0]):
+        _snap(u[e], lo[e], hi[e], st[e], tol_u)
+        kkt[e] = _kkt(H[e], q[e], lo[e], hi[e], u[e])
+
+
+@njit(cache=True, fastmath=_FAST)
+def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover - compiled
+    """Projected Newton with an Armijo search along the projection arc (Bertsekas 1982), per
+    element, from ``u_io`` (overwritten with the result)."""
+    N, M = q.shape
+    g = np.empty(M)
+    d = np.empty(M)
+    cand = np.empty(M)
+    st = np.zeros(M, np.int8)
+    b = np.zeros(M)
+    lam = np.empty(M)
+    idx = np.empty(M, np.int64)
+    Lf = np.empty((M, M))
+    rhs = np.empty(M)
+    y = np.empty(M)
+    for e in range(N):
+        He, qe, le, he, u = H[e], q[e], lo[e], hi[e], u_io[e]
+        for i in range(M):
+            u[i] = min(max(u[i], le[i]), he[i])
+        for _ in range(max_iter):
+            res = _kkt(He, qe, le, he, u)
+            if res <= tol_kkt:
+                break
+            eps = min(res, 1e-3)
+            for i in range(M):
+                s = qe[i]
+                for j in range(M):
+                    s += He[i, j] * u[j]
+                g[i] = s
+                binding = (u[i] <= le[i] + eps and s > 0) or (u[i] >= he[i] - eps and s < 0)
+                st[i] = 1 if binding else 0
+            # Newton step on the free set, scaled gradient step on the ε-binding set (the
+            # projection then puts those controls exactly on their bound).
+            if not _free_block_solve(He, g, b, st, d, lam, idx, Lf, rhs, y):
+                break
+            for i in range(M):
+                if st[i] != 0:
+                    d[i] = -g[i] / He[i, i]
+            alpha = 1.0
+            for _k in range(40):
+                for i in range(M):
+                    cand[i] = min(max(u[i] + alpha * d[i], le[i]), he[i]) - u[i]
+                dJ = 0.0
+                lin = 0.0
+                for i in range(M):
+                    hs = 0.0
+                    for j in range(M):
+                        hs += He[i, j] * cand[j]
+                    dJ += cand[i] * (g[i] + 0.5 * hs)
+                    lin += cand[i] * g[i]
+                if dJ <= 1e-4 * lin:
+                    break
+                alpha *= 0.5
+            for i in range(M):
+                u[i] += cand[i]
+
+
+@njit(cache=True, fastmath=_FAST)
+def free_solve(H, L, rhs, act, out):  # pragma: no cover - compiled
+    """``out[e]`` with ``out_A = 0`` and ``H_FF out_F = rhs_F`` (``act [N, M]`` bool).
+
+    No active control: the factor ``L`` of ``H``; up to ``_SCHUR_MAX_BWD``: the Schur complement
+    on the active set through ``L``; more: a Cholesky of the free block.
+    """
+    N, M = rhs.shape
+    Z = np.empty((M, M))
+    have = np.zeros(M, np.bool_)
+    aidx = np.empty(M, np.int64)
+    kidx = np.arange(M)
+    S = np.empty((_SCHUR_MAX_BWD, _SCHUR_MAX_BWD))
+    Ls = np.empty((_SCHUR_MAX_BWD, _SCHUR_MAX_BWD))
+    r = np.empty(M)
+    z = np.empty(M)
+    nu = np.empty(M)
+    idx = np.empty(M, np.int64)
+    Lf = np.empty((M, M))
+    y = np.empty(M)
+    for e in range(N):
+        k = 0
+        for i in range(M):
+            if act[e, i]:
+                aidx[k] = i
+                k += 1
+        if k <= _SCHUR_MAX_BWD:
+            for i in range(M):
+                r[i] = 0.0 if act[e, i] else rhs[e, i]
+            _chol_solve(L[e], r, z, M)
+            if k > 0:
+                have[:] = False
+                for a in range(k):
+                    _hinv_column(L[e], aidx[a], Z, have, M)
+                    nu[a] = z[aidx[a]]
+                    for c in range(a + 1):
+                        S[a, c] = Z[aidx[a], aidx[c]]
+                        S[c, a] = S[a, c]
+                _chol(S, Ls, kidx, k)
+                _chol_solve(Ls, nu, y, k)
+                for a in range(k):
+                    za, ya = Z[aidx[a]], y[a]
+                    for i in range(M):
+                        z[i] -= za[i] * ya
+            for i in range(M):
+                out[e, i] = 0.0 if act[e, i] else z[i]
+        else:
+            f = 0
+            for i in range(M):
+                if not act[e, i]:
+                    idx[f] = i
+                    r[f] = rhs[e, i]
+                    f += 1
+                out[e, i] = 0.0
+            if f > 0:
+                _chol(H[e], Lf, idx, f)
+                _chol_solve(Lf, r, y, f)
+                for a in range(f):
+                    out[e, idx[a]] = y[a]
+
+
+# ---------------------------------------------------------------------------------------------
+# Condensing of the box-LQ problem and rollouts (broadcast inputs: leading dims NB ∈ {1, N},
+# TB ∈ {1, T} are indexed modulo their size, so nothing is expanded).
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, fastmath=_FAST)
+def condense(x0, A, B, f, C, c, Cf, cf, H, q):  # pragma: no cover - compiled
+    """Condensed box QP ``½UᵀHU + qᵀU`` of the box-LQ problem, batch-last layout.
+
+    All arrays have the batch as their **last** axis (so every inner loop is a contiguous
+    vector operation over the batch): ``x0 [n, N]``, ``A [TA, n, n, N]``, ``B [TB, n, m, N]``,
+    ``f [TF, n, N]``, ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``, ``Cf [n, n, N]``,
+    ``cf [n, N]`` (time axes of size 1 or T); writes ``H [Tm, Tm, N]`` and ``q = ∇J(0) [Tm, N]``.
+    With ``W_T = C_f``, ``W_t = Q_t + A_tᵀ W_{t+1} A_t``: ``H[t, t] = R_t + B_tᵀ W_{t+1} B_t``
+    and, for ``t > s``, ``H[t, s] = K_t A_{t-1}⋯A_{s+1} B_s`` with ``K_t = S_t + B_tᵀ W_{t+1}
+    A_t`` (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``); ``q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}`` with the
+    free response ``x̄`` and its costate ``λ̄``.
+    """
+    n, N = x0.shape
+    m = B.shape[2]
+    T = q.shape[0] // m
+    invariant = A.shape[0] == 1 and B.shape[0] == 1
+    xb = np.empty((T + 1, n, N))
+    W = np.empty((n, n, N))
+    WA = np.empty((n, n, N))
+    WB = np.empty((n, m, N))
+    lam = np.empty((n, N))
+    lnew = np.empty((n, N))
+    K = np.empty((T, m, n, N))
+    P = np.empty((max(T - 1, 1), n, m, N))
+    V = np.empty((n, m, N))
+    Vn = np.empty((n, m, N))
+    # Free response x̄ (U = 0).
+    xb[0] = x0
+    for t in range(T):
+        At = A[t % A.shape[0]]
+        ft = f[t % f.shape[0]]
+        for i in range(n):
+            xb[t + 1, i] = ft[i]
+            for k in range(n):
+                for e in range(N):
+                    xb[t + 1, i, e] += At[i, k, e] * xb[t, k, e]
+    # Backward sweep: W_{t+1}, the costate λ̄_{t+1} of the free response, blocks of H, q.
+    W[:] = Cf
+    lam[:] = cf
+    for i in range(n):
+        for k in range(n):
+            for e in range(N):
+                lam[i, e] += Cf[i, k, e] * xb[T, k, e]
+    for t in range(T - 1, -1, -1):
+        At = A[t % A.shape[0]]
+        Bt = B[t % B.shape[0]]
+        Ct = C[t % C.shape[0]]
+        ct = c[t % c.shape[0]]
+        WA[:] = 0.0
+        WB[:] = 0.0
+        for i in range(n):
+            for k in range(n):
+                for j in range(n):
+                    for e in range(N):
+                        WA[i, j, e] += W[i, k, e] * At[k, j, e]
+                for j in range(m):
+                    for e in range(N):
+                        WB[i, j, e] += W[i, k, e] * Bt[k, j, e]
+        r0 = t * m
+        for a in range(m):
+            for b in range(m):  # D_t = R_t + B_tᵀ W B_t
+                Hd = H[r0 + a, r0 + b]
+                Hd[:] = Ct[n + a, n + b]
+                for k in range(n):
+                    for e in range(N):
+                        Hd[e] += Bt[k, a, e] * WB[k, b, e]
+            for j in range(n):  # K_t = S_t + B_tᵀ W A_t
+                Kt = K[t, a, j]
+                Kt[:] = Ct[n + a, j]
+                for k in range(n):
+                    for e in range(N):
+                        Kt[e] += Bt[k, a, e] * WA[k, j, e]
+            qa = q[r0 + a]  # q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}
+            qa[:] = ct[n + a]
+            for k in range(n):
+                for e in range(N):
+                    qa[e] += Ct[n + a, k, e] * xb[t, k, e] + Bt[k, a, e] * lam[k, e]
+        if t > 0:
+            for i in range(n):  # λ̄_t = Q_t x̄_t + c_x + A_tᵀ λ̄_{t+1}
+                lnew[i] = ct[i]
+                for k in range(n):
+                    for e in range(N):
+                        lnew[i, e] += Ct[i, k, e] * xb[t, k, e] + At[k, i, e] * lam[k, e]
+            lam[:] = lnew
+            W[:] = Ct[:n, :n]  # W_t = Q_t + A_tᵀ (W_{t+1} A_t)
+            for k in range(n):
+                for i in range(n):
+                    for j in range(n):
+                        for e in range(N):
+                            W[i, j, e] += At[k, i, e] * WA[k, j, e]
+    # Off-diagonal blocks H[t, s] = K_t Φ(t, s+1) B_s (t > s) and their transposes.
+    if invariant and T > 1:
+        P[0] = B[0]
+        for j in range(1, T - 1):
+            for i in range(n):
+                for b in range(m):
+                    P[j, i, b] = 0.0
+                    for k in range(n):
+                        for e in range(N):
+                            P[j, i, b, e] += A[0, i, k, e] * P[j - 1, k, b, e]
+    for s0 in range(T - 1):
+        if not invariant:
+            V[:] = B[s0 % B.shape[0]]
+        for t in range(s0 + 1, T):
+            G = P[t - s0 - 1] if invariant else V
+            for a in range(m):
+                for b in range(m):
+                    Ho = H[t * m + a, s0 * m + b]
+                    Ho[:] = 0.0
+                    for k in range(n):
+                        for e in range(N):
+                            Ho[e] += K[t, a, k, e] * G[k, b, e]
+                    H[s0 * m + b, t * m + a] = Ho
+            if not invariant and t < T - 1:
+                At = A[t % A.shape[0]]
+                Vn[:] = 0.0
+                for i in range(n):
+                    for k in range(n):
+                        for b in range(m):
+                            for e in range(N):
+                                Vn[i, b, e] += At[i, k, e] * V[k, b, e]
+                V[:] = Vn
+
+
+@njit(cache=True, fastmath=_FAST)
+def rollout(x0, A, B, f, U, x):  # pragma: no cover - compiled
+    """``x [N, T+1, n]`` of ``x_{t+1} = A_t x_t + B_t u_t + f_t`` under ``U [N, T, m]``."""
+    N, T, m = U.shape
+    n = x0.shape[1]
+    for e in range(N):
+        Ae = A[e % A.shape[0]]
+        Be = B[e % B.shape[0]]
+        fe = f[e % f.shape[0]]
+        x[e, 0] = x0[e]
+        for t in range(T):
+            At = Ae[t % Ae.shape[0]]
+            Bt = Be[t % Be.shape[0]]
+            ft = fe[t % fe.shape[0]]
+            for i in range(n):
+                s = ft[i]
+                for k in range(n):
+                    s += At[i, k] * x[e, t, k]
+                for k in range(m):
+                    s += Bt[i, k] * U[e, t, k]
+                x[e, t + 1, i] = s
+
