@@ -31,6 +31,7 @@ Shapes (``NB ∈ {1, N}``, ``TB ∈ {1, T}`` broadcast): ``x0 [N, n]``; ``A [NB,
 
 from __future__ import annotations
 
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -204,7 +205,14 @@ def _np(t: Tensor) -> np.ndarray:
     return t.detach().to("cpu", torch.float64).contiguous().numpy()
 
 
-def condensed_qp(
+@lru_cache(maxsize=64)
+def riccati_order(T: int, m: int) -> np.ndarray:
+    """The order ``π`` of the factor of :func:`factored_qp`: ``π[(T−1−t)·m + a] = t·m + a``
+    (time reversed, the order in which the Riccati recursion eliminates the controls)."""
+    return np.arange(T * m).reshape(T, m)[::-1].reshape(-1).copy()
+
+
+def factored_qp(
     x0: Tensor,
     A: Tensor,
     B: Tensor,
@@ -214,26 +222,55 @@ def condensed_qp(
     Cf: Tensor,
     cf: Tensor,
     T: int,
+    keep: bool = True,
 ) -> tuple[Tensor, Tensor]:
-    """``H [N, Tm, Tm]`` and ``q = ∇J(0) [N, Tm]`` of the condensed box QP (no autograd).
+    """Factor ``L [N, Tm, Tm]`` of the condensed Hessian and ``q = ∇J(0) [N, Tm]`` (no autograd).
 
-    Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed per element
-    by the compiled :func:`kcpo_gym.control._qp_kernels.condense` (a ``T``-step backward sweep
-    ``W_t = Q_t + A_tᵀ W_{t+1} A_t`` and the blocks ``K_t A^{t-s-1} B``),
-    ``O(T n² (n+m) + T² n m²)`` per element.
+    ``keep=False``: ``L`` lives in a per-thread work array that the next call overwrites (for
+    callers that do not hold on to it).
+
+    ``H[π][:, π] = L Lᵀ`` with ``π = riccati_order(T, m)``; ``q`` is in the natural order.
+    Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed by the
+    compiled Riccati sweep :func:`kcpo_gym.control._qp_kernels.riccati_factor`, vectorised over
+    the batch, ``O(T n² (n+m) + T² n m²)`` per element.
+
+    Raises:
+        torch.linalg.LinAlgError: the Hessian of some element is not positive definite.
     """
     N, n = x0.shape
     m = B.shape[-1]
     fz = f if f is not None else x0.new_zeros(1, 1, n)
-    H = np.empty((T * m, T * m, N))
-    q = np.empty((T * m, N))
-    _qp_kernels.condense(
+    L = _scratch("L_batch_last", (T * m, T * m, N))
+    q = _scratch("q_batch_last", (T * m, N))
+    ok = np.empty(N, np.bool_)
+    _qp_kernels.riccati_factor(
         _batch_last(x0, N, 1), _batch_last(A, N, 2), _batch_last(B, N, 2), _batch_last(fz, N, 2),
         _batch_last(C, N, 2), _batch_last(c, N, 2), _batch_last(Cf, N, 1), _batch_last(cf, N, 1),
-        H, q,
+        L, q, ok,
     )
-    Hf = np.ascontiguousarray(H.transpose(2, 0, 1))
-    return torch.from_numpy(Hf).to(x0.device), torch.from_numpy(q.T.copy()).to(x0.device)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)[:5].tolist()
+        raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
+    Lf = np.empty((N, T * m, T * m)) if keep else _scratch("L", (N, T * m, T * m))
+    Lf[...] = L.transpose(2, 0, 1)
+    return torch.from_numpy(Lf).to(x0.device), torch.from_numpy(q.T.copy()).to(x0.device)
+
+
+_WORK = threading.local()
+
+
+def _scratch(name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A per-thread float64 work array, reused across calls of the same shape.
+
+    Large temporaries allocated and freed on every call make glibc map and unmap their pages
+    each time; the page faults cost more than the kernels that fill them (measured: 0.7 ms per
+    call at T=20, N=100, M=40).
+    """
+    buf = getattr(_WORK, name, None)
+    if buf is None or buf.shape != shape:
+        buf = np.empty(shape)
+        setattr(_WORK, name, buf)
+    return buf
 
 
 def _batch_last(t: Tensor, N: int, lead: int) -> np.ndarray:

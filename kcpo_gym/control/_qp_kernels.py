@@ -117,18 +117,54 @@ def _hinv_column(L, j, Z, have, M):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST)
-def _kkt(H, q, lo, hi, u):  # pragma: no cover - compiled
-    """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/H_ii, lo_i, hi_i)|``, ``g = Hu + q``."""
-    M = q.shape[0]
-    r = 0.0
+def _gram(L, H):  # pragma: no cover - compiled
+    """``H = L Lᵀ`` (the dense matrix, for the rare paths that need its entries)."""
+    M = L.shape[0]
     for i in range(M):
-        g = q[i]
-        for j in range(M):
-            g += H[i, j] * u[j]
-        d = abs(u[i] - min(max(u[i] - g / H[i, i], lo[i]), hi[i]))
-        if d != d:
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(j + 1):
+                s += L[i, k] * L[j, k]
+            H[i, j] = s
+            H[j, i] = s
+
+
+@njit(cache=True, fastmath=_FAST)
+def _diag(L, d):  # pragma: no cover - compiled
+    """``d = diag(L Lᵀ)``."""
+    for i in range(L.shape[0]):
+        s = 0.0
+        for k in range(i + 1):
+            s += L[i, k] * L[i, k]
+        d[i] = s
+
+
+@njit(cache=True, fastmath=_FAST)
+def _hmv(L, u, q, g, y):  # pragma: no cover - compiled
+    """``g = L Lᵀ u + q`` (``y`` a work vector)."""
+    M = L.shape[0]
+    y[:M] = 0.0
+    for i in range(M):  # y = Lᵀ u, row by row (contiguous axpys)
+        ui = u[i]
+        for k in range(i + 1):
+            y[k] += L[i, k] * ui
+    for i in range(M):
+        s = q[i]
+        for k in range(i + 1):
+            s += L[i, k] * y[k]
+        g[i] = s
+
+
+@njit(cache=True, fastmath=_FAST)
+def _kkt(g, d, lo, hi, u):  # pragma: no cover - compiled
+    """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/d_i, lo_i, hi_i)|`` (``g = Hu + q``,
+    ``d = diag H``); NaN if any term is NaN."""
+    r = 0.0
+    for i in range(u.shape[0]):
+        t = abs(u[i] - min(max(u[i] - g[i] / d[i], lo[i]), hi[i]))
+        if t != t:
             return np.nan
-        r = max(r, d)
+        r = max(r, t)
     return r
 
 
@@ -149,8 +185,8 @@ def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST)
-def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pragma: no cover
-    """Primal-dual active set per element, then snap, verify and polish.
+def pdas(L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pragma: no cover
+    """Primal-dual active set per element, then snap, verify and polish (``H = L Lᵀ``).
 
     Writes ``u_out [N, M]``, ``st_out [N, M]`` (tie rule applied) and ``kkt_out [N]``.
     """
@@ -173,8 +209,13 @@ def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # 
     Lf = np.empty((M, M))
     rhs = np.empty(M)
     y = np.empty(M)
+    g = np.empty(M)
+    dH = np.empty(M)
+    He = np.empty((M, M))
     for e in range(N):
-        He, Le, qe, le, he = H[e], L[e], q[e], lo[e], hi[e]
+        Le, qe, le, he = L[e], q[e], lo[e], hi[e]
+        _diag(Le, dH)
+        dense = False  # He = L Lᵀ formed (only for large active sets and the polish)
         for i in range(M):
             r[i] = -qe[i]
         _chol_solve(Le, r, u0, M)
@@ -214,13 +255,17 @@ def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # 
                 for a in range(k):
                     u[act[a]] = b[act[a]]
                     lam[act[a]] = nu[a]
-            elif not _free_block_solve(He, qe, b, st, u, lam, idx, Lf, rhs, y):
-                break
+            else:
+                if not dense:
+                    _gram(Le, He)
+                    dense = True
+                if not _free_block_solve(He, qe, b, st, u, lam, idx, Lf, rhs, y):
+                    break
             # PDAS update with c = 1/H_ii: the predicted point u + λ/H_ii decides the set.
             changed = False
             nact = 0
             for i in range(M):
-                p = u[i] + lam[i] / He[i, i]
+                p = u[i] + lam[i] / dH[i]
                 new[i] = 1 if p > he[i] + tol_u else (-1 if p < le[i] - tol_u else 0)
                 changed |= new[i] != st[i]
                 nact += new[i] != 0
@@ -228,14 +273,18 @@ def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # 
             if not changed:
                 break
         _snap(u, le, he, st, tol_u)
-        res = _kkt(He, qe, le, he, u)
+        _hmv(Le, u, qe, g, rhs)
+        res = _kkt(g, dH, le, he, u)
         if not res <= tol_kkt:
             # Polish: one exact solve on the snapped active set.
+            if not dense:
+                _gram(Le, He)
             for i in range(M):
                 b[i] = he[i] if st[i] > 0 else le[i]
             if _free_block_solve(He, qe, b, st, y, lam, idx, Lf, rhs, r):
                 _snap(y, le, he, new, tol_u)
-                res2 = _kkt(He, qe, le, he, y)
+                _hmv(Le, y, qe, g, rhs)
+                res2 = _kkt(g, dH, le, he, y)
                 if res2 <= tol_kkt or not res2 >= res:
                     res = res2
                     u[:] = y
@@ -247,11 +296,33 @@ def pdas(H, L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # 
 
 
 @njit(cache=True, fastmath=_FAST)
+def gram(L, H):  # pragma: no cover - compiled
+    """``H[e] = L[e] L[e]ᵀ`` for every element."""
+    for e in range(L.shape[0]):
+        _gram(L[e], H[e])
+
+
+@njit(cache=True, fastmath=_FAST)
+def _dense_kkt(H, q, lo, hi, u, g, d):  # pragma: no cover - compiled
+    M = q.shape[0]
+    for i in range(M):
+        s = q[i]
+        for j in range(M):
+            s += H[i, j] * u[j]
+        g[i] = s
+        d[i] = H[i, i]
+    return _kkt(g, d, lo, hi, u)
+
+
+@njit(cache=True, fastmath=_FAST)
 def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
     """Tie rule and KKT residual for every element (after the projected-Newton fallback)."""
+    M = q.shape[1]
+    g = np.empty(M)
+    d = np.empty(M)
     for e in range(q.shape[0]):
         _snap(u[e], lo[e], hi[e], st[e], tol_u)
-        kkt[e] = _kkt(H[e], q[e], lo[e], hi[e], u[e])
+        kkt[e] = _dense_kkt(H[e], q[e], lo[e], hi[e], u[e], g, d)
 
 
 @njit(cache=True, fastmath=_FAST)
@@ -269,12 +340,14 @@ def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover
     Lf = np.empty((M, M))
     rhs = np.empty(M)
     y = np.empty(M)
+    gk = np.empty(M)
+    dk = np.empty(M)
     for e in range(N):
         He, qe, le, he, u = H[e], q[e], lo[e], hi[e], u_io[e]
         for i in range(M):
             u[i] = min(max(u[i], le[i]), he[i])
         for _ in range(max_iter):
-            res = _kkt(He, qe, le, he, u)
+            res = _dense_kkt(He, qe, le, he, u, gk, dk)
             if res <= tol_kkt:
                 break
             eps = min(res, 1e-3)
@@ -312,11 +385,11 @@ def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover
 
 
 @njit(cache=True, fastmath=_FAST)
-def free_solve(H, L, rhs, act, out):  # pragma: no cover - compiled
+def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
     """``out[e]`` with ``out_A = 0`` and ``H_FF out_F = rhs_F`` (``act [N, M]`` bool).
 
-    No active control: the factor ``L`` of ``H``; up to ``_SCHUR_MAX_BWD``: the Schur complement
-    on the active set through ``L``; more: a Cholesky of the free block.
+    No active control: the factor ``L`` of ``H = L Lᵀ``; up to ``_SCHUR_MAX_BWD``: the Schur
+    complement on the active set through ``L``; more: a Cholesky of the free block of ``L Lᵀ``.
     """
     N, M = rhs.shape
     Z = np.empty((M, M))
@@ -331,6 +404,7 @@ def free_solve(H, L, rhs, act, out):  # pragma: no cover - compiled
     idx = np.empty(M, np.int64)
     Lf = np.empty((M, M))
     y = np.empty(M)
+    He = np.empty((M, M))
     for e in range(N):
         k = 0
         for i in range(M):
@@ -366,7 +440,8 @@ def free_solve(H, L, rhs, act, out):  # pragma: no cover - compiled
                     f += 1
                 out[e, i] = 0.0
             if f > 0:
-                _chol(H[e], Lf, idx, f)
+                _gram(L[e], He)
+                _chol(He, Lf, idx, f)
                 _chol_solve(Lf, r, y, f)
                 for a in range(f):
                     out[e, idx[a]] = y[a]
@@ -378,128 +453,170 @@ def free_solve(H, L, rhs, act, out):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, fastmath=_FAST)
-def condense(x0, A, B, f, C, c, Cf, cf, H, q):  # pragma: no cover - compiled
-    """Condensed box QP ``½UᵀHU + qᵀU`` of the box-LQ problem, batch-last layout.
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _dot_acc(out, X, i, xrow, Y, j, yrow, K):  # pragma: no cover - compiled
+    """``out[e] += Σ_{k<K} x_k[e] y_k[e]`` with ``x_k = X[i, k]`` (``xrow``) or ``X[k, i]``, and
+    ``y_k`` likewise from ``Y, j, yrow`` (``X, Y`` C-contiguous ``[·, ·, N]``, so every ``x_k`` is
+    a contiguous vector).  Four terms per pass over ``e``: ``out`` is loaded and stored once per
+    four multiply-adds."""
+    N = out.shape[0]
+    k = 0
+    while k + 4 <= K:
+        x0 = X[i, k] if xrow else X[k, i]
+        x1 = X[i, k + 1] if xrow else X[k + 1, i]
+        x2 = X[i, k + 2] if xrow else X[k + 2, i]
+        x3 = X[i, k + 3] if xrow else X[k + 3, i]
+        y0 = Y[j, k] if yrow else Y[k, j]
+        y1 = Y[j, k + 1] if yrow else Y[k + 1, j]
+        y2 = Y[j, k + 2] if yrow else Y[k + 2, j]
+        y3 = Y[j, k + 3] if yrow else Y[k + 3, j]
+        for e in range(N):
+            out[e] += x0[e] * y0[e] + x1[e] * y1[e] + x2[e] * y2[e] + x3[e] * y3[e]
+        k += 4
+    while k < K:
+        xk = X[i, k] if xrow else X[k, i]
+        yk = Y[j, k] if yrow else Y[k, j]
+        for e in range(N):
+            out[e] += xk[e] * yk[e]
+        k += 1
 
-    All arrays have the batch as their **last** axis (so every inner loop is a contiguous
-    vector operation over the batch): ``x0 [n, N]``, ``A [TA, n, n, N]``, ``B [TB, n, m, N]``,
-    ``f [TF, n, N]``, ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``, ``Cf [n, n, N]``,
-    ``cf [n, N]`` (time axes of size 1 or T); writes ``H [Tm, Tm, N]`` and ``q = ∇J(0) [Tm, N]``.
-    With ``W_T = C_f``, ``W_t = Q_t + A_tᵀ W_{t+1} A_t``: ``H[t, t] = R_t + B_tᵀ W_{t+1} B_t``
-    and, for ``t > s``, ``H[t, s] = K_t A_{t-1}⋯A_{s+1} B_s`` with ``K_t = S_t + B_tᵀ W_{t+1}
-    A_t`` (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``); ``q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}`` with the
-    free response ``x̄`` and its costate ``λ̄``.
+
+@njit(cache=True, fastmath=_FAST)
+def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
+    """Cholesky factor of the condensed box-QP Hessian by a Riccati sweep, and ``q = ∇J(0)``.
+
+    Batch-last layout (every inner loop is a contiguous vector operation over the batch):
+    ``x0 [n, N]``, ``A [TA, n, n, N]``, ``B [TB, n, m, N]``, ``f [TF, n, N]``,
+    ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``, ``Cf [n, n, N]``, ``cf [n, N]`` (time
+    axes of size 1 or T).  Writes ``q [Tm, N]`` (natural order ``(t, a)``), ``ok [N]`` (False
+    where the Hessian is not positive definite) and the lower-triangular ``L [Tm, Tm, N]`` with
+    ``H_π = L Lᵀ`` for the Hessian in the order ``π`` of :func:`kcpo_gym.control._condense.
+    riccati_order` (time reversed, ``(t, a) ↦ (T−1−t)·m + a``).
+
+    Eliminating ``u_{T-1}, …, u_0`` in turn is the Riccati recursion (``P_T = C_f``):
+    ``Q_uu = R + BᵀPB``, ``Q_ux = S + BᵀPA``, ``Λ = chol(Q_uu)``, ``K̃ = Λ⁻¹Q_ux``,
+    ``P ← Q + AᵀPA − K̃ᵀK̃``; the pivot block of ``u_t`` is ``Λ_t`` and its column below holds
+    ``(K̃_t Φ(t, s+1) B_s)ᵀ`` for ``s < t`` (the coupling of ``u_t`` and ``u_s`` through ``x_t``).
+    The free response ``x̄`` and its costate ``λ̄`` give ``q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}``.
     """
     n, N = x0.shape
     m = B.shape[2]
     T = q.shape[0] // m
     invariant = A.shape[0] == 1 and B.shape[0] == 1
     xb = np.empty((T + 1, n, N))
-    W = np.empty((n, n, N))
-    WA = np.empty((n, n, N))
-    WB = np.empty((n, m, N))
-    lam = np.empty((n, N))
+    P = np.empty((n, n, N))
+    PA = np.empty((n, n, N))
+    PB = np.empty((n, m, N))
+    Quu = np.empty((m, m, N))
+    Qux = np.empty((m, n, N))
+    Lam = np.zeros((m, m, N))
+    Kt = np.empty((T, m, n, N))
+    lam = np.empty((1, n, N))
     lnew = np.empty((n, N))
-    K = np.empty((T, m, n, N))
-    P = np.empty((max(T - 1, 1), n, m, N))
+    Pw = np.empty((max(T - 1, 1), n, m, N))
     V = np.empty((n, m, N))
     Vn = np.empty((n, m, N))
-    # Free response x̄ (U = 0).
+    ok[:] = True
+    L[:] = 0.0
     xb[0] = x0
-    for t in range(T):
+    for t in range(T):  # free response (U = 0)
         At = A[t % A.shape[0]]
-        ft = f[t % f.shape[0]]
         for i in range(n):
-            xb[t + 1, i] = ft[i]
-            for k in range(n):
-                for e in range(N):
-                    xb[t + 1, i, e] += At[i, k, e] * xb[t, k, e]
-    # Backward sweep: W_{t+1}, the costate λ̄_{t+1} of the free response, blocks of H, q.
-    W[:] = Cf
-    lam[:] = cf
+            xb[t + 1, i] = f[t % f.shape[0], i]
+            _dot_acc(xb[t + 1, i], At, i, True, xb, t, True, n)
+    P[:] = Cf
+    lam[0] = cf
     for i in range(n):
-        for k in range(n):
-            for e in range(N):
-                lam[i, e] += Cf[i, k, e] * xb[T, k, e]
+        _dot_acc(lam[0, i], Cf, i, True, xb, T, True, n)
     for t in range(T - 1, -1, -1):
         At = A[t % A.shape[0]]
         Bt = B[t % B.shape[0]]
         Ct = C[t % C.shape[0]]
         ct = c[t % c.shape[0]]
-        WA[:] = 0.0
-        WB[:] = 0.0
         for i in range(n):
-            for k in range(n):
-                for j in range(n):
-                    for e in range(N):
-                        WA[i, j, e] += W[i, k, e] * At[k, j, e]
-                for j in range(m):
-                    for e in range(N):
-                        WB[i, j, e] += W[i, k, e] * Bt[k, j, e]
-        r0 = t * m
+            for j in range(n):
+                PA[i, j] = 0.0
+                _dot_acc(PA[i, j], P, i, False, At, j, False, n)  # P symmetric
+            for j in range(m):
+                PB[i, j] = 0.0
+                _dot_acc(PB[i, j], P, i, False, Bt, j, False, n)
         for a in range(m):
-            for b in range(m):  # D_t = R_t + B_tᵀ W B_t
-                Hd = H[r0 + a, r0 + b]
-                Hd[:] = Ct[n + a, n + b]
-                for k in range(n):
-                    for e in range(N):
-                        Hd[e] += Bt[k, a, e] * WB[k, b, e]
-            for j in range(n):  # K_t = S_t + B_tᵀ W A_t
-                Kt = K[t, a, j]
-                Kt[:] = Ct[n + a, j]
-                for k in range(n):
-                    for e in range(N):
-                        Kt[e] += Bt[k, a, e] * WA[k, j, e]
-            qa = q[r0 + a]  # q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}
+            for b in range(m):
+                Quu[a, b] = Ct[n + a, n + b]
+                _dot_acc(Quu[a, b], Bt, a, False, PB, b, False, n)
+            for j in range(n):
+                Qux[a, j] = Ct[n + a, j]
+                _dot_acc(Qux[a, j], Bt, a, False, PA, j, False, n)
+            qa = q[t * m + a]
             qa[:] = ct[n + a]
-            for k in range(n):
+            _dot_acc(qa, Ct, n + a, True, xb, t, True, n)
+            _dot_acc(qa, Bt, a, False, lam, 0, True, n)
+        # Λ = chol(Q_uu) and K̃ = Λ⁻¹ Q_ux, elementwise over the batch.
+        for a in range(m):
+            for b in range(a + 1):
                 for e in range(N):
-                    qa[e] += Ct[n + a, k, e] * xb[t, k, e] + Bt[k, a, e] * lam[k, e]
+                    s = Quu[a, b, e]
+                    for k in range(b):
+                        s -= Lam[a, k, e] * Lam[b, k, e]
+                    if a == b:
+                        if not s > 0.0:
+                            ok[e] = False
+                            s = 1.0
+                        Lam[a, a, e] = np.sqrt(s)
+                    else:
+                        Lam[a, b, e] = s / Lam[b, b, e]
+            for j in range(n):
+                Ka = Kt[t, a, j]
+                Ka[:] = Qux[a, j]
+                for k in range(a):
+                    for e in range(N):
+                        Ka[e] -= Lam[a, k, e] * Kt[t, k, j, e]
+                for e in range(N):
+                    Ka[e] /= Lam[a, a, e]
+        r0 = (T - 1 - t) * m
+        for a in range(m):
+            for b in range(a + 1):
+                L[r0 + a, r0 + b] = Lam[a, b]
         if t > 0:
             for i in range(n):  # λ̄_t = Q_t x̄_t + c_x + A_tᵀ λ̄_{t+1}
                 lnew[i] = ct[i]
-                for k in range(n):
-                    for e in range(N):
-                        lnew[i, e] += Ct[i, k, e] * xb[t, k, e] + At[k, i, e] * lam[k, e]
-            lam[:] = lnew
-            W[:] = Ct[:n, :n]  # W_t = Q_t + A_tᵀ (W_{t+1} A_t)
-            for k in range(n):
-                for i in range(n):
-                    for j in range(n):
+                _dot_acc(lnew[i], Ct, i, True, xb, t, True, n)
+                _dot_acc(lnew[i], At, i, False, lam, 0, True, n)
+            lam[0] = lnew
+            for i in range(n):  # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t  (symmetric)
+                for j in range(i, n):
+                    Pij = P[i, j]
+                    Pij[:] = Ct[i, j]
+                    _dot_acc(Pij, At, i, False, PA, j, False, n)
+                    for a in range(m):
+                        Ki, Kj = Kt[t, a, i], Kt[t, a, j]
                         for e in range(N):
-                            W[i, j, e] += At[k, i, e] * WA[k, j, e]
-    # Off-diagonal blocks H[t, s] = K_t Φ(t, s+1) B_s (t > s) and their transposes.
+                            Pij[e] -= Ki[e] * Kj[e]
+                    if j > i:
+                        P[j, i] = Pij
+    # Column of u_t below its pivot: rows u_s (s < t) hold (K̃_t Φ(t, s+1) B_s)ᵀ.
     if invariant and T > 1:
-        P[0] = B[0]
+        Pw[0] = B[0]
         for j in range(1, T - 1):
             for i in range(n):
                 for b in range(m):
-                    P[j, i, b] = 0.0
-                    for k in range(n):
-                        for e in range(N):
-                            P[j, i, b, e] += A[0, i, k, e] * P[j - 1, k, b, e]
+                    Pw[j, i, b] = 0.0
+                    _dot_acc(Pw[j, i, b], A[0], i, True, Pw[j - 1], b, False, n)
     for s0 in range(T - 1):
         if not invariant:
             V[:] = B[s0 % B.shape[0]]
         for t in range(s0 + 1, T):
-            G = P[t - s0 - 1] if invariant else V
-            for a in range(m):
-                for b in range(m):
-                    Ho = H[t * m + a, s0 * m + b]
-                    Ho[:] = 0.0
-                    for k in range(n):
-                        for e in range(N):
-                            Ho[e] += K[t, a, k, e] * G[k, b, e]
-                    H[s0 * m + b, t * m + a] = Ho
+            G = Pw[t - s0 - 1] if invariant else V
+            for b in range(m):
+                for a in range(m):
+                    Lo = L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a]
+                    _dot_acc(Lo, G, b, False, Kt[t], a, True, n)
             if not invariant and t < T - 1:
                 At = A[t % A.shape[0]]
-                Vn[:] = 0.0
                 for i in range(n):
-                    for k in range(n):
-                        for b in range(m):
-                            for e in range(N):
-                                Vn[i, b, e] += At[i, k, e] * V[k, b, e]
+                    for b in range(m):
+                        Vn[i, b] = 0.0
+                        _dot_acc(Vn[i, b], At, i, True, V, b, False, n)
                 V[:] = Vn
 
 

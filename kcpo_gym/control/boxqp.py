@@ -56,7 +56,7 @@ from torch import Tensor
 
 from kcpo_gym.control import _qp_kernels as K
 
-__all__ = ["solve_box_qp", "free_solve", "BoxQPFunction", "box_qp"]
+__all__ = ["solve_box_qp", "solve_factored", "cholesky", "free_solve", "BoxQPFunction", "box_qp"]
 
 PDAS_MAX_ITER = 12
 PN_MAX_ITER = 200
@@ -78,6 +78,59 @@ def _projected_newton(
     return u
 
 
+def cholesky(H: Tensor) -> Tensor:
+    """Lower Cholesky factor ``L [N, M, M]`` (row-major) of ``H``; LinAlgError if not PD."""
+    # LAPACK's factor is column-major, so the transpose of the upper one is a row-major L.
+    U, info = torch.linalg.cholesky_ex(H.detach().to("cpu", torch.float64), upper=True)
+    info = info.numpy()
+    if info.any():
+        bad = np.flatnonzero(info)[:5].tolist()
+        raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
+    return U.mT
+
+
+def solve_factored(
+    L: Tensor, q: Tensor, lo: Tensor, hi: Tensor, perm: np.ndarray | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Solve the batched box QP with ``H`` given by a lower factor ``L [N, M, M]``.
+
+    ``H[perm][:, perm] = L Lᵀ`` (``perm=None``: ``H = L Lᵀ``); ``q, lo, hi`` and the results
+    are in the natural order.  Returns ``(u, at_lower, at_upper, converged, kkt_residual)`` as in
+    :func:`solve_box_qp`.
+    """
+    dev = q.device
+    Ln, qn, lon, hin = _np(L), _np(q), _np(lo), _np(hi)
+    if perm is not None:
+        qn, lon, hin = qn[:, perm], lon[:, perm], hin[:, perm]
+    N, M = qn.shape
+    scale = 1.0 + max(float(np.abs(lon).max(initial=0.0)), float(np.abs(hin).max(initial=0.0)))
+    tol, tol_kkt = _TOL_U * scale, _TOL_KKT * scale
+    u = np.empty((N, M))
+    st = np.empty((N, M), np.int8)
+    kkt = np.empty(N)
+    K.pdas(Ln, qn, lon, hin, tol, tol_kkt, PDAS_MAX_ITER, u, st, kkt)
+    bad = np.flatnonzero(~(kkt <= tol_kkt))
+    if bad.size:
+        Hb = np.empty((bad.size, M, M))
+        K.gram(Ln[bad], Hb)
+        qb, lb, hb = qn[bad], lon[bad], hin[bad]
+        ub = u[bad]
+        ub = np.where(np.isfinite(ub), ub, 0.5 * (lb + hb))
+        ub = _projected_newton(Hb, qb, lb, hb, ub, tol_kkt)
+        sb, kb = np.empty_like(st[bad]), np.empty(bad.size)
+        K.finish(Hb, qb, lb, hb, ub, sb, kb, tol)
+        finite = np.isfinite(kb)
+        # Never hand back NaN: box midpoint, flagged unconverged.
+        ub = np.where(finite[:, None], ub, 0.5 * (lb + hb))
+        kb = np.where(finite, kb, np.inf)
+        u[bad], st[bad], kkt[bad] = ub, sb, kb
+    if perm is not None:
+        inv = np.argsort(perm)
+        u, st = u[:, inv], st[:, inv]
+    out = (u, st < 0, st > 0, kkt <= tol_kkt, kkt)  # (numpy ops: µs, not tens of µs)
+    return tuple(torch.from_numpy(a).to(dev) for a in out)  # type: ignore[return-value]
+
+
 def solve_box_qp(
     H: Tensor, q: Tensor, lo: Tensor, hi: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -96,46 +149,21 @@ def solve_box_qp(
     Raises:
         torch.linalg.LinAlgError: if some ``H`` is not positive definite (callers translate).
     """
-    dev = H.device
-    H = H.detach().to("cpu", torch.float64)
-    # LAPACK's factor is column-major, so the transpose of the upper one is a row-major L.
-    U, info = torch.linalg.cholesky_ex(H, upper=True)
-    info = info.numpy()
-    if info.any():
-        bad = np.flatnonzero(info)[:5].tolist()
-        raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
-    L = U.mT
-    Hn, Ln, qn, lon, hin = _np(H), _np(L), _np(q), _np(lo), _np(hi)
-    N, M = qn.shape
-    scale = 1.0 + max(float(np.abs(lon).max(initial=0.0)), float(np.abs(hin).max(initial=0.0)))
-    tol, tol_kkt = _TOL_U * scale, _TOL_KKT * scale
-    u = np.empty((N, M))
-    st = np.empty((N, M), np.int8)
-    kkt = np.empty(N)
-    K.pdas(Hn, Ln, qn, lon, hin, tol, tol_kkt, PDAS_MAX_ITER, u, st, kkt)
-    bad = np.flatnonzero(~(kkt <= tol_kkt))
-    if bad.size:
-        Hb, qb, lb, hb = Hn[bad], qn[bad], lon[bad], hin[bad]
-        ub = u[bad]
-        ub = np.where(np.isfinite(ub), ub, 0.5 * (lb + hb))
-        ub = _projected_newton(Hb, qb, lb, hb, ub, tol_kkt)
-        sb, kb = np.empty_like(st[bad]), np.empty(bad.size)
-        K.finish(Hb, qb, lb, hb, ub, sb, kb, tol)
-        finite = np.isfinite(kb)
-        # Never hand back NaN: box midpoint, flagged unconverged.
-        ub = np.where(finite[:, None], ub, 0.5 * (lb + hb))
-        kb = np.where(finite, kb, np.inf)
-        u[bad], st[bad], kkt[bad] = ub, sb, kb
-    out = (u, st < 0, st > 0, kkt <= tol_kkt, kkt)  # (numpy ops: µs, not tens of µs)
-    return (*(torch.from_numpy(a).to(dev) for a in out), L.to(dev))
+    L = cholesky(H)
+    return (*solve_factored(L, q, lo, hi), L.to(H.device))
 
 
-def free_solve(H: Tensor, L: Tensor, rhs: Tensor, act: Tensor) -> Tensor:
-    """``d [N, M]`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` (``act [N, M]`` bool, ``L`` the
-    lower Cholesky factor of ``H``)."""
-    out = np.empty(tuple(rhs.shape))
-    K.free_solve(_np(H), _np(L), _np(rhs), act.detach().cpu().contiguous().numpy(), out)
-    return torch.from_numpy(out).to(rhs.device)
+def free_solve(L: Tensor, rhs: Tensor, act: Tensor, perm: np.ndarray | None = None) -> Tensor:
+    """``d [N, M]`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` (``act [N, M]`` bool; ``L`` the
+    lower factor of ``H[perm][:, perm]``, as in :func:`solve_factored`)."""
+    r, a = _np(rhs), act.detach().cpu().numpy()
+    if perm is not None:
+        r, a = r[:, perm], a[:, perm]
+    out = np.empty(r.shape)
+    K.free_solve(_np(L), np.ascontiguousarray(r), np.ascontiguousarray(a), out)
+    if perm is not None:
+        out = out[:, np.argsort(perm)]
+    return torch.from_numpy(np.ascontiguousarray(out)).to(rhs.device)
 
 
 class BoxQPFunction(torch.autograd.Function):
@@ -160,7 +188,7 @@ class BoxQPFunction(torch.autograd.Function):
             return None, None, None, None
         act = at_lo | at_hi
         gu = gu * conv.to(gu.dtype).unsqueeze(-1)
-        d = -free_solve(H, L, gu, act)
+        d = -free_solve(L, gu, act)
         gq = d if ctx.needs_input_grad[1] else None
         gH = None
         if ctx.needs_input_grad[0]:

@@ -54,8 +54,8 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _inputs as inp
-from kcpo_gym.control._condense import Trajectory, condensed_qp, rollout_states
-from kcpo_gym.control.boxqp import free_solve, solve_box_qp
+from kcpo_gym.control._condense import Trajectory, factored_qp, riccati_order, rollout_states
+from kcpo_gym.control.boxqp import free_solve, solve_factored
 
 __all__ = ["box_lq", "BoxLQResult"]
 
@@ -279,7 +279,7 @@ def box_lq(
     if need_grad:
         x, U, conv, kkt, active = _BoxLQFunction.apply(*args)
     else:
-        x, U, conv, kkt, active = _solve(*args)[:5]
+        x, U, conv, kkt, active = _solve(*args, keep_factor=False)[:5]
     N = p["N"]
     if not bool(conv.all()):
         warnings.warn(
@@ -294,29 +294,30 @@ def box_lq(
     )
 
 
-def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi):
+def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, keep_factor=True):
     """Forward solve on canonical float64 inputs (see :func:`parse_lq_args`), no autograd.
 
     Returns ``(x [N,T+1,n], U [N,T,m], converged [N], kkt [N], active [N,T,m], at_lo, at_hi,
-    H, L)``.
+    L, perm)`` with ``L`` the factor of the condensed Hessian in the order ``perm``.
     """
     N, T, m = lo.shape
     with torch.no_grad():
-        H, q = condensed_qp(x0, A, B, f, C, c, Cf, cf, T)
         try:
-            u, at_lo, at_hi, conv, kkt, L = solve_box_qp(
-                H, q, lo.reshape(N, T * m), hi.reshape(N, T * m)
-            )
+            L, q = factored_qp(x0, A, B, f, C, c, Cf, cf, T, keep=keep_factor)
         except torch.linalg.LinAlgError as exc:
             raise ValueError(
                 f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
                 "C_final must be positive semidefinite"
             ) from None
+        perm = riccati_order(T, m)
+        u, at_lo, at_hi, conv, kkt = solve_factored(
+            L, q, lo.reshape(N, T * m), hi.reshape(N, T * m), perm
+        )
         U = u.view(N, T, m)
         at_lo = at_lo.view(N, T, m)
         at_hi = at_hi.view(N, T, m)
         x = rollout_states(x0, A, B, f, U)
-    return x, U, conv, kkt, at_lo | at_hi, at_lo, at_hi, H, L
+    return x, U, conv, kkt, at_lo | at_hi, at_lo, at_hi, L, perm
 
 
 def _sum_to(g: Tensor, shape: torch.Size) -> Tensor:
@@ -343,9 +344,11 @@ class _BoxLQFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi):  # type: ignore[override]
-        x, U, conv, kkt, active, at_lo, at_hi, H, L = _solve(x0, A, B, f, C, c, Cf, cf, lo, hi)
+        x, U, conv, kkt, active, at_lo, at_hi, L, perm = _solve(
+            x0, A, B, f, C, c, Cf, cf, lo, hi
+        )
         ctx.save_for_backward(x0, A, B, f, C, c, Cf, cf)
-        ctx.H, ctx.L = H, L
+        ctx.L, ctx.perm = L, perm
         ctx.sol = (x, U, conv, active, at_lo, at_hi)
         ctx.shapes = [t.shape if t is not None else None for t in (x0, A, B, f, C, c, Cf, cf)]
         ctx.mark_non_differentiable(conv, kkt, active)
@@ -367,7 +370,7 @@ class _BoxLQFunction(torch.autograd.Function):
         gU = U.new_zeros(N, T, m) if gU is None else gU * ok
         # Sensitivity problem: w_u = −H_FF⁻¹ (ū + Gᵀ x̄)_F, zero on the active set.
         gtot = (gU + traj.adj(gx[:, 1:])).reshape(N, T * m)
-        wu = -free_solve(ctx.H, ctx.L, gtot, active.reshape(N, T * m)).view(N, T, m)
+        wu = -free_solve(ctx.L, gtot, active.reshape(N, T * m), ctx.perm).view(N, T, m)
         wx = traj.response(wu)  # [N, T+1, n], wx[:, 0] = 0
         # τ_t = (x_t, u_t) of the solution and of w, t < T, stacked on the last axis.
         tau = torch.stack([torch.cat([x[:, :T], U], -1), torch.cat([wx[:, :T], wu], -1)], -1)
