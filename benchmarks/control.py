@@ -121,31 +121,29 @@ def ours(p: dict, repeats: int) -> dict:
 
 def stage_profile(p: dict, repeats: int) -> dict:
     """Median ms of each stage of ``box_lq`` (forward) and of the backward pass alone, at one
-    problem: what bounds the time (the targets are missed; SPEC §8 asks for the profile)."""
+    problem: what the time is spent on (SPEC §8 asks for the profile of any missed target)."""
     from kcpo_gym.control import boxqp, lq
-    from kcpo_gym.control._condense import Trajectory, cost_gradient, hessian
+    from kcpo_gym.control._condense import factored_qp, riccati_order, rollout_states
 
     T, (N, n), m = p["T"], p["x0"].shape, p["B"].shape[-1]
-    st: dict[str, list[float]] = {k: [] for k in ("parse", "trajectory", "q", "hessian",
-                                                   "box_qp", "states")}
+    perm = riccati_order(T, m)
+    st: dict[str, list[float]] = {k: [] for k in ("parse", "factor", "box_qp", "states")}
     for i in range(repeats + 2):
         t0 = time.perf_counter()
         a = lq.parse_lq_args(p["x0"], p["A"], p["B"], p["C"], p["c"], -1.0, 1.0, None,
                              p["C"][:, :n, :n], p["c"][:, :n], T)
         t1 = time.perf_counter()
         with torch.no_grad():
-            tr = Trajectory(a["x0"], a["A"], a["B"], a["f"], T)
+            L, q = factored_qp(a["x0"], a["A"], a["B"], a["f"], a["C"], a["c"], a["Cf"],
+                               a["cf"], T, keep=False)
             t2 = time.perf_counter()
-            q = cost_gradient(tr, None, a["C"], a["c"], a["Cf"], a["cf"]).reshape(N, T * m)
+            u = boxqp.solve_factored(L, q, a["lo"].reshape(N, T * m), a["hi"].reshape(N, T * m),
+                                     perm)[0]
             t3 = time.perf_counter()
-            H = hessian(tr, a["C"], a["Cf"])
+            rollout_states(a["x0"], a["A"], a["B"], a["f"], u.view(N, T, m))
             t4 = time.perf_counter()
-            u = boxqp.solve_box_qp(H, q, a["lo"].reshape(N, T * m), a["hi"].reshape(N, T * m))[0]
-            t5 = time.perf_counter()
-            tr.roll(u.view(N, T, m))
-            t6 = time.perf_counter()
         if i >= 2:
-            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
+            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 st[k].append(1e3 * dt)
     out = {k: statistics.median(v) for k, v in st.items()}
     from kcpo_gym.control import box_lq
@@ -374,9 +372,11 @@ def main() -> None:
     md += ["What bounds the time at T=20, N=100, (n, m)=(8, 2) (median ms per stage of the "
            "forward, then the backward pass alone): "
            + ", ".join(f"{k} {v:.2f}" for k, v in profile.items())
-           + ". `box_qp` is the batched Cholesky of the 40×40 condensed Hessian, the "
-           "unconstrained solve, the PDAS sweeps (Schur complements on the active set) and the "
-           "KKT check; every stage is a few dozen small batched torch ops at 10-60 µs each.", ""]
+           + ". `factor` is the compiled Riccati sweep (vectorised over the batch) that yields "
+           "the Cholesky factor of the 40×40 condensed Hessian and q, plus the batch-last/"
+           "per-element copies; `box_qp` the per-element active-set kernel (unconstrained "
+           "solve, PDAS with Schur complements, KKT check); `backward_only` the sensitivity "
+           "solve and the outer products of the layer's backward (batched torch ops).", ""]
     if mres:
         md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
                   f"iterations (box ±1): {worst['main']:.3e} on the main grid, "

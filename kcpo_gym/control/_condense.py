@@ -9,13 +9,15 @@ With the free response ``x̄`` (``u ≡ 0``) and the control-to-state blocks
 ``G[t, s] = A_{t-1}⋯A_{s+1} B_s`` (``t > s``), ``x = x̄ + G U`` and
 ``J(U) = ½ Uᵀ H U + qᵀ U + const``.
 
-:func:`condensed_qp` builds ``H [N, Tm, Tm]`` and ``q = ∇J(0)`` per element (compiled) from
-``W_T = C_f``, ``W_t = Q_t + A_tᵀ W_{t+1} A_t`` (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``):
+:func:`factored_qp` gives the lower Cholesky factor ``L`` of ``H`` in the time-reversed order
+``π = riccati_order(T, m)`` (``H[π][:, π] = L Lᵀ``) and ``q = ∇J(0)``, per element by one
+compiled Riccati sweep (``C_t = [[Q_t, S_tᵀ], [S_t, R_t]]``, ``P_T = C_f``)::
 
-- diagonal blocks ``H[t, t] = R_t + B_tᵀ W_{t+1} B_t``;
-- below the diagonal ``H[t, s] = K_t G[t, s]`` with ``K_t = S_t + B_tᵀ W_{t+1} A_t`` (``t > s``),
+    Q_uu = R_t + B_tᵀ P B_t,  Q_ux = S_t + B_tᵀ P A_t,  Λ_t = chol(Q_uu),  K̃_t = Λ_t⁻¹ Q_ux,
+    P ← Q_t + A_tᵀ P A_t − K̃_tᵀ K̃_t,
 
-``O(T² n m²)`` per element instead of the ``O(T³ n² m)`` of forming ``Gᵀ Q G``;
+the pivot of ``u_t`` being ``Λ_t`` and its column below ``(K̃_t G[t, s])ᵀ`` (``s < t``):
+``O(T n² (n+m) + T² n m²)`` per element, never the ``O(T³ n² m)`` of forming ``Gᵀ Q G``.
 :func:`rollout_states` gives the states of a control sequence.
 
 :class:`Trajectory` holds the batched torch linear maps ``U ↦ x`` (:meth:`Trajectory.roll`), its
@@ -244,7 +246,8 @@ def factored_qp(
     q = _scratch("q_batch_last", (T * m, N))
     ok = np.empty(N, np.bool_)
     _qp_kernels.riccati_factor(
-        _batch_last(x0, N, 1), _batch_last(A, N, 2), _batch_last(B, N, 2), _batch_last(fz, N, 2),
+        _batch_last(x0, N, 1), _batch_last(A, N, 2), _batch_last(A.transpose(-1, -2), N, 2),
+        _batch_last(B, N, 2), _batch_last(fz, N, 2),
         _batch_last(C, N, 2), _batch_last(c, N, 2), _batch_last(Cf, N, 1), _batch_last(cf, N, 1),
         L, q, ok,
     )

@@ -58,6 +58,16 @@ def _chol_solve(L, b, x, f):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST)
+def pd_blocks(R, ok):  # pragma: no cover - compiled
+    """``ok[k]``: ``R[k]`` (``[K, m, m]``, symmetric) is positive definite (its Cholesky exists)."""
+    K, m, _ = R.shape
+    Lk = np.empty((m, m))
+    idx = np.arange(m)
+    for k in range(K):
+        ok[k] = _chol(R[k], Lk, idx, m)
+
+
+@njit(cache=True, fastmath=_FAST)
 def _free_block_solve(H, q, b, st, u, lam, idx, Lf, rhs, y):  # pragma: no cover - compiled
     """``u`` minimising ½uᵀHu + qᵀu with ``u_A = b_A`` by a Cholesky of ``H_FF``; ``lam`` the
     multipliers ``−(Hu + q)`` on ``A`` (0 on ``F``).  False if ``H_FF`` is not PD."""
@@ -454,117 +464,123 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, inline="always")
-def _dot_acc(out, X, i, xrow, Y, j, yrow, K):  # pragma: no cover - compiled
-    """``out[e] += Σ_{k<K} x_k[e] y_k[e]`` with ``x_k = X[i, k]`` (``xrow``) or ``X[k, i]``, and
-    ``y_k`` likewise from ``Y, j, yrow`` (``X, Y`` C-contiguous ``[·, ·, N]``, so every ``x_k`` is
-    a contiguous vector).  Four terms per pass over ``e``: ``out`` is loaded and stored once per
-    four multiply-adds."""
+def _dot_acc(out, X, i, Y, j, K):  # pragma: no cover - compiled
+    """``out[e] += Σ_{k<K} X[k, i, e] Y[k, j, e]`` for C-contiguous ``X, Y [·, ·, N]``.
+
+    Four terms per pass over ``e`` (``out`` loaded and stored once per four multiply-adds), by
+    direct indexing (array views in the inner loop cost more than the arithmetic at N ≈ 100).
+    """
     N = out.shape[0]
     k = 0
     while k + 4 <= K:
-        x0 = X[i, k] if xrow else X[k, i]
-        x1 = X[i, k + 1] if xrow else X[k + 1, i]
-        x2 = X[i, k + 2] if xrow else X[k + 2, i]
-        x3 = X[i, k + 3] if xrow else X[k + 3, i]
-        y0 = Y[j, k] if yrow else Y[k, j]
-        y1 = Y[j, k + 1] if yrow else Y[k + 1, j]
-        y2 = Y[j, k + 2] if yrow else Y[k + 2, j]
-        y3 = Y[j, k + 3] if yrow else Y[k + 3, j]
         for e in range(N):
-            out[e] += x0[e] * y0[e] + x1[e] * y1[e] + x2[e] * y2[e] + x3[e] * y3[e]
+            out[e] += (
+                X[k, i, e] * Y[k, j, e]
+                + X[k + 1, i, e] * Y[k + 1, j, e]
+                + X[k + 2, i, e] * Y[k + 2, j, e]
+                + X[k + 3, i, e] * Y[k + 3, j, e]
+            )
         k += 4
     while k < K:
-        xk = X[i, k] if xrow else X[k, i]
-        yk = Y[j, k] if yrow else Y[k, j]
         for e in range(N):
-            out[e] += xk[e] * yk[e]
+            out[e] += X[k, i, e] * Y[k, j, e]
         k += 1
 
 
 @njit(cache=True, fastmath=_FAST)
-def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
+def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
     """Cholesky factor of the condensed box-QP Hessian by a Riccati sweep, and ``q = ∇J(0)``.
 
     Batch-last layout (every inner loop is a contiguous vector operation over the batch):
-    ``x0 [n, N]``, ``A [TA, n, n, N]``, ``B [TB, n, m, N]``, ``f [TF, n, N]``,
-    ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``, ``Cf [n, n, N]``, ``cf [n, N]`` (time
-    axes of size 1 or T).  Writes ``q [Tm, N]`` (natural order ``(t, a)``), ``ok [N]`` (False
-    where the Hessian is not positive definite) and the lower-triangular ``L [Tm, Tm, N]`` with
-    ``H_π = L Lᵀ`` for the Hessian in the order ``π`` of :func:`kcpo_gym.control._condense.
-    riccati_order` (time reversed, ``(t, a) ↦ (T−1−t)·m + a``).
+    ``x0 [n, N]``, ``A, AT [TA, n, n, N]`` (``AT`` the transposes), ``B [TB, n, m, N]``,
+    ``f [TF, n, N]``, ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``,
+    ``Cf [n, n, N]`` (symmetric), ``cf [n, N]`` (time axes of size 1 or T).  Writes
+    ``q [Tm, N]`` (natural order ``(t, a)``), ``ok [N]`` (False where the Hessian is not positive
+    definite) and the lower-triangular ``L [Tm, Tm, N]`` with ``H_π = L Lᵀ`` for the Hessian in
+    the order ``π`` of :func:`kcpo_gym.control._condense.riccati_order` (time reversed,
+    ``(t, a) ↦ (T−1−t)·m + a``).
 
     Eliminating ``u_{T-1}, …, u_0`` in turn is the Riccati recursion (``P_T = C_f``):
     ``Q_uu = R + BᵀPB``, ``Q_ux = S + BᵀPA``, ``Λ = chol(Q_uu)``, ``K̃ = Λ⁻¹Q_ux``,
     ``P ← Q + AᵀPA − K̃ᵀK̃``; the pivot block of ``u_t`` is ``Λ_t`` and its column below holds
     ``(K̃_t Φ(t, s+1) B_s)ᵀ`` for ``s < t`` (the coupling of ``u_t`` and ``u_s`` through ``x_t``).
     The free response ``x̄`` and its costate ``λ̄`` give ``q_t = r_t + S_t x̄_t + B_tᵀ λ̄_{t+1}``.
+    Every product is written ``Σ_k X[k, i] Y[k, j]`` (symmetric and transposed operands chosen
+    so), the form :func:`_dot_acc` vectorises.
     """
     n, N = x0.shape
     m = B.shape[2]
     T = q.shape[0] // m
     invariant = A.shape[0] == 1 and B.shape[0] == 1
-    xb = np.empty((T + 1, n, N))
+    xb = np.empty((n, T + 1, N))  # x̄_t[k] at [k, t]
+    lam = np.empty((n, 1, N))  # λ̄[k] at [k, 0]
+    lnew = np.empty((n, N))
     P = np.empty((n, n, N))
     PA = np.empty((n, n, N))
     PB = np.empty((n, m, N))
     Quu = np.empty((m, m, N))
     Qux = np.empty((m, n, N))
     Lam = np.zeros((m, m, N))
-    Kt = np.empty((T, m, n, N))
-    lam = np.empty((1, n, N))
-    lnew = np.empty((n, N))
+    Kt = np.empty((T, m, n, N))  # K̃_t[a, j]
+    KtT = np.empty((T, n, m, N))  # K̃_t[a, j] at [j, a]
     Pw = np.empty((max(T - 1, 1), n, m, N))
     V = np.empty((n, m, N))
     Vn = np.empty((n, m, N))
-    ok[:] = True
+    rinv = np.empty(N)
+    pd = np.ones(N, np.bool_)
     L[:] = 0.0
-    xb[0] = x0
+    for k in range(n):
+        xb[k, 0] = x0[k]
     for t in range(T):  # free response (U = 0)
-        At = A[t % A.shape[0]]
+        ATt = AT[t % AT.shape[0]]
         for i in range(n):
-            xb[t + 1, i] = f[t % f.shape[0], i]
-            _dot_acc(xb[t + 1, i], At, i, True, xb, t, True, n)
+            xb[i, t + 1] = f[t % f.shape[0], i]
+            _dot_acc(xb[i, t + 1], ATt, i, xb, t, n)
     P[:] = Cf
-    lam[0] = cf
     for i in range(n):
-        _dot_acc(lam[0, i], Cf, i, True, xb, T, True, n)
+        lam[i, 0] = cf[i]
+        _dot_acc(lam[i, 0], Cf, i, xb, T, n)
     for t in range(T - 1, -1, -1):
         At = A[t % A.shape[0]]
         Bt = B[t % B.shape[0]]
         Ct = C[t % C.shape[0]]
         ct = c[t % c.shape[0]]
-        for i in range(n):
+        for i in range(n):  # P A_t, P B_t (P symmetric)
             for j in range(n):
                 PA[i, j] = 0.0
-                _dot_acc(PA[i, j], P, i, False, At, j, False, n)  # P symmetric
+                _dot_acc(PA[i, j], P, i, At, j, n)
             for j in range(m):
                 PB[i, j] = 0.0
-                _dot_acc(PB[i, j], P, i, False, Bt, j, False, n)
+                _dot_acc(PB[i, j], P, i, Bt, j, n)
         for a in range(m):
             for b in range(m):
                 Quu[a, b] = Ct[n + a, n + b]
-                _dot_acc(Quu[a, b], Bt, a, False, PB, b, False, n)
+                _dot_acc(Quu[a, b], Bt, a, PB, b, n)
             for j in range(n):
                 Qux[a, j] = Ct[n + a, j]
-                _dot_acc(Qux[a, j], Bt, a, False, PA, j, False, n)
+                _dot_acc(Qux[a, j], Bt, a, PA, j, n)
             qa = q[t * m + a]
             qa[:] = ct[n + a]
-            _dot_acc(qa, Ct, n + a, True, xb, t, True, n)
-            _dot_acc(qa, Bt, a, False, lam, 0, True, n)
-        # Λ = chol(Q_uu) and K̃ = Λ⁻¹ Q_ux, elementwise over the batch.
+            _dot_acc(qa, Ct, n + a, xb, t, n)
+            _dot_acc(qa, Bt, a, lam, 0, n)
+        # Λ = chol(Q_uu) and K̃ = Λ⁻¹ Q_ux, elementwise over the batch (branch-free loops).
         for a in range(m):
             for b in range(a + 1):
-                for e in range(N):
-                    s = Quu[a, b, e]
-                    for k in range(b):
-                        s -= Lam[a, k, e] * Lam[b, k, e]
-                    if a == b:
-                        if not s > 0.0:
-                            ok[e] = False
-                            s = 1.0
-                        Lam[a, a, e] = np.sqrt(s)
-                    else:
-                        Lam[a, b, e] = s / Lam[b, b, e]
+                Lab = Lam[a, b]
+                Lab[:] = Quu[a, b]
+                for k in range(b):
+                    for e in range(N):
+                        Lab[e] -= Lam[a, k, e] * Lam[b, k, e]
+                if a == b:
+                    for e in range(N):
+                        v = Lab[e]
+                        good = v > 0.0
+                        pd[e] &= good
+                        Lab[e] = np.sqrt(v if good else 1.0)
+                        rinv[e] = 1.0 / Lab[e]
+                else:
+                    for e in range(N):
+                        Lab[e] /= Lam[b, b, e]
             for j in range(n):
                 Ka = Kt[t, a, j]
                 Ka[:] = Qux[a, j]
@@ -572,7 +588,8 @@ def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - c
                     for e in range(N):
                         Ka[e] -= Lam[a, k, e] * Kt[t, k, j, e]
                 for e in range(N):
-                    Ka[e] /= Lam[a, a, e]
+                    Ka[e] *= rinv[e]
+                    KtT[t, j, a, e] = Ka[e]
         r0 = (T - 1 - t) * m
         for a in range(m):
             for b in range(a + 1):
@@ -580,18 +597,19 @@ def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - c
         if t > 0:
             for i in range(n):  # λ̄_t = Q_t x̄_t + c_x + A_tᵀ λ̄_{t+1}
                 lnew[i] = ct[i]
-                _dot_acc(lnew[i], Ct, i, True, xb, t, True, n)
-                _dot_acc(lnew[i], At, i, False, lam, 0, True, n)
-            lam[0] = lnew
+                _dot_acc(lnew[i], Ct, i, xb, t, n)
+                _dot_acc(lnew[i], At, i, lam, 0, n)
+            for i in range(n):
+                lam[i, 0] = lnew[i]
+            Ktt = Kt[t]
             for i in range(n):  # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t  (symmetric)
                 for j in range(i, n):
                     Pij = P[i, j]
                     Pij[:] = Ct[i, j]
-                    _dot_acc(Pij, At, i, False, PA, j, False, n)
+                    _dot_acc(Pij, At, i, PA, j, n)
                     for a in range(m):
-                        Ki, Kj = Kt[t, a, i], Kt[t, a, j]
                         for e in range(N):
-                            Pij[e] -= Ki[e] * Kj[e]
+                            Pij[e] -= Ktt[a, i, e] * Ktt[a, j, e]
                     if j > i:
                         P[j, i] = Pij
     # Column of u_t below its pivot: rows u_s (s < t) hold (K̃_t Φ(t, s+1) B_s)ᵀ.
@@ -601,7 +619,7 @@ def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - c
             for i in range(n):
                 for b in range(m):
                     Pw[j, i, b] = 0.0
-                    _dot_acc(Pw[j, i, b], A[0], i, True, Pw[j - 1], b, False, n)
+                    _dot_acc(Pw[j, i, b], AT[0], i, Pw[j - 1], b, n)
     for s0 in range(T - 1):
         if not invariant:
             V[:] = B[s0 % B.shape[0]]
@@ -609,15 +627,15 @@ def riccati_factor(x0, A, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - c
             G = Pw[t - s0 - 1] if invariant else V
             for b in range(m):
                 for a in range(m):
-                    Lo = L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a]
-                    _dot_acc(Lo, G, b, False, Kt[t], a, True, n)
+                    _dot_acc(L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a], G, b, KtT[t], a, n)
             if not invariant and t < T - 1:
-                At = A[t % A.shape[0]]
+                ATt = AT[t % AT.shape[0]]
                 for i in range(n):
                     for b in range(m):
                         Vn[i, b] = 0.0
-                        _dot_acc(Vn[i, b], At, i, True, V, b, False, n)
+                        _dot_acc(Vn[i, b], ATt, i, V, b, n)
                 V[:] = Vn
+    ok[:] = pd
 
 
 @njit(cache=True, fastmath=_FAST)

@@ -7,22 +7,24 @@ Solves, batched over ``N`` problems::
 
 Method
 ------
-1. *Condense* (no autograd): ``x = x̄ + G U`` with ``U = (u₀, …, u_{T-1})``, so the problem is a box
-   QP ``min ½UᵀHU + qᵀU`` with ``H [N, Tm, Tm]`` from a ``T``-step backward recursion and
-   ``q = ∇J(0)`` from the adjoint of ``G`` (:mod:`kcpo_gym.control._condense`; time-invariant
-   ``A, B`` use ``A^j B`` by doubling and no Python loop over ``T`` except the recursion).
-2. *Solve exactly* (:mod:`kcpo_gym.control.boxqp`): Cholesky of ``H``, unconstrained solution,
-   primal-dual active-set iterations warm-started from the clipped solution, a projected-Newton
-   fallback; converged when the active sets are stable **and** the scaled KKT residual is below
-   ``1e-9·(1 + max|bound|)`` (the residual is returned).  Agreement with an independent QP
-   solver is within 1e-6 (tests).
-3. *Differentiate implicitly*: ``u = u_sub + c`` where ``u_sub`` is the solution with its active
-   controls replaced by the (differentiable) bounds and ``c`` is a zero-valued correction whose
-   backward applies ``−H_FF⁻¹`` to ``∇_F J(u_sub; θ)`` (:class:`~kcpo_gym.control.boxqp.
-   ImplicitCorrection`).  ``∇J`` and the returned states ``x = x̄ + G u`` are written with
-   differentiable torch ops in ``θ = (x0, A, B, f, C, c, C_final, c_final)``, so gradients w.r.t.
-   all of them and the bounds equal the implicit-function-theorem derivative with the active set
-   fixed; the autograd graph holds only O(T) vector work, never the condensed matrix.
+1. *Factor* (compiled, vectorised over the batch; :func:`kcpo_gym.control._condense.
+   factored_qp`): with ``U = (u₀, …, u_{T-1})`` the problem is a box QP ``min ½UᵀHU + qᵀU``.
+   A Riccati sweep eliminates ``u_{T-1}, …, u_0`` in turn; its pivots ``chol(R + BᵀPB)`` and
+   gains give the exact Cholesky factor ``L`` of ``H`` in time-reversed order (``H`` itself is
+   never formed), and the free response and its costate give ``q = ∇J(0)``.
+   ``O(T n² (n+m) + T² n m²)`` per element, one loop over ``T`` (the recursion).
+2. *Solve exactly* (:mod:`kcpo_gym.control.boxqp`): unconstrained solution from ``L``,
+   primal-dual active-set iterations warm-started from the clipped solution (Schur complements
+   on the active set through ``L``), a projected-Newton fallback; converged when the active sets
+   are stable **and** the scaled KKT residual is below ``1e-9·(1 + max|bound|)`` (the residual
+   is returned).  Agreement with an independent QP solver is within 1e-6 (tests).
+3. *Differentiate implicitly* (one autograd node for the layer, :class:`_BoxLQFunction`): for
+   output cotangents ``(x̄, ū)`` the backward solves the sensitivity LQ problem at the solution
+   with the active set fixed (one free-set solve with the saved ``L``), takes its costates and
+   the forward costates, and returns the derivatives of the Lagrangian in that direction as
+   outer products: gradients w.r.t. ``x0, A, B, f, C, c, C_final, c_final`` and both bounds
+   (an active control's sensitivity multiplier goes to the bound it sits on) equal the
+   implicit-function-theorem derivative with the active set fixed.
 
 Tie rule: a control at a bound is active (see :mod:`kcpo_gym.control.boxqp`), so its gradient
 goes to that bound.
@@ -40,9 +42,11 @@ condensed Hessian is positive definite); if the condensed Hessian is not positiv
 
 Unconverged elements (never expected for valid input; possible only through extreme
 ill-conditioning) are flagged in ``converged``, counted by :attr:`BoxLQResult.num_unconverged`
-and in a ``RuntimeWarning``, hold the best feasible iterate, and receive **zero gradient**
-(detached: ``u`` is constant for them, ``x`` is the rollout of that ``u``).  NaN is never
-returned.
+and in a ``RuntimeWarning``, hold the best feasible iterate, and receive **zero gradient** for
+every input (their ``u`` and ``x`` are constants of the backward).  NaN is never returned.
+
+The compiled kernels (numba) run on the CPU; tensors on another device are solved there and the
+results moved back.
 """
 
 from __future__ import annotations
@@ -50,10 +54,12 @@ from __future__ import annotations
 import warnings
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from kcpo_gym.control import _inputs as inp
+from kcpo_gym.control import _qp_kernels
 from kcpo_gym.control._condense import Trajectory, factored_qp, riccati_order, rollout_states
 from kcpo_gym.control.boxqp import free_solve, solve_factored
 
@@ -84,22 +90,6 @@ class BoxLQResult(NamedTuple):
         return int((~self.converged).sum())
 
 
-class _ContiguousGrad(torch.autograd.Function):
-    """Identity whose backward makes the incoming gradient contiguous.
-
-    Losses such as ``x.sum()`` send stride-0 (expanded) gradients, on which torch's batched
-    matmul falls back to a per-matrix loop; one small copy here avoids that downstream.
-    """
-
-    @staticmethod
-    def forward(ctx, x):  # type: ignore[override]
-        return x.view_as(x)
-
-    @staticmethod
-    def backward(ctx, g):  # type: ignore[override]
-        return g.contiguous()
-
-
 def _reg_rel(dtype: torch.dtype) -> float:
     return 1e-12 if dtype == torch.float64 else 1e-6
 
@@ -107,12 +97,15 @@ def _reg_rel(dtype: torch.dtype) -> float:
 def prepare_cost(C: Tensor, c: Tensor, n: int, C_dtype: torch.dtype) -> Tensor:
     """Symmetrise ``C`` and add the documented regularisation to its control block; check PD."""
     C = 0.5 * (C + C.transpose(-1, -2))
-    eps = _reg_rel(C_dtype) * C.detach().abs().amax((-1, -2)).clamp(min=1.0)
-    C.diagonal(0, -2, -1)[..., n:].add_(eps.unsqueeze(-1))
-    R = C[..., n:, n:].detach()
-    _, info = torch.linalg.cholesky_ex(R)
-    if bool((info != 0).any()):
-        bad = torch.nonzero(info != 0)[0].tolist()
+    Cn = C.detach().to("cpu").numpy()  # (shares memory with C on the CPU; µs-cheap reductions)
+    eps = _reg_rel(C_dtype) * np.maximum(np.abs(Cn).max(axis=(-1, -2)), 1.0)
+    C.diagonal(0, -2, -1)[..., n:].add_(torch.from_numpy(eps).to(C.device).unsqueeze(-1))
+    m = C.shape[-1] - n
+    R = C.detach()[..., n:, n:].to("cpu").numpy().reshape(-1, m, m)
+    ok = np.empty(R.shape[0], np.bool_)
+    _qp_kernels.pd_blocks(np.ascontiguousarray(R), ok)
+    if not ok.all():
+        bad = list(np.unravel_index(int(np.flatnonzero(~ok)[0]), C.shape[:-2]))
         raise ValueError(
             f"C: the control block C[..., n:, n:] is not positive definite (after adding "
             f"{_reg_rel(C_dtype):g}·max(1,|C|)·I) at index {bad} (batch, time)"
@@ -204,7 +197,7 @@ def parse_lq_args(
     f64 = torch.float64
     lo64 = lo.to(f64).expand(N, T, m)
     hi64 = hi.to(f64).expand(N, T, m)
-    if not bool((lo64 < hi64).all()):
+    if not (lo64.detach().cpu().numpy() < hi64.detach().cpu().numpy()).all():
         bad = torch.nonzero(~(lo64 < hi64))[0].tolist()
         raise ValueError(
             f"u_lower must be < u_upper elementwise; violated at index {bad} (batch, time, ctrl)"
