@@ -41,6 +41,7 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _qp_kernels
+from kcpo_gym.control._inputs import batch_last, numpy_f64
 
 
 def _at(X: Tensor, t: int) -> Tensor:
@@ -203,10 +204,6 @@ class Trajectory:
         return torch.stack(out, 1)
 
 
-def _np(t: Tensor) -> np.ndarray:
-    return t.detach().to("cpu", torch.float64).contiguous().numpy()
-
-
 @lru_cache(maxsize=64)
 def riccati_order(T: int, m: int) -> np.ndarray:
     """The order ``π`` of the factor of :func:`factored_qp`: ``π[(T−1−t)·m + a] = t·m + a``
@@ -224,17 +221,15 @@ def factored_qp(
     Cf: Tensor,
     cf: Tensor,
     T: int,
-    keep: bool = True,
-) -> tuple[Tensor, Tensor]:
-    """Factor ``L [N, Tm, Tm]`` of the condensed Hessian and ``q = ∇J(0) [N, Tm]`` (no autograd).
+) -> tuple[np.ndarray, np.ndarray]:
+    """Factor of the condensed Hessian and ``q = ∇J(0)`` (numpy, float64, no autograd).
 
-    ``keep=False``: ``L`` lives in a per-thread work array that the next call overwrites (for
-    callers that do not hold on to it).
-
-    ``H[π][:, π] = L Lᵀ`` with ``π = riccati_order(T, m)``; ``q`` is in the natural order.
-    Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed by the
-    compiled Riccati sweep :func:`kcpo_gym.control._qp_kernels.riccati_factor`, vectorised over
-    the batch, ``O(T n² (n+m) + T² n m²)`` per element.
+    Returns ``(L [Tm, Tm, N], q [N, Tm])``: ``L[..., e]`` is the lower Cholesky factor of the
+    Hessian of element ``e`` in the order ``π = riccati_order(T, m)`` (``H[π][:, π] = L Lᵀ``),
+    batch-last, in a per-thread work array that the next call overwrites; ``q`` is in the natural
+    order.  Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed by
+    the compiled Riccati sweep :func:`kcpo_gym.control._qp_kernels.riccati_factor`, vectorised
+    over the batch, ``O(T n² (n+m) + T² n m²)`` per element.
 
     Raises:
         torch.linalg.LinAlgError: the Hessian of some element is not positive definite.
@@ -243,20 +238,15 @@ def factored_qp(
     m = B.shape[-1]
     fz = f if f is not None else x0.new_zeros(1, 1, n)
     L = _scratch("L_batch_last", (T * m, T * m, N))
-    q = _scratch("q_batch_last", (T * m, N))
+    q = np.empty((T * m, N))
     ok = np.empty(N, np.bool_)
     _qp_kernels.riccati_factor(
-        _batch_last(x0, N, 1), _batch_last(A, N, 2), _batch_last(A.transpose(-1, -2), N, 2),
-        _batch_last(B, N, 2), _batch_last(fz, N, 2),
-        _batch_last(C, N, 2), _batch_last(c, N, 2), _batch_last(Cf, N, 1), _batch_last(cf, N, 1),
-        L, q, ok,
+        *(batch_last(t, N) for t in (x0, A, A.transpose(-1, -2), B, fz, C, c, Cf, cf)), L, q, ok
     )
     if not ok.all():
         bad = np.flatnonzero(~ok)[:5].tolist()
         raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
-    Lf = np.empty((N, T * m, T * m)) if keep else _scratch("L", (N, T * m, T * m))
-    Lf[...] = L.transpose(2, 0, 1)
-    return torch.from_numpy(Lf).to(x0.device), torch.from_numpy(q.T.copy()).to(x0.device)
+    return L, np.ascontiguousarray(q.T)
 
 
 _WORK = threading.local()
@@ -276,16 +266,10 @@ def _scratch(name: str, shape: tuple[int, ...]) -> np.ndarray:
     return buf
 
 
-def _batch_last(t: Tensor, N: int, lead: int) -> np.ndarray:
-    """``[NB, *rest]`` (``NB ∈ {1, N}``) → C-contiguous float64 ``[*rest, N]``."""
-    a = t.detach().to("cpu", torch.float64).expand(N, *t.shape[1:]).numpy()
-    return np.ascontiguousarray(np.moveaxis(a, 0, -1))
-
-
 def rollout_states(x0: Tensor, A: Tensor, B: Tensor, f: Tensor | None, U: Tensor) -> Tensor:
     """States ``x [N, T+1, n]`` of controls ``U [N, T, m]`` (compiled, no autograd)."""
     N, n = x0.shape
     fz = f if f is not None else x0.new_zeros(1, 1, n)
     x = np.empty((N, U.shape[1] + 1, n))
-    _qp_kernels.rollout(_np(x0), _np(A), _np(B), _np(fz), _np(U), x)
+    _qp_kernels.rollout(numpy_f64(x0), numpy_f64(A), numpy_f64(B), numpy_f64(fz), numpy_f64(U), x)
     return torch.from_numpy(x).to(x0.device)

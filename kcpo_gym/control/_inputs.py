@@ -198,3 +198,29 @@ def common_horizon(named: dict[str, tuple[Tensor | None, bool]], horizon: int | 
             "pass horizon=T"
         )
     return T
+
+
+def numpy_f64(t: Tensor) -> np.ndarray:
+    """C-contiguous float64 numpy view (a copy only where needed) of ``t`` on the CPU."""
+    t = t.detach()
+    if t.dtype != torch.float64 or t.device.type != "cpu":
+        t = t.to("cpu", torch.float64)
+    return np.ascontiguousarray(t.numpy())
+
+
+def batch_last(t: Tensor, N: int, multiple: int = 1) -> np.ndarray:
+    """``[NB, *rest]`` (``NB ∈ {1, N}``) → C-contiguous float64 ``[*rest, Np]`` (the layout of the
+    compiled batch-last sweeps), the batch padded to ``Np``, a multiple of ``multiple``, with
+    copies of element 0."""
+    a = t.detach()
+    if a.dtype != torch.float64 or a.device.type != "cpu":
+        a = a.to("cpu", torch.float64)
+    a = a.numpy()
+    Np = -(-N // multiple) * multiple
+    out = np.empty(a.shape[1:] + (Np,))
+    if a.shape[0] == 1:
+        out[...] = a[0, ..., None]
+    else:
+        out[..., :N] = a.transpose(tuple(range(1, a.ndim)) + (0,))
+        out[..., N:] = a[0, ..., None]
+    return out

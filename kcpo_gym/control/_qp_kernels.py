@@ -1,13 +1,21 @@
-"""Compiled per-element kernels of the exact batched box QP (numba, CPU, float64).
+"""Compiled kernels of the box-LQ layer and of the exact batched box QP (numba, CPU, float64).
 
-``min ½ uᵀ H u + qᵀ u  s.t. lo ≤ u ≤ hi`` for ``H [N, M, M]`` symmetric positive definite.
-Each kernel is one compiled loop over the batch; inside an element everything is small dense
-linear algebra on ``M = T·m ≤ a few hundred`` variables.  Compiled code is used here because the
-active-set iterations are a few dozen tiny operations per element, which as batched torch ops
-cost their dispatch overhead (≈10 µs each) many times over; the flops are negligible.
+Two kinds, both one compiled loop over the batch (no Python loop over it):
 
-Conventions: ``L`` is the lower Cholesky factor of ``H`` (row-major, from LAPACK); ``state`` is
-``int8``, ``+1`` at the upper bound, ``−1`` at the lower bound, ``0`` free.  The algorithm and the
+- *batch-last sweeps* (:func:`riccati_factor`): the batch is the last axis of every array, so
+  each inner loop is one contiguous vector operation over the batch; the recursion over time is
+  the only other loop;
+- *per-element kernels* (:func:`pdas`, :func:`projected_newton`, :func:`free_solve`,
+  :func:`rollout`): each element's active set differs, so the loop over the batch is outside
+  and everything inside is small dense linear algebra on ``M = T·m`` variables.
+
+Compiled code is used because the active-set iterations are a few dozen tiny operations per
+element, which as batched torch ops cost their dispatch overhead (≈10 µs each) many times over.
+
+Box QP: ``min ½ uᵀ H u + qᵀ u  s.t. lo ≤ u ≤ hi`` with ``H = L Lᵀ`` given by its lower
+Cholesky factor ``L [N, M, M]`` (row-major; from :func:`riccati_factor` or LAPACK); the dense
+``H`` is formed from ``L`` only on the rare paths that need its entries.  ``state`` is ``int8``,
+``+1`` at the upper bound, ``−1`` at the lower bound, ``0`` free.  The algorithm and the
 tolerances are documented in :mod:`kcpo_gym.control.boxqp`, which calls these kernels.
 """
 
@@ -195,12 +203,23 @@ def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST)
-def pdas(L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pragma: no cover
-    """Primal-dual active set per element, then snap, verify and polish (``H = L Lᵀ``).
+def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out, lo_out, hi_out,
+         kkt_out):  # pragma: no cover - compiled
+    """Primal-dual active set per element, then snap, verify and polish.
 
-    Writes ``u_out [N, M]``, ``st_out [N, M]`` (tie rule applied) and ``kkt_out [N]``.
+    ``H[perm][:, perm] = L_e L_eᵀ`` with ``L`` per element ``[N, M, M]`` or, if ``batch_last``,
+    ``[M, M, N]`` (each element's factor is then gathered once, and copied to ``L_keep [N, M, M]``
+    unless that has no rows).  ``q, lo, hi [N, M]`` and the outputs are in the natural order:
+    ``u_out [N, M]``, ``lo_out``/``hi_out [N, M]`` bool (at the lower/upper bound, tie rule
+    applied) and ``kkt_out [N]``.
     """
     N, M = q.shape
+    keep = L_keep.shape[0] == N
+    G = 8  # batch-last factors are gathered for 8 elements at a time (one cache line per entry)
+    Lgrp = np.zeros((G, M, M))
+    qe = np.empty(M)
+    le = np.empty(M)
+    he = np.empty(M)
     u0 = np.empty(M)
     u = np.empty(M)
     lam = np.empty(M)
@@ -223,7 +242,22 @@ def pdas(L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pra
     dH = np.empty(M)
     He = np.empty((M, M))
     for e in range(N):
-        Le, qe, le, he = L[e], q[e], lo[e], hi[e]
+        if batch_last:
+            if e % G == 0:
+                ng = min(G, N - e)
+                for a in range(M):
+                    for c in range(a + 1):
+                        for w in range(ng):
+                            Lgrp[w, a, c] = L[a, c, e + w]
+            Le = Lgrp[e % G]
+            if keep:
+                L_keep[e] = Le
+        else:
+            Le = L[e]
+        for i in range(M):
+            qe[i] = q[e, perm[i]]
+            le[i] = lo[e, perm[i]]
+            he[i] = hi[e, perm[i]]
         _diag(Le, dH)
         dense = False  # He = L Lᵀ formed (only for large active sets and the polish)
         for i in range(M):
@@ -300,8 +334,9 @@ def pdas(L, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, st_out, kkt_out):  # pra
                     u[:] = y
                     st[:] = new
         for i in range(M):
-            u_out[e, i] = u[i]
-            st_out[e, i] = st[i]
+            u_out[e, perm[i]] = u[i]
+            lo_out[e, perm[i]] = st[i] < 0
+            hi_out[e, perm[i]] = st[i] > 0
         kkt_out[e] = res
 
 

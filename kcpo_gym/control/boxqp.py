@@ -55,6 +55,7 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _qp_kernels as K
+from kcpo_gym.control._inputs import numpy_f64
 
 __all__ = ["solve_box_qp", "solve_factored", "cholesky", "free_solve", "BoxQPFunction", "box_qp"]
 
@@ -62,11 +63,6 @@ PDAS_MAX_ITER = 12
 PN_MAX_ITER = 200
 _TOL_U = 1e-10  # snapping / set-update tolerance on controls, relative to 1 + max|bound|
 _TOL_KKT = 1e-9  # accepted scaled KKT residual, relative to 1 + max|bound|
-
-
-def _np(t: Tensor) -> np.ndarray:
-    """C-contiguous float64 numpy view (or copy) of a CPU tensor."""
-    return t.detach().to("cpu", torch.float64).contiguous().numpy()
 
 
 def _projected_newton(
@@ -90,45 +86,52 @@ def cholesky(H: Tensor) -> Tensor:
 
 
 def solve_factored(
-    L: Tensor, q: Tensor, lo: Tensor, hi: Tensor, perm: np.ndarray | None = None
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Solve the batched box QP with ``H`` given by a lower factor ``L [N, M, M]``.
+    L: np.ndarray,
+    q: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    perm: np.ndarray | None = None,
+    batch_last: bool = False,
+    keep_factor: bool = False,
+) -> tuple[np.ndarray, ...]:
+    """Solve the batched box QP with ``H`` given by a lower Cholesky factor (numpy, float64).
 
-    ``H[perm][:, perm] = L Lᵀ`` (``perm=None``: ``H = L Lᵀ``); ``q, lo, hi`` and the results
-    are in the natural order.  Returns ``(u, at_lower, at_upper, converged, kkt_residual)`` as in
-    :func:`solve_box_qp`.
+    ``H[perm][:, perm] = L_e L_eᵀ`` (``perm=None``: the identity), with ``L [N, M, M]`` or, if
+    ``batch_last``, ``[M, M, N]``.  ``q, lo, hi [N, M]`` and the results are in the natural
+    order.  Returns ``(u, at_lower, at_upper, converged, kkt_residual, L_elements)`` as in
+    :func:`solve_box_qp`, ``L_elements [N, M, M]`` the per-element factor if ``keep_factor``
+    (else None).
     """
-    dev = q.device
-    Ln, qn, lon, hin = _np(L), _np(q), _np(lo), _np(hi)
-    if perm is not None:
-        qn, lon, hin = qn[:, perm], lon[:, perm], hin[:, perm]
-    N, M = qn.shape
-    scale = 1.0 + max(float(np.abs(lon).max(initial=0.0)), float(np.abs(hin).max(initial=0.0)))
+    N, M = q.shape
+    perm = np.arange(M) if perm is None else perm
+    scale = 1.0 + max(float(np.abs(lo).max(initial=0.0)), float(np.abs(hi).max(initial=0.0)))
     tol, tol_kkt = _TOL_U * scale, _TOL_KKT * scale
     u = np.empty((N, M))
-    st = np.empty((N, M), np.int8)
+    at_lo = np.empty((N, M), np.bool_)
+    at_hi = np.empty((N, M), np.bool_)
     kkt = np.empty(N)
-    K.pdas(Ln, qn, lon, hin, tol, tol_kkt, PDAS_MAX_ITER, u, st, kkt)
+    Lk = np.empty((N if keep_factor and batch_last else 0, M, M))
+    K.pdas(L, batch_last, perm, q, lo, hi, tol, tol_kkt, PDAS_MAX_ITER, Lk, u, at_lo, at_hi, kkt)
     bad = np.flatnonzero(~(kkt <= tol_kkt))
-    if bad.size:
+    if bad.size:  # projected-Newton fallback, in the factor's order
+        Lb = np.ascontiguousarray(L[:, :, bad].transpose(2, 0, 1) if batch_last else L[bad])
         Hb = np.empty((bad.size, M, M))
-        K.gram(Ln[bad], Hb)
-        qb, lb, hb = qn[bad], lon[bad], hin[bad]
-        ub = u[bad]
+        K.gram(Lb, Hb)
+        qb, lb, hb = q[bad][:, perm], lo[bad][:, perm], hi[bad][:, perm]
+        ub = u[bad][:, perm]
         ub = np.where(np.isfinite(ub), ub, 0.5 * (lb + hb))
         ub = _projected_newton(Hb, qb, lb, hb, ub, tol_kkt)
-        sb, kb = np.empty_like(st[bad]), np.empty(bad.size)
+        sb, kb = np.empty((bad.size, M), np.int8), np.empty(bad.size)
         K.finish(Hb, qb, lb, hb, ub, sb, kb, tol)
         finite = np.isfinite(kb)
         # Never hand back NaN: box midpoint, flagged unconverged.
         ub = np.where(finite[:, None], ub, 0.5 * (lb + hb))
         kb = np.where(finite, kb, np.inf)
-        u[bad], st[bad], kkt[bad] = ub, sb, kb
-    if perm is not None:
         inv = np.argsort(perm)
-        u, st = u[:, inv], st[:, inv]
-    out = (u, st < 0, st > 0, kkt <= tol_kkt, kkt)  # (numpy ops: µs, not tens of µs)
-    return tuple(torch.from_numpy(a).to(dev) for a in out)  # type: ignore[return-value]
+        u[bad], at_lo[bad], at_hi[bad] = ub[:, inv], (sb < 0)[:, inv], (sb > 0)[:, inv]
+        kkt[bad] = kb
+    kept = (Lk if batch_last else L) if keep_factor else None
+    return u, at_lo, at_hi, kkt <= tol_kkt, kkt, kept
 
 
 def solve_box_qp(
@@ -150,17 +153,18 @@ def solve_box_qp(
         torch.linalg.LinAlgError: if some ``H`` is not positive definite (callers translate).
     """
     L = cholesky(H)
-    return (*solve_factored(L, q, lo, hi), L.to(H.device))
+    out = solve_factored(numpy_f64(L), numpy_f64(q), numpy_f64(lo), numpy_f64(hi))[:5]
+    return (*(torch.from_numpy(a).to(H.device) for a in out), L.to(H.device))
 
 
 def free_solve(L: Tensor, rhs: Tensor, act: Tensor, perm: np.ndarray | None = None) -> Tensor:
     """``d [N, M]`` with ``d_A = 0`` and ``H_FF d_F = rhs_F`` (``act [N, M]`` bool; ``L`` the
     lower factor of ``H[perm][:, perm]``, as in :func:`solve_factored`)."""
-    r, a = _np(rhs), act.detach().cpu().numpy()
+    r, a = numpy_f64(rhs), act.detach().cpu().numpy()
     if perm is not None:
         r, a = r[:, perm], a[:, perm]
     out = np.empty(r.shape)
-    K.free_solve(_np(L), np.ascontiguousarray(r), np.ascontiguousarray(a), out)
+    K.free_solve(numpy_f64(L), np.ascontiguousarray(r), np.ascontiguousarray(a), out)
     if perm is not None:
         out = out[:, np.argsort(perm)]
     return torch.from_numpy(np.ascontiguousarray(out)).to(rhs.device)

@@ -61,6 +61,7 @@ from torch import Tensor
 from kcpo_gym.control import _inputs as inp
 from kcpo_gym.control import _qp_kernels
 from kcpo_gym.control._condense import Trajectory, factored_qp, riccati_order, rollout_states
+from kcpo_gym.control._inputs import numpy_f64
 from kcpo_gym.control.boxqp import free_solve, solve_factored
 
 __all__ = ["box_lq", "BoxLQResult"]
@@ -291,26 +292,32 @@ def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, keep_factor=True):
     """Forward solve on canonical float64 inputs (see :func:`parse_lq_args`), no autograd.
 
     Returns ``(x [N,T+1,n], U [N,T,m], converged [N], kkt [N], active [N,T,m], at_lo, at_hi,
-    L, perm)`` with ``L`` the factor of the condensed Hessian in the order ``perm``.
+    L, perm)`` with ``L [N, Tm, Tm]`` the factor of the condensed Hessian in the order ``perm``
+    (None unless ``keep_factor``).
     """
     N, T, m = lo.shape
+    dev = x0.device
     with torch.no_grad():
         try:
-            L, q = factored_qp(x0, A, B, f, C, c, Cf, cf, T, keep=keep_factor)
+            L, q = factored_qp(x0, A, B, f, C, c, Cf, cf, T)
         except torch.linalg.LinAlgError as exc:
             raise ValueError(
                 f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
                 "C_final must be positive semidefinite"
             ) from None
         perm = riccati_order(T, m)
-        u, at_lo, at_hi, conv, kkt = solve_factored(
-            L, q, lo.reshape(N, T * m), hi.reshape(N, T * m), perm
+        lo_n = numpy_f64(lo).reshape(N, T * m)
+        hi_n = numpy_f64(hi).reshape(N, T * m)
+        u, at_lo, at_hi, conv, kkt, Lk = solve_factored(
+            L, q, lo_n, hi_n, perm, batch_last=True, keep_factor=keep_factor
         )
-        U = u.view(N, T, m)
-        at_lo = at_lo.view(N, T, m)
-        at_hi = at_hi.view(N, T, m)
+        U = torch.from_numpy(u).view(N, T, m).to(dev)
         x = rollout_states(x0, A, B, f, U)
-    return x, U, conv, kkt, at_lo | at_hi, at_lo, at_hi, L, perm
+        masks = (at_lo | at_hi, at_lo, at_hi)
+        active, at_lo, at_hi = (torch.from_numpy(a).view(N, T, m).to(dev) for a in masks)
+        conv, kkt = torch.from_numpy(conv).to(dev), torch.from_numpy(kkt).to(dev)
+        Lt = torch.from_numpy(Lk).to(dev) if Lk is not None else None
+    return x, U, conv, kkt, active, at_lo, at_hi, Lt, perm
 
 
 def _sum_to(g: Tensor, shape: torch.Size) -> Tensor:
