@@ -124,6 +124,7 @@ def stage_profile(p: dict, repeats: int) -> dict:
     problem: what the time is spent on (SPEC §8 asks for the profile of any missed target)."""
     from kcpo_gym.control import boxqp, lq
     from kcpo_gym.control._condense import factored_qp, riccati_order, rollout_states
+    from kcpo_gym.control._inputs import numpy_f64
 
     T, (N, n), m = p["T"], p["x0"].shape, p["B"].shape[-1]
     perm = riccati_order(T, m)
@@ -134,13 +135,14 @@ def stage_profile(p: dict, repeats: int) -> dict:
                              p["C"][:, :n, :n], p["c"][:, :n], T)
         t1 = time.perf_counter()
         with torch.no_grad():
-            L, q = factored_qp(a["x0"], a["A"], a["B"], a["f"], a["C"], a["c"], a["Cf"],
-                               a["cf"], T, keep=False)
+            L, q = factored_qp(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"],
+                               a["cf"], T)
             t2 = time.perf_counter()
-            u = boxqp.solve_factored(L, q, a["lo"].reshape(N, T * m), a["hi"].reshape(N, T * m),
-                                     perm)[0]
+            u = boxqp.solve_factored(L, q, numpy_f64(a["lo"]).reshape(N, T * m),
+                                     numpy_f64(a["hi"]).reshape(N, T * m), perm,
+                                     batch_last=True)[0]
             t3 = time.perf_counter()
-            rollout_states(a["x0"], a["A"], a["B"], a["f"], u.view(N, T, m))
+            rollout_states(a["x0"], a["A"], a["B"], a["f"], torch.from_numpy(u).view(N, T, m))
             t4 = time.perf_counter()
         if i >= 2:
             for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -372,11 +374,12 @@ def main() -> None:
     md += ["What bounds the time at T=20, N=100, (n, m)=(8, 2) (median ms per stage of the "
            "forward, then the backward pass alone): "
            + ", ".join(f"{k} {v:.2f}" for k, v in profile.items())
-           + ". `factor` is the compiled Riccati sweep (vectorised over the batch) that yields "
-           "the Cholesky factor of the 40×40 condensed Hessian and q, plus the batch-last/"
-           "per-element copies; `box_qp` the per-element active-set kernel (unconstrained "
-           "solve, PDAS with Schur complements, KKT check); `backward_only` the sensitivity "
-           "solve and the outer products of the layer's backward (batched torch ops).", ""]
+           + ". `parse` is argument validation and canonicalisation (Python and numpy); "
+           "`factor` the compiled Riccati sweep, vectorised over the batch, that yields the "
+           "Cholesky factor of the 40×40 condensed Hessian and q; `box_qp` the per-element "
+           "active-set kernel (unconstrained solve, PDAS with Schur complements, KKT check); "
+           "`states` the rollout; `backward_only` the sensitivity solve and the outer products "
+           "of the layer's backward (batched torch ops).", ""]
     if mres:
         md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
                   f"iterations (box ±1): {worst['main']:.3e} on the main grid, "

@@ -68,7 +68,8 @@ def check_all_finite(named: dict[str, Tensor | None]) -> None:
     """
     ts = [t.detach() for t in named.values() if t is not None]
     if all(t.device.type == "cpu" and t.dtype in _NUMPY_OK for t in ts):
-        if all(np.isfinite(t.numpy()).all() for t in ts):
+        flat = np.concatenate([t.numpy().astype(np.float64, copy=False).ravel() for t in ts])
+        if np.isfinite(flat).all():
             return
     elif ts:
         flat = torch.cat([t.reshape(-1).to(torch.float64) for t in ts])

@@ -531,9 +531,9 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     ``f [TF, n, N]``, ``C [TC, n+m, n+m, N]`` (symmetric), ``c [Tc, n+m, N]``,
     ``Cf [n, n, N]`` (symmetric), ``cf [n, N]`` (time axes of size 1 or T).  Writes
     ``q [Tm, N]`` (natural order ``(t, a)``), ``ok [N]`` (False where the Hessian is not positive
-    definite) and the lower-triangular ``L [Tm, Tm, N]`` with ``H_π = L Lᵀ`` for the Hessian in
-    the order ``π`` of :func:`kcpo_gym.control._condense.riccati_order` (time reversed,
-    ``(t, a) ↦ (T−1−t)·m + a``).
+    definite) and the lower triangle (only; the entries above it are left as they were) of
+    ``L [Tm, Tm, N]`` with ``H_π = L Lᵀ`` for the Hessian in the order ``π`` of
+    :func:`kcpo_gym.control._condense.riccati_order` (time reversed, ``(t, a) ↦ (T−1−t)·m + a``).
 
     Eliminating ``u_{T-1}, …, u_0`` in turn is the Riccati recursion (``P_T = C_f``):
     ``Q_uu = R + BᵀPB``, ``Q_ux = S + BᵀPA``, ``Λ = chol(Q_uu)``, ``K̃ = Λ⁻¹Q_ux``,
@@ -563,7 +563,6 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     Vn = np.empty((n, m, N))
     rinv = np.empty(N)
     pd = np.ones(N, np.bool_)
-    L[:] = 0.0
     for k in range(n):
         xb[k, 0] = x0[k]
     for t in range(T):  # free response (U = 0)
@@ -662,7 +661,9 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
             G = Pw[t - s0 - 1] if invariant else V
             for b in range(m):
                 for a in range(m):
-                    _dot_acc(L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a], G, b, KtT[t], a, n)
+                    Lo = L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a]
+                    Lo[:] = 0.0
+                    _dot_acc(Lo, G, b, KtT[t], a, n)
             if not invariant and t < T - 1:
                 ATt = AT[t % AT.shape[0]]
                 for i in range(n):

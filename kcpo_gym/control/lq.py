@@ -95,23 +95,26 @@ def _reg_rel(dtype: torch.dtype) -> float:
     return 1e-12 if dtype == torch.float64 else 1e-6
 
 
-def prepare_cost(C: Tensor, c: Tensor, n: int, C_dtype: torch.dtype) -> Tensor:
-    """Symmetrise ``C`` and add the documented regularisation to its control block; check PD."""
-    C = 0.5 * (C + C.transpose(-1, -2))
-    Cn = C.detach().to("cpu").numpy()  # (shares memory with C on the CPU; µs-cheap reductions)
-    eps = _reg_rel(C_dtype) * np.maximum(np.abs(Cn).max(axis=(-1, -2)), 1.0)
-    C.diagonal(0, -2, -1)[..., n:].add_(torch.from_numpy(eps).to(C.device).unsqueeze(-1))
-    m = C.shape[-1] - n
-    R = C.detach()[..., n:, n:].to("cpu").numpy().reshape(-1, m, m)
-    ok = np.empty(R.shape[0], np.bool_)
-    _qp_kernels.pd_blocks(np.ascontiguousarray(R), ok)
+def prepare_cost(C: Tensor, c: Tensor | None, n: int, C_dtype: torch.dtype) -> Tensor:
+    """The cost matrix the solvers use: ``½(C + Cᵀ)`` plus the documented regularisation of its
+    control block (float64, no autograd; the layer's backward differentiates w.r.t. the ``C``
+    given, whose symmetric part is all that enters the cost).  ``ValueError`` if a control block
+    is not positive definite."""
+    Cn = numpy_f64(C)
+    Cs = 0.5 * (Cn + Cn.swapaxes(-1, -2))
+    eps = _reg_rel(C_dtype) * np.maximum(np.abs(Cs).max(axis=(-1, -2)), 1.0)
+    m = Cs.shape[-1] - n
+    R = Cs[..., n:, n:]
+    R += eps[..., None, None] * np.eye(m)
+    ok = np.empty(R.size // (m * m), np.bool_)
+    _qp_kernels.pd_blocks(np.ascontiguousarray(R).reshape(-1, m, m), ok)
     if not ok.all():
-        bad = list(np.unravel_index(int(np.flatnonzero(~ok)[0]), C.shape[:-2]))
+        bad = list(np.unravel_index(int(np.flatnonzero(~ok)[0]), Cs.shape[:-2]))
         raise ValueError(
             f"C: the control block C[..., n:, n:] is not positive definite (after adding "
             f"{_reg_rel(C_dtype):g}·max(1,|C|)·I) at index {bad} (batch, time)"
         )
-    return C
+    return torch.from_numpy(Cs).to(C.device)
 
 
 def parse_lq_args(
@@ -203,17 +206,22 @@ def parse_lq_args(
         raise ValueError(
             f"u_lower must be < u_upper elementwise; violated at index {bad} (batch, time, ctrl)"
         )
-    Cr = prepare_cost(Ct.to(f64), ct, n, ts["C"].dtype)
+    Cs = prepare_cost(Ct, ct, n, ts["C"].dtype)
+    if Cf is not None:
+        Cfn = numpy_f64(Cf)
+        Cfs = torch.from_numpy(0.5 * (Cfn + Cfn.swapaxes(-1, -2))).to(dev)
+    else:
+        Cfs = torch.zeros(1, n, n, dtype=f64, device=dev)
     return {
         "x0": xb.to(f64).expand(N, n),
         "A": At.to(f64),
         "B": Bc.to(f64),
         "f": ft.to(f64) if ft is not None else None,
-        "C": Cr,
+        "C": Ct.to(f64),
+        "Cs": Cs,
         "c": ct.to(f64),
-        "Cf": (0.5 * (Cf + Cf.transpose(-1, -2))).to(f64)
-        if Cf is not None
-        else torch.zeros(1, n, n, dtype=f64, device=dev),
+        "Cf": Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev),
+        "Cfs": Cfs,
         "cf": cf.to(f64) if cf is not None else torch.zeros(1, n, dtype=f64, device=dev),
         "lo": lo64,
         "hi": hi64,
@@ -271,9 +279,9 @@ def box_lq(
         isinstance(t, Tensor) and t.requires_grad for t in args
     )
     if need_grad:
-        x, U, conv, kkt, active = _BoxLQFunction.apply(*args)
+        x, U, conv, kkt, active = _BoxLQFunction.apply(*args, p["Cs"], p["Cfs"])
     else:
-        x, U, conv, kkt, active = _solve(*args, keep_factor=False)[:5]
+        x, U, conv, kkt, active = _solve(*args, p["Cs"], p["Cfs"], keep_factor=False)[:5]
     N = p["N"]
     if not bool(conv.all()):
         warnings.warn(
@@ -288,8 +296,11 @@ def box_lq(
     )
 
 
-def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, keep_factor=True):
+def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs, keep_factor=True):
     """Forward solve on canonical float64 inputs (see :func:`parse_lq_args`), no autograd.
+
+    ``Cs``, ``Cfs`` are the symmetrised (and regularised) costs the solve uses; ``C``, ``Cf``
+    as given (only for the autograd signature).
 
     Returns ``(x [N,T+1,n], U [N,T,m], converged [N], kkt [N], active [N,T,m], at_lo, at_hi,
     L, perm)`` with ``L [N, Tm, Tm]`` the factor of the condensed Hessian in the order ``perm``
@@ -299,7 +310,7 @@ def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, keep_factor=True):
     dev = x0.device
     with torch.no_grad():
         try:
-            L, q = factored_qp(x0, A, B, f, C, c, Cf, cf, T)
+            L, q = factored_qp(x0, A, B, f, Cs, c, Cfs, cf, T)
         except torch.linalg.LinAlgError as exc:
             raise ValueError(
                 f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
@@ -343,11 +354,11 @@ class _BoxLQFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi):  # type: ignore[override]
+    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs):  # type: ignore[override]
         x, U, conv, kkt, active, at_lo, at_hi, L, perm = _solve(
-            x0, A, B, f, C, c, Cf, cf, lo, hi
+            x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs
         )
-        ctx.save_for_backward(x0, A, B, f, C, c, Cf, cf)
+        ctx.save_for_backward(x0, A, B, f, Cs, c, Cfs, cf)
         ctx.L, ctx.perm = L, perm
         ctx.sol = (x, U, conv, active, at_lo, at_hi)
         ctx.shapes = [t.shape if t is not None else None for t in (x0, A, B, f, C, c, Cf, cf)]
@@ -357,7 +368,7 @@ class _BoxLQFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gx, gU, _gc, _gk, _ga):  # type: ignore[override]
-        x0, A, B, f, C, c, Cf, cf = ctx.saved_tensors
+        x0, A, B, f, C, c, Cf, cf = ctx.saved_tensors  # (C, Cf: the symmetrised costs)
         x, U, conv, active, at_lo, at_hi = ctx.sol
         sh, need = ctx.shapes, ctx.needs_input_grad
         N, T, m = U.shape
@@ -388,7 +399,7 @@ class _BoxLQFunction(torch.autograd.Function):
         v[..., 1] += gx
         lam = traj.costates(v)  # [N, T+1, n, 2]: (λ, w_λ)
         lam1 = lam[:, 1:]  # at t+1 for t < T
-        grads: list[Tensor | None] = [None] * 10
+        grads: list[Tensor | None] = [None] * 12
         if need[0]:
             grads[0] = _sum_to(lam[:, 0, :, 1], sh[0])
         if need[1]:  # ∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ
