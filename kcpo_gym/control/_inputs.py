@@ -209,19 +209,13 @@ def numpy_f64(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy())
 
 
-def batch_last(t: Tensor, N: int, multiple: int = 1) -> np.ndarray:
-    """``[NB, *rest]`` (``NB ∈ {1, N}``) → C-contiguous float64 ``[*rest, Np]`` (the layout of the
-    compiled batch-last sweeps), the batch padded to ``Np``, a multiple of ``multiple``, with
-    copies of element 0."""
+def batch_last(t: Tensor, N: int) -> np.ndarray:
+    """``[NB, *rest]`` (``NB ∈ {1, N}``) → C-contiguous float64 ``[*rest, N]`` (the layout of the
+    compiled batch-last sweeps)."""
     a = t.detach()
     if a.dtype != torch.float64 or a.device.type != "cpu":
         a = a.to("cpu", torch.float64)
     a = a.numpy()
-    Np = -(-N // multiple) * multiple
-    out = np.empty(a.shape[1:] + (Np,))
-    if a.shape[0] == 1:
-        out[...] = a[0, ..., None]
-    else:
-        out[..., :N] = a.transpose(tuple(range(1, a.ndim)) + (0,))
-        out[..., N:] = a[0, ..., None]
+    out = np.empty(a.shape[1:] + (N,))
+    out[...] = a[0, ..., None] if a.shape[0] == 1 else a.transpose(tuple(range(1, a.ndim)) + (0,))
     return out

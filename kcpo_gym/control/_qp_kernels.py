@@ -522,6 +522,46 @@ def _dot_acc(out, X, i, Y, j, K):  # pragma: no cover - compiled
         k += 1
 
 
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, K):  # pragma: no cover - compiled
+    """A 2×2 block of :func:`_dot_acc` (``o_ab += Σ_k X[k, i_a] Y[k, j_b]``): every loaded
+    vector serves two products."""
+    N = o00.shape[0]
+    k = 0
+    while k + 2 <= K:
+        for e in range(N):
+            xa0, xa1, xb0, xb1 = X[k, i0, e], X[k, i1, e], X[k + 1, i0, e], X[k + 1, i1, e]
+            ya0, ya1, yb0, yb1 = Y[k, j0, e], Y[k, j1, e], Y[k + 1, j0, e], Y[k + 1, j1, e]
+            o00[e] += xa0 * ya0 + xb0 * yb0
+            o01[e] += xa0 * ya1 + xb0 * yb1
+            o10[e] += xa1 * ya0 + xb1 * yb0
+            o11[e] += xa1 * ya1 + xb1 * yb1
+        k += 2
+    if k < K:
+        for e in range(N):
+            x0, x1, y0, y1 = X[k, i0, e], X[k, i1, e], Y[k, j0, e], Y[k, j1, e]
+            o00[e] += x0 * y0
+            o01[e] += x0 * y1
+            o10[e] += x1 * y0
+            o11[e] += x1 * y1
+
+
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _prod(out, X, Y, I, J, K, upper):  # pragma: no cover - compiled
+    """``out[i, j] += Σ_{k<K} X[k, i] Y[k, j]`` (vectors over the batch) for ``i < I, j < J``,
+    in 2×2 blocks; ``upper``: only blocks on or above the diagonal (symmetric results)."""
+    for i in range(0, I - 1, 2):
+        for j in range(i if upper else 0, J - 1, 2):
+            _dot22(out[i, j], out[i, j + 1], out[i + 1, j], out[i + 1, j + 1], X, i, i + 1, Y,
+                   j, j + 1, K)
+        if J % 2:
+            _dot_acc(out[i, J - 1], X, i, Y, J - 1, K)
+            _dot_acc(out[i + 1, J - 1], X, i + 1, Y, J - 1, K)
+    if I % 2:
+        for j in range(I - 1 if upper else 0, J):
+            _dot_acc(out[I - 1, j], X, I - 1, Y, j, K)
+
+
 @njit(cache=True, fastmath=_FAST)
 def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
     """Cholesky factor of the condensed box-QP Hessian by a Riccati sweep, and ``q = ∇J(0)``.
@@ -579,20 +619,15 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
         Bt = B[t % B.shape[0]]
         Ct = C[t % C.shape[0]]
         ct = c[t % c.shape[0]]
-        for i in range(n):  # P A_t, P B_t (P symmetric)
-            for j in range(n):
-                PA[i, j] = 0.0
-                _dot_acc(PA[i, j], P, i, At, j, n)
-            for j in range(m):
-                PB[i, j] = 0.0
-                _dot_acc(PB[i, j], P, i, Bt, j, n)
+        PA[:] = 0.0  # P A_t, P B_t (P symmetric), Q_uu, Q_ux
+        PB[:] = 0.0
+        _prod(PA, P, At, n, n, n, False)
+        _prod(PB, P, Bt, n, m, n, False)
+        Quu[:] = Ct[n:, n:]
+        Qux[:] = Ct[n:, :n]
+        _prod(Quu, Bt, PB, m, m, n, False)
+        _prod(Qux, Bt, PA, m, n, n, False)
         for a in range(m):
-            for b in range(m):
-                Quu[a, b] = Ct[n + a, n + b]
-                _dot_acc(Quu[a, b], Bt, a, PB, b, n)
-            for j in range(n):
-                Qux[a, j] = Ct[n + a, j]
-                _dot_acc(Qux[a, j], Bt, a, PA, j, n)
             qa = q[t * m + a]
             qa[:] = ct[n + a]
             _dot_acc(qa, Ct, n + a, xb, t, n)
@@ -635,12 +670,13 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
                 _dot_acc(lnew[i], At, i, lam, 0, n)
             for i in range(n):
                 lam[i, 0] = lnew[i]
+            # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t: symmetric, the upper half mirrored.
+            P[:] = Ct[:n, :n]
+            _prod(P, At, PA, n, n, n, True)
             Ktt = Kt[t]
-            for i in range(n):  # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t  (symmetric)
+            for i in range(n):
                 for j in range(i, n):
                     Pij = P[i, j]
-                    Pij[:] = Ct[i, j]
-                    _dot_acc(Pij, At, i, PA, j, n)
                     for a in range(m):
                         for e in range(N):
                             Pij[e] -= Ktt[a, i, e] * Ktt[a, j, e]
