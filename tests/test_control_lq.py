@@ -17,8 +17,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kcpo_gym.control import BoxLQResult, box_lq
-from kcpo_gym.control import boxqp as boxqp_mod
 from kcpo_gym.control import _qp_kernels as qp_kernels
+from kcpo_gym.control import boxqp as boxqp_mod
 
 F64 = torch.float64
 
