@@ -838,3 +838,65 @@ def test_gradcheck_batch_mixing_few_some_and_many_active():
     hi = torch.full((3, 20, 2), 1.0, dtype=F64, requires_grad=True)
     inputs = (x0.clone().requires_grad_(True), c.clone().requires_grad_(True), lo, hi)
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("time_varying", [False, True], ids=["invariant", "time-varying"])
+def test_riccati_factor_is_the_cholesky_factor_of_the_condensed_hessian(time_varying):
+    """L Lᵀ from the compiled Riccati sweep equals the Hessian of J(U) (by autograd), in the
+    documented time-reversed order, and q equals ∇J(0)."""
+    from kcpo_gym.control._condense import factored_qp, riccati_order
+    from kcpo_gym.control.lq import parse_lq_args
+
+    rng = np.random.default_rng(21)
+    N, T, n, m = 3, 5, 3, 2
+    shp = (N, T) if time_varying else (N,)
+    A = torch.as_tensor(_stable(rng, shp, n))
+    B = torch.as_tensor(rng.standard_normal(shp + (n, m)))
+    f = torch.as_tensor(rng.standard_normal((N, T, n)))
+    Lc = torch.as_tensor(np.tril(rng.standard_normal((N, T, n + m, n + m))))
+    C = Lc @ Lc.mT + 0.1 * torch.eye(n + m, dtype=F64)
+    c = torch.as_tensor(rng.standard_normal((N, T, n + m)))
+    Cf = torch.eye(n, dtype=F64).expand(N, n, n) * 2.0
+    cf = torch.as_tensor(rng.standard_normal((N, n)))
+    x0 = torch.as_tensor(rng.standard_normal((N, n)))
+    p = parse_lq_args(x0, A, B, C, c, -1.0, 1.0, f, Cf, cf, None)
+    L, q = factored_qp(p["x0"], p["A"], p["B"], p["f"], p["Cs"], p["c"], p["Cfs"], p["cf"], T)
+    L = torch.from_numpy(L.copy()).permute(2, 0, 1).tril()
+    perm = torch.from_numpy(riccati_order(T, m))
+    for e in range(N):
+
+        def J(U, e=e):
+            x, total = x0[e], 0.0
+            for t in range(T):
+                At = A[e, t] if time_varying else A[e]
+                Bt = B[e, t] if time_varying else B[e]
+                tau = torch.cat([x, U[t]])
+                total = total + 0.5 * tau @ C[e, t] @ tau + c[e, t] @ tau
+                x = At @ x + Bt @ U[t] + f[e, t]
+            return total + 0.5 * x @ Cf[e] @ x + cf[e] @ x
+
+        U0 = torch.zeros(T, m, dtype=F64)
+        H = torch.autograd.functional.hessian(J, U0).reshape(T * m, T * m)
+        g = torch.autograd.functional.jacobian(J, U0).reshape(T * m)
+        torch.testing.assert_close(L[e] @ L[e].T, H[perm][:, perm], rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(torch.from_numpy(q[e]), g, rtol=1e-10, atol=1e-10)
+
+
+def test_work_arrays_reused_across_calls_do_not_change_earlier_gradients():
+    """The forward keeps per-thread work arrays between calls; a solve whose backward is still
+    pending must not be affected by another solve of the same shape in between."""
+    x0, A, B, L, c = _kcpo_like(4, 8, 4, 2, 31, 3.0)
+    C = L @ L.mT + 1e-2 * torch.eye(6, dtype=F64)
+    kw = dict(horizon=8, C_final=C[:, :4, :4])
+
+    def grads(interleave: bool):
+        x0g = x0.clone().requires_grad_(True)
+        sol = box_lq(x0g, A, B, C, c, -1.0, 1.0, **kw)
+        if interleave:
+            with torch.no_grad():
+                box_lq(-3.0 * x0, 0.5 * A, B, C, -c, -0.5, 0.5, **kw)
+            box_lq(x0 + 1.0, A, B, C, c, -1.0, 1.0, **kw)
+        (sol.u.square().sum() + sol.x.sum()).backward()
+        return x0g.grad
+
+    torch.testing.assert_close(grads(True), grads(False), rtol=0, atol=0)
