@@ -63,13 +63,14 @@ _NUMPY_OK = (torch.float32, torch.float64)
 def check_all_finite(named: dict[str, Tensor | None]) -> None:
     """Check all inputs for NaN/inf; on failure, name the first offending argument.
 
-    CPU float32/float64 tensors are checked through numpy views (a few µs each, against tens of
+    CPU float32/float64 tensors are checked through numpy sums (a few µs each, against tens of
     µs for the torch reduction); others with one fused torch check.
     """
     ts = [t.detach() for t in named.values() if t is not None]
     if all(t.device.type == "cpu" and t.dtype in _NUMPY_OK for t in ts):
-        flat = np.concatenate([t.numpy().astype(np.float64, copy=False).ravel() for t in ts])
-        if np.isfinite(flat).all():
+        # A sum is finite iff no element is NaN/inf, barring overflow of huge finite values
+        # (then the exact per-argument check below decides).
+        if np.isfinite([t.numpy().sum(dtype=np.float64) for t in ts]).all():
             return
     elif ts:
         flat = torch.cat([t.reshape(-1).to(torch.float64) for t in ts])
