@@ -25,13 +25,14 @@ import numpy as np
 from numba import njit
 
 # Reassociation and fused multiply-add let LLVM vectorise the dot products; NaN/inf semantics are
-# kept (no "nnan"/"ninf"), since the kernels test for them.
+# kept (no "nnan"/"ninf"), since the kernels test for them. error_model="numpy": a division by zero
+# gives inf/NaN (caught by the KKT check) instead of a per-division Python exception check.
 _FAST = {"reassoc", "contract"}
 _SCHUR_MAX = 8  # forward: Schur complement (cached columns of H⁻¹) up to this many actives
 _SCHUR_MAX_BWD = 3  # backward: beyond this a Cholesky of the free block is cheaper
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _chol(A, L, idx, f):  # pragma: no cover - compiled
     """Lower Cholesky of ``A[idx[:f]][:, idx[:f]]`` into ``L[:f, :f]``; False if not PD."""
     for i in range(f):
@@ -49,7 +50,7 @@ def _chol(A, L, idx, f):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _chol_solve(L, b, x, f):  # pragma: no cover - compiled
     """``x[:f] = (L Lᵀ)⁻¹ b[:f]`` with ``L [:f, :f]`` lower."""
     for i in range(f):
@@ -65,7 +66,7 @@ def _chol_solve(L, b, x, f):  # pragma: no cover - compiled
             x[k] -= xi * L[i, k]
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def pd_blocks(R, ok):  # pragma: no cover - compiled
     """``ok[k]``: ``R[k]`` (``[K, m, m]``, symmetric) is positive definite (its Cholesky exists)."""
     K, m, _ = R.shape
@@ -75,7 +76,7 @@ def pd_blocks(R, ok):  # pragma: no cover - compiled
         ok[k] = _chol(R[k], Lk, idx, m)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _free_block_solve(H, q, b, st, u, lam, idx, Lf, rhs, y):  # pragma: no cover - compiled
     """``u`` minimising ½uᵀHu + qᵀu with ``u_A = b_A`` by a Cholesky of ``H_FF``; ``lam`` the
     multipliers ``−(Hu + q)`` on ``A`` (0 on ``F``).  False if ``H_FF`` is not PD."""
@@ -111,7 +112,7 @@ def _free_block_solve(H, q, b, st, u, lam, idx, Lf, rhs, y):  # pragma: no cover
     return True
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _hinv_column(L, j, Z, have, M):  # pragma: no cover - compiled
     """Column ``j`` of ``H⁻¹`` into row ``Z[j]`` (``H⁻¹`` is symmetric; once per ``j``, ``have``
     marks the computed ones)."""
@@ -134,7 +135,7 @@ def _hinv_column(L, j, Z, have, M):  # pragma: no cover - compiled
     have[j] = True
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _gram(L, H):  # pragma: no cover - compiled
     """``H = L Lᵀ`` (the dense matrix, for the rare paths that need its entries)."""
     M = L.shape[0]
@@ -147,7 +148,7 @@ def _gram(L, H):  # pragma: no cover - compiled
             H[j, i] = s
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _diag(L, d):  # pragma: no cover - compiled
     """``d = diag(L Lᵀ)``."""
     for i in range(L.shape[0]):
@@ -157,7 +158,7 @@ def _diag(L, d):  # pragma: no cover - compiled
         d[i] = s
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _hmv(L, u, q, g, y):  # pragma: no cover - compiled
     """``g = L Lᵀ u + q`` (``y`` a work vector)."""
     M = L.shape[0]
@@ -173,7 +174,7 @@ def _hmv(L, u, q, g, y):  # pragma: no cover - compiled
         g[i] = s
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _kkt(g, d, lo, hi, u):  # pragma: no cover - compiled
     """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/d_i, lo_i, hi_i)|`` (``g = Hu + q``,
     ``d = diag H``); NaN if any term is NaN."""
@@ -186,7 +187,7 @@ def _kkt(g, d, lo, hi, u):  # pragma: no cover - compiled
     return r
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
     """Tie rule: clip, then controls within ``tol`` of a bound are put on it (state ±1)."""
     for i in range(u.shape[0]):
@@ -202,7 +203,7 @@ def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
             st[i] = 0
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out, lo_out, hi_out,
          kkt_out):  # pragma: no cover - compiled
     """Primal-dual active set per element, then snap, verify and polish.
@@ -340,14 +341,14 @@ def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out
         kkt_out[e] = res
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def gram(L, H):  # pragma: no cover - compiled
     """``H[e] = L[e] L[e]ᵀ`` for every element."""
     for e in range(L.shape[0]):
         _gram(L[e], H[e])
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _dense_kkt(H, q, lo, hi, u, g, d):  # pragma: no cover - compiled
     M = q.shape[0]
     for i in range(M):
@@ -359,7 +360,7 @@ def _dense_kkt(H, q, lo, hi, u, g, d):  # pragma: no cover - compiled
     return _kkt(g, d, lo, hi, u)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
     """Tie rule and KKT residual for every element (after the projected-Newton fallback)."""
     M = q.shape[1]
@@ -370,7 +371,7 @@ def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
         kkt[e] = _dense_kkt(H[e], q[e], lo[e], hi[e], u[e], g, d)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover - compiled
     """Projected Newton with an Armijo search along the projection arc (Bertsekas 1982), per
     element, from ``u_io`` (overwritten with the result)."""
@@ -429,7 +430,7 @@ def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover
                 u[i] += cand[i]
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
     """``out[e]`` with ``out_A = 0`` and ``H_FF out_F = rhs_F`` (``act [N, M]`` bool).
 
@@ -498,7 +499,7 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, fastmath=_FAST, inline="always")
+@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
 def _dot_acc(out, X, i, Y, j, K):  # pragma: no cover - compiled
     """``out[e] += Σ_{k<K} X[k, i, e] Y[k, j, e]`` for C-contiguous ``X, Y [·, ·, N]``.
 
@@ -522,7 +523,7 @@ def _dot_acc(out, X, i, Y, j, K):  # pragma: no cover - compiled
         k += 1
 
 
-@njit(cache=True, fastmath=_FAST, inline="always")
+@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
 def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, K):  # pragma: no cover - compiled
     """A 2×2 block of :func:`_dot_acc` (``o_ab += Σ_k X[k, i_a] Y[k, j_b]``): every loaded
     vector serves two products."""
@@ -546,7 +547,7 @@ def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, K):  # pragma: no cover - c
             o11[e] += x1 * y1
 
 
-@njit(cache=True, fastmath=_FAST, inline="always")
+@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
 def _prod(out, X, Y, I, J, K, upper):  # pragma: no cover - compiled
     """``out[i, j] += Σ_{k<K} X[k, i] Y[k, j]`` (vectors over the batch) for ``i < I, j < J``,
     in 2×2 blocks; ``upper``: only blocks on or above the diagonal (symmetric results)."""
@@ -562,7 +563,7 @@ def _prod(out, X, Y, I, J, K, upper):  # pragma: no cover - compiled
             _dot_acc(out[I - 1, j], X, I - 1, Y, j, K)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
     """Cholesky factor of the condensed box-QP Hessian by a Riccati sweep, and ``q = ∇J(0)``.
 
@@ -598,6 +599,7 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     Lam = np.zeros((m, m, N))
     Kt = np.empty((T, m, n, N))  # K̃_t[a, j]
     KtT = np.empty((T, n, m, N))  # K̃_t[a, j] at [j, a]
+    NKt = np.empty((m, n, N))  # −K̃_t
     Pw = np.empty((max(T - 1, 1), n, m, N))
     V = np.empty((n, m, N))
     Vn = np.empty((n, m, N))
@@ -659,6 +661,7 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
                 for e in range(N):
                     Ka[e] *= rinv[e]
                     KtT[t, j, a, e] = Ka[e]
+                    NKt[a, j, e] = -Ka[e]
         r0 = (T - 1 - t) * m
         for a in range(m):
             for b in range(a + 1):
@@ -673,15 +676,10 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
             # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t: symmetric, the upper half mirrored.
             P[:] = Ct[:n, :n]
             _prod(P, At, PA, n, n, n, True)
-            Ktt = Kt[t]
+            _prod(P, Kt[t], NKt, n, n, m, True)
             for i in range(n):
-                for j in range(i, n):
-                    Pij = P[i, j]
-                    for a in range(m):
-                        for e in range(N):
-                            Pij[e] -= Ktt[a, i, e] * Ktt[a, j, e]
-                    if j > i:
-                        P[j, i] = Pij
+                for j in range(i + 1, n):
+                    P[j, i] = P[i, j]
     # Column of u_t below its pivot: rows u_s (s < t) hold (K̃_t Φ(t, s+1) B_s)ᵀ.
     if invariant and T > 1:
         Pw[0] = B[0]
@@ -710,7 +708,7 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     ok[:] = pd
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def rollout(x0, A, B, f, U, x):  # pragma: no cover - compiled
     """``x [N, T+1, n]`` of ``x_{t+1} = A_t x_t + B_t u_t + f_t`` under ``U [N, T, m]``."""
     N, T, m = U.shape
