@@ -51,11 +51,13 @@ def _chol(A, L, idx, f):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _chol_solve(L, b, x, f):  # pragma: no cover - compiled
-    """``x[:f] = (L Lᵀ)⁻¹ b[:f]`` with ``L [:f, :f]`` lower."""
-    for i in range(f):
+def _chol_solve(L, b, x, f, start=0):  # pragma: no cover - compiled
+    """``x[:f] = (L Lᵀ)⁻¹ b[:f]`` with ``L [:f, :f]`` lower; ``b[:start]`` is zero (skipped)."""
+    for i in range(start):
+        x[i] = 0.0
+    for i in range(start, f):
         s = b[i]
-        for k in range(i):
+        for k in range(start, i):
             s -= L[i, k] * x[k]
         x[i] = s / L[i, i]
     # Lᵀ x = y column by column: row i of L is contiguous (an axpy, not a strided dot).
@@ -113,25 +115,14 @@ def _free_block_solve(H, q, b, st, u, lam, idx, Lf, rhs, y):  # pragma: no cover
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def _hinv_column(L, j, Z, have, M):  # pragma: no cover - compiled
+def _hinv_column(L, j, Z, have, M, ej):  # pragma: no cover - compiled
     """Column ``j`` of ``H⁻¹`` into row ``Z[j]`` (``H⁻¹`` is symmetric; once per ``j``, ``have``
-    marks the computed ones)."""
+    marks the computed ones; ``ej`` a work vector)."""
     if have[j]:
         return
-    y = Z[j]
-    for i in range(j):
-        y[i] = 0.0
-    y[j] = 1.0 / L[j, j]
-    for i in range(j + 1, M):
-        s = 0.0
-        for k in range(j, i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(M - 1, -1, -1):
-        yi = y[i] / L[i, i]
-        y[i] = yi
-        for k in range(i):
-            y[k] -= yi * L[i, k]
+    ej[:M] = 0.0
+    ej[j] = 1.0
+    _chol_solve(L, ej, Z[j], M, j)
     have[j] = True
 
 
@@ -282,7 +273,7 @@ def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out
             if k <= _SCHUR_MAX:
                 # u = u0 − H⁻¹E_A ν with (E_Aᵀ H⁻¹ E_A) ν = (u0 − b)_A; λ = E_A ν.
                 for a in range(k):
-                    _hinv_column(Le, act[a], Z, have, M)
+                    _hinv_column(Le, act[a], Z, have, M, y)
                 for a in range(k):
                     r[a] = u0[act[a]] - b[act[a]]
                     for c in range(k):
@@ -464,7 +455,7 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
             if k > 0:
                 have[:] = False
                 for a in range(k):
-                    _hinv_column(L[e], aidx[a], Z, have, M)
+                    _hinv_column(L[e], aidx[a], Z, have, M, y)
                     nu[a] = z[aidx[a]]
                     for c in range(a + 1):
                         S[a, c] = Z[aidx[a], aidx[c]]
