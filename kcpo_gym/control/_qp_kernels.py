@@ -69,13 +69,23 @@ def _chol_solve(L, b, x, f, start=0):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def pd_blocks(R, ok):  # pragma: no cover - compiled
-    """``ok[k]``: ``R[k]`` (``[K, m, m]``, symmetric) is positive definite (its Cholesky exists)."""
-    K, m, _ = R.shape
+def regularised_costs(C, n, rho, Cs, ok):  # pragma: no cover - compiled
+    """``Cs[k] = ½(C[k] + C[k]ᵀ) + ε_k I_u`` (``C [K, n+m, n+m]``; ``I_u`` the control block,
+    ``ε_k = rho·max(1, max|Cs[k]|)``) and ``ok[k]``: its control block is positive definite."""
+    K, d, _ = C.shape
+    m = d - n
     Lk = np.empty((m, m))
-    idx = np.arange(m)
+    idx = np.arange(n, d)
     for k in range(K):
-        ok[k] = _chol(R[k], Lk, idx, m)
+        big = 1.0
+        for i in range(d):
+            for j in range(d):
+                v = 0.5 * (C[k, i, j] + C[k, j, i])
+                Cs[k, i, j] = v
+                big = max(big, abs(v))
+        for i in range(n, d):
+            Cs[k, i, i] += rho * big
+        ok[k] = _chol(Cs[k], Lk, idx, m)
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")

@@ -101,13 +101,11 @@ def prepare_cost(C: Tensor, c: Tensor | None, n: int, C_dtype: torch.dtype) -> T
     given, whose symmetric part is all that enters the cost).  ``ValueError`` if a control block
     is not positive definite."""
     Cn = numpy_f64(C)
-    Cs = 0.5 * (Cn + Cn.swapaxes(-1, -2))
-    eps = _reg_rel(C_dtype) * np.maximum(np.abs(Cs).max(axis=(-1, -2)), 1.0)
-    m = Cs.shape[-1] - n
-    R = Cs[..., n:, n:]
-    R += eps[..., None, None] * np.eye(m)
-    ok = np.empty(R.size // (m * m), np.bool_)
-    _qp_kernels.pd_blocks(np.ascontiguousarray(R).reshape(-1, m, m), ok)
+    d = Cn.shape[-1]
+    Cs = np.empty(Cn.shape)
+    ok = np.empty(Cn.size // (d * d), np.bool_)
+    rho = _reg_rel(C_dtype)
+    _qp_kernels.regularised_costs(Cn.reshape(-1, d, d), n, rho, Cs.reshape(-1, d, d), ok)
     if not ok.all():
         bad = list(np.unravel_index(int(np.flatnonzero(~ok)[0]), Cs.shape[:-2]))
         raise ValueError(
