@@ -20,8 +20,8 @@ the pivot of ``u_t`` being ``Λ_t`` and its column below ``(K̃_t G[t, s])ᵀ`` 
 ``O(T n² (n+m) + T² n m²)`` per element, never the ``O(T³ n² m)`` of forming ``Gᵀ Q G``.
 :func:`rollout_states` gives the states of a control sequence.
 
-:class:`Trajectory` holds the batched torch linear maps ``U ↦ x`` (:meth:`Trajectory.roll`), its
-adjoint ``v ↦ Gᵀ v`` (:meth:`Trajectory.adj`) and the costate recursion
+:class:`Trajectory` holds the batched torch linear maps ``U ↦ G U`` (:meth:`Trajectory.response`),
+its adjoint ``v ↦ Gᵀ v`` (:meth:`Trajectory.adj`) and the costate recursion
 (:meth:`Trajectory.costates`) that the backward of ``box_lq`` uses.  For time-invariant ``A, B``
 the maps are Toeplitz/Hankel products with ``P_j = A^j B`` (computed by doubling, no Python loop
 over T); otherwise T-step recursions.
@@ -71,19 +71,18 @@ def _shift_adj(T: int, dtype: torch.dtype, device: torch.device) -> Tensor:
 
 
 class Trajectory:
-    """Affine state map ``x = x̄ + G U`` and its adjoint, for one batch of linear systems.
+    """The control-to-state map ``U ↦ G U`` of one batch of linear systems and its adjoint.
+
+    Batched torch operations (the backward of ``box_lq`` uses them).
 
     Attributes:
-        xbar: ``[N, T+1, n]`` free response.
         P: ``[N, T, n, m]`` with ``P_j = A^j B`` (time-invariant ``A, B`` only, else None).
         rows: list of ``[N, n, (t+1) m]`` rows of ``G`` (time-varying ``A`` or ``B`` only).
     """
 
-    def __init__(self, x0: Tensor, A: Tensor, B: Tensor, f: Tensor | None, T: int):
-        self.N, self.n = x0.shape
-        self.m = B.shape[-1]
-        self.T = T
-        self.x0, self.A, self.B, self.f = x0, A, B, f
+    def __init__(self, A: Tensor, B: Tensor, N: int, T: int):
+        self.N, self.n, self.m, self.T = N, A.shape[-1], B.shape[-1], T
+        self.A, self.B = A, B
         self.invariant = A.shape[1] == 1 and B.shape[1] == 1
         if self.invariant:
             self._init_invariant()
@@ -93,82 +92,47 @@ class Trajectory:
     # -- time-invariant A, B --------------------------------------------------------------
     def _init_invariant(self) -> None:
         N, n, m, T = self.N, self.n, self.m, self.T
-        x0, f = self.x0, self.f
         A = self.A[:, 0].expand(N, n, n)
-        B = self.B[:, 0].expand(N, n, m)
-        f_inv = f is not None and f.shape[1] == 1
-        # Powers applied to [B | x0 | f] by doubling: blocks[:, :, j] = A^j [B | x0 | f].
-        cols = [B, x0.unsqueeze(-1)]
-        if f_inv:
-            cols.append(f[:, 0].expand(N, n).unsqueeze(-1))
-        blocks = torch.cat(cols, -1)
-        k = blocks.shape[-1]
+        # Powers applied to B by doubling: blocks[:, :, (j, b)] = (A^j B)[:, b].
+        blocks = self.B[:, 0].expand(N, n, m)
         Ak = A
         count = 1
-        while count < T + 1:
-            blocks = torch.cat([blocks, torch.bmm(Ak, blocks[..., : (T + 1 - count) * k])], -1)
+        while count < T:
+            blocks = torch.cat([blocks, torch.bmm(Ak, blocks[..., : (T - count) * m])], -1)
             count *= 2
-            if count < T + 1:
+            if count < T:
                 Ak = torch.bmm(Ak, Ak)
-        pw = blocks.view(N, n, T + 1, k)
-        self.P = pw[:, :, :T, :m].permute(0, 2, 1, 3)  # [N, T, n, m]
-        if f is None:
-            self.xbar = pw[..., m].transpose(1, 2)
-        elif f_inv:
-            xf = torch.cumsum(pw[:, :, :T, m + 1], 2)  # Σ_{j<t} A^j f at index t-1
-            self.xbar = torch.cat([x0.unsqueeze(1), (pw[:, :, 1:, m] + xf).transpose(1, 2)], 1)
-        else:
-            xs = [x0]
-            x = x0
-            for t in range(T):
-                x = torch.baddbmm(f[:, t].expand(N, n).unsqueeze(-1), A, x.unsqueeze(-1))
-                x = x.squeeze(-1)
-                xs.append(x)
-            self.xbar = torch.stack(xs, 1)
+        pw = blocks.view(N, n, T, m)
+        self.P = pw.permute(0, 2, 1, 3)  # [N, T, n, m]
         self.rows = None
-        # Layouts for the Toeplitz (roll) and Hankel (adj) products.
+        # Layouts for the Toeplitz (response) and Hankel (adj) products.
         self._Pt = self.P.transpose(-1, -2).reshape(N, T * m, n)  # rows (j, b): P_jᵀ
-        self._Pbj = pw[:, :, :T, :m].permute(0, 3, 2, 1).reshape(N, m * T, n)  # rows (b, j)
-        self._ridx = _roll_index(T, m, x0.device)
-        self._Sa = _shift_adj(T, x0.dtype, x0.device)
+        self._Pbj = pw.permute(0, 3, 2, 1).reshape(N, m * T, n)  # rows (b, j)
+        self._ridx = _roll_index(T, m, A.device)
+        self._Sa = _shift_adj(T, A.dtype, A.device)
 
     # -- time-varying A or B --------------------------------------------------------------
     def _init_general(self) -> None:
         N, n, m, T = self.N, self.n, self.m, self.T
-        xs = [self.x0]
-        x = self.x0
         rows: list[Tensor] = []
         G = None
         for t in range(T):
             At = _at(self.A, t).expand(N, n, n)
             Bt = _at(self.B, t).expand(N, n, m)
-            x = torch.bmm(At, x.unsqueeze(-1)).squeeze(-1)
-            if self.f is not None:
-                x = x + _at(self.f, t)
-            xs.append(x)
             G = Bt if G is None else torch.cat([torch.bmm(At, G), Bt], -1)
             rows.append(G)  # rows[t]: the row of x_{t+1}, width (t+1) m
-        self.xbar = torch.stack(xs, 1)
         self.rows = rows
         self.P = None
 
-    def roll(self, U: Tensor | None) -> Tensor:
-        """States ``x [N, T+1, n]`` under controls ``U [N, T, m]`` (None: zero controls)."""
-        if U is None:
-            return self.xbar
-        return self.xbar + self.response(U)
-
-    def response(self, U: Tensor, detach_maps: bool = False) -> Tensor:
-        """``G U`` as ``[N, T+1, n]`` (row 0 zero); ``detach_maps``: no gradient to ``A, B``."""
+    def response(self, U: Tensor) -> Tensor:
+        """``G U`` as ``[N, T+1, n]`` (row 0 zero) for ``U [N, T, m]``."""
         N, n, m, T = self.N, self.n, self.m, self.T
         if self.invariant:
-            Pt = self._Pt.detach() if detach_maps else self._Pt
             Upad = torch.cat([U.reshape(N, T * m), U.new_zeros(N, 1)], 1)
             Ug = torch.gather(Upad, 1, self._ridx.expand(N, -1)).view(N, T + 1, T * m)
-            return torch.bmm(Ug, Pt)  # Σ_j P_j u_{t-1-j}
-        rows = [r.detach() for r in self.rows] if detach_maps else self.rows
+            return torch.bmm(Ug, self._Pt)  # Σ_j P_j u_{t-1-j}
         dxs = [
-            torch.bmm(rows[t], U[:, : t + 1].reshape(N, (t + 1) * m, 1)).squeeze(-1)
+            torch.bmm(self.rows[t], U[:, : t + 1].reshape(N, (t + 1) * m, 1)).squeeze(-1)
             for t in range(T)
         ]
         return torch.cat([U.new_zeros(N, 1, n), torch.stack(dxs, 1)], 1)

@@ -371,7 +371,7 @@ class _BoxLQFunction(torch.autograd.Function):
         sh, need = ctx.shapes, ctx.needs_input_grad
         N, T, m = U.shape
         n = x.shape[-1]
-        traj = Trajectory(x0, A, B, f, T)
+        traj = Trajectory(A, B, N, T)
         ok = conv.to(x.dtype).view(N, 1, 1)
         # (Products also make stride-0 cotangents such as those of x.sum() contiguous, on which
         # batched matmul would fall back to a loop over matrices.)
