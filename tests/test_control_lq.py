@@ -840,17 +840,25 @@ def test_gradcheck_batch_mixing_few_some_and_many_active():
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
-@pytest.mark.parametrize("time_varying", [False, True], ids=["invariant", "time-varying"])
-def test_riccati_factor_is_the_cholesky_factor_of_the_condensed_hessian(time_varying):
+@pytest.mark.parametrize(
+    "time_varying, pattern",
+    [(False, "dense"), (True, "dense"), (False, "block"), (False, "upper"), (True, "some-steps")],
+)
+def test_riccati_factor_is_the_cholesky_factor_of_the_condensed_hessian(time_varying, pattern):
     """L Lᵀ from the compiled Riccati sweep equals the Hessian of J(U) (by autograd), in the
-    documented time-reversed order, and q equals ∇J(0)."""
+    documented time-reversed order, and q equals ∇J(0) — for dense A and for A with exact zeros
+    (2×2-block diagonal, triangular, a pattern changing over time), which the sweep skips."""
     from kcpo_gym.control._condense import factored_qp, riccati_order
     from kcpo_gym.control.lq import parse_lq_args
 
     rng = np.random.default_rng(21)
-    N, T, n, m = 3, 5, 3, 2
+    N, T, n, m = 3, 5, 5, 2
     shp = (N, T) if time_varying else (N,)
     A = torch.as_tensor(_stable(rng, shp, n))
+    blocks = torch.block_diag(*[torch.ones(2, 2)] * (n // 2), torch.ones(n % 2, n % 2)).to(F64)
+    upper = torch.triu(torch.ones(n, n, dtype=F64))  # rows and columns sparse differently
+    steps = torch.where(torch.arange(T).view(T, 1, 1) % 2 == 0, upper, blocks)
+    A = A * {"dense": 1.0, "block": blocks, "upper": upper, "some-steps": steps}[pattern]
     B = torch.as_tensor(rng.standard_normal(shp + (n, m)))
     f = torch.as_tensor(rng.standard_normal((N, T, n)))
     Lc = torch.as_tensor(np.tril(rng.standard_normal((N, T, n + m, n + m))))

@@ -501,45 +501,50 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
-def _dot_acc(out, X, i, Y, j, K):  # pragma: no cover - compiled
-    """``out[e] += Σ_{k<K} X[k, i, e] Y[k, j, e]`` for C-contiguous ``X, Y [·, ·, N]``.
+def _dot_acc(out, X, i, Y, j, ks, kn):  # pragma: no cover - compiled
+    """``out[e] += Σ_{k ∈ ks[:kn]} X[k, i, e] Y[k, j, e]`` for C-contiguous ``X, Y [·, ·, N]``.
 
     Four terms per pass over ``e`` (``out`` loaded and stored once per four multiply-adds), by
     direct indexing (array views in the inner loop cost more than the arithmetic at N ≈ 100).
+    ``ks`` lists the ``k`` whose terms can be nonzero (all of them for dense operands).
     """
     N = out.shape[0]
-    k = 0
-    while k + 4 <= K:
+    a = 0
+    while a + 4 <= kn:
+        k0, k1, k2, k3 = ks[a], ks[a + 1], ks[a + 2], ks[a + 3]
         for e in range(N):
             out[e] += (
-                X[k, i, e] * Y[k, j, e]
-                + X[k + 1, i, e] * Y[k + 1, j, e]
-                + X[k + 2, i, e] * Y[k + 2, j, e]
-                + X[k + 3, i, e] * Y[k + 3, j, e]
+                X[k0, i, e] * Y[k0, j, e]
+                + X[k1, i, e] * Y[k1, j, e]
+                + X[k2, i, e] * Y[k2, j, e]
+                + X[k3, i, e] * Y[k3, j, e]
             )
-        k += 4
-    while k < K:
+        a += 4
+    while a < kn:
+        k0 = ks[a]
         for e in range(N):
-            out[e] += X[k, i, e] * Y[k, j, e]
-        k += 1
+            out[e] += X[k0, i, e] * Y[k0, j, e]
+        a += 1
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
-def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, K):  # pragma: no cover - compiled
+def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, ks, kn):  # pragma: no cover - compiled
     """A 2×2 block of :func:`_dot_acc` (``o_ab += Σ_k X[k, i_a] Y[k, j_b]``): every loaded
     vector serves two products."""
     N = o00.shape[0]
-    k = 0
-    while k + 2 <= K:
+    a = 0
+    while a + 2 <= kn:
+        k, kk = ks[a], ks[a + 1]
         for e in range(N):
-            xa0, xa1, xb0, xb1 = X[k, i0, e], X[k, i1, e], X[k + 1, i0, e], X[k + 1, i1, e]
-            ya0, ya1, yb0, yb1 = Y[k, j0, e], Y[k, j1, e], Y[k + 1, j0, e], Y[k + 1, j1, e]
+            xa0, xa1, xb0, xb1 = X[k, i0, e], X[k, i1, e], X[kk, i0, e], X[kk, i1, e]
+            ya0, ya1, yb0, yb1 = Y[k, j0, e], Y[k, j1, e], Y[kk, j0, e], Y[kk, j1, e]
             o00[e] += xa0 * ya0 + xb0 * yb0
             o01[e] += xa0 * ya1 + xb0 * yb1
             o10[e] += xa1 * ya0 + xb1 * yb0
             o11[e] += xa1 * ya1 + xb1 * yb1
-        k += 2
-    if k < K:
+        a += 2
+    if a < kn:
+        k = ks[a]
         for e in range(N):
             x0, x1, y0, y1 = X[k, i0, e], X[k, i1, e], Y[k, j0, e], Y[k, j1, e]
             o00[e] += x0 * y0
@@ -549,19 +554,52 @@ def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, K):  # pragma: no cover - c
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
-def _prod(out, X, Y, I, J, K, upper):  # pragma: no cover - compiled
-    """``out[i, j] += Σ_{k<K} X[k, i] Y[k, j]`` (vectors over the batch) for ``i < I, j < J``,
-    in 2×2 blocks; ``upper``: only blocks on or above the diagonal (symmetric results)."""
+def _prod(out, X, Y, I, J, upper, kl, kn, by_x):  # pragma: no cover - compiled
+    """``out[i, j] += Σ_k X[k, i] Y[k, j]`` (vectors over the batch) for ``i < I, j < J``, in
+    2×2 blocks; ``upper``: only blocks on or above the diagonal (symmetric results).  The ``k``
+    of block ``(i//2, j//2)`` are ``kl[p, :kn[p]]`` with ``p = i//2`` if ``by_x`` else ``j//2``
+    (see :func:`_sparsity`)."""
     for i in range(0, I - 1, 2):
         for j in range(i if upper else 0, J - 1, 2):
+            p = i // 2 if by_x else j // 2
             _dot22(out[i, j], out[i, j + 1], out[i + 1, j], out[i + 1, j + 1], X, i, i + 1, Y,
-                   j, j + 1, K)
+                   j, j + 1, kl[p], kn[p])
         if J % 2:
-            _dot_acc(out[i, J - 1], X, i, Y, J - 1, K)
-            _dot_acc(out[i + 1, J - 1], X, i + 1, Y, J - 1, K)
+            p = i // 2 if by_x else J // 2
+            _dot_acc(out[i, J - 1], X, i, Y, J - 1, kl[p], kn[p])
+            _dot_acc(out[i + 1, J - 1], X, i + 1, Y, J - 1, kl[p], kn[p])
     if I % 2:
         for j in range(I - 1 if upper else 0, J):
-            _dot_acc(out[I - 1, j], X, I - 1, Y, j, K)
+            p = I // 2 if by_x else j // 2
+            _dot_acc(out[I - 1, j], X, I - 1, Y, j, kl[p], kn[p])
+
+
+@njit(cache=True, error_model="numpy")
+def _sparsity(X, K, J):  # pragma: no cover - compiled
+    """For the column pairs ``(2p, 2p+1)`` of ``X [T, K, J, N]``: ``kl[p, :kn[p]]`` the rows
+    ``k`` where either column is nonzero at some time for some element (a zero-size ``X`` gives
+    every ``k``: the dense lists).  Lets the products skip the exact zeros of a structured ``A``
+    (the KCPO Koopman operator is 2×2-block diagonal)."""
+    npair = (J + 1) // 2
+    kl = np.zeros((npair, K), np.int64)
+    kn = np.zeros(npair, np.int64)
+    for p in range(npair):
+        for k in range(K):
+            nz = X.shape[0] == 0
+            for t in range(X.shape[0]):
+                for j in range(2 * p, min(2 * p + 2, J)):
+                    for e in range(X.shape[3]):
+                        if X[t, k, j, e] != 0.0:
+                            nz = True
+                            break
+                    if nz:
+                        break
+                if nz:
+                    break
+            if nz:
+                kl[p, kn[p]] = k
+                kn[p] += 1
+    return kl, kn
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
@@ -606,17 +644,22 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     Vn = np.empty((n, m, N))
     rinv = np.empty(N)
     pd = np.ones(N, np.bool_)
+    none = np.empty((0, n, n, N))
+    dn = _sparsity(none, n, max(n, m))  # dense: every k ≤ n
+    dm = _sparsity(none, m, n)  # dense: every k ≤ m
+    ac = _sparsity(A, n, n)  # nonzero rows of A's column pairs
+    ar = _sparsity(AT, n, n)  # ... of Aᵀ's (A's rows)
     for k in range(n):
         xb[k, 0] = x0[k]
     for t in range(T):  # free response (U = 0)
         ATt = AT[t % AT.shape[0]]
         for i in range(n):
             xb[i, t + 1] = f[t % f.shape[0], i]
-            _dot_acc(xb[i, t + 1], ATt, i, xb, t, n)
+            _dot_acc(xb[i, t + 1], ATt, i, xb, t, ar[0][i // 2], ar[1][i // 2])
     P[:] = Cf
     for i in range(n):
         lam[i, 0] = cf[i]
-        _dot_acc(lam[i, 0], Cf, i, xb, T, n)
+        _dot_acc(lam[i, 0], Cf, i, xb, T, dn[0][0], n)
     for t in range(T - 1, -1, -1):
         At = A[t % A.shape[0]]
         Bt = B[t % B.shape[0]]
@@ -624,17 +667,17 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
         ct = c[t % c.shape[0]]
         PA[:] = 0.0  # P A_t, P B_t (P symmetric), Q_uu, Q_ux
         PB[:] = 0.0
-        _prod(PA, P, At, n, n, n, False)
-        _prod(PB, P, Bt, n, m, n, False)
+        _prod(PA, P, At, n, n, False, ac[0], ac[1], False)
+        _prod(PB, P, Bt, n, m, False, dn[0], dn[1], False)
         Quu[:] = Ct[n:, n:]
         Qux[:] = Ct[n:, :n]
-        _prod(Quu, Bt, PB, m, m, n, False)
-        _prod(Qux, Bt, PA, m, n, n, False)
+        _prod(Quu, Bt, PB, m, m, False, dn[0], dn[1], False)
+        _prod(Qux, Bt, PA, m, n, False, dn[0], dn[1], False)
         for a in range(m):
             qa = q[t * m + a]
             qa[:] = ct[n + a]
-            _dot_acc(qa, Ct, n + a, xb, t, n)
-            _dot_acc(qa, Bt, a, lam, 0, n)
+            _dot_acc(qa, Ct, n + a, xb, t, dn[0][0], n)
+            _dot_acc(qa, Bt, a, lam, 0, dn[0][0], n)
         # Λ = chol(Q_uu) and K̃ = Λ⁻¹ Q_ux, elementwise over the batch (branch-free loops).
         for a in range(m):
             for b in range(a + 1):
@@ -670,14 +713,14 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
         if t > 0:
             for i in range(n):  # λ̄_t = Q_t x̄_t + c_x + A_tᵀ λ̄_{t+1}
                 lnew[i] = ct[i]
-                _dot_acc(lnew[i], Ct, i, xb, t, n)
-                _dot_acc(lnew[i], At, i, lam, 0, n)
+                _dot_acc(lnew[i], Ct, i, xb, t, dn[0][0], n)
+                _dot_acc(lnew[i], At, i, lam, 0, ac[0][i // 2], ac[1][i // 2])
             for i in range(n):
                 lam[i, 0] = lnew[i]
             # P_t = Q_t + A_tᵀ (P_{t+1} A_t) − K̃_tᵀ K̃_t: symmetric, the upper half mirrored.
             P[:] = Ct[:n, :n]
-            _prod(P, At, PA, n, n, n, True)
-            _prod(P, Kt[t], NKt, n, n, m, True)
+            _prod(P, At, PA, n, n, True, ac[0], ac[1], True)
+            _prod(P, Kt[t], NKt, n, n, True, dm[0], dm[1], False)
             for i in range(n):
                 for j in range(i + 1, n):
                     P[j, i] = P[i, j]
@@ -688,7 +731,7 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
             for i in range(n):
                 for b in range(m):
                     Pw[j, i, b] = 0.0
-                    _dot_acc(Pw[j, i, b], AT[0], i, Pw[j - 1], b, n)
+                    _dot_acc(Pw[j, i, b], AT[0], i, Pw[j - 1], b, ar[0][i // 2], ar[1][i // 2])
     for s0 in range(T - 1):
         if not invariant:
             V[:] = B[s0 % B.shape[0]]
@@ -698,13 +741,13 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
                 for a in range(m):
                     Lo = L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a]
                     Lo[:] = 0.0
-                    _dot_acc(Lo, G, b, KtT[t], a, n)
+                    _dot_acc(Lo, G, b, KtT[t], a, dn[0][0], n)
             if not invariant and t < T - 1:
                 ATt = AT[t % AT.shape[0]]
                 for i in range(n):
                     for b in range(m):
                         Vn[i, b] = 0.0
-                        _dot_acc(Vn[i, b], ATt, i, V, b, n)
+                        _dot_acc(Vn[i, b], ATt, i, V, b, ar[0][i // 2], ar[1][i // 2])
                 V[:] = Vn
     ok[:] = pd
 
