@@ -123,7 +123,12 @@ def stage_profile(p: dict, repeats: int) -> dict:
     """Median ms of each stage of ``box_lq`` (forward) and of the backward pass alone, at one
     problem: what the time is spent on (SPEC §8 asks for the profile of any missed target)."""
     from kcpo_gym.control import boxqp, lq
-    from kcpo_gym.control._condense import factored_qp, riccati_order, rollout_states
+    from kcpo_gym.control._condense import (
+        batch_last_lq,
+        factored_qp,
+        riccati_order,
+        rollout_states,
+    )
     from kcpo_gym.control._inputs import numpy_f64
 
     T, (N, n), m = p["T"], p["x0"].shape, p["B"].shape[-1]
@@ -135,14 +140,15 @@ def stage_profile(p: dict, repeats: int) -> dict:
                              p["C"][:, :n, :n], p["c"][:, :n], T)
         t1 = time.perf_counter()
         with torch.no_grad():
-            L, q = factored_qp(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"],
-                               a["cf"], T)
+            bl = batch_last_lq(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"],
+                               a["cf"])
+            L, q = factored_qp(bl, T)
             t2 = time.perf_counter()
             u = boxqp.solve_factored(L, q, numpy_f64(a["lo"]).reshape(N, T * m),
                                      numpy_f64(a["hi"]).reshape(N, T * m), perm,
                                      batch_last=True)[0]
             t3 = time.perf_counter()
-            rollout_states(a["x0"], a["A"], a["B"], a["f"], torch.from_numpy(u).view(N, T, m))
+            rollout_states(bl, u.reshape(N, T, m))
             t4 = time.perf_counter()
         if i >= 2:
             for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):

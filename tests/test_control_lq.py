@@ -848,7 +848,7 @@ def test_riccati_factor_is_the_cholesky_factor_of_the_condensed_hessian(time_var
     """L Lᵀ from the compiled Riccati sweep equals the Hessian of J(U) (by autograd), in the
     documented time-reversed order, and q equals ∇J(0) — for dense A and for A with exact zeros
     (2×2-block diagonal, triangular, a pattern changing over time), which the sweep skips."""
-    from kcpo_gym.control._condense import factored_qp, riccati_order
+    from kcpo_gym.control._condense import batch_last_lq, factored_qp, riccati_order
     from kcpo_gym.control.lq import parse_lq_args
 
     rng = np.random.default_rng(21)
@@ -868,7 +868,8 @@ def test_riccati_factor_is_the_cholesky_factor_of_the_condensed_hessian(time_var
     cf = torch.as_tensor(rng.standard_normal((N, n)))
     x0 = torch.as_tensor(rng.standard_normal((N, n)))
     p = parse_lq_args(x0, A, B, C, c, -1.0, 1.0, f, Cf, cf, None)
-    L, q = factored_qp(p["x0"], p["A"], p["B"], p["f"], p["Cs"], p["c"], p["Cfs"], p["cf"], T)
+    bl = batch_last_lq(p["x0"], p["A"], p["B"], p["f"], p["Cs"], p["c"], p["Cfs"], p["cf"])
+    L, q = factored_qp(bl, T)
     L = torch.from_numpy(L.copy()).permute(2, 0, 1).tril()
     perm = torch.from_numpy(riccati_order(T, m))
     for e in range(N):

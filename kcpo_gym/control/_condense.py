@@ -35,13 +35,14 @@ from __future__ import annotations
 
 import threading
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from kcpo_gym.control import _qp_kernels
-from kcpo_gym.control._inputs import batch_last, numpy_f64
+from kcpo_gym.control._inputs import batch_last
 
 
 def _at(X: Tensor, t: int) -> Tensor:
@@ -175,7 +176,22 @@ def riccati_order(T: int, m: int) -> np.ndarray:
     return np.arange(T * m).reshape(T, m)[::-1].reshape(-1).copy()
 
 
-def factored_qp(
+class BatchLastLQ(NamedTuple):
+    """The box-LQ data in the batch-last float64 layout of the compiled sweeps (``[..., N]``;
+    ``AT`` the transposes of ``A``; ``f`` zeros when absent)."""
+
+    x0: np.ndarray
+    A: np.ndarray
+    AT: np.ndarray
+    B: np.ndarray
+    f: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    Cf: np.ndarray
+    cf: np.ndarray
+
+
+def batch_last_lq(
     x0: Tensor,
     A: Tensor,
     B: Tensor,
@@ -184,29 +200,33 @@ def factored_qp(
     c: Tensor,
     Cf: Tensor,
     cf: Tensor,
-    T: int,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> BatchLastLQ:
+    """Canonical broadcast tensors (module docstring; ``C``, ``Cf`` symmetric) →
+    :class:`BatchLastLQ`."""
+    N, n = x0.shape
+    fz = f if f is not None else x0.new_zeros(1, 1, n)
+    ts = (x0, A, A.transpose(-1, -2), B, fz, C, c, Cf, cf)
+    return BatchLastLQ(*(batch_last(t, N) for t in ts))
+
+
+def factored_qp(p: BatchLastLQ, T: int) -> tuple[np.ndarray, np.ndarray]:
     """Factor of the condensed Hessian and ``q = ∇J(0)`` (numpy, float64, no autograd).
 
     Returns ``(L [Tm, Tm, N], q [N, Tm])``: ``L[..., e]`` is the lower Cholesky factor of the
     Hessian of element ``e`` in the order ``π = riccati_order(T, m)`` (``H[π][:, π] = L Lᵀ``),
     batch-last, in a per-thread work array that the next call overwrites; ``q`` is in the natural
-    order.  Canonical broadcast shapes as in the module docstring (``C`` symmetric); computed by
-    the compiled Riccati sweep :func:`kcpo_gym.control._qp_kernels.riccati_factor`, vectorised
-    over the batch, ``O(T n² (n+m) + T² n m²)`` per element.
+    order.  Computed by the compiled Riccati sweep :func:`kcpo_gym.control._qp_kernels.
+    riccati_factor`, vectorised over the batch, ``O(T n² (n+m) + T² n m²)`` per element.
 
     Raises:
         torch.linalg.LinAlgError: the Hessian of some element is not positive definite.
     """
-    N, n = x0.shape
-    m = B.shape[-1]
-    fz = f if f is not None else x0.new_zeros(1, 1, n)
+    n, N = p.x0.shape
+    m = p.B.shape[2]
     L = _scratch("L_batch_last", (T * m, T * m, N))
     q = np.empty((T * m, N))
     ok = np.empty(N, np.bool_)
-    _qp_kernels.riccati_factor(
-        *(batch_last(t, N) for t in (x0, A, A.transpose(-1, -2), B, fz, C, c, Cf, cf)), L, q, ok
-    )
+    _qp_kernels.riccati_factor(*p, L, q, ok)
     if not ok.all():
         bad = np.flatnonzero(~ok)[:5].tolist()
         raise torch.linalg.LinAlgError(f"Hessian not positive definite for batch elements {bad}")
@@ -230,10 +250,9 @@ def _scratch(name: str, shape: tuple[int, ...]) -> np.ndarray:
     return buf
 
 
-def rollout_states(x0: Tensor, A: Tensor, B: Tensor, f: Tensor | None, U: Tensor) -> Tensor:
-    """States ``x [N, T+1, n]`` of controls ``U [N, T, m]`` (compiled, no autograd)."""
-    N, n = x0.shape
-    fz = f if f is not None else x0.new_zeros(1, 1, n)
-    x = np.empty((N, U.shape[1] + 1, n))
-    _qp_kernels.rollout(numpy_f64(x0), numpy_f64(A), numpy_f64(B), numpy_f64(fz), numpy_f64(U), x)
-    return torch.from_numpy(x).to(x0.device)
+def rollout_states(p: BatchLastLQ, U: np.ndarray) -> np.ndarray:
+    """States ``x [N, T+1, n]`` of controls ``U [N, T, m]`` (numpy, compiled, no autograd)."""
+    n, N = p.x0.shape
+    x = np.empty((n, U.shape[1] + 1, N))
+    _qp_kernels.rollout(p.x0, p.AT, p.B, p.f, np.ascontiguousarray(U.transpose(2, 1, 0)), x)
+    return np.ascontiguousarray(x.transpose(2, 1, 0))

@@ -753,24 +753,22 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def rollout(x0, A, B, f, U, x):  # pragma: no cover - compiled
-    """``x [N, T+1, n]`` of ``x_{t+1} = A_t x_t + B_t u_t + f_t`` under ``U [N, T, m]``."""
-    N, T, m = U.shape
-    n = x0.shape[1]
-    for e in range(N):
-        Ae = A[e % A.shape[0]]
-        Be = B[e % B.shape[0]]
-        fe = f[e % f.shape[0]]
-        x[e, 0] = x0[e]
-        for t in range(T):
-            At = Ae[t % Ae.shape[0]]
-            Bt = Be[t % Be.shape[0]]
-            ft = fe[t % fe.shape[0]]
-            for i in range(n):
-                s = ft[i]
-                for k in range(n):
-                    s += At[i, k] * x[e, t, k]
-                for k in range(m):
-                    s += Bt[i, k] * U[e, t, k]
-                x[e, t + 1, i] = s
-
+def rollout(x0, AT, B, f, U, x):  # pragma: no cover - compiled
+    """States of ``x_{t+1} = A_t x_t + B_t u_t + f_t``, batch-last like :func:`riccati_factor`:
+    ``x0 [n, N]``, ``AT [TA, n, n, N]`` (the transposes of ``A``), ``B [TB, n, m, N]``,
+    ``f [TF, n, N]``, ``U [m, T, N]``; writes ``x [n, T+1, N]`` (``x_t[k]`` at ``[k, t]``)."""
+    n, N = x0.shape
+    m, T, _ = U.shape
+    ar = _sparsity(AT, n, n)
+    for k in range(n):
+        x[k, 0] = x0[k]
+    for t in range(T):
+        ATt = AT[t % AT.shape[0]]
+        Bt = B[t % B.shape[0]]
+        for i in range(n):
+            xi = x[i, t + 1]
+            xi[:] = f[t % f.shape[0], i]
+            _dot_acc(xi, ATt, i, x, t, ar[0][i // 2], ar[1][i // 2])
+            for b in range(m):
+                for e in range(N):
+                    xi[e] += Bt[i, b, e] * U[b, t, e]

@@ -60,7 +60,13 @@ from torch import Tensor
 
 from kcpo_gym.control import _inputs as inp
 from kcpo_gym.control import _qp_kernels
-from kcpo_gym.control._condense import Trajectory, factored_qp, riccati_order, rollout_states
+from kcpo_gym.control._condense import (
+    Trajectory,
+    batch_last_lq,
+    factored_qp,
+    riccati_order,
+    rollout_states,
+)
 from kcpo_gym.control._inputs import numpy_f64
 from kcpo_gym.control.boxqp import free_solve, solve_factored
 
@@ -308,7 +314,8 @@ def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs, keep_factor=True):
     dev = x0.device
     with torch.no_grad():
         try:
-            L, q = factored_qp(x0, A, B, f, Cs, c, Cfs, cf, T)
+            bl = batch_last_lq(x0, A, B, f, Cs, c, Cfs, cf)
+            L, q = factored_qp(bl, T)
         except torch.linalg.LinAlgError as exc:
             raise ValueError(
                 f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
@@ -321,7 +328,7 @@ def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs, keep_factor=True):
             L, q, lo_n, hi_n, perm, batch_last=True, keep_factor=keep_factor
         )
         U = torch.from_numpy(u).view(N, T, m).to(dev)
-        x = rollout_states(x0, A, B, f, U)
+        x = torch.from_numpy(rollout_states(bl, u.reshape(N, T, m))).to(dev)
         masks = (at_lo | at_hi, at_lo, at_hi)
         active, at_lo, at_hi = (torch.from_numpy(a).view(N, T, m).to(dev) for a in masks)
         conv, kkt = torch.from_numpy(conv).to(dev), torch.from_numpy(kkt).to(dev)
