@@ -1,4 +1,5 @@
-"""The ``kcpo-gym`` command. User errors print one line to stderr and exit with code 2."""
+"""The ``kcpo-gym`` command. User errors print one line to stderr and exit with code 2
+(:mod:`kcpo_gym.core.cli`)."""
 
 from __future__ import annotations
 
@@ -7,21 +8,17 @@ import os
 import sys
 from collections.abc import Sequence
 
-EXIT_USAGE = 2
-
-
-class UserError(Exception):
-    """Bad input from the command line: reported in one line, exit code 2."""
+from kcpo_gym.core.cli import UserError, run
 
 
 def _cmd_envs(args: argparse.Namespace) -> int:
-    from kcpo_gym.envs import ENV_IDS, system
+    from kcpo_gym.envs import env_ids, system
 
     head = f"{'id':28s} {'n':>2s} {'m':>2s} {'dt':>5s} {'steps':>5s} {'in-dist box':>16s} " \
            f"{'OOD box':>16s}  state / control"
     print(head)
     print("-" * len(head))
-    for env_id in ENV_IDS:
+    for env_id in env_ids():
         s = system(env_id)
         ind = "({:g}, {:g})".format(*s.bounds_in_dist_values)
         ood = "({:g}, {:g})".format(*s.bounds_ood_values)
@@ -35,32 +32,28 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     import gymnasium as gym
     from tqdm import tqdm
 
-    from kcpo_gym.envs import feedback_controller, system
-    from kcpo_gym.envs.recording import FRAME_FORMATS, random_policy, run_episode, save_frames
+    from kcpo_gym.envs import system
+    from kcpo_gym.envs.recording import FRAME_FORMATS, run_episode, save_frames
+    from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
 
-    try:
-        sys_ = system(args.env_id)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    env_system = system(args.env_id)
     if os.path.splitext(args.out)[1].lower() not in FRAME_FORMATS:
         raise UserError(f"--out must end in one of {', '.join(FRAME_FORMATS)}, got {args.out!r}")
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
-    try:
-        env = gym.make(sys_.env_id, render_mode="rgb_array",
-                       **({"max_episode_steps": args.steps} if args.steps else {}))
-        options = {"u_bounds": tuple(args.u_bounds)} if args.u_bounds else None
-        policy = (feedback_controller(sys_.env_id) if args.policy == "controller"
-                  else random_policy(env, args.seed))
-        steps = args.steps or sys_.max_episode_steps
-        with tqdm(total=steps, desc=f"{sys_.short_name} {args.policy}", unit="step") as bar:
-            ep = run_episode(env, policy, args.seed, args.policy, options, record=True,
-                             on_step=bar.update)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+    env = gym.make(env_system.env_id, render_mode="rgb_array",
+                   **({"max_episode_steps": args.steps} if args.steps else {}))
+    options = {"u_bounds": tuple(args.u_bounds)} if args.u_bounds else None
+    makers = {"controller": lambda: FeedbackController(env_system.env_id),
+              "random": lambda: RandomPolicy(env_system.env_id, args.seed),
+              "expert": lambda: ExpertPolicy(env_system.env_id)}
+    policy = makers[args.policy]()
+    steps = args.steps or env_system.max_episode_steps
+    with tqdm(total=steps, desc=f"{env_system.short_name} {args.policy}", unit="step") as bar:
+        ep = run_episode(env, policy, args.seed, options, record=True, on_step=bar.update)
     path = save_frames(ep.frames, args.out, fps=env.metadata["render_fps"])
     env.close()
-    print(f"{sys_.env_id} {args.policy}: return {ep.episode_return:.3f}, "
+    print(f"{env_system.env_id} {args.policy}: return {ep.episode_return:.3f}, "
           f"{ep.violating_steps} violating steps, {ep.steps} steps -> {path}")
     return 0
 
@@ -93,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("rollout", help="render one episode of a policy to a GIF or PNG frames")
     p.add_argument("env_id", help="env id, e.g. KCPO/Pendulum-v0 (or its short name)")
     p.add_argument("--out", required=True, help="output FILE.gif, or FILE.png for PNG frames")
-    p.add_argument("--policy", choices=("controller", "random"), default="controller",
-                   help="feedback controller (default) or uniform random actions in the box")
+    p.add_argument("--policy", choices=("controller", "random", "expert"), default="controller",
+                   help="the env's feedback controller (default), uniform random actions in the "
+                        "box, or the Box-DDP expert (T=10) in closed loop")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="episode length (default: the env's)")
     p.add_argument("--u-bounds", type=float, nargs=2, metavar=("LO", "HI"), default=None,
@@ -128,14 +122,7 @@ def _add_optional_subcommands(sub) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except UserError as e:
-        print(f"kcpo-gym: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("kcpo-gym: interrupted", file=sys.stderr)
-        return 130
+    return run(args.func, args)
 
 
 if __name__ == "__main__":

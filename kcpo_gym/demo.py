@@ -15,33 +15,19 @@ from pathlib import Path
 import gymnasium as gym
 from tqdm import tqdm
 
-from kcpo_gym.envs import ENV_IDS, feedback_controller, system
-from kcpo_gym.envs.recording import random_policy, run_episode, save_frames
+from kcpo_gym.envs import env_ids, system
+from kcpo_gym.envs.recording import run_episode, save_frames
+from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
 
 POLICIES = ("controller", "random", "expert")
 
 
-def _policy(name: str, env: gym.Env, env_id: str, seed: int):
+def _policy(name: str, env_id: str, seed: int):
     if name == "controller":
-        return feedback_controller(env_id)
+        return FeedbackController(env_id)
     if name == "random":
-        return random_policy(env, seed)
-    from kcpo_gym.experts import BoxDDPExpert
-
-    return ExpertPolicy(BoxDDPExpert(env_id))
-
-
-class ExpertPolicy:
-    """Closed-loop expert as an episode policy: ``reset()`` forgets the warm start."""
-
-    def __init__(self, expert):
-        self.expert = expert
-
-    def reset(self) -> None:
-        self.expert.reset()
-
-    def __call__(self, obs):
-        return self.expert.act(obs)
+        return RandomPolicy(env_id, seed)
+    return ExpertPolicy(env_id)
 
 
 def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int = 0,
@@ -51,24 +37,25 @@ def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int 
     out_dir = Path(out_dir)
     rows = []
     per_env = sum(expert_episodes if p == "expert" else episodes for p in policies)
-    with tqdm(total=len(ENV_IDS) * 2 * per_env, desc="demo episodes", unit="ep",
+    with tqdm(total=len(env_ids()) * 2 * per_env, desc="demo episodes", unit="ep",
               leave=False) as bar:
-        for env_id in ENV_IDS:
-            sys = system(env_id)
-            for bounds_name, box in (("in-dist", sys.bounds_in_dist), ("ood", sys.bounds_ood)):
+        for env_id in env_ids():
+            env_system = system(env_id)
+            for bounds_name, box in (("in-dist", env_system.bounds_in_dist),
+                                     ("ood", env_system.bounds_ood)):
                 options = {"u_bounds": box}
                 for policy_name in policies:
                     env = gym.make(env_id, render_mode="rgb_array")
-                    policy = _policy(policy_name, env, env_id, seed)
+                    policy = _policy(policy_name, env_id, seed)
                     eps = []
                     n_eps = expert_episodes if policy_name == "expert" else episodes
                     for k in range(n_eps):
                         want_gif = record and k == 0 and bounds_name == "in-dist" \
                             and policy_name in ("controller", "expert")
-                        ep = run_episode(env, policy, seed + k, policy_name, options, want_gif)
+                        ep = run_episode(env, policy, seed + k, options, want_gif)
                         if want_gif:
                             save_frames(ep.frames,
-                                        out_dir / f"{sys.short_name}-{policy_name}.gif",
+                                        out_dir / f"{env_system.short_name}-{policy_name}.gif",
                                         fps=env.metadata["render_fps"])
                         eps.append(ep)
                         bar.update()
@@ -90,7 +77,7 @@ def dataset_rows(horizon: int = 10) -> list[dict]:
     from kcpo_gym.experts import dataset_id_for
 
     rows = []
-    for env_id in ENV_IDS:
+    for env_id in env_ids():
         with load(dataset_id_for(env_id, horizon)) as ds:
             s = ds.summary()
             rows.append({

@@ -5,45 +5,52 @@ Problem (per batch element ``i``)::
     min_u  Σ_{t<T} ½ τ_tᵀ C_t τ_t + c_tᵀ τ_t + ½ x_Tᵀ C_f x_T + c_fᵀ x_T,    τ_t = (x_t, u_t)
     s.t.   x₀ given,  x_{t+1} = dynamics(x_t, u_t),  lo_t ≤ u_t ≤ hi_t.
 
-``dynamics(x [K, n], u [K, m]) -> [K, n]`` is any differentiable batched torch function whose rows
-are independent (each output row depends only on its own input row).  A goal enters through ``c``:
-``½(τ−τ*)ᵀC(τ−τ*) = ½τᵀCτ − (Cτ*)ᵀτ + const``; the reported ``cost`` omits such constants.
+``dynamics(x [K, n], u [K, m]) -> [K, n]`` is any batched torch function whose rows are
+independent (each output row depends only on its own input row). It is linearised by torch
+autograd, or by ``jacobians(x [K, n], u [K, m]) -> (A [K, n, n], B [K, n, m])`` when given (a
+physics engine's own finite differences: autograd does not reach an engine). A goal enters
+through ``c``: ``½(τ−τ*)ᵀC(τ−τ*) = ½τᵀCτ − (Cτ*)ᵀτ + const``; the reported ``cost`` omits such
+constants.
 
 Iteration (all elements in parallel, each with its own state):
 
-1. First-order linearisation ``A_t = ∂f/∂x``, ``B_t = ∂f/∂u`` along the current plan by one
-   autograd pass over all ``N·T`` (state, control) pairs at once (``n`` output rows replicated).
-2. Backward pass (Gauss–Newton: the cost is already quadratic): ``Q``-function per step and a box QP
-   ``min_δ ½δᵀQ_uuδ + Q_uᵀδ`` s.t. ``lo − u ≤ δ ≤ hi − u`` solved exactly (closed-form
-   enumeration for ``m ≤ 2``, :func:`~kcpo_gym.control.boxqp.solve_box_qp` otherwise); feedback
-   gains on the free controls only, ``K_F = −Q_uu,FF⁻¹ Q_ux,F``, clamped rows get zero gain.
-   ``Q_uu`` is regularised by ``μ_i I`` (Levenberg–Marquardt, per element: ×10 after a failed
-   line search, ÷10 after a success).
-3. Forward pass with a parallel line search: the candidates ``α ∈ {1, ½, ¼, …, 2⁻⁹}`` are rolled out
-   together, ``u = clip(ū + αk + K(x − x̄), lo, hi)``; each element takes its lowest-cost candidate
-   among those satisfying the Armijo condition ``J(α) ≤ J + 10⁻⁴·ΔJ_model(α)``.
+1. First-order linearisation ``A_t = ∂f/∂x``, ``B_t = ∂f/∂u`` along the current plan (one pass
+   over all ``N·T`` (state, control) pairs at once).
+2. **Certificate** (below) of the current plan; a certified element stops here.
+3. Backward pass (Gauss–Newton: the cost is already quadratic): ``Q``-function per step and a box
+   QP ``min_δ ½δᵀQ_uuδ + Q_uᵀδ`` s.t. ``lo − u ≤ δ ≤ hi − u`` solved exactly
+   (:func:`~kcpo_gym.control.boxqp.small_box_qp`); feedback gains on the free controls only,
+   ``K_F = −Q_uu,FF⁻¹ Q_ux,F``. ``Q_uu`` is regularised by ``μ_i I`` (Levenberg–Marquardt, per
+   element: ×10 after a failed line search, ÷10 after a success).
+4. Forward pass with a parallel line search: the candidates ``α ∈ {1, ½, ¼, …, 2⁻⁹}`` are rolled
+   out together, ``u = clip(ū + αk + K(x − x̄), lo, hi)``; each element takes its lowest-cost
+   candidate among those satisfying the Armijo condition ``J(α) ≤ J + 10⁻⁴·ΔJ_model(α)``.
 
-Stopping rule (per element; finished elements are removed from the batch and no longer change):
-**converged** when the undamped step (``α = 1``, feedback included) changes the controls by at
-most ``tol·max(1, ‖u‖₂)`` (Euclidean norm over the whole plan) — the Box-DDP fixed point, a KKT
-point of the problem — or when an accepted step lowers the cost by at most ``tol²·max(1, |J|)``
-while the model predicts no larger decrease.  Elements that reach ``max_iter`` or cannot make
-progress (``μ > 10¹⁰``) stop with ``converged = False`` and keep their best (lowest-cost) plan.
+Certificate (``converged``), per element, from its own data only: with ``g = ∇_U J`` the exact
+gradient of the true cost along the true dynamics (costates through the exact Jacobians) and
+``h_t = diag(R_t + B_tᵀ W_{t+1} B_t)`` the Gauss–Newton curvature of each control with the
+others fixed (``W_T = C_f``, ``W_t = Q_t + A_tᵀ W_{t+1} A_t``), the scaled projected-gradient
+residual ::
 
-``kkt_residual`` is ``max |u − clip(u − ∇_u J, lo, hi)|`` with the exact gradient of the true cost
-(one autograd pass through a rollout at the returned plan).  Computation is in float64; results come
-back in the promoted dtype of the array inputs.
+    kkt_residual = max_{t,i} |u − clip(u − g/h, lo, hi)|_{t,i} / (1 + max(|lo|, |hi|)_{t,i})
+
+is zero exactly at a first-order KKT point of the problem; the element is **converged** when it is
+at most ``tol``. Elements that reach ``max_iter`` steps without it stop unconverged; elements
+whose line search keeps failing (``μ > 10¹⁰``) stop **stuck** (``stuck[i]``, also unconverged).
+Either way they keep their best (lowest-cost) plan, and a ``RuntimeWarning`` counts them.
+Computation is in float64; results come back in the promoted dtype of the array inputs.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
-from kcpo_gym.control import _inputs as inp
+from kcpo_gym.control import _inputs as inputs
 from kcpo_gym.control.boxqp import solve_box_qp
 
 __all__ = ["box_ddp", "BoxDDPResult"]
@@ -60,11 +67,14 @@ class BoxDDPResult(NamedTuple):
     Attributes:
         x: ``[N, T+1, n]`` states of the returned plan (``x[:, t+1] = dynamics(x[:, t], u[:, t])``).
         u: ``[N, T, m]`` controls, inside ``[u_lower, u_upper]``.
-        converged: ``[N]`` bool (stopping rule in the module docstring).
-        kkt_residual: ``[N]`` projected-gradient residual of the true problem at ``u``.
+        converged: ``[N]`` bool: the certificate holds (``kkt_residual <= tol``).
+        kkt_residual: ``[N]`` scaled projected-gradient residual of the true problem at ``u``
+            (module docstring).
         active: ``[N, T, m]`` bool, controls at a bound.
-        iterations: ``[N]`` int64, iterations used by each element.
+        iterations: ``[N]`` int64, steps taken by each element (0: the initial plan was
+            already certified).
         cost: ``[N]`` cost of the returned plan.
+        stuck: ``[N]`` bool, stopped because no step lowered the cost (unconverged).
     """
 
     x: Tensor
@@ -74,6 +84,7 @@ class BoxDDPResult(NamedTuple):
     active: Tensor
     iterations: Tensor
     cost: Tensor
+    stuck: Tensor
 
     @property
     def num_unconverged(self) -> int:
@@ -112,13 +123,25 @@ def _check_dyn_output(y: Any, K: int, n: int) -> Tensor:
     return y
 
 
-def _linearize(dynamics, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+def _linearize(dynamics, x: Tensor, u: Tensor, jacobians=None) -> tuple[Tensor, Tensor]:
     """Row Jacobians of ``dynamics`` at ``x [R, n]``, ``u [R, m]`` → ``[R,n,n]``, ``[R,n,m]``.
 
-    One forward and one backward pass on ``n`` stacked copies (copy ``i`` carries output ``i``).
+    By ``jacobians`` when given; else by autograd: one forward and one backward pass on ``n``
+    stacked copies (copy ``i`` carries output ``i``).
     """
     R, n = x.shape
     m = u.shape[1]
+    if jacobians is not None:
+        out = jacobians(x, u)
+        if not (isinstance(out, tuple) and len(out) == 2):
+            raise TypeError("jacobians must return a pair (A [K,n,n], B [K,n,m])")
+        A, B = (torch.as_tensor(a, dtype=x.dtype, device=x.device) for a in out)
+        if tuple(A.shape) != (R, n, n) or tuple(B.shape) != (R, n, m):
+            raise ValueError(f"jacobians must return A [{R},{n},{n}] and B [{R},{n},{m}], got "
+                             f"{list(A.shape)} and {list(B.shape)}")
+        if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(B).all())):
+            raise ValueError("jacobians returned NaN or inf")
+        return A, B
     with torch.enable_grad():
         xr = x.detach().repeat(n, 1).requires_grad_(True)
         ur = u.detach().repeat(n, 1).requires_grad_(True)
@@ -129,6 +152,33 @@ def _linearize(dynamics, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
     gx = torch.zeros_like(xr) if gx is None else gx
     gu = torch.zeros_like(ur) if gu is None else gu
     return gx.view(n, R, n).transpose(0, 1), gu.view(n, R, m).transpose(0, 1)
+
+
+def _certificate(A: Tensor, B: Tensor, x: Tensor, u: Tensor, C: Tensor, c: Tensor, Cf: Tensor,
+                 cf: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """Scaled projected-gradient residual ``[K]`` of the plan ``(x [K,T+1,n], u [K,T,m])`` (module
+    docstring), from the exact Jacobians ``A [K,T,n,n]``, ``B [K,T,n,m]`` along it; ``C`` is the
+    true (symmetric) stage cost."""
+    K, T, n, _ = A.shape
+    m = B.shape[-1]
+    tau = torch.cat([x[:, :-1], u], -1)
+    grad_tau = ((C @ tau.unsqueeze(-1)).squeeze(-1) + c).expand(K, T, n + m)  # ∇ℓ_t
+    Cx = C.expand(K, T, n + m, n + m)
+    xT = x[:, -1]
+    lam = (Cf @ xT.unsqueeze(-1)).squeeze(-1).expand(K, n) + cf  # λ_T
+    W = Cf.expand(K, n, n)  # W_T
+    g = torch.empty_like(u)
+    h = torch.empty_like(u)
+    for t in range(T - 1, -1, -1):
+        At, Bt = A[:, t], B[:, t]
+        BtT = Bt.transpose(-1, -2)
+        g[:, t] = grad_tau[:, t, n:] + (BtT @ lam.unsqueeze(-1)).squeeze(-1)
+        h[:, t] = Cx[:, t, n:, n:].diagonal(0, -2, -1) + ((BtT @ W) * BtT).sum(-1)
+        lam = grad_tau[:, t, :n] + (At.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+        W = Cx[:, t, :n, :n] + At.transpose(-1, -2) @ W @ At
+    step = u - torch.minimum(torch.maximum(u - g / h, lo), hi)
+    scale = 1.0 + torch.maximum(lo.abs(), hi.abs())
+    return (step.abs() / scale).flatten(1).amax(1)
 
 
 def _box_qp_small(Quu: Tensor, Qu: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
@@ -328,11 +378,13 @@ def box_ddp(
     u_init: Tensor | None = None,
     max_iter: int = 500,
     tol: float = 1e-4,
+    jacobians: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
 ) -> BoxDDPResult:
     """Batched Box-DDP on nonlinear dynamics (see the module docstring for the method).
 
     Args:
-        dynamics: ``f(x [K, n], u [K, m]) -> [K, n]`` (torch, differentiable, row-independent).
+        dynamics: ``f(x [K, n], u [K, m]) -> [K, n]`` (torch, row-independent; differentiable
+            unless ``jacobians`` is given).
         x0: ``[N, n]`` (or ``[n]``) initial states.
         C: ``[N, T, n+m, n+m]`` / ``[N, n+m, n+m]`` / ``[n+m, n+m]`` PSD stage cost, PD control
             block; ``m = C.shape[-1] − n``.
@@ -342,14 +394,19 @@ def box_ddp(
         C_final, c_final: terminal cost ``[N, n, n]``/``[n, n]``, ``[N, n]``/``[n]`` (default 0).
         u_init: warm start ``[N, T, m]`` / ``[T, m]`` (clipped into the box); default zeros
             (clipped).
-        max_iter: iteration cap per element (≥ 1).
-        tol: stopping tolerance (> 0), see the module docstring.
+        max_iter: cap on the steps per element (≥ 1).
+        tol: tolerance of the certificate (> 0): an element is converged when its scaled
+            projected-gradient residual is at most ``tol`` (module docstring).
+        jacobians: optional ``(x [K, n], u [K, m]) -> (A [K, n, n], B [K, n, m])``, the
+            Jacobians of ``dynamics``, used instead of autograd.
 
     Returns:
         :class:`BoxDDPResult` (``x, u, converged, kkt_residual, active, iterations, cost``).
     """
     if not callable(dynamics):
         raise TypeError(f"dynamics must be callable, got {type(dynamics).__name__}")
+    if jacobians is not None and not callable(jacobians):
+        raise TypeError(f"jacobians must be callable or None, got {type(jacobians).__name__}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0 or tol != tol:
@@ -358,7 +415,7 @@ def box_ddp(
     for req, val in (("x0", x0), ("C", C), ("c", c), ("u_lower", u_lower), ("u_upper", u_upper)):
         if val is None:
             raise TypeError(f"{req} is required, got None")
-    x0t = inp.to_tensor("x0", x0)
+    x0t = inputs.to_tensor("x0", x0)
     dev = x0t.device
     raw = {
         "C": C,
@@ -369,13 +426,13 @@ def box_ddp(
         "c_final": c_final,
         "u_init": u_init,
     }
-    ts = {k: (inp.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
+    ts = {k: (inputs.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
     arrays = [x0t] + [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
-    out_dtype = inp.result_dtype(*arrays)
-    inp.check_finite("x0", x0t)
+    out_dtype = inputs.result_dtype(*arrays)
+    inputs.check_finite("x0", x0t)
     for k, t in ts.items():
         if t is not None:
-            inp.check_finite(k, t)
+            inputs.check_finite(k, t)
     if x0t.ndim not in (1, 2):
         raise ValueError(f"x0 must have shape [n] or [N,n], got {list(x0t.shape)}")
     n = x0t.shape[-1]
@@ -385,19 +442,19 @@ def box_ddp(
             f"C must have shape [..., n+m, n+m] with n={n} and m >= 1, got {list(Ct.shape)}"
         )
     m = Ct.shape[-1] - n
-    xb = inp.batch_vector("x0", x0t, n)
-    Cc = inp.time_matrix("C", Ct, n + m, n + m)
-    cc = inp.time_vector("c", ts["c"], n + m)
-    lo = inp.bound("u_lower", ts["u_lower"], m)
-    hi = inp.bound("u_upper", ts["u_upper"], m)
-    Cf = inp.batch_matrix("C_final", ts["C_final"], n, n) if ts["C_final"] is not None else None
-    cf = inp.batch_vector("c_final", ts["c_final"], n) if ts["c_final"] is not None else None
+    xb = inputs.batch_vector("x0", x0t, n)
+    Cc = inputs.time_matrix("C", Ct, n + m, n + m)
+    cc = inputs.time_vector("c", ts["c"], n + m)
+    lo = inputs.bound("u_lower", ts["u_lower"], m)
+    hi = inputs.bound("u_upper", ts["u_upper"], m)
+    Cf = inputs.batch_matrix("C_final", ts["C_final"], n, n) if ts["C_final"] is not None else None
+    cf = inputs.batch_vector("c_final", ts["c_final"], n) if ts["c_final"] is not None else None
     ui = ts["u_init"]
     if ui is not None:
         if ui.ndim not in (2, 3) or ui.shape[-1] != m:
             raise ValueError(f"u_init must have shape [T,{m}] or [N,T,{m}], got {list(ui.shape)}")
         ui = ui.unsqueeze(0) if ui.ndim == 2 else ui
-    N = inp.common_batch(
+    N = inputs.common_batch(
         {
             "C": Cc,
             "c": cc,
@@ -409,7 +466,7 @@ def box_ddp(
         },
         xb.shape[0],
     )
-    T = inp.common_horizon(
+    T = inputs.common_horizon(
         {
             "C": (Cc, Ct.ndim == 4),
             "c": (cc, ts["c"].ndim == 3),
@@ -447,11 +504,13 @@ def box_ddp(
         )
         U = torch.minimum(torch.maximum(U, lo64), hi64).contiguous()
         return _solve(
-            dynamics, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol, out_dtype
+            dynamics, jacobians, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol,
+            out_dtype,
         )
 
 
-def _solve(dynamics, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) -> BoxDDPResult:
+def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype
+           ) -> BoxDDPResult:
     """Box-DDP iterations; ``C`` is the true stage cost, ``Cm`` the regularised model of it."""
     N, T, m = U.shape
     n = X0.shape[-1]
@@ -463,9 +522,12 @@ def _solve(dynamics, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) 
     mu = torch.zeros(N, dtype=U.dtype, device=dev)
     done = torch.zeros(N, dtype=torch.bool, device=dev)
     conv = torch.zeros(N, dtype=torch.bool, device=dev)
+    stuck = torch.zeros(N, dtype=torch.bool, device=dev)
+    kkt = torch.full((N,), float("inf"), dtype=U.dtype, device=dev)
     iters = torch.zeros(N, dtype=torch.long, device=dev)
     S = len(_ALPHAS)
-    for _ in range(max_iter):
+    al = torch.tensor(_ALPHAS, dtype=U.dtype, device=dev).view(S, 1)
+    for it in range(max_iter + 1):
         idx = torch.nonzero(~done).flatten()
         K = idx.numel()
         if K == 0:
@@ -473,56 +535,61 @@ def _solve(dynamics, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) 
         x, u, Jk, muk = X[idx], U[idx], J[idx], mu[idx]
         lok, hik = lo[idx], hi[idx]
         Ck, ck, Cfk, cfk = _sel(C, idx), _sel(c, idx), _sel(Cf, idx), _sel(cf, idx)
-        Cmk = _sel(Cm, idx)
-        iters[idx] += 1
-        A, B = _linearize(dynamics, x[:, :T].reshape(K * T, n), u.reshape(K * T, m))
+        A, B = _linearize(dynamics, x[:, :T].reshape(K * T, n), u.reshape(K * T, m), jacobians)
         A = A.reshape(K, T, n, n)
         B = B.reshape(K, T, n, m)
+        res = _certificate(A, B, x, u, Ck, ck, Cfk, cfk, lok, hik)
+        kkt[idx] = res
+        certified = res <= tol
+        conv[idx] = certified
+        if it == max_iter:  # the cap: the last plan was certified (or not) above
+            break
+        step = ~certified
+        done[idx[certified]] = True
+        if not bool(step.any()):
+            break
+        sel = torch.nonzero(step).flatten()
+        idx, K = idx[sel], sel.numel()
+        x, u, Jk, muk, lok, hik = x[sel], u[sel], Jk[sel], muk[sel], lok[sel], hik[sel]
+        A, B = A[sel], B[sel]
+        Ck, ck, Cfk, cfk = _sel(Ck, sel), _sel(ck, sel), _sel(Cfk, sel), _sel(cfk, sel)
+        Cmk = _sel(Cm, idx)
+        iters[idx] += 1
         k, Kg, dv1, dv2 = _backward_pass(A, B, x, u, Cmk, ck, Cfk, cfk, lok, hik, muk)
         xn, un, Jn = _line_search(dynamics, x[:, 0], x, u, k, Kg, lok, hik, Ck, ck, Cfk, cfk)
-        al = torch.tensor(_ALPHAS, dtype=u.dtype, device=dev).view(S, 1)
         model = al * dv1 + al * al * dv2  # ≤ 0
         ok = torch.isfinite(Jn) & (Jn <= Jk + _ARMIJO * model) & (Jn < Jk)
         Jsel = torch.where(ok, Jn, torch.full_like(Jn, float("inf")))
         best = Jsel.argmin(0)
         accept = ok.any(0)
         rows = torch.arange(K, device=dev)
-        step1 = (un[0] - u).flatten(1).norm(dim=1)
-        unorm = u.flatten(1).norm(dim=1)
-        stationary = step1 <= tol * torch.clamp(unorm, min=1.0)
-        Jb = Jn[best, rows]
-        dJ = Jk - Jb
-        tiny = (
-            accept
-            & (dJ <= tol * tol * torch.clamp(Jk.abs(), min=1.0))
-            & (-model[0] <= tol * tol * torch.clamp(Jk.abs(), min=1.0))
-        )
-        # Update accepted elements.
         acc_idx = idx[accept]
         if acc_idx.numel():
             ba = best[accept]
             ra = rows[accept]
             X[acc_idx] = xn[ba, ra]
             U[acc_idx] = un[ba, ra]
-            J[acc_idx] = Jb[accept]
+            J[acc_idx] = Jn[ba, ra]
         mu_new = torch.where(
             accept,
             torch.where(muk / 10 < _MU_MIN, torch.zeros_like(muk), muk / 10),
             torch.clamp(muk * 10, min=_MU_MIN),
         )
         mu[idx] = mu_new
-        fin = stationary | tiny
-        stuck = (~accept) & (mu_new > _MU_MAX)
-        conv[idx] = fin
-        done[idx] = fin | stuck
-    # Exact projected-gradient residual of the true problem at the returned plan.
-    with torch.enable_grad():
-        Ug = U.clone().requires_grad_(True)
-        Jg = _cost(_rollout(dynamics, X0, Ug), Ug, C, c, Cf, cf)
-        (grad,) = torch.autograd.grad(Jg.sum(), Ug)
-    kkt = (U - torch.minimum(torch.maximum(U - grad, lo), hi)).flatten(1).abs().amax(1)
+        hopeless = (~accept) & (mu_new > _MU_MAX)
+        stuck[idx[hopeless]] = True
+        done[idx[hopeless]] = True
     finite = torch.isfinite(X).flatten(1).all(1) & torch.isfinite(J)
-    conv = conv & finite
+    conv = conv & finite & ~stuck
+    n_bad = int((~conv).sum())
+    if n_bad:
+        warnings.warn(
+            f"box_ddp: {n_bad} of {N} elements are not certified converged "
+            f"({int(stuck.sum())} stuck, {n_bad - int(stuck.sum())} at max_iter={max_iter}); "
+            "they keep their lowest-cost plan and are flagged in `converged`",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     su = 1e-10 * (1.0 + torch.maximum(lo.abs(), hi.abs()))
     active = (U <= lo + su) | (U >= hi - su)
     return BoxDDPResult(
@@ -533,4 +600,5 @@ def _solve(dynamics, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype) 
         active=active,
         iterations=iters,
         cost=J.to(out_dtype),
+        stuck=stuck,
     )

@@ -1,73 +1,83 @@
-"""The four constrained-control environments, their systems, and the batched rollout helper.
+"""The constrained-control environments, their systems, native vector envs and the rollout helper.
 
 ``import kcpo_gym`` registers the Gymnasium ids ``KCPO/Pendulum-v0``, ``KCPO/CartpoleSwingUp-v0``,
-``KCPO/Reacher-v0`` and ``KCPO/DifferentialDrive-v0``. A fifth env plugs in by adding a module that
-defines its ``SYSTEM`` (a :class:`ControlSystem`), its env class and ``feedback_controller``, and
-one entry in ``_MODULES`` below.
+``KCPO/Reacher-v0`` and ``KCPO/DifferentialDrive-v0``.
+
+A fifth env plugs in by writing a module that defines its ``SYSTEM`` (a
+:class:`~kcpo_gym.envs.system.ControlSystem` with its dynamics, cost, sampler, bounds, feedback
+law and expert settings), its env class (``class XEnv(BoxConstrainedEnv): system = SYSTEM`` with
+``_draw``) and, for analytic dynamics, its vector env class (``class XVectorEnv(
+BoxConstrainedVectorEnv): system = SYSTEM``), and adding one entry to :data:`ENV_MODULES`
+(``env id -> (module, env class, vector env class or None)``) before :func:`register_envs` runs.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
-from kcpo_gym.envs.base import BoxConstrainedEnv, parse_bounds
-from kcpo_gym.envs.system import ControlSystem, RolloutResult
+from kcpo_gym.envs.base import BoxConstrainedEnv
+from kcpo_gym.envs.rollout import RolloutResult
+from kcpo_gym.envs.rollout import rollout as _rollout
+from kcpo_gym.envs.system import ControlSystem
+from kcpo_gym.envs.vector import BoxConstrainedVectorEnv
 
-# env id -> (module, env class name)
-_MODULES: dict[str, tuple[str, str]] = {
-    "KCPO/Pendulum-v0": ("kcpo_gym.envs.pendulum", "PendulumEnv"),
-    "KCPO/CartpoleSwingUp-v0": ("kcpo_gym.envs.cartpole_swingup", "CartpoleSwingUpEnv"),
-    "KCPO/Reacher-v0": ("kcpo_gym.envs.reacher", "ReacherEnv"),
-    "KCPO/DifferentialDrive-v0": ("kcpo_gym.envs.differential_drive", "DifferentialDriveEnv"),
+#: env id -> (module, env class, native vector env class or None)
+ENV_MODULES: dict[str, tuple[str, str, str | None]] = {
+    "KCPO/Pendulum-v0": ("kcpo_gym.envs.pendulum", "PendulumEnv", "PendulumVectorEnv"),
+    "KCPO/CartpoleSwingUp-v0": ("kcpo_gym.envs.cartpole_swingup", "CartpoleSwingUpEnv",
+                                "CartpoleSwingUpVectorEnv"),
+    "KCPO/Reacher-v0": ("kcpo_gym.envs.reacher", "ReacherEnv", "ReacherVectorEnv"),
+    "KCPO/DifferentialDrive-v0": ("kcpo_gym.envs.differential_drive", "DifferentialDriveEnv",
+                                  "DifferentialDriveVectorEnv"),
 }
-ENV_IDS: tuple[str, ...] = tuple(_MODULES)
 
 
-def _canonical_id(env_id: str) -> str:
+def env_ids() -> tuple[str, ...]:
+    """The registered kcpo-gym env ids, in registration order."""
+    return tuple(ENV_MODULES)
+
+
+def canonical_env_id(env_id: str) -> str:
+    """The env id for an id (``"KCPO/Pendulum-v0"``, ``"kcpo_gym:KCPO/Pendulum-v0"``) or a short
+    name (``"pendulum"``, the dataset-id prefix). ``ValueError`` listing the known ids."""
     if not isinstance(env_id, str):
         raise TypeError(f"env_id must be a str, got {type(env_id).__name__}")
     key = env_id.split(":", 1)[1] if env_id.startswith("kcpo_gym:") else env_id
-    if key in _MODULES:
+    if key in ENV_MODULES:
         return key
-    for eid in _MODULES:  # short names: "pendulum", "cartpole-swingup", ...
-        if importlib.import_module(_MODULES[eid][0]).SYSTEM.short_name == key:
+    for eid in ENV_MODULES:
+        if _load(eid).SYSTEM.short_name == key:
             return eid
-    raise ValueError(f"unknown env_id {env_id!r}; known: {', '.join(ENV_IDS)}")
+    names = ", ".join(f"{e} ({_load(e).SYSTEM.short_name})" for e in ENV_MODULES)
+    raise ValueError(f"unknown env_id {env_id!r}; known: {names}")
 
 
-def _module(env_id: str):
-    return importlib.import_module(_MODULES[_canonical_id(env_id)][0])
+def _load(env_id: str):
+    return importlib.import_module(ENV_MODULES[env_id][0])
 
 
 def system(env_id: str) -> ControlSystem:
     """The :class:`ControlSystem` of an env id (``"KCPO/Pendulum-v0"``) or short name."""
-    return _module(env_id).SYSTEM
+    return _load(canonical_env_id(env_id)).SYSTEM
 
 
-def feedback_controller(env_id: str) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
-    """A simple hand-designed feedback law for the env: obs dict (numpy, [n] or [B, n]) -> u."""
-    return _module(env_id).feedback_controller
-
-
-def rollout(env_id: str, policy_fn: Callable[[dict[str, Any]], Any], x0: Any,
-            bounds: tuple[Any, Any] | None = None, steps: int | None = None,
-            goal: Any = None) -> RolloutResult:
-    """Batched torch rollout of B systems; see :meth:`ControlSystem.rollout`. x0: [B, n]."""
-    return system(env_id).rollout(policy_fn, x0, bounds, steps, goal)
+def rollout(env_id: str, policy: Any, x0: Any, bounds: tuple[Any, Any] | None = None,
+            steps: int | None = None, goal: Any = None) -> RolloutResult:
+    """Closed-loop rollout of B systems at once; see :func:`kcpo_gym.envs.rollout.rollout`."""
+    return _rollout(system(env_id), policy, x0, bounds, steps, goal)
 
 
 def register_envs() -> None:
-    """Register the four ids with Gymnasium (idempotent)."""
-    for env_id, (module, cls) in _MODULES.items():
+    """Register every id of :data:`ENV_MODULES` with Gymnasium (idempotent)."""
+    for env_id, (module, cls, vector_cls) in ENV_MODULES.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=f"{module}:{cls}",
+                         vector_entry_point=f"{module}:{vector_cls}" if vector_cls else None,
                          max_episode_steps=importlib.import_module(module).SYSTEM.max_episode_steps)
 
 
-__all__ = ["ENV_IDS", "BoxConstrainedEnv", "ControlSystem", "RolloutResult", "feedback_controller",
-           "parse_bounds", "register_envs", "rollout", "system"]
+__all__ = ["ENV_MODULES", "BoxConstrainedEnv", "BoxConstrainedVectorEnv", "ControlSystem",
+           "RolloutResult", "canonical_env_id", "env_ids", "register_envs", "rollout", "system"]

@@ -21,50 +21,21 @@ from __future__ import annotations
 import math
 import os
 from abc import abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from kcpo_gym.core.validation import split_pair
 from kcpo_gym.envs.system import SCALAR_MATH, ControlSystem, quadratic_stage_cost
 
 CONSTRAINT_MODES = ("clip", "raise", "allow")
 BoundsSampler = Callable[[np.random.Generator], tuple[Any, Any]]
 
 
-def parse_bounds(value: Any, m: int, where: str, name: str = "u_bounds"
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a box ``(lo, hi)``: scalars or length-m sequences, finite, lo < hi elementwise.
-
-    Returns (lo [m], hi [m]) float64. Raises ValueError naming ``where`` (the env) and ``name``.
-    """
-    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)) or \
-            len(value) != 2:
-        raise ValueError(f"{where}: {name} must be a pair (lo, hi), got {value!r}")
-    out = []
-    for side, v in zip(("lo", "hi"), value):
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}: {name} {side} must be numeric, got {v!r}") from None
-        if a.ndim == 0:
-            a = np.full(m, float(a))
-        if a.shape != (m,):
-            raise ValueError(f"{where}: {name} {side} must be a scalar or have length {m}, "
-                             f"got {v!r}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"{where}: {name} {side} must be finite, got {v!r}")
-        out.append(a)
-    lo, hi = out
-    if not (lo < hi).all():
-        raise ValueError(f"{where}: {name} needs lo < hi elementwise, got lo={lo.tolist()}, "
-                         f"hi={hi.tolist()}")
-    return lo, hi
-
-
-def _range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
+def range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
     keys = set(spec)
     if keys != {"lower", "upper"}:
         raise ValueError(f"{where}: u_bounds_sampler spec needs exactly the keys 'lower' and "
@@ -85,15 +56,16 @@ def _range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
         hi = rng.uniform(*ranges["upper"], size=m)
         return lo, hi
 
+    sample.ranges = (ranges["lower"], ranges["upper"])  # the vector env draws a batch at once
     return sample
 
 
-def _float32_slack(lo: np.ndarray, hi: np.ndarray) -> tuple[float, ...]:
-    """Per-control tolerance for float32 round-off of the bounds: an action that equals a bound
-    in float32 (e.g. read from the float32 observation) is not a violation; it is snapped onto the
-    float64 bound."""
+def float32_slack(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Per-control tolerance for float32 round-off of the bounds (``lo, hi [..., m]`` -> same
+    shape): an action that equals a bound in float32 (e.g. read from the float32 observation) is
+    not a violation; it is snapped onto the float64 bound."""
     scale = np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
-    return tuple((4 * float(np.finfo(np.float32).eps) * scale).tolist())
+    return 4 * float(np.finfo(np.float32).eps) * scale
 
 
 class BoxConstrainedEnv(gym.Env):
@@ -106,11 +78,12 @@ class BoxConstrainedEnv(gym.Env):
     def __init__(self, u_bounds: Any = None, u_bounds_sampler: BoundsSampler | dict | None = None,
                  constraint_mode: str = "clip", flatten: bool = False,
                  render_mode: str | None = None, obs_dtype: str = "float32"):
-        sys = self.system
-        where = sys.env_id
-        m, n = sys.n_ctrl, sys.n_state
+        system = self.system
+        where = system.env_id
+        m, n = system.n_ctrl, system.n_state
         self._where = where
-        lo, hi = sys.bounds_in_dist if u_bounds is None else parse_bounds(u_bounds, m, where)
+        lo, hi = system.bounds_in_dist if u_bounds is None else \
+            system.check_box(*split_pair(u_bounds, "u_bounds", where))
         if constraint_mode not in CONSTRAINT_MODES:
             raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
                              f"got {constraint_mode!r}")
@@ -121,7 +94,7 @@ class BoxConstrainedEnv(gym.Env):
             raise ValueError(f"{where}: obs_dtype must be 'float32' or 'float64', "
                              f"got {obs_dtype!r}")
         if isinstance(u_bounds_sampler, dict):
-            self._bounds_sampler: BoundsSampler | None = _range_spec_sampler(
+            self._bounds_sampler: BoundsSampler | None = range_spec_sampler(
                 u_bounds_sampler, m, where)
         elif u_bounds_sampler is None or callable(u_bounds_sampler):
             self._bounds_sampler = u_bounds_sampler
@@ -141,22 +114,23 @@ class BoxConstrainedEnv(gym.Env):
             "u_lower": spaces.Box(box_lo, box_hi, dtype=self._dtype),
             "u_upper": spaces.Box(box_lo, box_hi, dtype=self._dtype),
         }
-        if sys.goal_conditioned:
+        if system.goal_conditioned:
             obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype)
         self.dict_observation_space = spaces.Dict(obs)
         self.observation_space = (spaces.flatten_space(self.dict_observation_space)
                                   if self.flatten else self.dict_observation_space)
         # Per-episode state, as Python floats: step() works on tuples (see envs.system).
-        self._x: tuple[float, ...] = tuple(sys.goal_values)
-        self._goal: tuple[float, ...] = tuple(sys.goal_values)
+        self._x: tuple[float, ...] = tuple(system.goal_values)
+        self._goal: tuple[float, ...] = tuple(system.goal_values)
         self._lo: tuple[float, ...] = tuple(lo.tolist())
         self._hi: tuple[float, ...] = tuple(hi.tolist())
-        self._slack = _float32_slack(lo, hi)
+        self._slack = tuple(float32_slack(lo, hi).tolist())
         self._lo_obs = box_lo
         self._hi_obs = box_hi
         self._violating_steps = 0
+        self._elapsed = 0
         self._last_u: tuple[float, ...] = (0.0,) * m
-        self._needs_reset = True
+        self._needs_reset = True  # step() before reset() (or after the episode ended) refused
         self._screen = None
         self._clock = None
 
@@ -178,7 +152,7 @@ class BoxConstrainedEnv(gym.Env):
 
     # -- gymnasium API -------------------------------------------------------------------------
     def _episode_box(self, value: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = parse_bounds(value, self.system.n_ctrl, self._where, name)
+        lo, hi = self.system.check_box(*split_pair(value, name, self._where), name=name)
         # Tolerate float32 round-off, so a box read back from an observation is accepted.
         slack_lo = 1e-6 * np.maximum(1.0, np.abs(self._space_lo))
         slack_hi = 1e-6 * np.maximum(1.0, np.abs(self._space_hi))
@@ -189,34 +163,27 @@ class BoxConstrainedEnv(gym.Env):
         return np.maximum(lo, self._space_lo), np.minimum(hi, self._space_hi)
 
     def _vector(self, value: Any, name: str) -> tuple[float, ...]:
-        n = self.system.n_state
-        try:
-            a = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{self._where}: options[{name!r}] must be numeric, "
-                             f"got {value!r}") from None
-        if a.shape != (n,):
-            raise ValueError(f"{self._where}: options[{name!r}] must have shape ({n},), "
-                             f"got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"{self._where}: options[{name!r}] must be finite, got {a.tolist()}")
+        a = self.system.check_state(value, f"options[{name!r}]")
+        if a.ndim != 1:
+            raise ValueError(f"{self._where}: options[{name!r}] must have shape "
+                             f"({self.system.n_state},), got {a.shape}")
         return tuple(a.tolist())
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        sys = self.system
+        system = self.system
         options = dict(options or {})
         unknown = set(options) - {"u_bounds", "state", "goal"}
         if unknown:
             raise ValueError(f"{self._where}: unknown reset options {sorted(unknown)}; "
                              f"known: u_bounds, state, goal")
-        if "goal" in options and not sys.goal_conditioned:
+        if "goal" in options and not system.goal_conditioned:
             raise ValueError(f"{self._where}: options['goal'] is only for goal-conditioned envs")
-        drawn = sys.sampler(self.np_random, 1)
-        if sys.goal_conditioned:
+        drawn = system.sampler(self.np_random, 1)
+        if system.goal_conditioned:
             x0, g0 = drawn[0][0], drawn[1][0]
         else:
-            x0, g0 = drawn[0], np.asarray(sys.goal_values)
+            x0, g0 = drawn[0], np.asarray(system.goal_values)
         self._x = self._vector(options["state"], "state") if "state" in options else \
             tuple(x0.tolist())
         self._goal = self._vector(options["goal"], "goal") if "goal" in options else \
@@ -228,10 +195,11 @@ class BoxConstrainedEnv(gym.Env):
         else:
             lo, hi = self._space_lo, self._space_hi
         self._lo, self._hi = tuple(lo.tolist()), tuple(hi.tolist())
-        self._slack = _float32_slack(lo, hi)
+        self._slack = tuple(float32_slack(lo, hi).tolist())
         self._lo_obs, self._hi_obs = lo.astype(self._dtype), hi.astype(self._dtype)
         self._violating_steps = 0
-        self._last_u = (0.0,) * sys.n_ctrl
+        self._elapsed = 0
+        self._last_u = (0.0,) * system.n_ctrl
         self._needs_reset = False
         if self.render_mode == "human":
             self.render()
@@ -247,8 +215,11 @@ class BoxConstrainedEnv(gym.Env):
         return obs
 
     def step(self, action: Any):
-        sys = self.system
-        m = sys.n_ctrl
+        if self._needs_reset:
+            raise gym.error.ResetNeeded(
+                f"{self._where}: call reset() before step() (and after an episode ends)")
+        system = self.system
+        m = system.n_ctrl
         if isinstance(action, np.ndarray) and action.shape == (m,):
             u = action.tolist()
         else:
@@ -286,19 +257,24 @@ class BoxConstrainedEnv(gym.Env):
                                  f"[{list(self._lo)}, {list(self._hi)}] by {violation:.6g}")
             self._violating_steps += 1
         x = self._x
-        cost = quadratic_stage_cost(SCALAR_MATH, x, u, self._goal, sys.weight_values,
-                                    sys.ctrl_penalty)
-        x_next = sys.step_fn(SCALAR_MATH, x, u)
+        cost = quadratic_stage_cost(SCALAR_MATH, x, u, self._goal, system.weight_values,
+                                    system.ctrl_penalty)
+        x_next = system.step_one(x, u)
         self._x = x_next
         self._last_u = tuple(u)
+        self._elapsed += 1
         info = {"constraint_violation": violation, "violating_steps": self._violating_steps}
         if self.render_mode == "human":
             self.render()
+        # Under gym.make the TimeLimit wrapper truncates (spec set); used directly, the env does.
+        truncated = self.spec is None and self._elapsed >= system.max_episode_steps
         if all(map(math.isfinite, x_next)):
-            return self._obs(), -float(cost), False, False, info
+            self._needs_reset = truncated
+            return self._obs(), -float(cost), False, truncated, info
         info["diverged"] = True
+        self._needs_reset = True
         with np.errstate(over="ignore", invalid="ignore"):
-            return self._obs(), -float(cost), True, False, info
+            return self._obs(), -float(cost), True, truncated, info
 
     # -- rendering -----------------------------------------------------------------------------
     @abstractmethod

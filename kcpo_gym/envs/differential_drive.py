@@ -1,9 +1,4 @@
-"""Differential-drive robot: state (x, y, θ), controls the wheel speeds (ω_l, ω_r); goal (5, 5, 0).
-
-x' = x + dt (R/2)(ω_l + ω_r) cos θ,  y' = y + dt (R/2)(ω_l + ω_r) sin θ,
-θ' = θ + dt (R/L)(ω_r − ω_l), with R = 0.5, L = 1, dt = 0.25.
-The state is integrated (the paper's code returned only the displacement).
-"""
+"""Differential-drive robot driving to a goal pose, ``KCPO/DifferentialDrive-v0``."""
 
 from __future__ import annotations
 
@@ -13,8 +8,10 @@ import numpy as np
 
 from kcpo_gym.envs.base import BoxConstrainedEnv
 from kcpo_gym.envs.system import ControlSystem
+from kcpo_gym.envs.vector import BoxConstrainedVectorEnv
 
 WHEEL_RADIUS, AXLE_LENGTH, DT = 0.5, 1.0, 0.25
+GOAL = (5.0, 5.0, 0.0)
 
 
 def differential_drive_dynamics(xp: Any, x: Any, u: Any) -> Any:
@@ -33,32 +30,75 @@ def sample_differential_drive_states(rng: np.random.Generator, n: int) -> np.nda
     return np.concatenate([xy, th], axis=-1)
 
 
-SYSTEM = ControlSystem(
-    env_id="KCPO/DifferentialDrive-v0", short_name="differential-drive", n_state=3, n_ctrl=2,
-    dt=DT, max_episode_steps=100, state_labels=("x", "y", "θ"), ctrl_labels=("ω_l", "ω_r"),
-    step_fn=differential_drive_dynamics, goal_values=(5.0, 5.0, 0.0),
-    weight_values=(1.0, 1.0, 0.1), ctrl_penalty=1e-4,
-    bounds_in_dist_values=(-100.0, 100.0), bounds_ood_values=(-80.0, 80.0),
-    sampler=sample_differential_drive_states,
-)
-
-
-def feedback_controller(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Go-to-goal: speed ∝ distance·cos(bearing error), turn rate ∝ bearing error. -> [..., 2]."""
-    px, py, th = np.moveaxis(np.asarray(obs["state"], np.float64), -1, 0)
-    gx, gy = SYSTEM.goal_values[0], SYSTEM.goal_values[1]
+def differential_drive_feedback(state: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
+                                goal: np.ndarray | None) -> np.ndarray:
+    """Go-to-goal: speed ∝ distance·cos(bearing error), turn rate ∝ bearing error. -> [B, 2]."""
+    px, py, th = state.T
+    gx, gy = GOAL[0], GOAL[1]
     dx, dy = gx - px, gy - py
     dist = np.hypot(dx, dy)
-    err = np.arctan2(np.sin(np.arctan2(dy, dx) - th), np.cos(np.arctan2(dy, dx) - th))
+    bearing = np.arctan2(dy, dx)
+    err = np.arctan2(np.sin(bearing - th), np.cos(bearing - th))
     v = 1.5 * dist * np.cos(err)
     w = 3.0 * err
     wl = (v - 0.5 * AXLE_LENGTH * w) / WHEEL_RADIUS
     wr = (v + 0.5 * AXLE_LENGTH * w) / WHEEL_RADIUS
-    return np.clip(np.stack([wl, wr], axis=-1), obs["u_lower"], obs["u_upper"])
+    return np.stack([wl, wr], axis=-1)
+
+
+SYSTEM = ControlSystem(
+    env_id="KCPO/DifferentialDrive-v0", short_name="differential-drive", n_state=3, n_ctrl=2,
+    dt=DT, max_episode_steps=100, state_labels=("x", "y", "θ"), ctrl_labels=("ω_l", "ω_r"),
+    step_fn=differential_drive_dynamics, goal_values=GOAL,
+    weight_values=(1.0, 1.0, 0.1), ctrl_penalty=1e-4,
+    bounds_in_dist_values=(-100.0, 100.0), bounds_ood_values=(-80.0, 80.0),
+    sampler=sample_differential_drive_states, feedback_law=differential_drive_feedback,
+    # The paper's code gives no tolerance here. This problem is ill-conditioned (ρ = 1e-4 on a
+    # ±100 box): at a certificate of 1e-4 plans lie up to 14 from the optimum (cost gap 0.3%),
+    # at 1e-6 within 0.013.
+    expert_tol=1e-6, expert_max_iter=500,
+)
 
 
 class DifferentialDriveEnv(BoxConstrainedEnv):
-    """Gymnasium env ``KCPO/DifferentialDrive-v0``; bounds contract in :mod:`kcpo_gym.envs.base`."""
+    """Drive a two-wheeled robot to the pose (5, 5, 0) with box-limited wheel speeds.
+
+    ## Description
+    A unicycle-like robot with wheel radius R = 0.5 and axle length L = 1 is driven by its left
+    and right wheel speeds. The speed box changes from episode to episode and is observed. The
+    state is integrated (the paper's code returned only the displacement).
+
+    ## Dynamics
+    Explicit Euler with dt = 0.25::
+
+        x' = x + dt (R/2)(ω_l + ω_r) cos θ,   y' = y + dt (R/2)(ω_l + ω_r) sin θ,
+        θ' = θ + dt (R/L)(ω_r − ω_l)
+
+    ## Action Space
+    ``Box(lo, hi, (2,), float32)``: wheel speeds (ω_l, ω_r); default box (−100, 100).
+
+    ## Observation Space
+    ``Dict(state=Box(3), u_lower=Box(2), u_upper=Box(2))``: state (x, y, θ) and the box.
+
+    ## Rewards
+    −c(x_t, u_t), c(x, u) = ½ Σᵢ wᵢ (xᵢ − goalᵢ)² + ½ ρ ‖u‖², goal (5, 5, 0), w = (1, 1, 0.1),
+    ρ = 1e-4.
+
+    ## Starting State
+    x, y ~ U(−5, 5), θ ~ U(−2π, 2π).
+
+    ## Episode End
+    Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+
+    ## Bounds
+    In-distribution (−100, 100), out-of-distribution (−80, 80), per wheel.
+
+    ## Arguments
+    See :class:`~kcpo_gym.envs.base.BoxConstrainedEnv`.
+
+    ## Version History
+    * v0: initial version.
+    """
 
     system = SYSTEM
 
@@ -76,3 +116,10 @@ class DifferentialDriveEnv(BoxConstrainedEnv):
         pygame.draw.circle(surface, (40, 90, 200), c, int(0.5 * scale * 1.2))
         head = to_px(px + 0.9 * np.cos(th), py + 0.9 * np.sin(th))
         pygame.draw.line(surface, (0, 0, 0), c, head, 3)
+
+
+class DifferentialDriveVectorEnv(BoxConstrainedVectorEnv):
+    """B DifferentialDrive systems in one numpy call: ``gym.make_vec(id, num_envs=B,
+    vectorization_mode="vector_entry_point")``; see :mod:`kcpo_gym.envs.vector`."""
+
+    system = SYSTEM

@@ -1,8 +1,4 @@
-"""Torque-limited pendulum swing-up: state (cos θ, sin θ, θ̇), θ = 0 upright, control a torque.
-
-θ̇' = θ̇ + dt (3g/(2l) sin θ + 3u/(m l²)),  θ' = θ + dt θ̇'   (g=10, m=1, l=1, dt=0.05).
-No hidden torque clamp: the episode's box is the only limit.
-"""
+"""Torque-limited pendulum swing-up, ``KCPO/Pendulum-v0``."""
 
 from __future__ import annotations
 
@@ -12,6 +8,7 @@ import numpy as np
 
 from kcpo_gym.envs.base import BoxConstrainedEnv
 from kcpo_gym.envs.system import ControlSystem
+from kcpo_gym.envs.vector import BoxConstrainedVectorEnv
 
 G, MASS, LENGTH, DT = 10.0, 1.0, 1.0, 0.05
 
@@ -35,31 +32,73 @@ def sample_pendulum_states(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.stack([np.cos(th), np.sin(th), thdot], axis=-1)
 
 
+def pendulum_feedback(state: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
+                      goal: np.ndarray | None) -> np.ndarray:
+    """Energy-shaping swing-up blended into PD stabilisation at the top. state [B, 3] -> [B, 1].
+
+    dE/dt = 3 u θ̇ for E = ½θ̇² − 15(1 − cos θ), so u = −k E θ̇ pumps E to 0 (upright at rest).
+    """
+    cos_th, sin_th, thdot = state.T
+    th = np.arctan2(sin_th, cos_th)
+    energy = 0.5 * thdot**2 - 1.5 * G / LENGTH * (1.0 - cos_th)
+    swing = -2.0 * energy * thdot
+    pd = -(10.0 * th + 3.0 * thdot)
+    return np.where(np.abs(th) < 0.6, pd, swing)[:, None]
+
+
 SYSTEM = ControlSystem(
     env_id="KCPO/Pendulum-v0", short_name="pendulum", n_state=3, n_ctrl=1, dt=DT,
     max_episode_steps=100, state_labels=("cos θ", "sin θ", "θ̇"), ctrl_labels=("torque",),
     step_fn=pendulum_dynamics, goal_values=(1.0, 0.0, 0.0), weight_values=(1.0, 1.0, 0.1),
     ctrl_penalty=1e-3, bounds_in_dist_values=(-2.0, 2.0), bounds_ood_values=(-1.0, 1.0),
-    sampler=sample_pendulum_states,
+    sampler=sample_pendulum_states, unit_pairs=((0, 1),), feedback_law=pendulum_feedback,
+    expert_tol=1e-3, expert_max_iter=500,
 )
 
 
-def feedback_controller(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Energy-shaping swing-up blended into PD stabilisation at the top. state [..., 3] -> [..., 1].
-
-    dE/dt = 3 u θ̇ for E = ½θ̇² − 15(1 − cos θ), so u = −k E θ̇ pumps E to 0 (upright at rest).
-    """
-    cos_th, sin_th, thdot = np.moveaxis(np.asarray(obs["state"], dtype=np.float64), -1, 0)
-    th = np.arctan2(sin_th, cos_th)
-    energy = 0.5 * thdot**2 - 1.5 * G / LENGTH * (1.0 - cos_th)
-    swing = -2.0 * energy * thdot
-    pd = -(10.0 * th + 3.0 * thdot)
-    u = np.where(np.abs(th) < 0.6, pd, swing)
-    return np.clip(u, obs["u_lower"][..., 0], obs["u_upper"][..., 0])[..., None]
-
-
 class PendulumEnv(BoxConstrainedEnv):
-    """Gymnasium env ``KCPO/Pendulum-v0``; see :mod:`kcpo_gym.envs.base` for the bounds contract."""
+    """Swing a pendulum up and hold it upright with a torque limited by a per-episode box.
+
+    ## Description
+    A rigid pendulum (g = 10, m = 1, l = 1) pivots at one end; θ = 0 is upright. The torque box
+    changes from episode to episode and is part of the observation. There is no hidden torque
+    clamp: the episode's box is the only limit.
+
+    ## Dynamics
+    Semi-implicit Euler with dt = 0.05 on the angle θ = atan2(sin θ, cos θ)::
+
+        θ̇' = θ̇ + dt (3g/(2l) sin θ + 3u/(m l²)),   θ' = θ + dt θ̇'
+
+    ## Action Space
+    ``Box(lo, hi, (1,), float32)``: the torque. ``lo, hi`` is the ``u_bounds`` make-kwarg
+    (default the in-distribution box (−2, 2)); each episode's box lies inside it.
+
+    ## Observation Space
+    ``Dict(state=Box(3), u_lower=Box(1), u_upper=Box(1))``: state (cos θ, sin θ, θ̇) and the
+    episode's box (float32; ``obs_dtype="float64"`` available; ``flatten=True`` for a flat Box).
+
+    ## Rewards
+    −c(x_t, u_t) with c(x, u) = ½ Σᵢ wᵢ (xᵢ − goalᵢ)² + ½ ρ u², goal (1, 0, 0) (upright at
+    rest), w = (1, 1, 0.1), ρ = 1e-3; u_t is the torque applied (after clipping).
+
+    ## Starting State
+    θ ~ U(−π/2, π/2), θ̇ ~ U(−1, 1); ``reset(options={"state": (cos θ, sin θ, θ̇)})`` sets it
+    exactly (the (cos θ, sin θ) pair must lie on the unit circle).
+
+    ## Episode End
+    Truncation after 100 steps; termination only if the state becomes non-finite
+    (``info["diverged"]``).
+
+    ## Bounds
+    In-distribution (−2, 2), out-of-distribution (−1, 1).
+
+    ## Arguments
+    See :class:`~kcpo_gym.envs.base.BoxConstrainedEnv`: ``u_bounds``, ``u_bounds_sampler``,
+    ``constraint_mode``, ``flatten``, ``render_mode``, ``obs_dtype``.
+
+    ## Version History
+    * v0: initial version.
+    """
 
     system = SYSTEM
 
@@ -71,3 +110,10 @@ class PendulumEnv(BoxConstrainedEnv):
         pygame.draw.line(surface, (204, 77, 77), (cx, cy), tip, 12)
         pygame.draw.circle(surface, (120, 40, 40), (int(tip[0]), int(tip[1])), 14)
         pygame.draw.circle(surface, (0, 0, 0), (cx, cy), 5)
+
+
+class PendulumVectorEnv(BoxConstrainedVectorEnv):
+    """B Pendulum systems in one numpy call: ``gym.make_vec(id, num_envs=B,
+    vectorization_mode="vector_entry_point")``; see :mod:`kcpo_gym.envs.vector`."""
+
+    system = SYSTEM

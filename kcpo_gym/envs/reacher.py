@@ -1,8 +1,4 @@
-"""Goal-conditioned planar 2-link reacher: state (θ₁, θ₂, θ̇₁, θ̇₂), control joint accelerations.
-
-Double integrator per joint, semi-implicit: θ̇' = θ̇ + dt u, θ' = θ + dt θ̇' (dt = 0.05). Each
-episode draws goal angles ~ U(−2, 2) with zero goal velocity; the goal is in the observation.
-"""
+"""Goal-conditioned planar 2-link reacher, ``KCPO/Reacher-v0``."""
 
 from __future__ import annotations
 
@@ -12,6 +8,7 @@ import numpy as np
 
 from kcpo_gym.envs.base import BoxConstrainedEnv
 from kcpo_gym.envs.system import ControlSystem
+from kcpo_gym.envs.vector import BoxConstrainedVectorEnv
 
 DT = 0.05
 LINK_LENGTHS = (1.0, 1.0)  # drawing only; the dynamics are joint-space
@@ -35,26 +32,60 @@ def sample_reacher_states(rng: np.random.Generator, n: int) -> tuple[np.ndarray,
     return states, goals
 
 
+def reacher_feedback(state: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
+                     goal: np.ndarray | None) -> np.ndarray:
+    """Joint-space PD towards the goal angles. state, goal [B, 4] -> [B, 2]."""
+    return -2.0 * (state[:, :2] - goal[:, :2]) - 2.5 * state[:, 2:]
+
+
 SYSTEM = ControlSystem(
     env_id="KCPO/Reacher-v0", short_name="reacher", n_state=4, n_ctrl=2, dt=DT,
     max_episode_steps=100, state_labels=("θ₁", "θ₂", "θ̇₁", "θ̇₂"), ctrl_labels=("α₁", "α₂"),
     step_fn=reacher_dynamics, goal_values=(0.0, 0.0, 0.0, 0.0),
     weight_values=(1.0, 1.0, 0.1, 0.1), ctrl_penalty=1e-3,
     bounds_in_dist_values=(-1.0, 1.0), bounds_ood_values=(-0.5, 0.5),
-    sampler=sample_reacher_states, goal_conditioned=True,
+    sampler=sample_reacher_states, goal_conditioned=True, feedback_law=reacher_feedback,
+    expert_tol=1e-3, expert_max_iter=500,
 )
 
 
-def feedback_controller(obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Joint-space PD towards the goal angles. state, goal [..., 4] -> [..., 2]."""
-    x = np.asarray(obs["state"], np.float64)
-    g = np.asarray(obs["goal"], np.float64)
-    u = -2.0 * (x[..., :2] - g[..., :2]) - 2.5 * x[..., 2:]
-    return np.clip(u, obs["u_lower"], obs["u_upper"])
-
-
 class ReacherEnv(BoxConstrainedEnv):
-    """Gymnasium env ``KCPO/Reacher-v0``; bounds contract in :mod:`kcpo_gym.envs.base`."""
+    """Move a planar 2-link arm to a goal configuration with box-limited joint accelerations.
+
+    ## Description
+    Each joint is a double integrator driven by its acceleration; the goal angles are drawn per
+    episode and observed. The acceleration box changes from episode to episode and is observed.
+    (The links, of length 1, are only drawn: the dynamics are in joint space.)
+
+    ## Dynamics
+    Semi-implicit Euler with dt = 0.05, per joint: θ̇' = θ̇ + dt u,  θ' = θ + dt θ̇'.
+
+    ## Action Space
+    ``Box(lo, hi, (2,), float32)``: joint accelerations (α₁, α₂); default box (−1, 1).
+
+    ## Observation Space
+    ``Dict(state=Box(4), u_lower=Box(2), u_upper=Box(2), goal=Box(4))``: state (θ₁, θ₂, θ̇₁, θ̇₂),
+    the episode's box and the goal state (goal angles, zero velocities).
+
+    ## Rewards
+    −c(x_t, u_t), c(x, u) = ½ Σᵢ wᵢ (xᵢ − goalᵢ)² + ½ ρ ‖u‖², w = (1, 1, 0.1, 0.1), ρ = 1e-3.
+
+    ## Starting State
+    θ ~ U(−π, π), θ̇ ~ U(−1, 1); goal angles ~ U(−2, 2) with zero velocity.
+    ``reset(options={"state": ..., "goal": ...})`` sets either exactly.
+
+    ## Episode End
+    Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+
+    ## Bounds
+    In-distribution (−1, 1), out-of-distribution (−0.5, 0.5), per joint.
+
+    ## Arguments
+    See :class:`~kcpo_gym.envs.base.BoxConstrainedEnv`.
+
+    ## Version History
+    * v0: initial version.
+    """
 
     system = SYSTEM
 
@@ -75,3 +106,10 @@ class ReacherEnv(BoxConstrainedEnv):
         pygame.draw.line(surface, (40, 90, 200), elbow, hand, 8)
         for p in ((c, c), elbow, hand):
             pygame.draw.circle(surface, (0, 0, 0), (int(p[0]), int(p[1])), 5)
+
+
+class ReacherVectorEnv(BoxConstrainedVectorEnv):
+    """B Reacher systems in one numpy call: ``gym.make_vec(id, num_envs=B,
+    vectorization_mode="vector_entry_point")``; see :mod:`kcpo_gym.envs.vector`."""
+
+    system = SYSTEM

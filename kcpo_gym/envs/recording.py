@@ -1,4 +1,4 @@
-"""Run one episode of an env under a policy and save its frames (GIF, or a folder of PNGs)."""
+"""Run one episode of an env under a policy, and save its frames (GIF, MP4 or PNG frames)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-Policy = Callable[[Any], np.ndarray]
-FRAME_FORMATS = (".gif", ".png")
+from kcpo_gym.core.files import atomic_path
+
+FRAME_FORMATS = (".gif", ".mp4", ".png")
 
 
 @dataclass
@@ -31,25 +32,12 @@ class Episode:
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
 
 
-def random_policy(env: gym.Env, seed: int) -> Policy:
-    """Uniform controls inside each episode's box, read from the observation. -> u [m]."""
-    rng = np.random.default_rng(seed)
-    base = env.unwrapped
-
-    def act(obs: Any) -> np.ndarray:
-        lo, hi = base.episode_bounds
-        return rng.uniform(lo, hi).astype(np.float32)
-
-    return act
-
-
-def run_episode(env: gym.Env, policy: Policy, seed: int, policy_name: str = "policy",
-                options: dict | None = None, record: bool = False,
-                on_step: Callable[[], None] | None = None) -> Episode:
+def run_episode(env: gym.Env, policy: Any, seed: int, options: dict | None = None,
+                record: bool = False, on_step: Callable[[], None] | None = None) -> Episode:
     """One episode from ``reset(seed=seed, options=options)`` to termination or truncation.
 
-    ``policy(obs) -> action``; a policy with a ``reset()`` method is reset first (e.g. to drop a
-    receding-horizon warm start)."""
+    ``policy`` is a :class:`kcpo_gym.policies.BasePolicy` (anything with ``act(obs)``; its
+    ``reset()`` is called first, e.g. to drop a receding-horizon warm start)."""
     start = time.perf_counter()
     if callable(getattr(policy, "reset", None)):
         policy.reset()
@@ -57,7 +45,7 @@ def run_episode(env: gym.Env, policy: Policy, seed: int, policy_name: str = "pol
     frames = [env.render()] if record else []
     total, steps, diverged, info = 0.0, 0, False, {"violating_steps": 0}
     while True:
-        obs, reward, terminated, truncated, info = env.step(policy(obs))
+        obs, reward, terminated, truncated, info = env.step(policy.act(obs))
         total += float(reward)
         steps += 1
         if record:
@@ -67,33 +55,45 @@ def run_episode(env: gym.Env, policy: Policy, seed: int, policy_name: str = "pol
         if terminated or truncated:
             diverged = bool(info.get("diverged", False))
             break
-    return Episode(env.spec.id if env.spec else type(env).__name__, policy_name, seed, total,
+    return Episode(env.spec.id if env.spec else type(env).__name__,
+                   getattr(policy, "name", type(policy).__name__), seed, total,
                    int(info["violating_steps"]), steps, diverged,
                    time.perf_counter() - start, frames)
 
 
 def save_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: int = 20) -> Path:
-    """Write frames [H, W, 3] uint8 to ``out``: a ``.gif``, or a ``.png`` name, which becomes
-    ``<stem>_000.png``, ``<stem>_001.png``, ... beside it. The GIF is written to a temporary name
-    and renamed, so an interrupted write never leaves a broken file. Returns the path written."""
+    """Write frames ``[H, W, 3]`` uint8 to ``out``: a ``.gif``, an ``.mp4`` (needs the ``video``
+    extra: ``pip install 'kcpo-gym[video]'``), or a ``.png`` name, which becomes
+    ``<stem>_000.png``, ``<stem>_001.png``, ... beside it. Every file is written atomically.
+    Returns the path written (the first frame for PNG)."""
     from PIL import Image
 
     out = Path(out)
-    if out.suffix.lower() not in FRAME_FORMATS:
-        raise ValueError(f"out must end in one of {FRAME_FORMATS}, got {str(out)!r}")
+    suffix = out.suffix.lower()
+    if suffix not in FRAME_FORMATS:
+        raise ValueError(f"out must end in one of {', '.join(FRAME_FORMATS)}, got {str(out)!r}")
     if not frames:
         raise ValueError("no frames to save")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".mp4":
+        try:
+            import imageio.v2 as imageio
+            import imageio_ffmpeg  # noqa: F401  (the encoder; imageio finds it)
+        except ModuleNotFoundError:
+            raise ValueError("writing MP4 needs the video extra: pip install "
+                             "'kcpo-gym[video]' (or write .gif / .png frames)") from None
+        with atomic_path(out, suffix=".mp4") as tmp:
+            with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264",
+                                    macro_block_size=1, ffmpeg_log_level="error") as writer:
+                for f in frames:
+                    writer.append_data(f)
+        return out
     images = [Image.fromarray(f) for f in frames]
-    if out.suffix.lower() == ".gif":
-        tmp = out.with_name(out.name + ".tmp")
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=int(1000 / fps), loop=0)
-        os.replace(tmp, out)
+    if suffix == ".gif":
+        with atomic_path(out) as tmp:
+            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                           duration=int(1000 / fps), loop=0)
         return out
     for i, img in enumerate(images):
-        frame = out.with_name(f"{out.stem}_{i:03d}.png")
-        tmp = frame.with_name(frame.name + ".tmp")
-        img.save(tmp, format="PNG")
-        os.replace(tmp, frame)
+        with atomic_path(out.with_name(f"{out.stem}_{i:03d}.png")) as tmp:
+            img.save(tmp, format="PNG")
     return out.with_name(f"{out.stem}_000.png")

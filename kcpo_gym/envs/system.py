@@ -1,10 +1,10 @@
 """The control-system description shared by env, expert, rollout helper and tests.
 
-Each env module defines its true dynamics once, as a function ``step_fn(xp, x, u)`` written against
-the array API: ``xp`` is an array namespace (numpy, torch via ``array_api_compat``, or
-:data:`SCALAR_MATH` for a single system on Python floats), ``x`` is ``[..., n]`` and ``u`` is
-``[..., m]``.  Components are read with ``xp.unstack(x, axis=-1)`` and the result is assembled with
-``xp.stack(..., axis=-1)``, so the same code runs
+Each analytic env module defines its true dynamics once, as a function ``step_fn(xp, x, u)``
+written against the array API: ``xp`` is an array namespace (numpy, torch via
+``array_api_compat``, or :data:`SCALAR_MATH` for a single system on Python floats), ``x`` is
+``[..., n]`` and ``u`` is ``[..., m]``.  Components are read with ``xp.unstack(x, axis=-1)`` and
+the result is assembled with ``xp.stack(..., axis=-1)``, so the same code runs
 
 * on torch tensors ``[B, n]`` (differentiable, float32 or float64) for batches and autograd,
 * on numpy arrays ``[B, n]``,
@@ -12,7 +12,11 @@ the array API: ``xp`` is an array namespace (numpy, torch via ``array_api_compat
   cost more than the arithmetic itself (a single ``step()`` must be as fast as Gymnasium's
   ``Pendulum-v1``).
 
-:class:`ControlSystem` wraps that function with the cost, goal, bounds and initial-state sampler.
+:class:`ControlSystem` wraps that function with the cost, goal, bounds, initial-state sampler,
+feedback law and expert settings of the env.  A system whose dynamics are a physics engine
+subclasses it and overrides :meth:`ControlSystem.dynamics`, :meth:`ControlSystem.step_one` and
+:meth:`ControlSystem.jacobians` (``differentiable = False``: torch autograd does not reach an
+engine, so the expert takes its Jacobians instead).
 """
 
 from __future__ import annotations
@@ -21,11 +25,13 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Any, NamedTuple
+from typing import Any
 
 import array_api_compat
 import numpy as np
 import torch
+
+from kcpo_gym.core.validation import check_box, check_finite, check_int
 
 
 def _identity_unstack(x: Sequence[float], axis: int = -1) -> Sequence[float]:
@@ -61,6 +67,12 @@ SCALAR_MATH = SimpleNamespace(
 
 StepFn = Callable[[Any, Any, Any], Any]
 Sampler = Callable[[np.random.Generator, int], Any]
+#: ``feedback_law(state [B, n], u_lower [B, m], u_upper [B, m], goal [B, n] or None) -> u [B, m]``
+#: (numpy float64; the policy layer clips the result into the box).
+FeedbackLaw = Callable[[np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
+
+#: How far (relative) a (cos θ, sin θ) pair of a given state may be off the unit circle.
+UNIT_CIRCLE_TOL = 1e-6
 
 
 def quadratic_stage_cost(xp: Any, x: Any, u: Any, goal: Any, weights: Sequence[float],
@@ -81,33 +93,25 @@ def quadratic_stage_cost(xp: Any, x: Any, u: Any, goal: Any, weights: Sequence[f
     return 0.5 * state_part + (0.5 * ctrl_penalty) * ctrl_part
 
 
-class RolloutResult(NamedTuple):
-    """Batched closed-loop rollout. B systems, S steps."""
-
-    x: torch.Tensor  #: [B, S+1, n] visited states (x[:, 0] = x0)
-    u: torch.Tensor  #: [B, S, m] controls applied (after clipping into the box)
-    cost: torch.Tensor  #: [B, S] stage cost c(x_t, u_t)
-    violation: torch.Tensor  #: [B, S] L∞ distance of the requested control outside the box
-    total_cost: torch.Tensor  #: [B] sum of stage costs (non-finite where diverged)
-    diverged: torch.Tensor  #: [B] bool, state became non-finite
-
-
-def _check_finite_array(name: str, a: Any) -> None:
-    if isinstance(a, torch.Tensor):
-        ok = bool(torch.isfinite(a).all())
-    else:
-        ok = bool(np.isfinite(a).all())
-    if not ok:
-        raise ValueError(f"{name} contains NaN or inf")
-
-
 @dataclass(frozen=True, eq=False)
 class ControlSystem:
     """A discrete-time controlled system with a quadratic stage cost and box control bounds.
 
-    Attributes mirror SPEC §2: ``n_state``, ``n_ctrl``, ``dt``, ``max_episode_steps``, ``goal``,
-    ``weights`` (torch float64 ``[n]``), ``ctrl_penalty``, ``bounds_in_dist``/``bounds_ood``
-    (``(lo [m], hi [m])`` numpy arrays).
+    Attributes:
+        env_id, short_name: the Gymnasium id (``"KCPO/Pendulum-v0"``) and the dataset-id prefix
+            (``"pendulum"``).
+        n_state, n_ctrl, dt, max_episode_steps: dimensions, time step, episode length.
+        goal, weights, ctrl_penalty: the cost c(x, u) = ½ Σ wᵢ (xᵢ − goalᵢ)² + ½ρ‖u‖²
+            (``goal``/``weights`` as torch float64 ``[n]``).
+        bounds_in_dist, bounds_ood: the default boxes ``(lo [m], hi [m])`` (numpy float64).
+        goal_conditioned: goals are drawn per episode (and observed).
+        unit_pairs: index pairs ``(i, j)`` of state components that are (cos θ, sin θ) of an
+            angle; a given state must have them on the unit circle.
+        feedback_law: the env's hand-designed controller (see :data:`FeedbackLaw`).
+        expert_tol, expert_max_iter: the Box-DDP expert's default stopping tolerance (its
+            certificate, see :func:`kcpo_gym.control.box_ddp`) and iteration cap for this env.
+        differentiable: :meth:`dynamics` supports torch autograd (analytic systems); otherwise
+            :meth:`jacobians` gives the linearisation.
     """
 
     env_id: str
@@ -118,7 +122,7 @@ class ControlSystem:
     max_episode_steps: int
     state_labels: tuple[str, ...]
     ctrl_labels: tuple[str, ...]
-    step_fn: StepFn = field(repr=False)
+    step_fn: StepFn | None = field(repr=False)
     goal_values: tuple[float, ...] = field(repr=False)
     weight_values: tuple[float, ...] = field(repr=False)
     ctrl_penalty: float = 0.0
@@ -126,6 +130,12 @@ class ControlSystem:
     bounds_ood_values: tuple[float, float] = (-0.5, 0.5)
     sampler: Sampler = field(default=None, repr=False)  # type: ignore[assignment]
     goal_conditioned: bool = False
+    unit_pairs: tuple[tuple[int, int], ...] = ()
+    feedback_law: FeedbackLaw = field(default=None, repr=False)  # type: ignore[assignment]
+    expert_tol: float = 1e-3
+    expert_max_iter: int = 500
+
+    differentiable = True
 
     # -- constants as arrays -------------------------------------------------------------------
     @property
@@ -181,6 +191,21 @@ class ControlSystem:
         xp = self._check_xu(x, u)
         return self.step_fn(xp, x, u)
 
+    def step_one(self, x: tuple[float, ...], u: Sequence[float]) -> tuple[float, ...]:
+        """One step of one system on Python floats (what ``env.step`` calls): x [n], u [m]."""
+        return self.step_fn(SCALAR_MATH, x, u)
+
+    def jacobians(self, x: Any, u: Any) -> tuple[Any, Any]:
+        """``(A [B, n, n], B [B, n, m])``, the Jacobians of :meth:`dynamics` at ``x [B, n]``,
+        ``u [B, m]`` (same kind as the input). Analytic systems: torch autograd."""
+        as_numpy = isinstance(x, np.ndarray)
+        xt = torch.as_tensor(x, dtype=torch.float64)
+        ut = torch.as_tensor(u, dtype=torch.float64)
+        self._check_xu(xt, ut)
+        Ja, Jb = torch.func.vmap(torch.func.jacrev(
+            lambda a, b: self.dynamics(a[None], b[None])[0], argnums=(0, 1)))(xt, ut)
+        return (Ja.numpy(), Jb.numpy()) if as_numpy else (Ja, Jb)
+
     def _goal_like(self, x: Any, goal: Any) -> Any:
         if goal is None:
             goal = self.goal_values
@@ -221,74 +246,38 @@ class ControlSystem:
         c = torch.cat([c_x, torch.zeros(*c_x.shape[:-1], m, dtype=dtype)], dim=-1)
         return C, c
 
-    # -- initial states ------------------------------------------------------------------------
+    # -- states --------------------------------------------------------------------------------
+    def check_state(self, x: Any, name: str = "state") -> np.ndarray:
+        """Validate a user-given state ``[n]`` or batch ``[B, n]`` in this system's representation
+        (finite; (cos θ, sin θ) pairs on the unit circle within :data:`UNIT_CIRCLE_TOL`).
+        Returns it as float64 numpy; ``ValueError`` naming ``name`` otherwise."""
+        check_finite(f"{self.env_id}: {name}", x)
+        a = np.array(x, dtype=np.float64) if not hasattr(x, "detach") else \
+            x.detach().cpu().double().numpy()
+        if a.ndim not in (1, 2) or a.shape[-1] != self.n_state:
+            raise ValueError(f"{self.env_id}: {name} must have shape [{self.n_state}] or "
+                             f"[B, {self.n_state}], got {list(a.shape)}")
+        for i, j in self.unit_pairs:
+            r = np.hypot(a[..., i], a[..., j])
+            if not (np.abs(r - 1.0) <= UNIT_CIRCLE_TOL).all():
+                bad = float(np.ravel(r)[np.argmax(np.ravel(np.abs(r - 1.0)))])
+                raise ValueError(
+                    f"{self.env_id}: {name}: ({self.state_labels[i]}, {self.state_labels[j]}) "
+                    f"must lie on the unit circle (radius 1 within {UNIT_CIRCLE_TOL:g}), got "
+                    f"radius {bad:.9g}")
+        return a
+
     def sample_initial_states(self, n: int, generator: np.random.Generator | int | None = None):
         """Draw n initial states, numpy float64 [n, n_state] (Reacher: (states, goals [n, n])).
 
         generator: a numpy Generator, an int seed, or None (fresh entropy).
         """
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
-            raise ValueError(f"n must be a non-negative int, got {n!r}")
+        n = check_int("n", n, minimum=0)
         if not isinstance(generator, np.random.Generator):
             generator = np.random.default_rng(generator)
-        return self.sampler(generator, int(n))
+        return self.sampler(generator, n)
 
-    # -- batched rollout -----------------------------------------------------------------------
-    def rollout(self, policy_fn: Callable[[dict[str, torch.Tensor]], torch.Tensor], x0: Any,
-                bounds: tuple[Any, Any] | None = None, steps: int | None = None,
-                goal: Any = None, dtype: torch.dtype | None = None) -> RolloutResult:
-        """Step B systems at once in torch with per-element bounds; no Python loop over B.
-
-        policy_fn(obs) -> u [B, m], where obs holds torch tensors like the env's observation:
-        ``state`` [B, n], ``u_lower``/``u_upper`` [B, m] (and ``goal`` [B, n] if goal-conditioned).
-        x0: [B, n]. bounds: (lo, hi), each scalar, [m] or [B, m]; default the in-dist box.
-        steps: default ``max_episode_steps``. Controls are clipped into the box (like the env's
-        ``constraint_mode="clip"``); ``violation`` reports how far outside the request was.
-        """
-        x = torch.as_tensor(x0)
-        if dtype is not None:
-            x = x.to(dtype)
-        elif not x.is_floating_point():
-            x = x.to(torch.float64)
-        if x.ndim != 2 or x.shape[1] != self.n_state:
-            raise ValueError(f"{self.env_id}: x0 must have shape [B, {self.n_state}], "
-                             f"got {tuple(x.shape)}")
-        _check_finite_array("x0", x)
-        B = x.shape[0]
-        steps = self.max_episode_steps if steps is None else steps
-        if not isinstance(steps, int) or steps < 0:
-            raise ValueError(f"steps must be a non-negative int, got {steps!r}")
-        lo, hi = self.bounds_in_dist if bounds is None else bounds
-        lo = torch.as_tensor(lo, dtype=x.dtype).expand(B, self.n_ctrl).clone()
-        hi = torch.as_tensor(hi, dtype=x.dtype).expand(B, self.n_ctrl).clone()
-        _check_finite_array("bounds", torch.stack([lo, hi]))
-        if not bool((lo < hi).all()):
-            raise ValueError(f"{self.env_id}: bounds need lo < hi elementwise")
-        g = self._goal_like(x, goal).expand(B, self.n_state)
-        obs = {"state": x, "u_lower": lo, "u_upper": hi}
-        if self.goal_conditioned:
-            obs["goal"] = g
-        xp = array_api_compat.array_namespace(x)
-        xs, us, requests = [x], [], []
-        for _ in range(steps):  # the recursion; everything else is vectorised over (B, t)
-            obs["state"] = x
-            u_req = torch.as_tensor(policy_fn(obs), dtype=x.dtype)
-            if u_req.shape != (B, self.n_ctrl):
-                raise ValueError(f"policy_fn must return [B, {self.n_ctrl}], got "
-                                 f"{tuple(u_req.shape)}")
-            u = torch.clamp(u_req, lo, hi)
-            x = self.step_fn(xp, x, u)
-            xs.append(x)
-            us.append(u)
-            requests.append(u_req)
-        X = torch.stack(xs, dim=1)
-        if not us:
-            empty = x.new_zeros(B, 0)
-            return RolloutResult(X, x.new_zeros(B, 0, self.n_ctrl), empty, empty,
-                                 x.new_zeros(B), ~torch.isfinite(x).all(dim=1))
-        U = torch.stack(us, dim=1)
-        viol = (torch.stack(requests, dim=1) - U).abs().amax(dim=2)
-        cost = quadratic_stage_cost(xp, X[:, :-1], U, g[:, None], self.weight_values,
-                                    self.ctrl_penalty)
-        diverged = ~torch.isfinite(X).all(dim=2).all(dim=1)
-        return RolloutResult(X, U, cost, viol, cost.sum(dim=1), diverged)
+    def check_box(self, lo: Any, hi: Any, shape: tuple[int, ...] | None = None,
+                  name: str = "u_bounds") -> tuple[np.ndarray, np.ndarray]:
+        """:func:`kcpo_gym.core.validation.check_box` for this system's ``m``, naming the env."""
+        return check_box(lo, hi, self.n_ctrl, shape=shape, name=name, where=self.env_id)

@@ -1,6 +1,11 @@
-"""Box-DDP experts on the true dynamics, and expert-dataset generation (SPEC §4)."""
+"""Box-DDP experts on the true dynamics, and expert-dataset generation.
 
-from kcpo_gym.experts.box_ddp_expert import EXPERT_DEFAULTS, BoxDDPExpert
+- :class:`BoxDDPExpert` — open-loop Box-DDP plans on an env's own dynamics (its closed-loop use is
+  :class:`kcpo_gym.policies.ExpertPolicy`).
+- :mod:`~kcpo_gym.experts.generation` — the default dataset protocol, chunked and resumable.
+"""
+
+from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 from kcpo_gym.experts.generation import (
     dataset_id_for,
     default_dataset_ids,
@@ -10,5 +15,5 @@ from kcpo_gym.experts.generation import (
     parse_dataset_id,
 )
 
-__all__ = ["EXPERT_DEFAULTS", "BoxDDPExpert", "dataset_id_for", "default_dataset_ids",
-           "draw_initial_states", "generate_dataset", "generate_splits", "parse_dataset_id"]
+__all__ = ["BoxDDPExpert", "dataset_id_for", "default_dataset_ids", "draw_initial_states",
+           "generate_dataset", "generate_splits", "parse_dataset_id"]

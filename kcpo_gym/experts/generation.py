@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kcpo_gym.envs import ENV_IDS, system
+from kcpo_gym.envs import env_ids, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
 DATASET_VERSION = 0
@@ -47,7 +47,7 @@ def parse_dataset_id(dataset_id: str) -> tuple[str, int]:
     if m is None or int(m["v"]) != DATASET_VERSION:
         raise ValueError(f"dataset_id {dataset_id!r} is not a Box-DDP expert dataset id "
                          f"('<env>/boxddp-T<horizon>-v{DATASET_VERSION}')")
-    for env_id in ENV_IDS:
+    for env_id in env_ids():
         if system(env_id).short_name == m["env"]:
             return env_id, int(m["T"])
     raise ValueError(f"dataset_id {dataset_id!r}: unknown env {m['env']!r}")
@@ -55,7 +55,7 @@ def parse_dataset_id(dataset_id: str) -> tuple[str, int]:
 
 def default_dataset_ids(horizons: Sequence[int] = (10, 20)) -> list[str]:
     """The published ids: every env at T=10 and T=20."""
-    return [dataset_id_for(e, h) for h in horizons for e in ENV_IDS]
+    return [dataset_id_for(e, h) for h in horizons for e in env_ids()]
 
 
 def draw_initial_states(env_id: str, seed: int = 0, counts: dict[str, int] | None = None

@@ -1,0 +1,61 @@
+"""The command-line error convention shared by every ``kcpo-gym`` subcommand.
+
+Exit codes: :data:`EXIT_OK` (0) success, :data:`EXIT_FAILED` (1) a check or transfer that failed
+(bad checksum, corrupt file, network), :data:`EXIT_USAGE` (2) bad input from the user (unknown
+id, bad value, unwritable path). Errors print one line on stderr, never a traceback.
+A subcommand raises :class:`UserError` (or a ``ValueError``/``TypeError``/``FileNotFoundError``/
+``PermissionError``) for bad input and :class:`CheckFailed` for a failed check; :func:`run`
+turns them into the message and the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "CheckFailed", "UserError", "fail", "run"]
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class UserError(Exception):
+    """Bad input from the command line: one line on stderr, exit code 2."""
+
+
+class CheckFailed(Exception):
+    """A check, transfer or file that failed: one line on stderr, exit code 1."""
+
+
+def fail(prog: str, message: object, code: int) -> int:
+    """Print ``<prog>: error: <message>`` on one line to stderr; return ``code``."""
+    text = " ".join(str(message).split()) or type(message).__name__
+    print(f"{prog}: error: {text}", file=sys.stderr)
+    return code
+
+
+#: Exceptions that mean a failed check (exit 1) rather than bad input; the data layer adds its
+#: checksum/format/download errors with :func:`add_check_errors`.
+_CHECK_ERRORS: list[type[BaseException]] = [CheckFailed]
+
+
+def add_check_errors(*types: type[BaseException]) -> None:
+    """Register exception types that :func:`run` reports with exit code 1."""
+    for t in types:
+        if t not in _CHECK_ERRORS:
+            _CHECK_ERRORS.append(t)
+
+
+def run(fn: Callable[[argparse.Namespace], int | None], args: argparse.Namespace,
+        prog: str = "kcpo-gym") -> int:
+    """Run a subcommand with the convention above; returns the exit code."""
+    try:
+        return int(fn(args) or EXIT_OK)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except tuple(_CHECK_ERRORS) as exc:
+        return fail(prog, exc, EXIT_FAILED)
+    except (UserError, ValueError, TypeError, FileNotFoundError, PermissionError,
+            IsADirectoryError, NotADirectoryError) as exc:
+        return fail(prog, exc, EXIT_USAGE)

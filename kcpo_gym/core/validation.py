@@ -1,0 +1,124 @@
+"""The one validator of control boxes, and the one finite-value check.
+
+Every place that takes a box from a user (env kwargs and reset options, vector envs, the batched
+rollout, the solvers, the expert, policies, the dataset schema and manifest) calls
+:func:`check_box`; every place that takes arrays checks them with :func:`check_finite`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from numbers import Integral, Real
+from typing import Any
+
+import numpy as np
+
+__all__ = ["as_float_array", "check_box", "check_finite", "check_int", "split_pair"]
+
+
+def as_float_array(name: str, value: Any) -> np.ndarray:
+    """``value`` (number, sequence, numpy array or torch tensor) as a float64 numpy array
+    (detached, on the CPU). ``TypeError`` naming ``name`` for non-numeric data."""
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor (no torch import)
+        if value.dtype.is_complex or str(value.dtype) == "torch.bool":
+            raise TypeError(f"{name} must be real numeric data, got dtype {value.dtype}")
+        value = value.detach().to("cpu").double().numpy()
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be numeric, got {value!r}")
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be numeric, got {value!r}") from None
+    if a.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must be real numeric data, got {value!r} (dtype {a.dtype})")
+    return a.astype(np.float64, copy=False)
+
+
+def check_finite(name: str, value: Any) -> None:
+    """``ValueError`` naming ``name`` if ``value`` (array-like or tensor) holds NaN or inf."""
+    a = as_float_array(name, value)
+    if not np.isfinite(a).all():
+        bad = np.argwhere(~np.isfinite(a))
+        where = f" at index {bad[0].tolist()}" if a.ndim else ""
+        raise ValueError(f"{name} must be finite, got NaN or inf{where}")
+
+
+def check_int(name: str, value: Any, minimum: int | None = None) -> int:
+    """``value`` as a Python int (numpy integers accepted, bools refused); ``TypeError`` for a
+    non-integer, ``ValueError`` below ``minimum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def split_pair(value: Any, name: str = "u_bounds", where: str = "") -> tuple[Any, Any]:
+    """A ``(lo, hi)`` pair given as one argument (``u_bounds=(lo, hi)``) -> ``(lo, hi)``."""
+    prefix = f"{where}: " if where else ""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)) \
+            or len(value) != 2:
+        raise ValueError(f"{prefix}{name} must be a pair (lo, hi), got {value!r}")
+    return value[0], value[1]
+
+
+def check_box(lo: Any, hi: Any, m: int, *, shape: tuple[int, ...] | None = None,
+              name: str = "u_bounds", where: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """Validate a control box and return it as float64 numpy arrays.
+
+    Args:
+        lo, hi: scalars, ``[m]`` or any leading batch shape ``[..., m]`` (numbers, sequences,
+            numpy arrays or torch tensors; a trailing size 1 broadcasts to ``m``).
+        m: the number of controls.
+        shape: the leading shape to broadcast to (e.g. ``(B,)`` or ``(N, T)``); ``None`` keeps
+            the broadcast of ``lo`` and ``hi`` with a trailing ``m`` (``[m]`` for scalars).
+        name: the argument's name in error messages; ``where``: what it belongs to (an env id).
+
+    Returns ``(lo, hi)`` of shape ``shape + (m,)`` (new arrays, safe to modify).
+
+    Raises:
+        TypeError: non-numeric data.
+        ValueError: a wrong shape, NaN/inf, or ``lo >= hi`` somewhere (the message names the
+            argument and the first bad index).
+    """
+    prefix = f"{where}: " if where else ""
+    out = []
+    for side, v in (("lo", lo), ("hi", hi)):
+        a = as_float_array(f"{prefix}{name} {side}", v)
+        if a.ndim == 0:
+            a = a.reshape(1)
+        if a.shape[-1] not in (1, m):
+            raise ValueError(f"{prefix}{name} {side} must be a scalar or end in length {m}, "
+                             f"got shape {list(a.shape)}")
+        out.append(a)
+    try:
+        lead = np.broadcast_shapes(out[0].shape[:-1], out[1].shape[:-1])
+        if shape is not None:
+            lead = np.broadcast_shapes(lead, tuple(shape))
+            if lead != tuple(shape):
+                raise ValueError
+    except ValueError:
+        want = "[m]" if shape is None else str(list(shape) + [m])
+        raise ValueError(f"{prefix}{name}: shapes {list(out[0].shape)} and {list(out[1].shape)} "
+                         f"do not broadcast to {want}") from None
+    lo_a, hi_a = (np.array(np.broadcast_to(a, lead + (m,))) for a in out)
+    for side, a in (("lo", lo_a), ("hi", hi_a)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"{prefix}{name} {side} must be finite, got "
+                             f"{_show(a)}")
+    if not (lo_a < hi_a).all():
+        i = tuple(np.argwhere(~(lo_a < hi_a))[0].tolist())
+        at = f" at index {list(i)}" if lo_a.ndim > 1 else ""
+        raise ValueError(f"{prefix}{name} needs lo < hi elementwise{at}, got lo="
+                         f"{_show(lo_a[i[:-1]])}, hi={_show(hi_a[i[:-1]])}")
+    return lo_a, hi_a
+
+
+def _show(a: np.ndarray) -> str:
+    return str(a.tolist()) if a.size <= 8 else f"an array of shape {list(a.shape)}"
+
+
+def is_real_number(value: Any) -> bool:
+    """A real, non-bool number (Python or numpy)."""
+    return isinstance(value, Real) and not isinstance(value, (bool, np.bool_))

@@ -1,0 +1,76 @@
+"""The reference policies: the env's feedback controller, uniform random actions, and the Box-DDP
+expert in closed loop. They present the same :class:`~kcpo_gym.policies.base.BasePolicy`
+interface as the learned policies.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from kcpo_gym.policies.base import BasePolicy
+
+__all__ = ["ExpertPolicy", "FeedbackController", "RandomPolicy"]
+
+
+class FeedbackController(BasePolicy):
+    """The env's hand-designed feedback law (``system.feedback_law``), e.g. energy-shaping
+    swing-up with PD balance for the pendulum; see each env module."""
+
+    name = "controller"
+
+    def _act(self, state, u_lower, u_upper, goal):
+        return self.system.feedback_law(state, u_lower, u_upper, goal)
+
+
+class RandomPolicy(BasePolicy):
+    """Controls drawn uniformly from each observation's box. ``seed`` seeds its generator;
+    :meth:`reset` does not reseed (episodes differ)."""
+
+    name = "random"
+
+    def __init__(self, env_id: str, seed: int | None = 0):
+        super().__init__(env_id)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def _act(self, state, u_lower, u_upper, goal):
+        return self._rng.uniform(u_lower, u_upper)
+
+
+class ExpertPolicy(BasePolicy):
+    """The Box-DDP expert as a closed-loop policy: receding horizon, replanning every step from
+    the observed state and box, warm-started from the previous plan shifted by one step.
+
+    Args:
+        env_id: the env.
+        horizon: planning horizon T (10 is the datasets' default).
+        **expert_kwargs: passed to :class:`kcpo_gym.experts.BoxDDPExpert` (``tol``,
+            ``max_iter``).
+    """
+
+    name = "expert"
+
+    def __init__(self, env_id: str, horizon: int = 10, **expert_kwargs: Any):
+        super().__init__(env_id)
+        from kcpo_gym.experts import BoxDDPExpert
+
+        self.expert = BoxDDPExpert(self.env_id, horizon=horizon, **expert_kwargs)
+        self.horizon = self.expert.horizon
+        self._warm: np.ndarray | None = None
+        self.last_plan = None  #: the Box-DDP result of the latest step (diagnostics)
+
+    def reset(self) -> None:
+        self._warm = None
+
+    def _act(self, state, u_lower, u_upper, goal):
+        warm = self._warm
+        if warm is not None and warm.shape[0] == state.shape[0]:
+            warm = np.concatenate([warm[:, 1:], warm[:, -1:]], axis=1)
+        else:
+            warm = None
+        sol = self.expert.plan(state, u_lower, u_upper, goal, u_init=warm)
+        self.last_plan = sol
+        self._warm = sol.u.detach().numpy()
+        return self._warm[:, 0]
