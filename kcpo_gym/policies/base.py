@@ -111,7 +111,7 @@ class BasePolicy(ABC):
         a = np.minimum(np.maximum(u.astype(np.float32), lo), hi)
         return a[0] if o.single else a
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - a hook with a default, not abstract
         """Forget per-episode state (warm starts); a no-op for stateless policies."""
 
     @abstractmethod
