@@ -1,4 +1,4 @@
-"""The Gymnasium API and the bounds contract of SPEC §2, on all four envs."""
+"""The Gymnasium API and the bounds contract, on the four analytic envs."""
 
 import json
 import math
@@ -6,11 +6,14 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 from gymnasium.utils.env_checker import check_env as gym_check_env
+from reference_dynamics import ANALYTIC_IDS, ref_step
 
 import kcpo_gym  # noqa: F401
-from kcpo_gym.envs import ENV_IDS, feedback_controller, system
+from kcpo_gym.envs import rollout, system
+from kcpo_gym.policies import BasePolicy, FeedbackController
+
+ENV_IDS = ANALYTIC_IDS
 
 
 def make(env_id, **kw):
@@ -36,15 +39,15 @@ def test_sb3_check_env(env_id, flatten):
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_observation_layout(env_id):
-    sys = system(env_id)
+    env_system = system(env_id)
     env = make(env_id, u_bounds=(-0.5, 0.7))
     obs, info = env.reset(seed=0)
-    keys = {"state", "u_lower", "u_upper"} | ({"goal"} if sys.goal_conditioned else set())
+    keys = {"state", "u_lower", "u_upper"} | ({"goal"} if env_system.goal_conditioned else set())
     assert set(obs) == keys
-    assert obs["state"].dtype == np.float32 and obs["state"].shape == (sys.n_state,)
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (env_system.n_state,)
     assert np.allclose(obs["u_lower"], -0.5) and np.allclose(obs["u_upper"], 0.7)
     assert env.observation_space.contains(obs)
-    assert env.action_space.shape == (sys.n_ctrl,)
+    assert env.action_space.shape == (env_system.n_ctrl,)
     assert np.allclose(env.action_space.low, -0.5) and np.allclose(env.action_space.high, 0.7)
     flat = make(env_id, flatten=True)
     fobs, _ = flat.reset(seed=0)
@@ -73,20 +76,19 @@ def test_seeded_determinism(env_id):
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_reward_is_negative_stage_cost_and_state_follows_dynamics(env_id):
-    sys = system(env_id)
+def test_reward_and_state_follow_the_independent_transcription(env_id):
+    env_system = system(env_id)
     env = make(env_id, obs_dtype="float64")
     obs, _ = env.reset(seed=5)
-    base = env.unwrapped
     rng = np.random.default_rng(0)
+    x, goal = list(obs["state"]), list(obs.get("goal", env_system.goal_values))
     for _ in range(10):
-        x, goal = base.state, base.goal
-        u = rng.uniform(*sys.bounds_in_dist)
+        u = rng.uniform(*env_system.bounds_in_dist)
         obs, r, *_ = env.step(u)
-        expected_cost = sys.stage_cost(x[None], u[None], goal[None])[0]
-        assert r == pytest.approx(-expected_cost, rel=1e-12, abs=1e-12)
-        np.testing.assert_allclose(obs["state"], sys.dynamics(x[None], u[None])[0], rtol=1e-12,
-                                   atol=1e-12)
+        x_next, cost = ref_step(env_id, x, u, goal)
+        assert r == pytest.approx(-cost, rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(obs["state"], x_next, rtol=1e-12, atol=1e-12)
+        x = list(obs["state"])
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -113,8 +115,8 @@ def test_termination_on_non_finite_state():
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_constraint_modes(env_id):
-    sys = system(env_id)
-    m = sys.n_ctrl
+    env_system = system(env_id)
+    m = env_system.n_ctrl
     box = (-0.25, 0.5)
     over = np.full(m, 0.9, np.float32)
     inside = np.full(m, 0.1, np.float32)
@@ -148,8 +150,8 @@ def test_constraint_modes(env_id):
     o3, r3, _, _, info = allow.step(over)
     assert info["constraint_violation"] == pytest.approx(0.4, abs=1e-6)
     assert info["violating_steps"] == 1
-    np.testing.assert_allclose(o3["state"], sys.dynamics(x[None], over[None].astype(float))[0],
-                               rtol=1e-6)
+    expected = env_system.dynamics(x[None], over[None].astype(float))[0]
+    np.testing.assert_allclose(o3["state"], expected, rtol=1e-6)
     # the counter restarts each episode
     _, _ = allow.reset(seed=2)
     _, _, _, _, info = allow.step(inside)
@@ -158,22 +160,23 @@ def test_constraint_modes(env_id):
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_reset_options(env_id):
-    sys = system(env_id)
+    env_system = system(env_id)
     env = make(env_id)
-    x0 = sys.sample_initial_states(1, 9)
-    if sys.goal_conditioned:
+    x0 = env_system.sample_initial_states(1, 9)
+    if env_system.goal_conditioned:
         x0, g = x0[0][0], x0[1][0]
-        obs, _ = env.reset(seed=0, options={"state": x0, "goal": g, "u_bounds": sys.bounds_ood})
+        obs, _ = env.reset(seed=0, options={"state": x0, "goal": g,
+                                            "u_bounds": env_system.bounds_ood})
         np.testing.assert_allclose(obs["goal"], g, rtol=1e-6)
     else:
         x0 = x0[0]
-        obs, _ = env.reset(seed=0, options={"state": x0, "u_bounds": sys.bounds_ood})
+        obs, _ = env.reset(seed=0, options={"state": x0, "u_bounds": env_system.bounds_ood})
     np.testing.assert_allclose(obs["state"], x0, rtol=1e-6)
-    np.testing.assert_allclose(obs["u_lower"], sys.bounds_ood[0])
-    np.testing.assert_allclose(obs["u_upper"], sys.bounds_ood[1])
+    np.testing.assert_allclose(obs["u_lower"], env_system.bounds_ood[0])
+    np.testing.assert_allclose(obs["u_upper"], env_system.bounds_ood[1])
     # next episode without options: back to the whole action space
     obs, _ = env.reset()
-    np.testing.assert_allclose(obs["u_upper"], sys.bounds_in_dist[1])
+    np.testing.assert_allclose(obs["u_upper"], env_system.bounds_in_dist[1])
     # a box read back from a float32 observation is accepted
     env.reset(options={"u_bounds": (obs["u_lower"], obs["u_upper"])})
 
@@ -208,10 +211,10 @@ def test_u_bounds_sampler_spec_and_callable():
     ({"u_bounds": (1.0, 1.0)}, r"u_bounds needs lo < hi"),
     ({"u_bounds": (float("nan"), 1.0)}, r"u_bounds lo must be finite"),
     ({"u_bounds": (-1.0, float("inf"))}, r"u_bounds hi must be finite"),
-    ({"u_bounds": ([-1.0, -1.0], 1.0)}, r"u_bounds lo must be a scalar or have length 1"),
+    ({"u_bounds": ([-1.0, -1.0], 1.0)}, r"u_bounds lo must be a scalar or end in length 1"),
     ({"u_bounds": (-1.0, 0.0, 1.0)}, r"u_bounds must be a pair"),
     ({"u_bounds": 2.0}, r"u_bounds must be a pair"),
-    ({"u_bounds": ("a", 1.0)}, r"u_bounds lo must be numeric"),
+    ({"u_bounds": ("a", 1.0)}, r"u_bounds lo must be real numeric"),
     ({"constraint_mode": "ignore"}, r"constraint_mode must be one of"),
     ({"render_mode": "ansi"}, r"render_mode must be one of"),
     ({"obs_dtype": "int8"}, r"obs_dtype must be"),
@@ -221,7 +224,7 @@ def test_u_bounds_sampler_spec_and_callable():
     ({"u_bounds_sampler": 3}, r"u_bounds_sampler must be a callable"),
 ])
 def test_bad_make_kwargs(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises((ValueError, TypeError), match=match):
         gym.make("KCPO/Pendulum-v0", **kwargs)
 
 
@@ -229,7 +232,7 @@ def test_bad_make_kwargs(kwargs, match):
     ({"u_bounds": (-3.0, 1.0)}, r"options\['u_bounds'\].*inside the action space"),
     ({"u_bounds": (0.5, 0.1)}, r"options\['u_bounds'\] needs lo < hi"),
     ({"u_bounds": (float("nan"), 0.1)}, r"options\['u_bounds'\] lo must be finite"),
-    ({"state": [1.0, 0.0]}, r"options\['state'\] must have shape \(3,\)"),
+    ({"state": [1.0, 0.0]}, r"options\['state'\] must have shape \[3\]"),
     ({"state": [1.0, float("nan"), 0.0]}, r"options\['state'\] must be finite"),
     ({"goal": [0.0, 0.0, 0.0]}, r"options\['goal'\] is only for goal-conditioned"),
     ({"bounds": (-1, 1)}, r"unknown reset options"),
@@ -242,7 +245,7 @@ def test_bad_reset_options(options, match):
 
 def test_bad_reacher_goal():
     env = gym.make("KCPO/Reacher-v0")
-    with pytest.raises(ValueError, match=r"options\['goal'\] must have shape \(4,\)"):
+    with pytest.raises(ValueError, match=r"options\['goal'\] must have shape \[4\]"):
         env.reset(options={"goal": [1.0, 1.0]})
 
 
@@ -294,33 +297,46 @@ def test_vector_envs(vector_cls):
 
 
 def test_vector_env_per_env_bounds():
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make("KCPO/Pendulum-v0") for _ in range(2)])
-    envs.reset(seed=0, options={"u_bounds": (-0.5, 0.5)})
-    obs, *_ = envs.step(np.ones((2, 1), np.float32))
-    assert np.allclose(obs["u_upper"], 0.5)
+    """Each sub-env draws its own box (the sampler), observes it and enforces it."""
+    spec = {"lower": [-1.9, -0.2], "upper": [0.2, 1.9]}
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("KCPO/Pendulum-v0", u_bounds_sampler=spec)
+                                     for _ in range(4)])
+    obs, _ = envs.reset(seed=0)
+    assert len(set(obs["u_upper"][:, 0].tolist())) == 4  # four different boxes
+    obs2, _, _, _, info = envs.step(np.full((4, 1), 1.95, np.float32))
+    np.testing.assert_allclose(info["constraint_violation"], 1.95 - obs["u_upper"][:, 0],
+                               rtol=1e-6)
     envs.close()
 
 
+class _Overshoot:
+    """The env's feedback law pushed beyond the box: not a BasePolicy (whose act() always lands
+    in the box), so the envs' clipping and violation reports are exercised."""
+
+    def __init__(self, env_id):
+        self.system = system(env_id)
+
+    def act(self, obs):
+        state = np.atleast_2d(obs["state"]).astype(np.float64)
+        lo, hi = np.atleast_2d(obs["u_lower"]), np.atleast_2d(obs["u_upper"])
+        goal = np.atleast_2d(obs["goal"]) if "goal" in obs else None
+        u = self.system.feedback_law(state, lo, hi, goal) * 1.5 + 0.6 * hi
+        return u[0] if np.ndim(obs["state"]) == 1 else u
+
+
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_batched_rollout_matches_env(env_id):
-    sys = system(env_id)
-    ctrl = feedback_controller(env_id)
+def test_batched_rollout_matches_single_envs(env_id):
+    env_system = system(env_id)
     B = 6
-    drawn = sys.sample_initial_states(B, 4)
-    x0, goals = (drawn if sys.goal_conditioned else (drawn, None))
+    drawn = env_system.sample_initial_states(B, 4)
+    x0, goals = (drawn if env_system.goal_conditioned else (drawn, None))
     scale = np.linspace(0.3, 1.0, B)[:, None]
-    lo, hi = sys.bounds_in_dist[0] * scale, sys.bounds_in_dist[1] * scale
-
-    def policy(obs):
-        u = ctrl({k: v.numpy() for k, v in obs.items()})
-        return torch.from_numpy(u * 1.5 + 0.6 * obs["u_upper"].numpy())  # beyond the box
-
-    res = sys.rollout(policy, torch.from_numpy(x0), (lo, hi), steps=30,
-                      goal=None if goals is None else torch.from_numpy(goals))
-    assert res.x.shape == (B, 31, sys.n_state) and res.u.shape == (B, 30, sys.n_ctrl)
+    lo, hi = env_system.bounds_in_dist[0] * scale, env_system.bounds_in_dist[1] * scale
+    policy = _Overshoot(env_id)
+    res = rollout(env_id, policy, x0, (lo, hi), steps=np.int64(30), goal=goals)
+    assert res.x.shape == (B, 31, env_system.n_state) and res.u.shape == (B, 30, env_system.n_ctrl)
     assert res.cost.shape == (B, 30) and res.violation.shape == (B, 30)
-    assert (res.u >= torch.from_numpy(lo)[:, None] - 1e-12).all()
-    assert (res.u <= torch.from_numpy(hi)[:, None] + 1e-12).all()
+    assert (res.u >= lo[:, None]).all() and (res.u <= hi[:, None]).all()
     assert (res.violation > 0).any() and not res.diverged.any()
     for b in range(B):
         env = make(env_id, obs_dtype="float64")
@@ -330,25 +346,64 @@ def test_batched_rollout_matches_env(env_id):
         obs, _ = env.reset(seed=0, options=options)
         total = 0.0
         for t in range(30):
-            obs, r, _, _, info = env.step(ctrl(obs) * 1.5 + 0.6 * obs["u_upper"])
+            obs, r, _, _, info = env.step(policy.act(obs))
             total += r
-            assert info["constraint_violation"] == pytest.approx(float(res.violation[b, t]),
-                                                                 abs=1e-9)
-        np.testing.assert_allclose(obs["state"], res.x[b, -1].numpy(), rtol=1e-9, atol=1e-9)
-        assert -total == pytest.approx(float(res.total_cost[b]), rel=1e-9)
+            assert info["constraint_violation"] == pytest.approx(res.violation[b, t], abs=1e-9)
+            np.testing.assert_allclose(obs["state"], res.x[b, t + 1], rtol=1e-9, atol=1e-9)
+        assert -total == pytest.approx(res.total_cost[b], rel=1e-9)
 
 
 def test_rollout_bad_input():
-    sys = system("KCPO/Pendulum-v0")
-    x0 = torch.zeros(4, 3)
+    ctrl = FeedbackController("KCPO/Pendulum-v0")
+    x0 = system("KCPO/Pendulum-v0").sample_initial_states(4, 0)
     with pytest.raises(ValueError, match="x0 must have shape"):
-        sys.rollout(lambda o: torch.zeros(4, 1), torch.zeros(4, 2))
-    with pytest.raises(ValueError, match="x0 contains NaN"):
-        sys.rollout(lambda o: torch.zeros(4, 1), torch.full((4, 3), math.nan))
-    with pytest.raises(ValueError, match="lo < hi"):
-        sys.rollout(lambda o: torch.zeros(4, 1), x0, bounds=(1.0, -1.0))
-    with pytest.raises(ValueError, match="policy_fn must return"):
-        sys.rollout(lambda o: torch.zeros(4, 2), x0, steps=2)
+        rollout("pendulum", ctrl, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="x0 must be finite"):
+        rollout("pendulum", ctrl, np.full((4, 3), math.nan))
+    with pytest.raises(ValueError, match="bounds needs lo < hi"):
+        rollout("pendulum", ctrl, x0, bounds=(1.0, -1.0))
+    with pytest.raises(ValueError, match="bounds lo must be a scalar or end in length 1"):
+        rollout("pendulum", ctrl, x0, bounds=([-1.0, -1.0], 1.0))
+    with pytest.raises(ValueError, match="do not broadcast"):
+        rollout("pendulum", ctrl, x0, bounds=(np.full((3, 1), -1.0), 1.0))
+    with pytest.raises(TypeError, match="steps must be an int"):
+        rollout("pendulum", ctrl, x0, steps=2.5)
+
+    class NaNPolicy(BasePolicy):
+        def _act(self, state, u_lower, u_upper, goal):
+            return np.full((state.shape[0], 1), np.nan)
+
+    class RawNaN:  # bypasses BasePolicy's checks: the env contract still refuses it
+        def act(self, obs):
+            return np.full((4, 1), np.nan)
+
+    with pytest.raises(RuntimeError, match="NaN"):
+        rollout("pendulum", NaNPolicy("pendulum"), x0, steps=2)
+    with pytest.raises(ValueError, match="actions must be finite"):
+        rollout("pendulum", RawNaN(), x0, steps=2)
+    assert rollout("pendulum", ctrl, x0, steps=np.int32(3)).u.shape == (4, 3, 1)
+
+
+def test_direct_env_class_enforces_reset_and_truncates():
+    from kcpo_gym.envs.pendulum import PendulumEnv
+
+    env = PendulumEnv()
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(np.zeros(1, np.float32))
+    env.reset(seed=0)
+    for t in range(1, 101):
+        _, _, terminated, truncated, _ = env.step(np.zeros(1, np.float32))
+        assert not terminated and truncated == (t == 100)
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(np.zeros(1, np.float32))
+    env.reset(seed=1)
+    env.step(np.zeros(1, np.float32))
+    # under gym.make the TimeLimit wrapper owns the limit, so a longer one is honoured
+    long = gym.make("KCPO/Pendulum-v0", max_episode_steps=150)
+    long.reset(seed=0)
+    for _ in range(149):
+        assert not long.step(np.zeros(1, np.float32))[3]
+    assert long.step(np.zeros(1, np.float32))[3]
 
 
 def test_ppo_smoke():

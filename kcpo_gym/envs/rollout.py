@@ -72,16 +72,19 @@ def rollout(system: ControlSystem, policy: Any, x0: Any, bounds: tuple[Any, Any]
         if u_req.shape != (B, m):
             raise ValueError(f"policy.act must return [B, {m}] = [{B}, {m}], got "
                              f"{list(u_req.shape)}")
-        u_req = np.where(alive[:, None], u_req, 0.0)  # diverged systems: any finite action
-        prev_lo, prev_hi = env.episode_bounds
+        everyone = alive.all()
+        if not everyone:
+            u_req = np.where(alive[:, None], u_req, 0.0)  # diverged systems: any finite action
         obs, reward, terminated, _, info = env.step(u_req)
-        us[alive, t] = np.minimum(np.maximum(u_req, prev_lo), prev_hi)[alive]
-        cost[alive, t] = -reward[alive]
-        viol[alive, t] = info["constraint_violation"][alive]
-        xs[alive, t + 1] = env.states[alive]
-        alive &= ~terminated
-        if not alive.any():
-            break
+        rows = slice(None) if everyone else alive
+        us[rows, t] = np.clip(u_req, lo, hi)[rows]
+        cost[rows, t] = -reward[rows]
+        viol[rows, t] = info["constraint_violation"][rows]
+        xs[rows, t + 1] = env.states[rows]
+        if terminated.any():
+            alive &= ~terminated
+            if not alive.any():
+                break
     total = cost.sum(axis=1)
     diverged = ~np.isfinite(xs[:, -1]).all(axis=1)
     return RolloutResult(xs, us, cost, viol, total, diverged)

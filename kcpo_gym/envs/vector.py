@@ -30,7 +30,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kcpo_gym.core.validation import check_finite, check_int, split_pair
 from kcpo_gym.envs.base import CONSTRAINT_MODES, BoundsSampler, float32_slack, range_spec_sampler
-from kcpo_gym.envs.system import ControlSystem, quadratic_stage_cost
+from kcpo_gym.envs.system import NUMPY_MATH, ControlSystem, quadratic_stage_cost
 
 __all__ = ["BoxConstrainedVectorEnv"]
 
@@ -141,10 +141,11 @@ class BoxConstrainedVectorEnv(VectorEnv):
                            for p in pairs])
             hi = np.stack([np.broadcast_to(np.asarray(p[1], np.float64), (self.system.n_ctrl,))
                            for p in pairs])
-        return self._inside_space(lo, hi, "u_bounds_sampler")
+        return self._inside_space(lo, hi, "u_bounds_sampler", k)
 
-    def _inside_space(self, lo: Any, hi: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.system.check_box(lo, hi, shape=(np.shape(lo)[0],), name=name)
+    def _inside_space(self, lo: Any, hi: Any, name: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Validate ``k`` boxes (scalars, ``[m]`` or ``[k, m]``) inside the action space."""
+        lo, hi = self.system.check_box(lo, hi, shape=(k,), name=name)
         slack_lo = 1e-6 * np.maximum(1.0, np.abs(self._space_lo))
         slack_hi = 1e-6 * np.maximum(1.0, np.abs(self._space_hi))
         if (lo < self._space_lo - slack_lo).any() or (hi > self._space_hi + slack_hi).any():
@@ -172,9 +173,8 @@ class BoxConstrainedVectorEnv(VectorEnv):
             g0 = self._rows("goal", options["goal"], system.n_state, B)[idx]
         if options.get("u_bounds") is not None:
             lo, hi = split_pair(options["u_bounds"], "options['u_bounds']", self._where)
-            lo = self._rows("u_bounds lo", lo, system.n_ctrl, B)[idx]
-            hi = self._rows("u_bounds hi", hi, system.n_ctrl, B)[idx]
-            lo, hi = self._inside_space(lo, hi, "options['u_bounds']")
+            lo, hi = self._inside_space(lo, hi, "options['u_bounds']", B)
+            lo, hi = lo[idx], hi[idx]
         elif self._bounds_sampler is not None:
             lo, hi = self._draw_boxes(k)
         else:
@@ -234,30 +234,33 @@ class BoxConstrainedVectorEnv(VectorEnv):
         if a.shape != (B, m):
             raise ValueError(f"{self._where}: actions must have shape ({B}, {m}), got {a.shape}")
         resetting = self._autoreset.copy()
-        if not np.isfinite(a[~resetting]).all():
+        if not np.isfinite(a).all() and not np.isfinite(a[~resetting]).all():
             raise ValueError(f"{self._where}: actions must be finite")
         lo, hi = self._lo, self._hi
-        clipped = np.minimum(np.maximum(a, lo), hi)
+        clipped = np.clip(a, lo, hi)
         excess = np.abs(a - clipped)
         outside = excess > self._slack  # within the slack: float32 round-off, snapped onto it
-        violation = np.where(outside, excess, 0.0).max(axis=1)
-        violation[resetting] = 0.0
+        if outside.any():
+            violation = np.where(outside, excess, 0.0).max(axis=1)
+            violation[resetting] = 0.0
+        else:  # the common case: every action inside its box
+            violation = np.zeros(B)
         violating = violation > 0.0
-        if violating.any() and self.constraint_mode == "raise":
+        if self.constraint_mode == "raise" and violating.any():
             i = int(np.flatnonzero(violating)[0])
             raise ValueError(f"{self._where}: sub-env {i}: action {a[i].tolist()} violates the "
                              f"episode's bounds [{lo[i].tolist()}, {hi[i].tolist()}] by "
                              f"{violation[i]:.6g}")
         u = clipped if self.constraint_mode == "clip" else np.where(outside, a, clipped)
         x = self._x
-        cost = quadratic_stage_cost(np, x, u, self._goal, system.weight_values,
+        cost = quadratic_stage_cost(NUMPY_MATH, x, u, self._goal, system.weight_values,
                                     system.ctrl_penalty)
         with np.errstate(over="ignore", invalid="ignore"):
             x_next = system.dynamics(x, u)
         self._violating += violating
         self._elapsed += 1
-        finite = np.isfinite(x_next).all(axis=1)
-        terminated = ~finite
+        finite = np.isfinite(x_next)
+        terminated = np.zeros(B, np.bool_) if finite.all() else ~finite.all(axis=1)
         truncated = self._elapsed >= self.max_episode_steps
         rewards = -cost
         if resetting.any():  # NEXT_STEP autoreset: these sub-envs start a new episode now
