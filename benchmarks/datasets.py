@@ -1,9 +1,10 @@
-"""Expert-dataset generation time (all four default T=10 datasets) and closed-loop act() latency.
+"""Expert-dataset generation time (the four default datasets) and closed-loop expert latency.
 
     .venv/bin/python benchmarks/datasets.py [--horizons 10 20]
 
-Target (SPEC §8): the four default datasets in <= 60 s on 2 cores. The expert's act() latency is
-the median time of one receding-horizon step (N=1, warm-started) over closed-loop episodes.
+Target: the four default T=10 datasets in <= 60 s on 2 cores. The expert's latency is the median
+time of one receding-horizon step of ``ExpertPolicy.act`` (one system, warm-started) over
+closed-loop episodes.
 """
 
 from __future__ import annotations
@@ -21,15 +22,19 @@ from common import machine, write_results  # benchmarks/ is the script's dir
 import kcpo_gym  # noqa: F401
 from kcpo_gym.data import open_dataset
 from kcpo_gym.data.manifest import default_file_name
-from kcpo_gym.envs import ENV_IDS, system
-from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, generate_dataset
+from kcpo_gym.envs import system
+from kcpo_gym.experts import dataset_id_for, generate_dataset
+from kcpo_gym.policies import ExpertPolicy
+
+ANALYTIC = ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+            "KCPO/DifferentialDrive-v0")
 
 TARGET_S = 60.0
 
 
 def act_latency(env_id: str, episodes: int = 3, steps: int = 100) -> tuple[float, float]:
-    """(median, 95th percentile) seconds of one expert.act() in closed loop."""
-    expert = BoxDDPExpert(env_id)
+    """(median, 95th percentile) seconds of one ExpertPolicy.act() in closed loop."""
+    expert = ExpertPolicy(env_id)
     env = gym.make(env_id, max_episode_steps=steps)
     times = []
     for seed in range(episodes):
@@ -55,7 +60,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for T in args.horizons:
             total = 0.0
-            for env_id in ENV_IDS:
+            for env_id in ANALYTIC:
                 did = dataset_id_for(env_id, T)
                 t = time.perf_counter()
                 path = generate_dataset(did, Path(tmp) / default_file_name(did), progress=False)

@@ -1,6 +1,6 @@
 """Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp``.
 
-The pendulum and cart-pole swing-up equations of SPEC §2 are written out here (independently of
+The pendulum and cart-pole swing-up equations are written out here (independently of
 ``kcpo_gym.envs``) so these tests check the solver, not the environments.
 """
 
@@ -18,7 +18,7 @@ F64 = torch.float64
 
 
 def pendulum(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """SPEC §2 pendulum: x = (cos θ, sin θ, θ̇), g=10, m=1, l=1, dt=0.05."""
+    """Pendulum: x = (cos θ, sin θ, θ̇), g=10, m=1, l=1, dt=0.05."""
     g, m, l, dt = 10.0, 1.0, 1.0, 0.05
     th = torch.atan2(x[:, 1], x[:, 0])
     thdot = x[:, 2] + dt * (3 * g / (2 * l) * torch.sin(th) + 3.0 / (m * l * l) * u[:, 0])
@@ -27,7 +27,7 @@ def pendulum(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 
 def cartpole(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """SPEC §2 cart-pole swing-up: x = (x, ẋ, cos θ, sin θ, θ̇), explicit Euler, dt=0.05."""
+    """Cart-pole swing-up: x = (x, ẋ, cos θ, sin θ, θ̇), explicit Euler, dt=0.05."""
     g, mc, mp, l, dt = 9.8, 1.0, 0.1, 0.5, 0.05
     M = mc + mp
     pos, vel, c, s, thdot = x.unbind(-1)
@@ -139,17 +139,130 @@ def test_cost_no_worse_than_zero_control_and_random_sequences(solved):
     assert bool((sol.cost <= Jr.min(0).values + 1e-9).all())
 
 
-def test_first_order_stationarity(solved):
-    """The returned plan is a KKT point of the true problem (projected gradient ≈ 0)."""
-    sol, dyn = solved["sol"], solved["dyn"]
-    U = sol.u.clone().requires_grad_(True)
-    J = total_cost(rollout(dyn, solved["x0"], U), U, solved["C"], solved["c"], solved["Cf"],
-                   solved["cf"])
+def independent_certificate(dyn, x0, U, C, c, Cf, cf, lo, hi):
+    """The scaled projected-gradient residual, computed independently of the solver: the exact
+    gradient by autograd through a rollout, the Gauss–Newton curvature of each control from the
+    full trajectory Jacobian (Σ_t J_τtᵀ C J_τt + J_xTᵀ C_f J_xT, diagonal)."""
+    U = U.detach().clone().requires_grad_(True)
+    J = total_cost(rollout(dyn, x0, U), U, C, c, Cf, cf)
     (g,) = torch.autograd.grad(J.sum(), U)
-    ub = solved["ub"]
-    res = (U.detach() - torch.clamp(U.detach() - g, -ub, ub)).abs().flatten(1).amax(1)
-    torch.testing.assert_close(sol.kkt_residual, res, rtol=1e-6, atol=1e-12)
-    assert float(res.max()) < 50 * solved["tol"] * ub
+    N, T, m = U.shape
+    h = torch.empty_like(g)
+    for i in range(N):
+        def traj(u, i=i):
+            x = rollout(dyn, x0[i:i + 1], u.view(1, T, m))[0]
+            return x  # [T+1, n]
+        Jx = torch.autograd.functional.jacobian(traj, U[i].detach().reshape(-1))  # [T+1, n, Tm]
+        n = Jx.shape[1]
+        Ju = torch.eye(T * m, dtype=F64).view(T, m, T * m)
+        H = torch.zeros(T * m, T * m, dtype=F64)
+        for t in range(T):
+            Jt = torch.cat([Jx[t], Ju[t]], 0)  # [n+m, Tm]
+            H += Jt.T @ C @ Jt
+        H += Jx[T].T @ Cf @ Jx[T]
+        h[i] = H.diagonal().view(T, m)
+        del n
+    Ud = U.detach()
+    step = Ud - torch.minimum(torch.maximum(Ud - g / h, lo), hi)
+    return (step.abs() / (1 + torch.maximum(lo.abs(), hi.abs()))).flatten(1).amax(1)
+
+
+def test_certificate_is_the_true_first_order_residual(solved):
+    """kkt_residual equals the independently computed residual, and converged ⇔ ≤ tol."""
+    sol, dyn, ub = solved["sol"], solved["dyn"], solved["ub"]
+    res = independent_certificate(dyn, solved["x0"], sol.u, solved["C"], solved["c"],
+                                  solved["Cf"], solved["cf"], torch.tensor(-ub, dtype=F64),
+                                  torch.tensor(ub, dtype=F64))
+    torch.testing.assert_close(sol.kkt_residual, res, rtol=1e-7, atol=1e-13)
+    assert bool(torch.equal(sol.converged, res <= solved["tol"]))
+
+
+@pytest.mark.parametrize("max_iter", [2, 3, 5, 20, 500])
+def test_converged_elements_are_certified_at_every_cap(max_iter):
+    """Whatever the cap, every element flagged converged has a small projected gradient of the
+    true cost; those that are not are flagged (with a warning) and keep a feasible plan."""
+    x0, C, c = cartpole_problem(12, seed=21)
+    Cf, cf = C[:5, :5], c[:5]
+    tol = 1e-5
+    with pytest.warns(RuntimeWarning, match="not certified") if max_iter < 20 else \
+            _no_warning():
+        sol = box_ddp(cartpole, x0, C, c, -5.0, 5.0, horizon=12, C_final=Cf, c_final=cf,
+                      tol=tol, max_iter=max_iter)
+    res = independent_certificate(cartpole, x0, sol.u, C, c, Cf, cf,
+                                  torch.tensor(-5.0, dtype=F64), torch.tensor(5.0, dtype=F64))
+    assert bool((res[sol.converged] <= tol * (1 + 1e-6)).all())
+    assert bool((res[~sol.converged] > tol).all())
+    assert bool((sol.iterations <= max_iter).all())
+    if max_iter == 500:
+        assert bool(sol.converged.all())
+    assert bool((sol.u.abs() <= 5.0).all())
+
+
+class _no_warning:
+    def __enter__(self):
+        import warnings
+
+        self._ctx = warnings.catch_warnings()
+        self._ctx.__enter__()
+        warnings.simplefilter("error", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc)
+
+
+def test_stuck_elements_are_reported_stuck():
+    """A dynamics with a jump (autograd sees none) has no stationary point for the elements it
+    affects: they stop stuck and unconverged, the smooth ones converge — per element."""
+
+    def jumpy(x, u):  # x = (p, k): p' = p + u + 5k·[u > 0.2], k' = k
+        p, k = x[:, 0], x[:, 1]
+        return torch.stack([p + u[:, 0] + 5.0 * k * (u[:, 0] > 0.2).to(x.dtype), k], -1)
+
+    k = torch.tensor([0.0, 1.0, 0.0, 1.0], dtype=F64)
+    x0 = torch.stack([torch.zeros(4, dtype=F64), k], -1)
+    C = torch.diag(torch.tensor([1.0, 0.0, 1e-2], dtype=F64))
+    c = torch.tensor([-3.0, 0.0, 0.0], dtype=F64)  # ½(p − 3)²: wants p → 3 quickly
+    with pytest.warns(RuntimeWarning, match="not certified"):
+        sol = box_ddp(jumpy, x0, C, c, -1.0, 1.0, horizon=4, tol=1e-8, max_iter=200)
+    smooth = k == 0
+    assert bool(sol.converged[smooth].all()) and not bool(sol.stuck[smooth].any())
+    assert not bool(sol.converged[~smooth].any())
+    assert bool(sol.stuck[~smooth].all())
+    assert bool((sol.iterations[~smooth] < 200).all())
+
+
+@pytest.mark.parametrize("dyn, make, ub", [(pendulum, pendulum_problem, 2.0),
+                                           (cartpole, cartpole_problem, 10.0)])
+def test_jacobians_argument_matches_autograd(dyn, make, ub):
+    x0, C, c = make(8, seed=6)
+    n = x0.shape[1]
+
+    def jac(x, u):
+        A, B = torch.func.vmap(torch.func.jacrev(lambda a, b: dyn(a[None], b[None])[0],
+                                                 argnums=(0, 1)))(x, u)
+        return A, B
+
+    kw = dict(horizon=10, C_final=C[:n, :n], c_final=c[:n], tol=1e-6)
+    auto = box_ddp(dyn, x0, C, c, -ub, ub, **kw)
+    given = box_ddp(dyn, x0, C, c, -ub, ub, jacobians=jac, **kw)
+    torch.testing.assert_close(given.u, auto.u, rtol=0, atol=1e-10)
+    assert bool(torch.equal(given.iterations, auto.iterations))
+    with pytest.raises(ValueError, match="jacobians must return"):
+        box_ddp(dyn, x0, C, c, -ub, ub, jacobians=lambda x, u: (x, u), **kw)
+
+
+def test_bounds_of_batch_mates_do_not_change_an_answer():
+    """Per-element scales: an element's plan and flag are the same alone and beside elements
+    whose boxes are 1e6 times larger."""
+    x0, C, c = pendulum_problem(6, seed=8)
+    Cf, cf = C[:3, :3], c[:3]
+    ub = torch.tensor([2.0, 1e6, 0.5, 1e6, 2.0, 3e5], dtype=F64).view(6, 1, 1).expand(6, 10, 1)
+    batch = box_ddp(pendulum, x0, C, c, -ub, ub, horizon=10, C_final=Cf, c_final=cf, tol=1e-6)
+    for i in range(6):
+        one = box_ddp(pendulum, x0[i:i + 1], C, c, -ub[i:i + 1], ub[i:i + 1], horizon=10,
+                      C_final=Cf, c_final=cf, tol=1e-6)
+        torch.testing.assert_close(one.u[0], batch.u[i], rtol=0, atol=1e-12)
+        assert bool(one.converged[0] == batch.converged[i])
 
 
 def test_elements_do_not_hold_each_other_back():
@@ -171,15 +284,16 @@ def test_warm_start_from_solution_stops_immediately():
                     tol=1e-4)
     again = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=10, C_final=Cf, c_final=cf,
                     tol=1e-4, u_init=first.u)
-    assert int(again.iterations.max()) <= 2
+    assert int(again.iterations.max()) == 0  # already certified: no step taken
     assert bool((again.cost <= first.cost + 1e-12).all())
     torch.testing.assert_close(again.u, first.u, rtol=0, atol=1e-2 * 10.0)
 
 
 def test_max_iter_cap_flags_unconverged():
     x0, C, c = cartpole_problem(8, seed=9)
-    sol = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=20, C_final=C[:5, :5],
-                  c_final=c[:5], tol=1e-12, max_iter=2)
+    with pytest.warns(RuntimeWarning, match="not certified"):
+        sol = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=20, C_final=C[:5, :5],
+                      c_final=c[:5], tol=1e-12, max_iter=2)
     assert bool((sol.iterations <= 2).all())
     assert not bool(sol.converged.any()) and sol.num_unconverged == 8
     assert bool(torch.isfinite(sol.u).all()) and bool((sol.u.abs() <= 10.0).all())
@@ -255,6 +369,7 @@ def test_per_time_bounds_and_goal_through_c():
     (dict(dynamics=lambda x, u: x[:, :2]), ValueError, "dynamics"),
     (dict(C=torch.diag(torch.tensor([1.0, 1.0, 1.0, -1.0], dtype=F64))), ValueError, "C"),
     (dict(x0="x"), TypeError, "x0"),
+    (dict(jacobians=3), TypeError, "jacobians"),
 ])
 def test_bad_input(kw, exc, match):
     x0, C, c = pendulum_problem(4, seed=0)

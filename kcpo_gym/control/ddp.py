@@ -51,7 +51,7 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.control import _inputs as inputs
-from kcpo_gym.control.boxqp import solve_box_qp
+from kcpo_gym.control.boxqp import small_box_qp
 
 __all__ = ["box_ddp", "BoxDDPResult"]
 
@@ -181,93 +181,6 @@ def _certificate(A: Tensor, B: Tensor, x: Tensor, u: Tensor, C: Tensor, c: Tenso
     return (step.abs() / scale).flatten(1).amax(1)
 
 
-def _box_qp_small(Quu: Tensor, Qu: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
-    """Exact ``min ½δᵀQuuδ + Quᵀδ, lo ≤ δ ≤ hi`` for ``[K, m, m]``; returns ``(δ, Kinv)``.
-
-    ``Kinv [K, m, m]`` is ``Q_uu,FF⁻¹`` on the free set, zero elsewhere (so that the feedback
-    gain is ``−Kinv Q_ux``).  Closed form for m ≤ 2, the batched box-QP solver otherwise.
-    """
-    K, m = Qu.shape
-    if m == 1:
-        a = Quu[:, 0, 0]
-        g = Qu[:, 0]
-        d0 = -g / a
-        free = (d0 > lo[:, 0]) & (d0 < hi[:, 0])
-        d = torch.minimum(torch.maximum(d0, lo[:, 0]), hi[:, 0])
-        return d.unsqueeze(-1), (free.to(a.dtype) / a).view(K, 1, 1)
-    if m == 2:
-        a, b, dd = Quu[:, 0, 0], 0.5 * (Quu[:, 0, 1] + Quu[:, 1, 0]), Quu[:, 1, 1]
-        g0, g1 = Qu[:, 0], Qu[:, 1]
-        l0, l1, h0, h1 = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
-        det = a * dd - b * b
-        # Candidates: [free, free], [free, l1], [free, h1], [l0, free], [h0, free], 4 corners.
-        c0 = torch.stack(
-            [
-                (b * g1 - dd * g0) / det,
-                -(g0 + b * l1) / a,
-                -(g0 + b * h1) / a,
-                l0,
-                h0,
-                l0,
-                l0,
-                h0,
-                h0,
-            ],
-            1,
-        )
-        c1 = torch.stack(
-            [
-                (b * g0 - a * g1) / det,
-                l1,
-                h1,
-                -(g1 + b * l0) / dd,
-                -(g1 + b * h0) / dd,
-                l1,
-                h1,
-                l1,
-                h1,
-            ],
-            1,
-        )
-        tol0 = 1e-12 * (1.0 + h0.abs() + l0.abs()).unsqueeze(1)
-        tol1 = 1e-12 * (1.0 + h1.abs() + l1.abs()).unsqueeze(1)
-        feas = (
-            (c0 >= l0.unsqueeze(1) - tol0)
-            & (c0 <= h0.unsqueeze(1) + tol0)
-            & (c1 >= l1.unsqueeze(1) - tol1)
-            & (c1 <= h1.unsqueeze(1) + tol1)
-        )
-        J = (
-            0.5
-            * (a.unsqueeze(1) * c0 * c0 + 2 * b.unsqueeze(1) * c0 * c1 + dd.unsqueeze(1) * c1 * c1)
-            + g0.unsqueeze(1) * c0
-            + g1.unsqueeze(1) * c1
-        )
-        J = torch.where(feas, J, torch.full_like(J, float("inf")))
-        best = J.argmin(1, keepdim=True)
-        d = torch.stack([c0.gather(1, best).squeeze(1), c1.gather(1, best).squeeze(1)], 1)
-        d = torch.minimum(torch.maximum(d, lo), hi)
-        best = best.squeeze(1)
-        both = (best == 0).to(a.dtype) / det
-        only0 = ((best == 1) | (best == 2)).to(a.dtype) / a
-        only1 = ((best == 3) | (best == 4)).to(a.dtype) / dd
-        Kinv = torch.stack(
-            [
-                torch.stack([both * dd + only0, -both * b], -1),
-                torch.stack([-both * b, both * a + only1], -1),
-            ],
-            -2,
-        )
-        return d, Kinv
-    d, at_lo, at_hi, _, _, _ = solve_box_qp(Quu, Qu, lo, hi)
-    free = ~(at_lo | at_hi)
-    ff = free.unsqueeze(-1) & free.unsqueeze(-2)
-    Mm = Quu * ff.to(Quu.dtype)
-    Mm.diagonal(0, -2, -1).add_((~free).to(Quu.dtype))
-    Kinv = torch.linalg.inv(Mm) * ff.to(Quu.dtype)
-    return d, Kinv
-
-
 def _backward_pass(
     A: Tensor,
     B: Tensor,
@@ -311,7 +224,7 @@ def _backward_pass(
         Quu = Qtt[:, n:, n:] + mu.view(K, 1, 1) * eye
         Qux = Qtt[:, n:, :n]
         Qu = Qt[:, n:]
-        k, Kinv = _box_qp_small(Quu, Qu, dlo[:, t], dhi[:, t])
+        k, Kinv = small_box_qp(Quu, Qu, dlo[:, t], dhi[:, t])
         Kg = -(Kinv @ Qux)  # [K, m, n]
         ks[t], Ks[t] = k, Kg
         # V = Q-function minimised over δu (exact form for the box-QP solution).
@@ -328,6 +241,14 @@ def _backward_pass(
         Vxx = Qtt[:, :n, :n] + QuxT @ Kg
         Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
     return torch.stack(ks, 1), torch.stack(Ks, 1), dv1, dv2
+
+
+def _snap(u: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """Clip into the box, then put controls within ``1e-10·(1 + max(|lo|, |hi|))`` of a bound
+    exactly on it (so that ``active`` means ``u == bound``)."""
+    u = torch.minimum(torch.maximum(u, lo), hi)
+    tol = 1e-10 * (1.0 + torch.maximum(lo.abs(), hi.abs()))
+    return torch.where(u <= lo + tol, lo, torch.where(u >= hi - tol, hi, u))
 
 
 def _line_search(dynamics, x0, x, u, k, Kg, lo, hi, C, c, Cf, cf):
@@ -348,7 +269,7 @@ def _line_search(dynamics, x0, x, u, k, Kg, lo, hi, C, c, Cf, cf):
             + al * k[:, t].unsqueeze(0)
             + (Kg[:, t] @ dx.unsqueeze(-1)).squeeze(-1)
         )
-        ut = torch.minimum(torch.maximum(ut, lo_s[:, :, t]), hi_s[:, :, t])
+        ut = _snap(ut, lo_s[:, :, t], hi_s[:, :, t])
         us.append(ut)
         xc = dynamics(xc, ut.reshape(S * K, m))
         xs.append(xc)
@@ -491,7 +412,7 @@ def box_ddp(
     with torch.no_grad():
         Csym = Cc.to(f64)
         Csym = 0.5 * (Csym + Csym.transpose(-1, -2))  # the cost as given (symmetric part)
-        Cmodel = prepare_cost(Csym, cc, n, Ct.dtype)  # + documented control-block regularisation
+        Cmodel = prepare_cost(Csym, n)  # + documented control-block regularisation
         c64 = cc.to(f64)
         Cf64 = Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev)
         Cf64 = 0.5 * (Cf64 + Cf64.transpose(-1, -2))
@@ -502,7 +423,7 @@ def box_ddp(
             if ui is not None
             else torch.zeros(N, T, m, dtype=f64, device=dev)
         )
-        U = torch.minimum(torch.maximum(U, lo64), hi64).contiguous()
+        U = _snap(U, lo64, hi64).contiguous()
         return _solve(
             dynamics, jacobians, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol,
             out_dtype,
@@ -590,8 +511,7 @@ def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, 
             RuntimeWarning,
             stacklevel=3,
         )
-    su = 1e-10 * (1.0 + torch.maximum(lo.abs(), hi.abs()))
-    active = (U <= lo + su) | (U >= hi - su)
+    active = (U == lo) | (U == hi)
     return BoxDDPResult(
         x=X.to(out_dtype),
         u=U.to(out_dtype),
