@@ -8,19 +8,31 @@ converts dtypes, calls the hook, and puts the result exactly inside the observed
 actions. The feedback controllers, random actions, the Box-DDP expert (:mod:`.reference`) and the
 learned policies all derive from it, so ``rollout``, the demo, the CLI and the leaderboard take
 one kind of object.
+
+:class:`Policy` is the base of the learned policies (``torch.nn.Module`` subclasses): they implement
+:meth:`Policy._plan` (``T`` controls for a batch of initial states and boxes); the public
+:meth:`Policy.plan` validates the inputs and puts the plan exactly inside each box, and their
+:meth:`BasePolicy._act` is the first control of a fresh plan.
 """
 
 from __future__ import annotations
 
+import json
+import os
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+import torch
 
+from kcpo_gym.core.validation import check_box, check_finite, check_int
 from kcpo_gym.envs import system as get_system
 from kcpo_gym.envs.system import ControlSystem
 
-__all__ = ["BasePolicy", "Observation", "parse_observation"]
+__all__ = ["BasePolicy", "Observation", "Policy", "parse_observation", "round_box_inward",
+           "squash_into_box"]
 
 
 class Observation(NamedTuple):
@@ -123,3 +135,187 @@ class BasePolicy(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, env_id={self.env_id!r})"
+
+
+# ------------------------------------------------------------------------------------------------
+# Learned policies
+
+
+def round_box_inward(u_lower: np.ndarray, u_upper: np.ndarray, dtype: torch.dtype,
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box ``[u_lower, u_upper]`` (float64 numpy ``[B, m]``) in ``dtype``, each bound rounded
+    towards the inside, so that any ``dtype`` value in the result lies in the given box exactly.
+    ``ValueError`` if the box holds no two ``dtype`` values (narrower than its resolution)."""
+    lo64, hi64 = torch.from_numpy(u_lower), torch.from_numpy(u_upper)
+    lo, hi = lo64.to(dtype), hi64.to(dtype)
+    lo = torch.where(lo.double() < lo64, torch.nextafter(lo, torch.full_like(lo, np.inf)), lo)
+    hi = torch.where(hi.double() > hi64, torch.nextafter(hi, torch.full_like(hi, -np.inf)), hi)
+    if not bool((lo < hi).all()):
+        i = torch.nonzero(~(lo < hi))[0].tolist()
+        raise ValueError(f"u_lower, u_upper: the box at index {i} is narrower than the "
+                         f"resolution of the policy's {dtype} (lo={u_lower[tuple(i)]!r}, "
+                         f"hi={u_upper[tuple(i)]!r})")
+    return lo, hi
+
+
+def squash_into_box(y: torch.Tensor, u_lower: torch.Tensor, u_upper: torch.Tensor,
+                    ) -> torch.Tensor:
+    """``tanh(y)`` mapped affinely onto ``[u_lower, u_upper]``: ``mid + half·tanh(y)``.
+
+    y: ``[B, T, m]``; u_lower, u_upper: ``[B, m]``. Equals the common ``tanh(y)·u_upper`` when the
+    box is symmetric and stays right when it is not. (Rounding may leave it one ulp outside;
+    :meth:`Policy.plan` clamps as its last operation.)
+    """
+    mid = (0.5 * (u_lower + u_upper)).unsqueeze(1)
+    half = (0.5 * (u_upper - u_lower)).unsqueeze(1)
+    return mid + half * torch.tanh(y)
+
+
+class Policy(BasePolicy, torch.nn.Module):
+    """A learned policy: a ``torch.nn.Module`` that plans ``T`` controls inside any box.
+
+    Subclasses set :attr:`name`, build their networks in ``__init__(env_id, horizon=10,
+    **config)`` (storing the keyword arguments that rebuild them in ``self._config``), and
+    implement :meth:`_plan`; they may override :meth:`loss` (the default is the imitation MSE).
+    Everything else is done here once for every policy: input validation, the box (exactly, in
+    the network's dtype), acting in an env (:meth:`act`: the first control of a fresh plan),
+    checkpoints (:meth:`save`, :func:`kcpo_gym.policies.load`).
+
+    Attributes:
+        name, env_id, system: as :class:`BasePolicy`.
+        horizon: ``T``, the number of planned controls.
+        n_state, n_ctrl: the env's ``n`` and ``m``.
+        input_dim: width of the network input: ``n``, or ``2n`` (state and goal) for a
+            goal-conditioned env.
+        config: the constructor's keyword arguments besides ``env_id`` and ``horizon``
+            (JSON-serialisable): ``type(p)(p.env_id, horizon=p.horizon, **p.config)`` rebuilds
+            the architecture.
+        dataset_id: the dataset :func:`~kcpo_gym.policies.fit` last trained it on (or None).
+        seed: the seed :func:`~kcpo_gym.policies.make` initialised it with (or None).
+    """
+
+    name = "policy"
+
+    def __init__(self, env_id: str, horizon: int = 10):
+        torch.nn.Module.__init__(self)
+        BasePolicy.__init__(self, env_id)
+        self.horizon: int = check_int("horizon", horizon, minimum=1)
+        self.n_state: int = self.system.n_state
+        self.n_ctrl: int = self.system.n_ctrl
+        self.input_dim: int = self.n_state * (2 if self.system.goal_conditioned else 1)
+        self.dataset_id: str | None = None
+        self.seed: int | None = None
+        self._config: dict[str, Any] = {}
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The constructor's keyword arguments besides ``env_id`` and ``horizon`` (a copy)."""
+        return json.loads(json.dumps(self._config))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the networks' parameters (float32 unless converted)."""
+        return next(self.parameters()).dtype
+
+    # -- planning -------------------------------------------------------------------------------
+    def plan(self, x_init: Any, u_lower: Any, u_upper: Any, goal: Any = None) -> torch.Tensor:
+        """Plan ``T`` controls for ``B`` initial states, each inside its own box.
+
+        Args:
+            x_init: ``[B, n]`` initial states (torch tensor or numpy array).
+            u_lower, u_upper: ``[B, m]`` (or ``[m]``, or scalars) box per sample, finite,
+                ``u_lower < u_upper``; any box, not only the training one.
+            goal: ``[B, n]`` goal states for a goal-conditioned env (Reacher), else None.
+
+        Returns:
+            ``u [B, T, m]`` in the network's dtype with ``u_lower <= u <= u_upper`` exactly
+            (differentiable w.r.t. the parameters).
+
+        Raises:
+            ValueError: a wrong shape, NaN/inf, ``u_lower >= u_upper``, or a missing / extra
+                goal (the message names the argument).
+        """
+        x, lo, hi, g = self._check_plan_inputs(x_init, u_lower, u_upper, goal)
+        u = self._plan(x, lo, hi, g)
+        expected = (x.shape[0], self.horizon, self.n_ctrl)
+        if tuple(u.shape) != expected:
+            raise RuntimeError(f"{type(self).__name__}._plan returned shape {list(u.shape)}, "
+                               f"expected {list(expected)}")
+        # the last operation: rounding (tanh squash, the solver's float64 -> float32) never
+        # leaves the box; clamp passes the gradient through where u is inside or on the bound
+        return torch.clamp(u, lo.unsqueeze(1), hi.unsqueeze(1))
+
+    def forward(self, x_init: Any, u_lower: Any, u_upper: Any, goal: Any = None) -> torch.Tensor:
+        """Same as :meth:`plan` (``policy(x_init, u_lower, u_upper, goal)``)."""
+        return self.plan(x_init, u_lower, u_upper, goal)
+
+    @abstractmethod
+    def _plan(self, x_init: torch.Tensor, u_lower: torch.Tensor, u_upper: torch.Tensor,
+              goal: torch.Tensor | None) -> torch.Tensor:
+        """The network's plan on validated inputs in :attr:`dtype`: ``x_init [B, n]``,
+        ``u_lower``/``u_upper [B, m]`` (already rounded inside the given box), ``goal [B, n]``
+        or None -> ``u [B, T, m]`` inside the box up to rounding."""
+
+    def network_input(self, x: torch.Tensor, goal: torch.Tensor | None) -> torch.Tensor:
+        """What the networks read for states ``x [..., n]``: ``x``, or ``(x, goal)`` concatenated
+        (``[..., 2n]``) for a goal-conditioned env; ``goal [B, n]`` broadcasts over the middle
+        dims of ``x [B, ..., n]``."""
+        if goal is None:
+            return x
+        while goal.ndim < x.ndim:
+            goal = goal.unsqueeze(-2)
+        return torch.cat([x, goal.expand(*x.shape[:-1], goal.shape[-1])], dim=-1)
+
+    def _check_plan_inputs(self, x_init: Any, u_lower: Any, u_upper: Any, goal: Any,
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                      torch.Tensor | None]:
+        n, m = self.n_state, self.n_ctrl
+        check_finite("x_init", x_init)
+        if np.ndim(x_init) != 2 or np.shape(x_init)[-1] != n or np.shape(x_init)[0] < 1:
+            raise ValueError(f"x_init must have shape [B, {n}] for {self.env_id}, "
+                             f"got {list(np.shape(x_init))}")
+        B = int(np.shape(x_init)[0])
+        check_finite("u_lower", u_lower)
+        check_finite("u_upper", u_upper)
+        lo64, hi64 = check_box(u_lower, u_upper, m, shape=(B,), name="u_lower, u_upper",
+                               where=f"{self.name}.plan")
+        lo, hi = round_box_inward(lo64, hi64, self.dtype)
+        x = torch.as_tensor(x_init).to(self.dtype)
+        g = None
+        if self.system.goal_conditioned:
+            if goal is None:
+                raise ValueError(f"goal: {self.env_id} is goal-conditioned; pass goal [B, {n}]")
+            check_finite("goal", goal)
+            if tuple(np.shape(goal)) != (B, n):
+                raise ValueError(f"goal must have shape [{B}, {n}], got {list(np.shape(goal))}")
+            g = torch.as_tensor(goal).to(self.dtype)
+        elif goal is not None:
+            raise ValueError(f"goal: {self.env_id} is not goal-conditioned; pass goal=None")
+        return x, lo, hi, g
+
+    # -- training ------------------------------------------------------------------------------
+    def loss(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The training loss on a batch of a dataset split (``x_init [B, n]``, ``u_lower``,
+        ``u_upper [B, m]``, ``goal [B, n]`` if any, ``x [B, T+1, n]``, ``u [B, T, m]``): here the
+        imitation MSE of the plan against the expert's ``u``; subclasses add their terms."""
+        u = self.plan(batch["x_init"], batch["u_lower"], batch["u_upper"], batch.get("goal"))
+        return torch.mean((u - batch["u"].to(u.dtype)) ** 2)
+
+    # -- acting --------------------------------------------------------------------------------
+    def _act(self, state, u_lower, u_upper, goal):
+        with torch.no_grad():
+            u = self.plan(torch.from_numpy(state), u_lower, u_upper,
+                          None if goal is None else torch.from_numpy(goal))
+        return u[:, 0].double().numpy()
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str], weights_dtype: str = "float32") -> Path:
+        """Write a checkpoint (weights and metadata, one file, atomically); see
+        :mod:`kcpo_gym.policies.checkpoint`. ``weights_dtype="float16"`` halves the file."""
+        from kcpo_gym.policies import checkpoint
+
+        return checkpoint.save(self, path, weights_dtype=weights_dtype)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(name={self.name!r}, env_id={self.env_id!r}, "
+                f"horizon={self.horizon}, config={self._config})")

@@ -1,0 +1,176 @@
+"""Metric definitions, fixed so that anyone can recompute them from a checkpoint.
+
+Imitation track (a dataset split: ``x_init``, ``u_lower``, ``u_upper``, ``goal``, ``u``):
+
+* ``mse_<split>`` = mean of ``(u_policy − u_expert)²`` over all ``N·T·m`` elements of the split,
+  ``u_policy = policy.plan(x_init, u_lower, u_upper, goal)`` (:func:`imitation_mse`);
+* ``max_violation`` = the largest amount by which any planned control leaves its box, over the
+  splits scored (:func:`max_violation`; 0.0 for every kcpo-gym policy).
+
+Closed-loop track, in the Gymnasium env (its native vector env, which steps exactly as B single
+envs; an env without one runs B single envs in lockstep): from each initial state (and goal), with
+its box, ``max_episode_steps`` steps of ``policy.act``, replanning every step;
+``closed_loop_cost`` = mean over episodes of ``Σ_t c(x_t, u_t)`` (the negated return;
+:func:`closed_loop`). A diverged episode (non-finite state) costs ``inf``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+__all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "imitation_metrics",
+           "imitation_mse", "max_violation", "plan_split"]
+
+
+def _numpy(a: Any) -> np.ndarray:
+    if isinstance(a, torch.Tensor):
+        return a.detach().cpu().double().numpy()
+    return np.asarray(a, dtype=np.float64)
+
+
+def plan_split(policy: Any, split: Mapping[str, Any]) -> np.ndarray:
+    """``policy.plan`` on a whole split (no gradient): ``u [N, T, m]`` float64 numpy."""
+    goal = split["goal"] if "goal" in split else None
+    args = [torch.as_tensor(np.asarray(split[k], dtype=np.float64))
+            for k in ("x_init", "u_lower", "u_upper")]
+    with torch.no_grad():
+        u = policy.plan(*args, None if goal is None else
+                        torch.as_tensor(np.asarray(goal, dtype=np.float64)))
+    return _numpy(u)
+
+
+def imitation_mse(u_policy: Any, u_expert: Any) -> float:
+    """Mean of ``(u_policy − u_expert)²`` over all elements (``[N, T, m]`` each)."""
+    a, b = _numpy(u_policy), _numpy(u_expert)
+    if a.shape != b.shape:
+        raise ValueError(f"u_policy {list(a.shape)} and u_expert {list(b.shape)} differ in shape")
+    return float(np.mean((a - b) ** 2))
+
+
+def max_violation(u: Any, u_lower: Any, u_upper: Any) -> float:
+    """The largest ``max(lo − u, u − hi, 0)`` over all elements: ``u [N, T, m]``, bounds
+    ``[N, m]`` (or ``[N, T, m]``), compared in float64."""
+    u = _numpy(u)
+    lo, hi = _numpy(u_lower), _numpy(u_upper)
+    if lo.ndim == u.ndim - 1:
+        lo, hi = lo[:, None], hi[:, None]
+    return float(max(0.0, float(np.max(lo - u)), float(np.max(u - hi))))
+
+
+def imitation_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],
+                      splits: tuple[str, ...] = ("test", "test_ood")) -> dict[str, float]:
+    """``mse_<split>`` for each split and ``max_violation`` over them all."""
+    out: dict[str, float] = {}
+    worst = 0.0
+    for name in splits:
+        s = dataset[name]
+        u = plan_split(policy, s)
+        out[f"mse_{name}"] = imitation_mse(u, s["u"])
+        worst = max(worst, max_violation(u, s["u_lower"], s["u_upper"]))
+    out["max_violation"] = worst
+    return out
+
+
+class ClosedLoopResult(NamedTuple):
+    """Closed-loop episodes of B systems (numpy)."""
+
+    cost: np.ndarray  #: [B] episode cost Σ c(x_t, u_t) (inf where diverged)
+    violation: float  #: the largest constraint violation the env reported
+    diverged: np.ndarray  #: [B] bool
+
+
+class _LockstepEnvs:
+    """B single envs stepped together (for an env without a native vector env)."""
+
+    def __init__(self, env_id: str, B: int, **kwargs: Any):
+        self.envs = [gym.make(env_id, **kwargs) for _ in range(B)]
+
+    def reset(self, options: dict[str, Any]):
+        obs = []
+        for i, env in enumerate(self.envs):
+            o, _ = env.reset(options={k: (tuple(v[j][i] for j in range(2)) if k == "u_bounds"
+                                          else v[i]) for k, v in options.items()})
+            obs.append(o)
+        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}, {}
+
+    def step(self, actions: np.ndarray):
+        out = [env.step(a) for env, a in zip(self.envs, actions)]
+        obs = {k: np.stack([o[0][k] for o in out]) for k in out[0][0]}
+        reward = np.array([o[1] for o in out])
+        terminated = np.array([o[2] for o in out])
+        truncated = np.array([o[3] for o in out])
+        info = {"constraint_violation": np.array([o[4]["constraint_violation"] for o in out])}
+        return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def closed_loop(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
+                goal: Any = None, steps: int | None = None) -> ClosedLoopResult:
+    """Run ``policy.act`` in closed loop in ``env_id`` from states ``x0 [B, n]`` with boxes
+    ``u_lower``/``u_upper [B, m]`` (and goals ``[B, n]``) for ``steps`` steps (default the env's
+    episode length), B episodes at once."""
+    from kcpo_gym.envs import canonical_env_id, system
+
+    env_id = canonical_env_id(env_id)
+    env_system = system(env_id)
+    x0 = env_system.check_state(x0, "x0")
+    B = x0.shape[0]
+    lo, hi = env_system.check_box(u_lower, u_upper, shape=(B,), name="u_lower, u_upper")
+    steps = env_system.max_episode_steps if steps is None else int(steps)
+    kwargs = {"u_bounds": (lo.min(axis=0), hi.max(axis=0)), "max_episode_steps": steps}
+    spec = gym.spec(env_id)
+    if spec.vector_entry_point is not None:
+        env = gym.make_vec(env_id, num_envs=B, vectorization_mode="vector_entry_point", **kwargs)
+    else:
+        env = _LockstepEnvs(env_id, B, **kwargs)
+    options: dict[str, Any] = {"state": x0, "u_bounds": (lo, hi)}
+    if env_system.goal_conditioned:
+        if goal is None:
+            raise ValueError(f"goal: {env_id} is goal-conditioned; pass goal [B, n]")
+        options["goal"] = _numpy(goal)
+    try:
+        obs, _ = env.reset(options=options)
+        if callable(getattr(policy, "reset", None)):
+            policy.reset()
+        cost = np.zeros(B)
+        alive = np.ones(B, np.bool_)
+        worst = 0.0
+        for _ in range(steps):
+            obs, reward, terminated, _, info = env.step(policy.act(obs))
+            cost[alive] -= reward[alive]
+            worst = max(worst, float(np.max(np.where(alive, info["constraint_violation"], 0.0))))
+            alive &= ~np.asarray(terminated, np.bool_)
+    finally:
+        env.close()
+    diverged = ~alive
+    cost[diverged] = np.inf
+    return ClosedLoopResult(cost, worst, diverged)
+
+
+def closed_loop_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],
+                        env_id: str | None = None, steps: int | None = None,
+                        ) -> dict[str, float | int]:
+    """``closed_loop_cost_test`` / ``closed_loop_cost_ood`` (mean episode cost from the test
+    initial states with the ``test`` and the ``test_ood`` boxes), ``closed_loop_diverged`` and
+    ``closed_loop_max_violation``, in ``env_id`` (default the policy's env)."""
+    env_id = policy.env_id if env_id is None else env_id
+    out: dict[str, float | int] = {}
+    diverged, worst = 0, 0.0
+    for split, key in (("test", "closed_loop_cost_test"), ("test_ood", "closed_loop_cost_ood")):
+        s = dataset[split]
+        r = closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"],
+                        s["goal"] if "goal" in s else None, steps)
+        out[key] = float(np.mean(r.cost))
+        diverged += int(r.diverged.sum())
+        worst = max(worst, r.violation)
+    out["closed_loop_diverged"] = diverged
+    out["closed_loop_max_violation"] = worst
+    return out

@@ -1,0 +1,215 @@
+"""``kcpo-gym train``, ``kcpo-gym evaluate`` and ``kcpo-gym zoo {list,build}``.
+
+Errors follow :mod:`kcpo_gym.core.cli`: bad input (unknown policy or env, bad value, unwritable
+path) prints one line and exits 2; a corrupt or foreign checkpoint exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+
+from kcpo_gym.core.cli import UserError, add_check_errors
+from kcpo_gym.policies.checkpoint import CheckpointError
+
+__all__ = ["add_subparsers"]
+
+add_check_errors(CheckpointError)
+
+
+def _writable(path: Path, flag: str) -> Path:
+    """Fail early (before training) when ``path`` cannot be written."""
+    if path.is_dir():
+        raise UserError(f"{flag} {path}: is a directory")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{flag} {path}: cannot create its folder ({exc.strerror})") from None
+    if not os.access(parent, os.W_OK):
+        raise UserError(f"{flag} {path}: folder {parent} is not writable")
+    return path
+
+
+def _positive(flag: str, value: int, minimum: int = 1) -> int:
+    if value < minimum:
+        raise UserError(f"{flag} must be >= {minimum}, got {value}")
+    return value
+
+
+# -- train --------------------------------------------------------------------------------------
+def _cmd_train(args: argparse.Namespace) -> int:
+    from kcpo_gym.data.schema import format_dataset_id
+    from kcpo_gym.envs import canonical_env_id, system
+    from kcpo_gym.policies.registry import list_policies, make
+    from kcpo_gym.policies.training import fit
+
+    if args.policy not in list_policies():
+        raise UserError(f"unknown policy {args.policy!r}; known: {', '.join(list_policies())}")
+    env_id = canonical_env_id(args.env)
+    short = system(env_id).short_name
+    epochs = _positive("--epochs", args.epochs, 0)
+    horizon = _positive("--horizon", args.horizon)
+    seed = _positive("--seed", args.seed, 0)
+    dataset = args.dataset or format_dataset_id(short, horizon)
+    out = Path(args.out or f"results/checkpoints/{args.policy}_{short}-T{horizon}-seed{seed}"
+                           ".safetensors")
+    _writable(out, "--out")
+    policy = make(args.policy, env_id, horizon=horizon, seed=seed)
+    history = fit(policy, dataset, epochs=epochs, seed=seed, progress=not args.quiet)
+    path = policy.save(out)
+    if history:
+        last = history[-1]
+        seconds = sum(h["seconds"] for h in history)
+        print(f"{args.policy} on {env_id} (T={horizon}, seed {seed}, {dataset}): {epochs} epochs "
+              f"in {seconds:.1f} s; train loss {last['train_loss']:.4g}, val MSE "
+              f"{last['val_mse']:.4g}, val_ood MSE {last['val_ood_mse']:.4g}")
+    print(f"checkpoint -> {path}")
+    return 0
+
+
+# -- evaluate -----------------------------------------------------------------------------------
+def evaluate(checkpoint: str | os.PathLike[str], env_id: str | None = None,
+             closed_loop: bool = True) -> dict:
+    """The metrics of a checkpoint: imitation MSE on its dataset's ``test`` and ``test_ood``,
+    the largest bound violation, and (``closed_loop``) the closed-loop costs in ``env_id``
+    (default the policy's env; any env with the same state and control dimensions)."""
+    from kcpo_gym.data import load
+    from kcpo_gym.data.schema import format_dataset_id
+    from kcpo_gym.envs import canonical_env_id, system
+    from kcpo_gym.leaderboard.metrics import closed_loop_metrics, imitation_metrics
+    from kcpo_gym.policies.checkpoint import load as load_policy
+
+    policy = load_policy(checkpoint)
+    target = policy.env_id if env_id is None else canonical_env_id(env_id)
+    mine, theirs = system(target), policy.system
+    if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
+            (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
+        raise UserError(f"--env {target}: its state/control dimensions (n={mine.n_state}, "
+                        f"m={mine.n_ctrl}) differ from the policy's {policy.env_id} "
+                        f"(n={theirs.n_state}, m={theirs.n_ctrl})")
+    dataset_id = policy.dataset_id or format_dataset_id(theirs.short_name, policy.horizon)
+    dataset = load(dataset_id)
+    result = {"checkpoint": str(checkpoint), "policy": policy.name, "trained_env_id":
+              policy.env_id, "env_id": target, "horizon": policy.horizon,
+              "dataset_id": dataset_id, "metrics": imitation_metrics(policy, dataset)}
+    if closed_loop:
+        result["metrics"].update(closed_loop_metrics(policy, dataset, env_id=target))
+    return result
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if not Path(args.checkpoint).is_file():
+        raise UserError(f"{args.checkpoint}: no such checkpoint file")
+    result = evaluate(args.checkpoint, args.env, closed_loop=not args.no_closed_loop)
+    if args.json:
+        print(json.dumps(_json_safe(result), indent=2))
+        return 0
+    m = result["metrics"]
+    print(f"{result['policy']} (trained on {result['trained_env_id']}, T={result['horizon']}, "
+          f"{result['dataset_id']})")
+    print(f"  imitation MSE   test {m['mse_test']:.4g}   test_ood {m['mse_test_ood']:.4g}")
+    print(f"  max violation   {m['max_violation']:.3g}")
+    if "closed_loop_cost_test" in m:
+        print(f"  closed loop in {result['env_id']}: return {-m['closed_loop_cost_test']:.4g} "
+              f"(in-dist box), {-m['closed_loop_cost_ood']:.4g} (OOD box); "
+              f"{m['closed_loop_diverged']} diverged, max violation "
+              f"{m['closed_loop_max_violation']:.3g}")
+    return 0
+
+
+# -- zoo ----------------------------------------------------------------------------------------
+def _cmd_zoo_list(args: argparse.Namespace) -> int:
+    from kcpo_gym.policies.zoo import cache_dir, read_manifest, shipped_dir
+
+    entries = read_manifest()
+    if not entries:
+        print("the zoo manifest lists no policies")
+        return 0
+    print(f"{'id':34s} {'KiB':>6s} {'dtype':>7s} {'mse test':>10s} {'mse ood':>10s}  where")
+    for key, e in sorted(entries.items()):
+        where = [name for name, folder in (("cache", cache_dir()), ("shipped", shipped_dir()))
+                 if (folder / e["file"]).is_file()]
+        m = e.get("metrics", {})
+        print(f"{key:34s} {e['size'] / 1024:6.0f} {e.get('weights_dtype', '?'):>7s} "
+              f"{m.get('mse_test', float('nan')):10.4g} {m.get('mse_test_ood', float('nan')):10.4g}"
+              f"  {', '.join(where) or 'remote'}")
+    return 0
+
+
+def _cmd_zoo_build(args: argparse.Namespace) -> int:
+    from kcpo_gym.policies.zoo import build, default_ids, parse_zoo_id
+
+    if args.all == bool(args.ids):
+        raise UserError("give zoo ids (e.g. kcpo/pendulum-T10-v0) or --all, not both or neither")
+    ids = default_ids() if args.all else args.ids
+    for i in ids:
+        parse_zoo_id(i)
+    epochs = _positive("--epochs", args.epochs, 0)
+    if args.publish is not None:
+        _writable(Path(args.publish) / "manifest.json", "--publish")
+    built = build(ids, epochs=epochs, publish=args.publish, progress=not args.quiet)
+    for key, e in built.items():
+        m = e["metrics"]
+        print(f"{key}: mse test {m['mse_test']:.4g}, test_ood {m['mse_test_ood']:.4g}, "
+              f"{e['weights_dtype']}, {e['size'] / 1024:.0f} KiB, sha256 {e['sha256'][:12]}")
+    where = args.publish if args.publish is not None else "the local cache"
+    print(f"{len(built)} checkpoint(s) -> {where}")
+    return 0
+
+
+def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``train``, ``evaluate`` and ``zoo {list,build}`` on the ``kcpo-gym`` command."""
+    p = subparsers.add_parser("train", help="train a policy on its expert dataset (a checkpoint)",
+                              description="Train POLICY on ENV's expert dataset by imitation and "
+                                          "write one checkpoint file.")
+    p.add_argument("policy", metavar="POLICY", help="kcpo, rnn, reflexnet, riccatinet or a plug-in")
+    p.add_argument("env", metavar="ENV", help="env id or short name (e.g. pendulum)")
+    p.add_argument("--epochs", type=int, default=250, help="training epochs (default 250)")
+    p.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
+    p.add_argument("--horizon", type=int, default=10, help="planning horizon T (default 10)")
+    p.add_argument("--dataset", default=None,
+                   help="dataset id (default <env>/boxddp-T<horizon>-v0)")
+    p.add_argument("--out", default=None, help="checkpoint file (default results/checkpoints/"
+                                               "<policy>_<env>-T<T>-seed<K>.safetensors)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+    p = subparsers.add_parser("evaluate", help="metrics of a checkpoint (imitation, closed loop)",
+                              description="Imitation MSE on test and test_ood, the largest bound "
+                                          "violation, and the closed-loop cost in the env from "
+                                          "the test initial states with the in-dist and OOD "
+                                          "boxes.")
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint file")
+    p.add_argument("--env", default=None, help="evaluate the closed loop in this env (same state "
+                                               "and control dimensions; default the policy's)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--no-closed-loop", action="store_true", help="imitation metrics only")
+    p.set_defaults(func=_cmd_evaluate)
+
+    zoo = subparsers.add_parser("zoo", help="pretrained policies: list, build",
+                                description="The pretrained policies (zoo/manifest.json).")
+    sub = zoo.add_subparsers(dest="zoo_command", metavar="COMMAND", required=True)
+    p = sub.add_parser("list", help="the zoo's policies and where they are")
+    p.set_defaults(func=_cmd_zoo_list)
+    p = sub.add_parser("build", help="train zoo policies by the default protocol",
+                       description="Train zoo ids (seed 0, the env's boxddp dataset) into the "
+                                   "local cache, or into --publish DIR with its manifest.")
+    p.add_argument("ids", nargs="*", metavar="ID", help="zoo ids, e.g. kcpo/pendulum-T10-v0")
+    p.add_argument("--all", action="store_true", help="every built-in policy on every env, T=10")
+    p.add_argument("--publish", default=None, metavar="DIR",
+                   help="write checkpoints and manifest entries to DIR (e.g. zoo)")
+    p.add_argument("--epochs", type=int, default=250, help="training epochs (default 250)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_zoo_build)

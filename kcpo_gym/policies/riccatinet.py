@@ -1,0 +1,111 @@
+"""RiccatiNet: KCPO's Koopman autoencoder with an unconstrained LQR solve and a tanh squash."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kcpo_gym.policies.base import Policy, squash_into_box
+from kcpo_gym.policies.networks import KoopmanModel
+
+__all__ = ["RiccatiNetPolicy", "finite_horizon_lqr"]
+
+#: Default latent size z per env (the paper's code: differential-drive uses 6 here, 4 in KCPO).
+LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 6}
+
+
+def finite_horizon_lqr(z0: Tensor, A: Tensor, B: Tensor, C: Tensor, c: Tensor, horizon: int,
+                       C_final: Tensor | None = None, c_final: Tensor | None = None) -> Tensor:
+    """The unconstrained optimum of a time-invariant LQ problem by the Riccati recursion.
+
+    ``min Σ_{t<T} ½ τ_tᵀ C τ_t + cᵀ τ_t + ½ z_Tᵀ C_f z_T + c_fᵀ z_T``, ``τ_t = (z_t, u_t)``,
+    ``z_{t+1} = A z_t + B u_t``. z0: ``[N, z]``, A: ``[N, z, z]``, B: ``[N, z, m]``, C:
+    ``[N, z+m, z+m]`` (symmetric, control block positive definite), c: ``[N, z+m]``, C_final
+    ``[N, z, z]``, c_final ``[N, z]`` (default 0). Returns ``u [N, T, m]``; differentiable
+    (plain autograd through ``T`` steps). Backward: ``Q_uu = C_uu + BᵀPB``, gains
+    ``K = −Q_uu⁻¹ Q_ux``, ``k = −Q_uu⁻¹ q_u``; then ``u_t = K_t z_t + k_t`` forward.
+    """
+    N, z = z0.shape
+    Cxx, Cux, Cuu = C[:, :z, :z], C[:, z:, :z], C[:, z:, z:]  # (C symmetric)
+    cx, cu = c[:, :z, None], c[:, z:, None]
+    P = torch.zeros_like(Cxx) if C_final is None else C_final
+    p = torch.zeros_like(cx) if c_final is None else c_final.unsqueeze(-1)
+    At, Bt = A.transpose(-1, -2), B.transpose(-1, -2)
+    gains = []
+    for _ in range(horizon):
+        PA, PB = P @ A, P @ B
+        Qxx, Qux, Quu = Cxx + At @ PA, Cux + Bt @ PA, Cuu + Bt @ PB
+        qx, qu = cx + At @ p, cu + Bt @ p
+        chol = torch.linalg.cholesky(0.5 * (Quu + Quu.transpose(-1, -2)))
+        K, k = torch.cholesky_solve(torch.cat([Qux, qu], -1), chol).neg().split([z, 1], -1)
+        gains.append((K, k))
+        P = Qxx + Qux.transpose(-1, -2) @ K
+        P = 0.5 * (P + P.transpose(-1, -2))
+        p = qx + Qux.transpose(-1, -2) @ k
+    us, state = [], z0.unsqueeze(-1)
+    for K, k in reversed(gains):
+        u = K @ state + k
+        us.append(u.squeeze(-1))
+        state = A @ state + B @ u
+    return torch.stack(us, 1)
+
+
+class RiccatiNetPolicy(Policy):
+    """RiccatiNet: the same Koopman autoencoder and auxiliary nets as KCPO, but the latent
+    problem is solved without the box by a differentiable finite-horizon Riccati recursion, and
+    the result is squashed into the box by ``tanh`` (after Yin et al.'s Koopman LQR policy).
+
+    ## Plan
+    ``v = finite_horizon_lqr(enc(x_init), A, B, C, c)`` with the learned ``C = L Lᵀ`` whose
+    control block ``R = C_uu`` is a learned positive-definite matrix (its own rows of ``L`` and
+    a floor), then ``u = mid + half·tanh(v)`` on ``[u_lower, u_upper]``.
+
+    ## Loss
+    ``MSE(u, u_expert) + MSE(dec(enc(x_t)), x_t)`` over the expert plan's states, as KCPO.
+
+    ## Arguments
+    * ``env_id``, ``horizon`` (T, default 10).
+    * ``latent_dim``: z (default per env: pendulum 2, cartpole-swingup 8, reacher 4,
+      differential-drive 6).
+    * ``hidden_dim`` (80), ``aux_hidden_dim`` (170), ``cost_floor`` (1e-4), ``terminal_cost``
+      (True): as :class:`~kcpo_gym.policies.kcpo.KCPOPolicy`.
+    * ``bounds_input`` (False): the auxiliary nets also read the box ``(u_lower, u_upper)``.
+
+    ## Version History
+    * v0: initial release (R learned positive definite, where the paper's code's R = MᵀM of an
+      orthogonal M was always the identity; affine squash onto ``[lo, hi]``).
+    """
+
+    name = "riccatinet"
+
+    def __init__(self, env_id: str, horizon: int = 10, latent_dim: int | None = None,
+                 hidden_dim: int = 80, aux_hidden_dim: int = 170, cost_floor: float = 1e-4,
+                 terminal_cost: bool = True, bounds_input: bool = False):
+        super().__init__(env_id, horizon)
+        z = LATENT_DIMS.get(self.system.short_name, 4) if latent_dim is None else int(latent_dim)
+        self.bounds_input = bool(bounds_input)
+        aux_in = self.input_dim + (2 * self.n_ctrl if self.bounds_input else 0)
+        self.model = KoopmanModel(self.input_dim, self.n_ctrl, z, self.system.dt,
+                                  hidden_dim=hidden_dim, aux_hidden_dim=aux_hidden_dim,
+                                  aux_input_dim=aux_in, cost_floor=cost_floor)
+        self.terminal_cost = bool(terminal_cost)
+        self._config = {"latent_dim": z, "hidden_dim": int(hidden_dim),
+                        "aux_hidden_dim": int(aux_hidden_dim), "cost_floor": float(cost_floor),
+                        "terminal_cost": self.terminal_cost, "bounds_input": self.bounds_input}
+
+    def _plan(self, x_init, u_lower, u_upper, goal):
+        features = self.network_input(x_init, goal)
+        aux = torch.cat([features, u_lower, u_upper], -1) if self.bounds_input else features
+        p = self.model.problem(features, aux)
+        z = self.model.latent_dim
+        final = (p.C[:, :z, :z], p.c[:, :z]) if self.terminal_cost else (None, None)
+        v = finite_horizon_lqr(p.z0, p.A, p.B, p.C, p.c, self.horizon, *final)
+        return squash_into_box(v, u_lower, u_upper)
+
+    def loss(self, batch):
+        goal = batch.get("goal")
+        u = self.plan(batch["x_init"], batch["u_lower"], batch["u_upper"], goal)
+        imitation = torch.mean((u - batch["u"].to(u.dtype)) ** 2)
+        states = self.network_input(batch["x"].to(self.dtype),
+                                    None if goal is None else goal.to(self.dtype))
+        return imitation + self.model.reconstruction_loss(states)

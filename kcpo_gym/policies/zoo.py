@@ -1,0 +1,323 @@
+"""The zoo: pretrained policies, resolved like the datasets.
+
+Ids and files
+-------------
+``<policy>/<env-short>-T<T>-v0`` (``kcpo/pendulum-T10-v0``): the policy trained by the default
+protocol — :func:`~kcpo_gym.policies.make` with seed 0, :func:`~kcpo_gym.policies.fit` with seed 0
+for 250 epochs on the env's ``<env-short>/boxddp-T<T>-v0`` dataset. Its checkpoint file is
+``<policy>_<env-short>-T<T>-v0.safetensors``.
+
+``zoo/manifest.json`` (shipped in the package as ``kcpo_gym/_zoo``)::
+
+    {"format": "kcpo-gym-zoo", "manifest_version": 1,
+     "policies": {"<id>": {"file", "size", "sha256", "policy", "env_id", "horizon", "seed",
+                           "epochs", "dataset_id", "dataset_sha256", "weights_dtype",
+                           "metrics": {"mse_test", "mse_test_ood", "max_violation", ...}}}}
+
+Resolution of ``load_pretrained(name, env_id, horizon=10, train=False, remote=None)``
+-----------------------------------------------------------------------------------
+1. the cache ``$KCPO_GYM_HOME/zoo/<file>`` (``$KCPO_GYM_HOME`` read at call time, default
+   ``~/.cache/kcpo-gym``);
+2. the shipped ``kcpo_gym/_zoo/<file>``;
+3. a remote (``remote=`` or ``$KCPO_GYM_REMOTE``): ``<remote>/<file>`` downloaded into the cache,
+   resumable and sha256-verified (the data layer's :func:`kcpo_gym.data.download.fetch`);
+4. a locally trained copy ``$KCPO_GYM_HOME/zoo/trained/<file>``, and, if there is none and
+   ``train=True``, training one there now.
+
+Copies in 1–3 are used only when their size and sha256 match the manifest (a bad copy is skipped
+with a warning). Ids the manifest does not list (other horizons, plug-ins) resolve through 4
+only. :func:`build` trains ids by the protocol (``kcpo-gym zoo build``); with ``publish=DIR`` it
+writes the checkpoints and the manifest entries there. Rebuilding gives the same weights.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from kcpo_gym.core.files import file_lock, sha256_file, write_json
+from kcpo_gym.envs import canonical_env_id, env_ids, system
+from kcpo_gym.policies.base import BasePolicy, Policy
+
+__all__ = ["DEFAULT_EPOCHS", "FLOAT16_TOLERANCE", "ZooEntry", "ZooError", "build",
+           "default_ids", "list_pretrained", "load_pretrained", "parse_zoo_id", "resolve",
+           "zoo_id"]
+
+FORMAT = "kcpo-gym-zoo"
+MANIFEST_VERSION = 1
+DEFAULT_EPOCHS = 250
+DEFAULT_SEED = 0
+#: A checkpoint is stored in float16 when its plans on the test splits stay this close (max
+#: absolute difference) to the float32 weights' plans; otherwise in float32.
+FLOAT16_TOLERANCE = 1e-3
+_ID = re.compile(r"^(?P<policy>[A-Za-z0-9_.\-]+)/(?P<env>[a-z0-9\-]+)-T(?P<horizon>[1-9][0-9]*)"
+                 r"-v(?P<version>0)$")
+_PACKAGE_DIR = Path(__file__).resolve().parent.parent
+
+
+class ZooError(ValueError):
+    """A zoo id that cannot be resolved, or a bad zoo manifest."""
+
+
+class ZooEntry(NamedTuple):
+    """A parsed zoo id."""
+
+    policy: str
+    env_id: str
+    horizon: int
+
+    @property
+    def id(self) -> str:
+        return zoo_id(self.policy, self.env_id, self.horizon)
+
+    @property
+    def file(self) -> str:
+        return self.id.replace("/", "_") + ".safetensors"
+
+    @property
+    def dataset_id(self) -> str:
+        from kcpo_gym.data.schema import format_dataset_id
+
+        return format_dataset_id(system(self.env_id).short_name, self.horizon)
+
+
+def zoo_id(policy: str, env_id: str, horizon: int = 10) -> str:
+    """``"kcpo", "KCPO/Pendulum-v0", 10`` -> ``"kcpo/pendulum-T10-v0"``."""
+    return f"{policy}/{system(env_id).short_name}-T{int(horizon)}-v0"
+
+
+def parse_zoo_id(value: str) -> ZooEntry:
+    """``"kcpo/pendulum-T10-v0"`` -> ``ZooEntry("kcpo", "KCPO/Pendulum-v0", 10)``."""
+    m = _ID.match(value) if isinstance(value, str) else None
+    if m is None:
+        raise ZooError(f"bad zoo id {value!r}: expected '<policy>/<env>-T<horizon>-v0', e.g. "
+                       f"'kcpo/pendulum-T10-v0'")
+    return ZooEntry(m["policy"], canonical_env_id(m["env"]), int(m["horizon"]))
+
+
+def default_ids(horizon: int = 10) -> list[str]:
+    """The ids of the shipped zoo: every built-in policy on every env at ``horizon``."""
+    from kcpo_gym.policies.registry import BUILTIN_POLICIES
+
+    return [zoo_id(p, e, horizon) for p in sorted(BUILTIN_POLICIES) for e in env_ids()]
+
+
+# -- locations and manifest -------------------------------------------------------------------
+def cache_dir() -> Path:
+    """``$KCPO_GYM_HOME/zoo`` (read now)."""
+    from kcpo_gym.data.registry import home_dir
+
+    return home_dir() / "zoo"
+
+
+def shipped_dir() -> Path:
+    """The package's zoo folder ``kcpo_gym/_zoo`` (a link to the repository's ``zoo/``)."""
+    return _PACKAGE_DIR / "_zoo"
+
+
+def read_manifest(path: str | os.PathLike[str] | None = None) -> dict[str, dict[str, Any]]:
+    """The entries of a zoo manifest (default the shipped one; ``{}`` when there is none)."""
+    path = shipped_dir() / "manifest.json" if path is None else Path(os.fspath(path))
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ZooError(f"{path}: unreadable zoo manifest ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ZooError(f"{path}: not a kcpo-gym zoo manifest")
+    if doc.get("manifest_version") != MANIFEST_VERSION:
+        raise ZooError(f"{path}: manifest_version {doc.get('manifest_version')!r} is not "
+                       f"{MANIFEST_VERSION}; upgrade kcpo-gym")
+    entries = doc.get("policies")
+    if not isinstance(entries, dict):
+        raise ZooError(f"{path}: 'policies' must be an object")
+    for key, entry in entries.items():
+        missing = [k for k in ("file", "size", "sha256") if k not in entry]
+        if missing:
+            raise ZooError(f"{path}: entry {key!r} lacks {', '.join(missing)}")
+    return entries
+
+
+def list_pretrained() -> list[str]:
+    """The ids in the shipped zoo manifest, sorted."""
+    return sorted(read_manifest())
+
+
+def _good_copy(path: Path, entry: dict[str, Any]) -> str | None:
+    """Why ``path`` is not the manifest's file (None when it is)."""
+    size = path.stat().st_size
+    if size != entry["size"]:
+        return f"size {size} bytes, the manifest says {entry['size']}"
+    digest = sha256_file(path)
+    if digest != entry["sha256"]:
+        return f"sha256 {digest} does not match the manifest ({entry['sha256']})"
+    return None
+
+
+def _verified_load(path: Path, entry: dict[str, Any], source: str) -> Policy | None:
+    from kcpo_gym.policies.checkpoint import load
+
+    if not path.is_file():
+        return None
+    why = _good_copy(path, entry)
+    if why is None:
+        return load(path)
+    warnings.warn(f"zoo: skipping the {source} copy {path}: {why}", RuntimeWarning,
+                  stacklevel=3)
+    return None
+
+
+def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = False,
+                    remote: str | None = None, progress: bool | None = None) -> Policy:
+    """The policy ``name`` trained on ``env_id`` by the default protocol, resolved as the module
+    docstring says. ``ZooError`` listing the sources tried when none has it."""
+    from kcpo_gym.data.download import fetch, remote_url
+    from kcpo_gym.data.registry import default_remote
+    from kcpo_gym.policies.checkpoint import load
+
+    entry_id = ZooEntry(name, canonical_env_id(env_id), int(horizon))
+    entry = read_manifest().get(entry_id.id)
+    tried = []
+    if entry is not None:
+        for source, folder in (("cache", cache_dir()), ("shipped", shipped_dir())):
+            policy = _verified_load(folder / entry["file"], entry, source)
+            if policy is not None:
+                return policy
+            tried.append(f"{source} {folder / entry['file']}")
+        remote = remote or default_remote()
+        if remote:
+            target = cache_dir() / entry["file"]
+            fetch(remote_url(remote, entry["file"]), target, sha256=entry["sha256"],
+                  size=entry["size"], progress=progress, desc=entry_id.id)
+            return load(target)
+        tried.append("remote (none: pass remote= or set $KCPO_GYM_REMOTE)")
+    trained = cache_dir() / "trained" / entry_id.file
+    if trained.is_file():
+        return load(trained)
+    tried.append(f"trained {trained}")
+    if train:
+        build([entry_id.id], progress=bool(progress))
+        return load(trained)
+    listed = "" if entry is not None else " (not in the zoo manifest)"
+    raise ZooError(f"pretrained policy {entry_id.id!r}{listed} not found; tried: "
+                   f"{'; '.join(tried)}; pass train=True to train it locally")
+
+
+# -- building ---------------------------------------------------------------------------------
+def _train(entry: ZooEntry, epochs: int, progress: bool) -> tuple[Policy, Any, list[dict]]:
+    from kcpo_gym.data import load as load_dataset
+    from kcpo_gym.policies.registry import make
+    from kcpo_gym.policies.training import fit
+
+    dataset = load_dataset(entry.dataset_id)
+    policy = make(entry.policy, entry.env_id, entry.horizon, seed=DEFAULT_SEED)
+    history = fit(policy, dataset, epochs=epochs, seed=DEFAULT_SEED, progress=progress)
+    return policy, dataset, history
+
+
+def _storage_dtype(policy: Policy, dataset: Any) -> tuple[str, float]:
+    """float16 when its plans stay within :data:`FLOAT16_TOLERANCE` of float32's on the test
+    splits, else float32; and that largest difference."""
+    from kcpo_gym.leaderboard.metrics import plan_split
+    from kcpo_gym.policies.checkpoint import load
+
+    with tempfile.TemporaryDirectory() as tmp:
+        half = load(policy.save(Path(tmp) / "half.safetensors", weights_dtype="float16"))
+    worst = max(float(np.max(np.abs(plan_split(half, dataset[s]) - plan_split(policy,
+                                                                                dataset[s]))))
+                for s in ("test", "test_ood"))
+    return ("float16" if worst <= FLOAT16_TOLERANCE else "float32"), worst
+
+
+def build(ids: Iterable[str], epochs: int = DEFAULT_EPOCHS,
+          publish: str | os.PathLike[str] | None = None, progress: bool = True,
+          ) -> dict[str, dict[str, Any]]:
+    """Train zoo ids by the default protocol and write their checkpoints.
+
+    Without ``publish`` each goes to the local cache (``$KCPO_GYM_HOME/zoo/trained/<file>``,
+    where :func:`load_pretrained` finds it); with ``publish=DIR`` to ``DIR/<file>``, and its
+    entry (size, sha256, dataset, metrics) is merged into ``DIR/manifest.json``. Returns the
+    entries built.
+    """
+    from kcpo_gym.leaderboard.metrics import imitation_metrics
+    from kcpo_gym.policies.registry import policy_class
+
+    entries = [parse_zoo_id(i) for i in ids]
+    for e in entries:
+        policy_class(e.policy)  # unknown names fail before any training
+    out_dir = Path(os.fspath(publish)) if publish is not None else cache_dir() / "trained"
+    built: dict[str, dict[str, Any]] = {}
+    for e in entries:
+        policy, dataset, history = _train(e, epochs, progress)
+        metrics = imitation_metrics(policy, dataset)
+        dtype, plan_diff = _storage_dtype(policy, dataset)
+        path = policy.save(out_dir / e.file, weights_dtype=dtype)
+        last = history[-1] if history else {}
+        built[e.id] = {
+            "file": e.file, "size": path.stat().st_size, "sha256": sha256_file(path),
+            "policy": e.policy, "env_id": e.env_id, "horizon": e.horizon, "seed": DEFAULT_SEED,
+            "epochs": epochs, "dataset_id": e.dataset_id,
+            "dataset_sha256": sha256_file(dataset.path), "weights_dtype": dtype,
+            "float16_plan_difference": plan_diff,
+            "metrics": {**metrics, "val_mse": last.get("val_mse"),
+                        "val_ood_mse": last.get("val_ood_mse"),
+                        "train_seconds": sum(h["seconds"] for h in history)},
+        }
+        if publish is not None:
+            _merge_manifest(out_dir / "manifest.json", {e.id: built[e.id]})
+    return built
+
+
+def _merge_manifest(path: Path, new: dict[str, dict[str, Any]]) -> None:
+    with file_lock(path):
+        entries = read_manifest(path)
+        entries.update(new)
+        write_json(path, {"format": FORMAT, "manifest_version": MANIFEST_VERSION,
+                          "policies": dict(sorted(entries.items()))})
+
+
+# -- any policy from a string -----------------------------------------------------------------
+def resolve(spec: str, env_id: str, seed: int = 0) -> BasePolicy:
+    """A policy from a name, for acting in ``env_id``: ``"controller"`` (the env's feedback
+    controller), ``"random"`` (seeded by ``seed``), ``"expert"`` (Box-DDP, T=10), a zoo name such
+    as ``"kcpo"`` (:func:`load_pretrained` at T=10), a zoo id (``"kcpo/pendulum-T20-v0"``), or a
+    checkpoint path. ``ValueError`` for anything else, or a checkpoint of an env whose state and
+    control dimensions differ."""
+    from kcpo_gym.policies.checkpoint import load
+    from kcpo_gym.policies.reference import ExpertPolicy, FeedbackController, RandomPolicy
+    from kcpo_gym.policies.registry import list_policies
+
+    env_id = canonical_env_id(env_id)
+    if spec == "controller":
+        return FeedbackController(env_id)
+    if spec == "random":
+        return RandomPolicy(env_id, seed)
+    if spec == "expert":
+        return ExpertPolicy(env_id)
+    if spec in list_policies():
+        return load_pretrained(spec, env_id)
+    if _ID.match(spec):
+        e = parse_zoo_id(spec)
+        if e.env_id != env_id:
+            raise ValueError(f"policy {spec!r} is for {e.env_id}, not {env_id}")
+        return load_pretrained(e.policy, e.env_id, e.horizon)
+    if Path(spec).is_file():
+        policy = load(spec)
+        mine, theirs = system(env_id), policy.system
+        if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
+                (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
+            raise ValueError(f"{spec}: a policy for {policy.env_id} (n={theirs.n_state}, "
+                             f"m={theirs.n_ctrl}) cannot act in {env_id} (n={mine.n_state}, "
+                             f"m={mine.n_ctrl})")
+        return policy
+    raise ValueError(f"policy {spec!r}: expected controller, random, expert, a zoo name "
+                     f"({', '.join(list_policies())}), a zoo id or a checkpoint file")
