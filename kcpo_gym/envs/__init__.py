@@ -32,6 +32,11 @@ ENV_MODULES: dict[str, tuple[str, str, str | None]] = {
     "KCPO/Reacher-v0": ("kcpo_gym.envs.reacher", "ReacherEnv", "ReacherVectorEnv"),
     "KCPO/DifferentialDrive-v0": ("kcpo_gym.envs.differential_drive", "DifferentialDriveEnv",
                                   "DifferentialDriveVectorEnv"),
+    "KCPO/ReacherMujoco-v0": ("kcpo_gym.envs.reacher_mujoco", "ReacherMujocoEnv",
+                              "ReacherMujocoVectorEnv"),
+    "KCPO/CartpoleSwingUpPymunk-v0": ("kcpo_gym.envs.cartpole_swingup_pymunk",
+                                      "CartpoleSwingUpPymunkEnv",
+                                      "CartpoleSwingUpPymunkVectorEnv"),
 }
 
 
