@@ -57,7 +57,7 @@ class _CartpoleRig:
         self.space = space = pymunk.Space()
         space.gravity = (0.0, -G)
         space.iterations = SOLVER_ITERATIONS
-        self.statics, carts, poles, self.constraints = [], [], [], []
+        self.statics, self.carts, poles, self.constraints = [], [], [], []
         for _ in range(size):
             static = pymunk.Body(body_type=pymunk.Body.STATIC)
             cart = pymunk.Body(M_CART, math.inf)  # the cart slides, never rotates
@@ -68,7 +68,7 @@ class _CartpoleRig:
             pivot = pymunk.PivotJoint(cart, pole, (0.0, 0.0), (0.0, -LENGTH))
             space.add(groove, pivot)
             self.statics.append(static)
-            carts.append(cart)
+            self.carts.append(cart)
             poles.append(pole)
             self.constraints += [groove, pivot]
         fields = batch.BodyFields
@@ -76,7 +76,7 @@ class _CartpoleRig:
         batch.get_space_bodies(space, fields.BODY_ID, ids)
         order = {int(i): row for row, i in
                  enumerate(np.frombuffer(ids.int_buf(), dtype=np.uintp).tolist())}
-        self.cart_rows = np.array([order[c.id] for c in carts])
+        self.cart_rows = np.array([order[c.id] for c in self.carts])
         self.pole_rows = np.array([order[p.id] for p in poles])
         self.fields = (fields.POSITION | fields.ANGLE | fields.VELOCITY
                        | fields.ANGULAR_VELOCITY)
@@ -120,9 +120,9 @@ class _CartpoleRig:
         rec[pr, w] = -thdot
         self.forces[cr, self.force_col] = force
 
-    def step(self, e: np.ndarray, force: np.ndarray) -> np.ndarray | None:
-        """One env step of K <= size cart-poles: e [K, 4] (x, ẋ, θ, θ̇), force [K] -> e' [K, 4];
-        None if the engine produced a non-finite value (the rig is then unusable)."""
+    def _run(self) -> np.ndarray | None:
+        """Step the space from the written states and forces; the body records ``[2 size, ·]``
+        after one env step, or None if a value became non-finite (the rig is then unusable)."""
         batch, space = self.batch, self.space
         # Zero the accumulated impulses of the joints: with max_force 0 one solver pass clamps
         # them to exactly 0 (the bodies it moves are overwritten below).
@@ -131,22 +131,56 @@ class _CartpoleRig:
         space.step(self.h)
         for con in self.constraints:
             con.max_force = math.inf
-        self._set(e, force)
         batch.set_space_bodies(space, self.fields, self.state_in)
-        force_field, force_in = self.force_field, self.force_in
-        for _ in range(SUBSTEPS):
-            batch.set_space_bodies(space, force_field, force_in)
-            space.step(self.h)
+        if self.size == 1:  # the same force, set directly (half the cost of a batch call)
+            cart, force = self.carts[0], (float(self.forces[self.cart_rows[0], self.force_col]),
+                                          0.0)
+            for _ in range(SUBSTEPS):
+                cart.force = force
+                space.step(self.h)
+        else:
+            force_field, force_in = self.force_field, self.force_in
+            for _ in range(SUBSTEPS):
+                batch.set_space_bodies(space, force_field, force_in)
+                space.step(self.h)
         self.state_out.clear()
         batch.get_space_bodies(space, self.fields, self.state_out)
         out = np.frombuffer(self.state_out.float_buf(), dtype=np.float64).reshape(
             self.records.shape)
-        if not np.isfinite(out).all():
+        return out if np.isfinite(out).all() else None
+
+    def step(self, e: np.ndarray, force: np.ndarray) -> np.ndarray | None:
+        """One env step of K <= size cart-poles: e [K, 4] (x, ẋ, θ, θ̇), force [K] -> e' [K, 4];
+        None if the engine produced a non-finite value."""
+        self._set(e, force)
+        out = self._run()
+        if out is None:
             return None
         K = e.shape[0]
         cart, pole = out[self.cart_rows[:K]], out[self.pole_rows[:K]]
         p, a, v, w = self.cols
         return np.stack([e[:, 0] + cart[:, p], cart[:, v], -pole[:, a], -pole[:, w]], axis=1)
+
+    def step_row(self, vel: float, th: float, thdot: float, force: float
+                 ) -> tuple[float, float, float, float] | None:
+        """:meth:`step` of one cart-pole on Python floats (row 0; the same arithmetic as
+        :meth:`_set`, without numpy's per-call cost): -> (Δx, ẋ', θ', θ̇') or None."""
+        rec = self.records
+        cr, pr = int(self.cart_rows[0]), int(self.pole_rows[0])
+        p, a, v, w = self.cols
+        s, c = float(np.sin(th)), float(np.cos(th))
+        rec[cr, v] = vel
+        rec[pr, a] = -th
+        rec[pr, p] = LENGTH * s
+        rec[pr, p + 1] = LENGTH * c
+        rec[pr, v] = vel + LENGTH * c * thdot
+        rec[pr, v + 1] = -LENGTH * s * thdot
+        rec[pr, w] = -thdot
+        self.forces[cr, self.force_col] = force
+        out = self._run()
+        if out is None:
+            return None
+        return (float(out[cr, p]), float(out[cr, v]), -float(out[pr, a]), -float(out[pr, w]))
 
 
 def _rig_size(k: int) -> int:
@@ -202,17 +236,18 @@ class PymunkCartpoleSystem(EngineSystem):
         return self._from_engine(self._engine_step(self._to_engine(x), u[:, 0]))
 
     def step_one(self, x: tuple[float, ...], u: Any) -> tuple[float, ...]:
-        """One step on Python floats, exactly :meth:`dynamics` of that row."""
-        x_arr = np.array([x], dtype=np.float64)
-        u_arr = np.array([u], dtype=np.float64)
+        """One step on Python floats, exactly :meth:`dynamics` of that row (same engine calls,
+        same arithmetic, numpy's trigonometric functions)."""
+        pos, vel, cos_th, sin_th, thdot = x
+        th = float(np.arctan2(sin_th, cos_th))
         with self._lock:
-            e = self._to_engine(x_arr)
-            result = self._scratch("rig1", lambda: _CartpoleRig(self.require_engine(), 1)
-                                   ).step(e, u_arr[:, 0])
+            rig = self._scratch("rig1", lambda: _CartpoleRig(self.require_engine(), 1))
+            result = rig.step_row(vel, th, thdot, float(u[0]))
             if result is None:
                 self._drop_scratch("rig1")
                 return (math.nan,) * 5
-        return tuple(self._from_engine(result)[0].tolist())
+        dx, vel_next, th_next, thdot_next = result
+        return (pos + dx, vel_next, float(np.cos(th_next)), float(np.sin(th_next)), thdot_next)
 
     def _jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Central differences through pymunk in engine coordinates (x, ẋ, θ, θ̇, u), mapped to

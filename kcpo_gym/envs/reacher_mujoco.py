@@ -59,6 +59,11 @@ class _MujocoScratch:
         d = mujoco.MjData(model)
         mujoco.mj_step(model, d, nstep=SUBSTEPS)
         self.step_time = float(d.time)
+        # ... and one that raised MuJoCo's bad-value warnings (checked on the single-step path,
+        # where a reset in the first substep would still end at step_time).
+        warning = mujoco.mjtWarning
+        self.bad_value_warnings = tuple(int(w) for w in (
+            warning.mjWARN_BADQPOS, warning.mjWARN_BADQVEL, warning.mjWARN_BADQACC))
 
     def step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x [K, 4], u [K, 2] -> x' [K, 4] by ``mujoco.rollout`` (NaN rows where it diverged)."""
@@ -74,12 +79,15 @@ class _MujocoScratch:
 
     def step_one(self, x: tuple[float, ...], u: Any) -> tuple[float, ...]:
         d = self.one_data
+        warnings = [d.warning[i] for i in self.bad_value_warnings]
+        for w in warnings:
+            w.number = 0
         d.time = 0.0
         d.qpos[:] = x[:2]
         d.qvel[:] = x[2:]
         d.ctrl[:] = u
         self.mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
-        if d.time != self.step_time:
+        if d.time != self.step_time or any(w.number for w in warnings):
             return (math.nan,) * 4
         return (*d.qpos.tolist(), *d.qvel.tolist())
 
