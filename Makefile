@@ -11,7 +11,7 @@ $(STAMP): setup.cfg pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: an unpinned torch requirement pulls a multi-GB CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[test,sb3,minari]'
+	$(BIN)/python -m pip install -q -e '.[test,sb3,minari,mujoco,pymunk]'
 	touch $(STAMP)
 
 venv: $(STAMP)
