@@ -391,6 +391,17 @@ def test_missing_engine_names_the_extra(env_id, engine, extra, monkeypatch):
             make()
 
 
+def test_too_old_engine_names_the_extra(monkeypatch):
+    import importlib.metadata
+
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version",
+                        lambda name: "7.3.1" if name == "pymunk" else real(name))
+    with pytest.raises(gym.error.DependencyNotInstalled,
+                       match=r"pymunk>=7\.4\.0, found 7\.3\.1: pip install \"kcpo-gym\[pymunk\]"):
+        gym.make(PYMUNK)
+
+
 def test_kcpo_gym_imports_without_the_engines():
     code = textwrap.dedent(f"""
         import sys

@@ -292,7 +292,7 @@ SYSTEM = PymunkCartpoleSystem(
     bounds_ood_values=ANALYTIC.bounds_ood_values, sampler=ANALYTIC.sampler,
     unit_pairs=ANALYTIC.unit_pairs, feedback_law=ANALYTIC.feedback_law,
     expert_tol=ANALYTIC.expert_tol, expert_max_iter=ANALYTIC.expert_max_iter,
-    engine="pymunk", engine_min_version="7.4", extra="pymunk", substeps=SUBSTEPS,
+    engine="pymunk", engine_min_version="7.4.0", extra="pymunk", substeps=SUBSTEPS,
 )
 
 

@@ -35,13 +35,23 @@ from kcpo_gym.envs.system import ControlSystem
 __all__ = ["EngineSystem"]
 
 
+def _version_tuple(version: str) -> tuple[int, ...]:
+    """``"3.1.6"`` -> (3, 1, 6); stops at the first non-numeric part (``"7.4.0rc1"`` -> (7, 4))."""
+    parts = []
+    for p in version.split("."):
+        if not p.isdigit():
+            break
+        parts.append(int(p))
+    return tuple(parts)
+
+
 @dataclass(frozen=True, eq=False)
 class EngineSystem(ControlSystem):
     """A :class:`ControlSystem` stepped by a physics engine (see the module docstring).
 
     Attributes:
         engine: the engine's importable module (``"mujoco"``, ``"pymunk"``).
-        engine_min_version: the lowest supported engine version, ``"major.minor"``.
+        engine_min_version: the lowest supported engine version (``"3.1.6"``).
         extra: the pip extra of kcpo-gym that installs it (``pip install "kcpo-gym[extra]"``).
         substeps: engine steps per env step (each of ``dt / substeps`` seconds).
     """
@@ -68,8 +78,8 @@ class EngineSystem(ControlSystem):
             version = importlib.metadata.version(self.engine)
         except importlib.metadata.PackageNotFoundError:
             version = str(getattr(module, "__version__", getattr(module, "version", "0")))
-        have = tuple(int(p) for p in version.split(".")[:2] if p.isdigit())
-        want = tuple(int(p) for p in self.engine_min_version.split("."))
+        have = _version_tuple(version)
+        want = _version_tuple(self.engine_min_version)
         if have < want:
             raise gym.error.DependencyNotInstalled(
                 f"{self.env_id} needs {self.engine}>={self.engine_min_version}, found "

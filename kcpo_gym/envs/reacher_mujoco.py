@@ -153,7 +153,7 @@ SYSTEM = MujocoReacherSystem(
     ctrl_penalty=1e-3, bounds_in_dist_values=(-4.0, 4.0), bounds_ood_values=(-2.0, 2.0),
     sampler=sample_reacher_states, goal_conditioned=True, feedback_law=reacher_mujoco_feedback,
     expert_tol=1e-3, expert_max_iter=500,
-    engine="mujoco", engine_min_version="3.1", extra="mujoco", substeps=SUBSTEPS,
+    engine="mujoco", engine_min_version="3.1.6", extra="mujoco", substeps=SUBSTEPS,
 )
 
 
