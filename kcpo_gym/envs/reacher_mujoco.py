@@ -185,7 +185,7 @@ class ReacherMujocoEnv(ReacherEnv):
     data) gives a NaN state: the episode terminates (``info["diverged"]``).
 
     ## Action Space
-    ``Box(lo, hi, (2,), float32)``: joint torques (τ₁, τ₂) in N·m; default box (−2, 2).
+    ``Box(lo, hi, (2,), float32)``: joint torques (τ₁, τ₂) in N·m; default box (−4, 4).
 
     ## Observation Space
     ``Dict(state=Box(4), u_lower=Box(2), u_upper=Box(2), goal=Box(4))``: state (θ₁, θ₂, θ̇₁, θ̇₂),
@@ -202,7 +202,9 @@ class ReacherMujocoEnv(ReacherEnv):
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
 
     ## Bounds
-    In-distribution (−2, 2) N·m, out-of-distribution (−1, 1) N·m, per joint.
+    In-distribution (−4, 4) N·m, out-of-distribution (−2, 2) N·m, per joint: the Box-DDP expert
+    (T = 10) has 52% of its controls at a bound with the in-distribution box and 70% with the
+    out-of-distribution one (test splits of ``reacher-mujoco/boxddp-T10-v0``).
 
     ## Arguments
     See :class:`~kcpo_gym.envs.base.BoxConstrainedEnv`: ``u_bounds``, ``u_bounds_sampler``,
