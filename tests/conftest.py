@@ -14,9 +14,10 @@ DATA_ID = "pendulum/boxddp-T10-v0"
 def isolated_data(tmp_path, monkeypatch):
     """Isolated dataset locations: a shipped dir holding only a manifest with one synthetic
     published entry (``DATA_ID``), a remote dir holding its file, and an empty home/cache."""
+    from data_support import make_published_dataset, manifest_with
+
     from kcpo_gym.data import registry as reg
     from kcpo_gym.data.manifest import write_manifest
-    from kcpo_gym.data.testing import make_published_dataset, manifest_with
 
     remote = tmp_path / "remote"
     remote.mkdir()

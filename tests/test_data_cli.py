@@ -5,21 +5,23 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
-
-import kcpo_gym.data as kd
-from kcpo_gym.data import cli
-from kcpo_gym.data import registry as reg
-from kcpo_gym.data.manifest import write_manifest
-from kcpo_gym.data.testing import (
+from data_support import (
     ServerFaults,
     manifest_with,
     serve_directory,
     synthetic_metadata,
     synthetic_splits,
 )
+
+import kcpo_gym.data as kd
+from kcpo_gym.core.cli import run
+from kcpo_gym.data import cli
+from kcpo_gym.data import registry as reg
+from kcpo_gym.data.manifest import write_manifest
 from kcpo_gym.data.verify import PLAN_ATOL, compare_datasets, regenerate_and_compare
 
 ID = "pendulum/boxddp-T10-v0"
@@ -28,12 +30,12 @@ ID = "pendulum/boxddp-T10-v0"
 @pytest.fixture
 def env(isolated_data, monkeypatch):
     # no generator unless a test registers one (the real experts must not run here)
-    monkeypatch.setattr(reg, "GENERATOR_MODULE", "_kcpo_no_such_pkg_.generation")
+    monkeypatch.setattr(reg, "_entry_points", lambda group: ())
     return isolated_data
 
 
 def _gen(seed=1, perturb=0.0):
-    def gen(dataset_id, path):
+    def gen(dataset_id, path, *, progress=None):
         splits = synthetic_splits(seed=seed)
         splits["train"]["x"][:, 1:] += perturb
         kd.write_dataset(path, splits, synthetic_metadata(dataset_id))
@@ -42,10 +44,11 @@ def _gen(seed=1, perturb=0.0):
     return gen
 
 
-def _one_line_error(err: str, command: str) -> None:
+def _one_line_error(err: str, command: str = "") -> None:
+    """The core.cli convention: one line ``kcpo-gym: error: <message>``, no traceback."""
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith(f"kcpo-gym datasets {command}: error: "), err
+    assert lines[0].startswith("kcpo-gym: error: "), err
     assert "Traceback" not in err
 
 
@@ -188,21 +191,68 @@ def test_add_subparsers_and_register_command(env, capsys, monkeypatch):
     def configure(p):
         p.add_argument("dataset_id")
 
-    @cli.command
-    def run_generate(args):
+    def run_touch(args):
         seen.append(args.dataset_id)
         if args.dataset_id == "bad":
             raise ValueError("bad id")
+        if args.dataset_id == "corrupt":
+            raise kd.DatasetFormatError("some.h5: truncated")
         return 0
 
-    cli.register_command("generate", "run the expert", configure, run_generate)
+    cli.register_command("touch", "a test command", configure, run_touch)
     top = argparse.ArgumentParser(prog="kcpo-gym")
     sub = top.add_subparsers(dest="command")
     cli.add_subparsers(sub)
-    args = top.parse_args(["datasets", "generate", ID])
-    assert args.func(args) == 0 and seen == [ID]
-    args = top.parse_args(["datasets", "generate", "bad"])
-    assert args.func(args) == 2
-    _one_line_error(capsys.readouterr().err, "generate")
+    args = top.parse_args(["datasets", "touch", ID])
+    assert run(args.func, args) == 0 and seen == [ID]
+    args = top.parse_args(["datasets", "touch", "bad"])
+    assert run(args.func, args) == 2
+    _one_line_error(capsys.readouterr().err)
+    args = top.parse_args(["datasets", "touch", "corrupt"])
+    assert run(args.func, args) == 1  # a data error that means a failed check
+    _one_line_error(capsys.readouterr().err)
     args = top.parse_args(["datasets", "list"])
-    assert args.func(args) == 0
+    assert run(args.func, args) == 0
+
+
+def test_one_error_convention():
+    """The data CLI has no exit codes or error handling of its own: core.cli's, with the data
+    errors that mean a failed check registered there."""
+    from kcpo_gym.core import cli as core_cli
+
+    for name in ("EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "command"):
+        assert not hasattr(cli, name) or getattr(cli, name) is getattr(core_cli, name, None)
+    for exc in (kd.ChecksumError, kd.DatasetFormatError, kd.ManifestError, kd.DownloadError):
+        assert exc in core_cli._CHECK_ERRORS
+
+
+def test_generate_user_errors(env, capsys):
+    assert cli.main(["datasets", "generate"]) == 2
+    assert cli.main(["datasets", "generate", "pendulum/T10"]) == 2  # not an expert dataset id
+    assert cli.main(["datasets", "generate", "nope/boxddp-T10-v0"]) == 2  # unknown env
+    assert cli.main(["datasets", "generate", "pendulum/boxddp-T10-seed2-v0", "--seed", "3"]) == 2
+    assert cli.main(["datasets", "generate", "pendulum/boxddp-T10-v0"]) == 2  # no generator
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and all(line.startswith("kcpo-gym: error: ") for line in err), err
+    assert "seed 2" in err[3] and "entry point" in err[4]
+
+
+def test_generate_seed_writes_the_seed_id(env, tmp_path, capsys):
+    calls = []
+
+    def gen(dataset_id, path, *, progress=None):
+        calls.append((dataset_id, Path(path).name))
+        meta = synthetic_metadata(dataset_id, seed=kd.schema.parse_dataset_id(dataset_id).seed)
+        kd.write_dataset(path, synthetic_splits(), meta)
+        return path
+
+    kd.set_generator(gen)
+    out = tmp_path / "pub"
+    assert cli.main(["datasets", "generate", ID, "--seed", "3", "--publish", str(out),
+                     "--no-progress"]) == 0
+    assert calls == [("pendulum/boxddp-T10-seed3-v0", "pendulum_boxddp-T10-seed3-v0.h5")]
+    entry = kd.manifest.load_manifest(out / "manifest.json").get("pendulum/boxddp-T10-seed3-v0")
+    assert entry.seed == 3 and entry.file == "pendulum_boxddp-T10-seed3-v0.h5"
+    assert cli.main(["datasets", "generate", ID, "--seed", "0", "--no-progress"]) == 0
+    assert calls[-1] == (ID, "pendulum_boxddp-T10-v0.h5")
+    assert "pendulum/boxddp-T10-seed3-v0" in capsys.readouterr().out

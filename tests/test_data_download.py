@@ -9,17 +9,17 @@ import threading
 from pathlib import Path
 
 import pytest
-
-from kcpo_gym.data import ChecksumError, DownloadError, download, open_dataset
-from kcpo_gym.data import registry as reg
-from kcpo_gym.data.download import fetch, part_path, remote_url
-from kcpo_gym.data.manifest import write_manifest
-from kcpo_gym.data.testing import (
+from data_support import (
     ServerFaults,
     make_published_dataset,
     manifest_with,
     serve_directory,
 )
+
+from kcpo_gym.data import ChecksumError, DownloadError, download, open_dataset
+from kcpo_gym.data import registry as reg
+from kcpo_gym.data.download import fetch, part_path, remote_url
+from kcpo_gym.data.manifest import write_manifest
 
 SIZE = 300_000
 

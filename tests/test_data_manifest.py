@@ -7,18 +7,17 @@ import json
 from pathlib import Path
 
 import pytest
+from data_support import make_published_dataset, manifest_with
 
+from kcpo_gym.core.files import sha256_file
 from kcpo_gym.data.errors import ManifestError
 from kcpo_gym.data.manifest import (
     Manifest,
-    default_file_name,
     load_manifest,
     parse_manifest,
-    sha256_file,
     write_manifest,
 )
-from kcpo_gym.data.schema import FORMAT_VERSION
-from kcpo_gym.data.testing import make_published_dataset, manifest_with
+from kcpo_gym.data.schema import FORMAT_VERSION, dataset_file_name
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -97,7 +96,7 @@ def test_unknown_id_lists_known():
         (lambda e: e.__setitem__("splits", {"holdout": 3}), r"unknown split 'holdout'"),
         (lambda e: e["splits"].__setitem__("train", 0), r"splits\.train"),
         (lambda e: e["bounds"].pop("ood"), r"\.bounds"),
-        (lambda e: e["bounds"]["ood"].__setitem__("lower", [3.0]), r"bounds\.ood.*lower must be <"),
+        (lambda e: e["bounds"]["ood"].__setitem__("lower", [3.0]), r"bounds\.ood.*needs lo < hi"),
         (lambda e: e["bounds"]["ood"].__setitem__("lower", [-1.0, 0.0]), r"bounds\.ood"),
         (lambda e: e["bounds"]["in_dist"].__setitem__("upper", [float("nan")]), r"finite"),
         (lambda e: e.__setitem__("n_ctrl", 2), r"n_ctrl=2"),
@@ -140,7 +139,7 @@ def test_make_entry_and_write_manifest(tmp_path):
     path, entry = make_published_dataset(
         tmp_path, "reacher/boxddp-T10-v0", n_state=4, n_ctrl=2, goal=True
     )
-    assert path.name == default_file_name("reacher/boxddp-T10-v0") == "reacher_boxddp-T10-v0.h5"
+    assert path.name == dataset_file_name("reacher/boxddp-T10-v0") == "reacher_boxddp-T10-v0.h5"
     assert entry["sha256"] == sha256_file(path) and entry["size"] == path.stat().st_size
     assert entry["splits"] == {"train": 20, "val": 5, "test": 5, "val_ood": 5, "test_ood": 5}
     assert entry["bounds"] == {

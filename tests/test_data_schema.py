@@ -10,14 +10,23 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from data_support import synthetic_metadata, synthetic_splits
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import kcpo_gym.data.dataset as dataset_mod
 from kcpo_gym.data.dataset import Dataset, open_dataset, write_dataset
 from kcpo_gym.data.errors import DatasetFormatError
-from kcpo_gym.data.schema import FIELDS, FORMAT, FORMAT_VERSION, SPLITS
-from kcpo_gym.data.testing import synthetic_metadata, synthetic_splits
+from kcpo_gym.data.schema import (
+    FIELDS,
+    FORMAT,
+    FORMAT_VERSION,
+    SPLITS,
+    DatasetName,
+    dataset_file_name,
+    format_dataset_id,
+    parse_dataset_id,
+)
 
 
 def _write(tmp_path: Path, name: str = "d.h5", **kw) -> Path:
@@ -147,7 +156,8 @@ def test_summary(tmp_path):
 def test_round_trip_property(tmp_path, n, m, horizon, count, goal, seed):
     counts = {s: count for s in SPLITS}
     splits = synthetic_splits(n, m, horizon, counts=counts, goal=goal, seed=seed)
-    path = write_dataset(tmp_path / f"h{seed}.h5", splits, synthetic_metadata())
+    path = write_dataset(tmp_path / f"h{seed}.h5", splits,
+                         synthetic_metadata(f"synthetic/plans-T{horizon}-v0"))
     ds = open_dataset(path)
     for s in SPLITS:
         for k, v in splits[s].items():
@@ -185,7 +195,10 @@ def _bad(mutate, match, tmp_path, **kw):
             r"'iterations'.*integer",
         ),
         (lambda s, m: s["train"].__setitem__("u", s["train"]["u"] * 2.0), r"'u'.*outside"),
-        (lambda s, m: s["train"]["u_upper"].__setitem__(0, -3.0), r"u_lower must be < u_upper"),
+        (
+            lambda s, m: s["train"]["u_upper"].__setitem__(0, -3.0),
+            r"'train'.*u_lower/u_upper needs lo < hi",
+        ),
         (lambda s, m: s["train"]["x"].__setitem__((0, 0, 0), 9.0), r"x\[:, 0\] must equal x_init"),
         (lambda s, m: s["train"].__setitem__("extra", s["train"]["cost"]), r"unknown field.*extra"),
         (lambda s, m: s["train"].pop("cost"), r"'train'.*missing field.*cost"),
@@ -398,3 +411,77 @@ def test_bad_arrays_in_file_never_returned(tmp_path):
     u8[1, 2, 0] = 5.0  # outside the box
     _rewrite_field(p8, "train", "u", u8)
     _err(p8, "'train'", "'u'", "outside")
+
+
+# --------------------------------------------------------------------------------------------------
+# dataset ids
+
+
+def test_published_ids_keep_their_names():
+    assert format_dataset_id("pendulum", 10) == "pendulum/boxddp-T10-v0"
+    assert format_dataset_id("cartpole-swingup", 20, 0) == "cartpole-swingup/boxddp-T20-v0"
+    assert dataset_file_name("pendulum/boxddp-T10-v0") == "pendulum_boxddp-T10-v0.h5"
+    assert parse_dataset_id("differential-drive/boxddp-T20-v0") == DatasetName(
+        "differential-drive", "boxddp", 20, 0, 0)
+
+
+def test_other_seeds_get_their_own_id_and_file():
+    seeded = format_dataset_id("pendulum", 10, seed=3)
+    assert seeded == "pendulum/boxddp-T10-seed3-v0" != format_dataset_id("pendulum", 10)
+    assert dataset_file_name(seeded) == "pendulum_boxddp-T10-seed3-v0.h5"
+    assert parse_dataset_id(seeded).seed == 3
+
+
+@pytest.mark.parametrize("bad", [
+    "pendulum/boxddp-T10-seed0-v0",  # seed 0 has exactly one id: without the seed part
+    "pendulum/boxddp-T0-v0", "pendulum/boxddp-T010-v0", "pendulum/boxddp-T10",
+    "Pendulum/boxddp-T10-v0", "pendulum/box-ddp-T10-v0", "pendulum/boxddp-T10-seed-1-v0",
+    "pendulum", 3, None,
+])
+def test_parse_rejects_other_ids(bad):
+    with pytest.raises(ValueError, match="dataset_id"):
+        parse_dataset_id(bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(env=st.from_regex(r"[a-z0-9][a-z0-9-]{0,15}", fullmatch=True),
+       expert=st.from_regex(r"[a-z][a-z0-9]{0,8}", fullmatch=True),
+       horizon=st.integers(1, 10**4), seed=st.integers(0, 2**32), version=st.integers(0, 99))
+def test_id_round_trip_property(env, expert, horizon, seed, version):
+    dataset_id = format_dataset_id(env, horizon, seed, expert=expert, version=version)
+    assert parse_dataset_id(dataset_id) == DatasetName(env, expert, horizon, seed, version)
+
+
+def test_metadata_must_match_the_id(tmp_path):
+    splits = synthetic_splits(horizon=10)
+    with pytest.raises(ValueError, match="seed: 0 does not match dataset_id"):
+        write_dataset(tmp_path / "a.h5", splits, synthetic_metadata("pendulum/boxddp-T10-seed4-v0"))
+    with pytest.raises(ValueError, match="horizon: 10 does not match"):
+        write_dataset(tmp_path / "b.h5", splits, synthetic_metadata("pendulum/boxddp-T20-v0"))
+    path = write_dataset(tmp_path / "c.h5", splits,
+                         synthetic_metadata("pendulum/boxddp-T10-seed4-v0", seed=4))
+    assert open_dataset(path).metadata["seed"] == 4
+    assert not (tmp_path / "a.h5").exists() and not (tmp_path / "b.h5").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# arrays handed out
+
+
+def test_split_arrays_are_read_only(tmp_path):
+    path = _write(tmp_path, seed=4)
+    ds = open_dataset(path)
+    u = ds["train"]["u"]
+    before = u.copy()
+    assert not u.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        u[0, 0, 0] = 123.0
+    with pytest.raises(ValueError, match="read-only"):
+        ds["train"]["cost"] += 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        np.clip(ds["val"]["x"], 0, 1, out=ds["val"]["x"])
+    np.testing.assert_array_equal(ds["train"]["u"], before)  # the cached split is unchanged
+    np.testing.assert_array_equal(open_dataset(path)["train"]["u"], before)
+    assert all(not a.flags.writeable for split in ds.splits for a in ds[split].values())
+    copy = np.array(ds["train"]["u"])  # a copy is the caller's to edit
+    copy[0, 0, 0] = 1.0

@@ -1,14 +1,18 @@
-"""The shipped expert datasets: offline load, schema, bounds, true dynamics, OOD twins, quality."""
+"""The shipped expert datasets: offline load, schema, bounds, true dynamics, OOD twins, quality
+(labels against a tight re-solve, and against the exact box-LQ optimum for the linear reacher)."""
 
 import numpy as np
 import pytest
 import torch
 
 import kcpo_gym.data as kd
+from kcpo_gym.control import box_lq
 from kcpo_gym.envs import system
 from kcpo_gym.experts import BoxDDPExpert, default_dataset_ids
 
 IDS = default_dataset_ids()
+#: samples per split checked against the tight re-solve (keeps the test to seconds)
+RESOLVE_SAMPLES = 20
 
 
 @pytest.fixture(autouse=True)
@@ -27,7 +31,7 @@ def test_shipped_dataset(dataset_id):
     assert ds.source == "shipped"
     entry = kd.get_entry(dataset_id)
     assert ds.path.stat().st_size == entry.size
-    sys = system(ds.env_id)
+    env_system = system(ds.env_id)
     T = ds.horizon
     assert dataset_id.endswith(f"-T{T}-v0")
     assert ds.counts == {"train": 1000, "val": 100, "test": 100, "val_ood": 100, "test_ood": 100}
@@ -36,16 +40,17 @@ def test_shipped_dataset(dataset_id):
         assert s["converged_fraction"] >= 0.99, (split, s)
     for split in ds.splits:
         s = ds[split]
-        box = sys.bounds_ood if split.endswith("_ood") else sys.bounds_in_dist
+        box = env_system.bounds_ood if split.endswith("_ood") else env_system.bounds_in_dist
         assert (s["u_lower"] == box[0]).all() and (s["u_upper"] == box[1]).all()
         u, x = s["u"], s["x"]
         assert (u >= s["u_lower"][:, None]).all() and (u <= s["u_upper"][:, None]).all()
         np.testing.assert_array_equal(x[:, 0], s["x_init"])
         for t in range(T):
-            np.testing.assert_allclose(x[:, t + 1], sys.dynamics(x[:, t], u[:, t]), atol=1e-8)
+            np.testing.assert_allclose(x[:, t + 1], env_system.dynamics(x[:, t], u[:, t]),
+                                       atol=1e-8)
     for twin in ("val", "test"):
         np.testing.assert_array_equal(ds[twin]["x_init"], ds[f"{twin}_ood"]["x_init"])
-        if sys.goal_conditioned:
+        if env_system.goal_conditioned:
             np.testing.assert_array_equal(ds[twin]["goal"], ds[f"{twin}_ood"]["goal"])
     # the OOD box binds somewhere
     assert summary["test_ood"]["at_bound_fraction"] > 0
@@ -55,21 +60,22 @@ def test_shipped_dataset(dataset_id):
 def test_expert_cost_no_worse_than_zero_or_random_controls(dataset_id):
     ds = kd.load(dataset_id)
     expert = BoxDDPExpert(ds.env_id, horizon=ds.horizon)
-    sys = expert.system
+    env_system = expert.system
     rng = np.random.default_rng(0)
     for split in ("test", "test_ood"):
         s = ds[split]
-        x0 = torch.as_tensor(s["x_init"])
-        goal = torch.as_tensor(s["goal"]) if "goal" in s else None
+        x0 = torch.as_tensor(np.array(s["x_init"]))
+        goal = torch.as_tensor(np.array(s["goal"])) if "goal" in s else None
         lo, hi = s["u_lower"][:, None], s["u_upper"][:, None]
 
         def cost_of(u, x0=x0, goal=goal):
             xs = [x0]
             for t in range(ds.horizon):
-                xs.append(sys.dynamics(xs[-1], u[:, t]))
+                xs.append(env_system.dynamics(xs[-1], u[:, t]))
             return expert.plan_cost(torch.stack(xs, 1), u, goal).numpy()
 
-        np.testing.assert_allclose(cost_of(torch.as_tensor(s["u"])), s["cost"], rtol=1e-9)
+        label_u = torch.as_tensor(np.array(s["u"]))
+        np.testing.assert_allclose(cost_of(label_u), s["cost"], rtol=1e-9)
         zero = np.clip(np.zeros_like(s["u"]), lo, hi)
         assert (s["cost"] <= cost_of(torch.as_tensor(zero)) + 1e-6).all()
         for _ in range(10):
@@ -77,8 +83,62 @@ def test_expert_cost_no_worse_than_zero_or_random_controls(dataset_id):
             assert (s["cost"] <= cost_of(torch.as_tensor(rand)) + 1e-6).all()
 
 
+def _plan_inputs(s, samples):
+    """x0, lo, hi, goal (or None) of the first ``samples`` (copies: the split is read-only)."""
+    goal = np.array(s["goal"][:samples]) if "goal" in s else None
+    return (np.array(s["x_init"][:samples]), np.array(s["u_lower"][:samples]),
+            np.array(s["u_upper"][:samples]), goal)
+
+
+@pytest.mark.filterwarnings("ignore:box_ddp.*not certified:RuntimeWarning")
+@pytest.mark.parametrize("dataset_id", IDS)
+def test_labels_match_a_tight_re_solve(dataset_id):
+    """Box-DDP at tol 1e-9 (500 iterations), warm-started from each label, finds no plan
+    cheaper than the label by more than 1e-6 relative: the labels are (local) optima, not just
+    better than zero or random controls. (At 1e-9 many elements cannot be certified in float64;
+    they keep their cheapest plan, which is what is compared.)"""
+    ds = kd.load(dataset_id)
+    params = ds.metadata["expert"]["parameters"]
+    assert params["tol"] == system(ds.env_id).expert_tol
+    tight = BoxDDPExpert(ds.env_id, horizon=ds.horizon, tol=1e-9, max_iter=500)
+    for split in ("test", "test_ood"):
+        s = ds[split]
+        sol = tight.plan(*_plan_inputs(s, RESOLVE_SAMPLES),
+                         u_init=np.array(s["u"][:RESOLVE_SAMPLES]))
+        best = sol.cost.numpy()
+        label = s["cost"][:RESOLVE_SAMPLES]
+        assert (best <= label + 1e-12 * (1 + np.abs(label))).all()  # it keeps its best plan
+        gap = (label - best) / (1.0 + np.abs(best))
+        assert gap.max() <= 1e-6, (split, float(gap.max()))
+
+
+@pytest.mark.parametrize("dataset_id", [i for i in IDS if i.startswith("reacher/")])
+def test_reacher_labels_are_the_exact_box_lq_optimum(dataset_id):
+    """The reacher is linear with a quadratic cost: its plans are a convex box QP, solved exactly
+    by box_lq. The labels reach that global optimum's cost within 1e-6 relative."""
+    ds = kd.load(dataset_id)
+    env_system = system(ds.env_id)
+    expert = BoxDDPExpert(ds.env_id, horizon=ds.horizon)
+    n, m = env_system.n_state, env_system.n_ctrl
+    zero_x, zero_u = torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, m, dtype=torch.float64)
+    jacobian = torch.autograd.functional.jacobian
+    A = jacobian(lambda x: env_system.dynamics(x, zero_u), zero_x)[0, :, 0]  # [n, n]
+    B = jacobian(lambda u: env_system.dynamics(zero_x, u), zero_u)[0, :, 0]  # [n, m]
+    for split in ("test", "test_ood"):
+        s = ds[split]
+        x0, lo, hi, goal = (torch.as_tensor(a) for a in _plan_inputs(s, None))
+        C, c = env_system.quadratic_cost_terms(goal)
+        qp = box_lq(x0, A, B, C, c, lo, hi, C_final=C[:n, :n], c_final=c[:, :n],
+                    horizon=ds.horizon)
+        assert qp.converged.all()
+        best = expert.plan_cost(qp.x, qp.u, goal).numpy()
+        label = s["cost"]
+        gap = (label - best) / (1.0 + np.abs(best))
+        assert gap.max() <= 1e-6 and gap.min() >= -1e-9, (split, float(gap.max()))
+
+
 def test_published_file_downloads_from_local_http_remote_and_verifies(tmp_path, monkeypatch):
-    from kcpo_gym.data.testing import ServerFaults, serve_directory
+    from data_support import ServerFaults, serve_directory
 
     dataset_id = "cartpole-swingup/boxddp-T10-v0"
     shipped = kd.load(dataset_id).path

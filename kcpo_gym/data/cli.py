@@ -1,34 +1,36 @@
-"""``kcpo-gym datasets ...``: list, download and verify expert datasets.
+"""``kcpo-gym datasets ...``: list, download, verify, generate and export expert datasets.
 
-The top-level ``kcpo-gym`` parser calls :func:`add_subparsers` with its subparsers action and then
-dispatches with ``return args.func(args)``; each command's ``run_*`` function returns the exit code:
-0 success, 1 a failed check or transfer (bad checksum, bad format, network), 2 a user error (unknown
-id, missing file, no remote configured). Errors are one line on stderr, never a traceback.
+The top-level ``kcpo-gym`` parser calls :func:`add_subparsers` with its subparsers action and runs
+``args.func`` through :func:`kcpo_gym.core.cli.run`, the one error convention: exit 0 on success,
+1 for a failed check or transfer (bad checksum, bad format, network: the data errors are registered
+with :func:`kcpo_gym.core.cli.add_check_errors` when this module is imported), 2 for a user error
+(unknown id, missing file, no remote configured, no generator installed); errors are one line on
+stderr, never a traceback.
 
-Adding a command (e.g. ``datasets generate`` or ``export-minari``) takes a few lines: write
-``configure(parser)`` (adds its arguments) and ``run(args) -> int`` (import heavy modules inside
-``run``; decorate it with :func:`command` for the error handling), then either add a
+Adding a command takes a few lines: write ``configure(parser)`` (adds its arguments) and
+``run(args) -> int`` (import heavy modules inside ``run``; raise
+:class:`~kcpo_gym.core.cli.UserError` or ``ValueError`` for bad input), then either add a
 :class:`Command` to :data:`COMMANDS` here or call :func:`register_command` before
-:func:`add_subparsers` runs::
+:func:`add_subparsers` runs.
 
-    @command
-    def run_generate(args): ...
-        return 0
-    register_command("generate", "run the expert, write a dataset", configure_gen, run_generate)
-
-``python -m kcpo_gym.data.cli datasets list`` runs these commands without the top-level CLI.
+The commands that run an expert (``generate``, ``verify``'s regeneration, ``export-minari``) get it
+from the registry's entry points (:mod:`kcpo_gym.data.registry`), never by importing the packages
+that provide it. ``python -m kcpo_gym.data.cli datasets list`` runs these commands without the
+top-level CLI.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from kcpo_gym.core.cli import EXIT_FAILED, EXIT_OK, UserError, add_check_errors, run
 
 from .errors import (
     ChecksumError,
@@ -41,7 +43,6 @@ from .errors import (
 __all__ = [
     "Command",
     "COMMANDS",
-    "command",
     "register_command",
     "add_subparsers",
     "build_parser",
@@ -49,11 +50,13 @@ __all__ = [
     "run_list",
     "run_download",
     "run_verify",
+    "run_generate",
+    "run_export_minari",
 ]
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+add_check_errors(ChecksumError, DatasetFormatError, ManifestError, DownloadError)
 
-RunFn = Callable[[argparse.Namespace], int]
+RunFn = Callable[[argparse.Namespace], "int | None"]
 
 
 @dataclass(frozen=True)
@@ -66,30 +69,9 @@ class Command:
     run: RunFn
 
 
-def _error(args: argparse.Namespace, exc: BaseException) -> None:
-    name = getattr(args, "datasets_command", None) or "datasets"
-    msg = " ".join(str(exc).split()) or type(exc).__name__
-    print(f"kcpo-gym datasets {name}: error: {msg}", file=sys.stderr)
-
-
-def command(fn: RunFn) -> RunFn:
-    """Wrap a ``run(args) -> int`` with the exit-code convention and one-line error messages."""
-
-    @functools.wraps(fn)
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return int(fn(args))
-        except KeyboardInterrupt:
-            print("interrupted", file=sys.stderr)
-            return 130
-        except (ChecksumError, DatasetFormatError, ManifestError, DownloadError) as exc:
-            _error(args, exc)
-            return EXIT_FAILED
-        except (ValueError, FileNotFoundError, GeneratorUnavailableError) as exc:
-            _error(args, exc)
-            return EXIT_USAGE
-
-    return run
+def _progress(args: argparse.Namespace) -> bool | None:
+    """``--no-progress`` -> False; otherwise None (a bar on a terminal)."""
+    return False if getattr(args, "no_progress", False) else None
 
 
 def _human_size(n: int | None) -> str:
@@ -116,12 +98,12 @@ def _availability(dataset_id: str) -> str:
 
     entry = get_entry(dataset_id)
     for source, path in local_copies(dataset_id):
-        if path.is_file() and check_copy(path, entry, checksum=source != "generated") is None:
+        checked = entry if source != "generated" else None
+        if path.is_file() and check_copy(path, dataset_id, checked) is None:
             return {"cache": "cached", "shipped": "shipped", "generated": "generated"}[source]
     return "remote" if entry.published else "not published"
 
 
-@command
 def run_list(args: argparse.Namespace) -> int:
     """Print the datasets of the manifest (id, env, horizon, split sizes, file size, where it
     is)."""
@@ -174,7 +156,6 @@ def _configure_download(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-@command
 def run_download(args: argparse.Namespace) -> int:
     """Download dataset(s) into the cache, verified by sha256; print each path."""
     from .registry import download, get_entry
@@ -186,7 +167,7 @@ def run_download(args: argparse.Namespace) -> int:
             dataset_id,
             remote=args.remote,
             force=args.force,
-            progress=False if args.no_progress else None,
+            progress=_progress(args),
         )
         print(path)
     return EXIT_OK
@@ -216,6 +197,7 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
         help="only check format and sha256",
     )
     p.set_defaults(regenerate="auto")
+    p.add_argument("--no-progress", action="store_true", help="hide the regeneration's progress")
 
 
 def _print_report(label: str, report: object) -> None:
@@ -225,12 +207,12 @@ def _print_report(label: str, report: object) -> None:
         print(f"{label}: FAILED {line}")
 
 
-@command
 def run_verify(args: argparse.Namespace) -> int:
     """Verify a dataset file or the local copies of an id: format, sha256, and (when a generator is
     available, or with ``--regenerate``) regeneration within the tolerances of
     :mod:`kcpo_gym.data.verify`."""
-    from .registry import get_entry, get_generator, local_copies
+    from .dataset import open_dataset
+    from .registry import dataset_file, get_generator, local_copies
     from .verify import regenerate_and_compare, verify_file
 
     target = args.target
@@ -242,14 +224,15 @@ def run_verify(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"{path}: no such file")
         files.append((str(path), path, True))
     else:
-        get_entry(target)
+        dataset_file(target)  # unknown ids fail here
         for source, path in local_copies(target):
             if path.is_file():
                 files.append((f"{source} {path}", path, source != "generated"))
         if not files:
             raise FileNotFoundError(
                 f"no local copy of {target!r} to verify; download it first "
-                f"(kcpo-gym datasets download {target})"
+                f"(kcpo-gym datasets download {target}) or generate it "
+                f"(kcpo-gym datasets generate {target})"
             )
     failed = False
     first_good: Path | None = None
@@ -260,14 +243,16 @@ def run_verify(args: argparse.Namespace) -> int:
         if report.ok and first_good is None:
             first_good = path
     if args.regenerate != "never" and first_good is not None:
+        with open_dataset(first_good) as ds:
+            dataset_id = ds.dataset_id
         try:
-            get_generator()
+            get_generator(dataset_id)
         except GeneratorUnavailableError as exc:
             if args.regenerate == "always":
-                raise
+                raise UserError(str(exc)) from None
             print(f"regenerate: skipped ({exc})")
         else:
-            cmp = regenerate_and_compare(first_good)
+            cmp = regenerate_and_compare(first_good, progress=_progress(args))
             worst = max(cmp.max_abs_diff.values(), default=0.0)
             if cmp.ok:
                 print(
@@ -287,41 +272,78 @@ def run_verify(args: argparse.Namespace) -> int:
 
 def _configure_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("ids", nargs="*", metavar="ID",
-                   help="dataset id(s), e.g. pendulum/boxddp-T10-v0 (other horizons: -T20-)")
+                   help="dataset id(s), e.g. pendulum/boxddp-T10-v0 (any horizon: -T<T>-; "
+                        "another seed: -T<T>-seed<k>-v0)")
     p.add_argument("--all", action="store_true",
-                   help="every default id (the four envs at T=10 and T=20)")
+                   help="every default id (each env at T=10 and T=20, seed 0)")
     p.add_argument("--publish", metavar="DIR", default=None,
                    help="write into DIR and add/refresh the entries of DIR/manifest.json "
                         "(maintainers: DIR=datasets); default: the cache's generated/ folder")
-    p.add_argument("--seed", type=int, default=0, help="protocol seed (default 0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="protocol seed k: generates the seed-k id of each ID "
+                        "(<env>/boxddp-T<T>-seed<k>-v0; k=0 is the plain id)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
-@command
-def run_generate(args: argparse.Namespace) -> int:
-    """Run the Box-DDP expert by the SPEC protocol and write the dataset(s); resumable."""
-    import time
+def _with_seed(dataset_id: str, seed: int | None) -> str:
+    """``dataset_id`` with its seed set to ``seed`` (``None``: as given); checks the id."""
+    from kcpo_gym.envs import canonical_env_id
 
-    from kcpo_gym.experts.generation import (
-        default_dataset_ids,
-        generate_dataset,
-        parse_dataset_id,
+    from .schema import format_dataset_id, parse_dataset_id
+
+    name = parse_dataset_id(dataset_id)
+    canonical_env_id(name.env)  # unknown envs fail before any work
+    if seed is None:
+        return dataset_id
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}")
+    if name.seed not in (0, seed):
+        raise UserError(f"{dataset_id!r} names seed {name.seed}, but --seed is {seed}")
+    return format_dataset_id(name.env, name.horizon, seed, expert=name.expert,
+                             version=name.version)
+
+
+def _publish(out_dir: Path, path: Path, dataset_id: str, summary: dict) -> None:
+    """Add or refresh the entry of ``path`` in ``out_dir/manifest.json`` (locked read-modify-
+    write, atomic)."""
+    from kcpo_gym.core.files import file_lock
+
+    from .manifest import (
+        MANIFEST_FORMAT,
+        MANIFEST_VERSION,
+        load_manifest,
+        make_entry,
+        write_manifest,
     )
 
+    manifest_file = out_dir / "manifest.json"
+    key, entry = make_entry(path, stats=summary, description=f"Box-DDP expert plans, {dataset_id}")
+    with file_lock(manifest_file):
+        data = (load_manifest(manifest_file).to_json() if manifest_file.exists() else
+                {"format": MANIFEST_FORMAT, "manifest_version": MANIFEST_VERSION, "datasets": {}})
+        data["datasets"][key] = entry
+        write_manifest(manifest_file, data)
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    """Run each id's generator (the Box-DDP expert by the default protocol) and write the
+    dataset(s); resumable. Prints path, size, time and the smallest converged fraction."""
     from .dataset import open_dataset
-    from .manifest import default_file_name, load_manifest, make_entry, write_manifest
-    from .registry import generated_dir
+    from .registry import default_dataset_ids, generate, generated_dir
+    from .schema import dataset_file_name
 
     ids = list(args.ids) + (default_dataset_ids() if args.all else [])
     if not ids:
-        raise ValueError("name at least one dataset id, or --all")
-    for dataset_id in ids:
-        parse_dataset_id(dataset_id)  # bad ids fail before any work
+        raise UserError("name at least one dataset id, or --all")
+    ids = list(dict.fromkeys(_with_seed(i, args.seed) for i in ids))  # bad ids fail first
     out_dir = Path(args.publish) if args.publish else generated_dir()
-    for dataset_id in dict.fromkeys(ids):
+    for dataset_id in ids:
         start = time.perf_counter()
-        path = generate_dataset(dataset_id, out_dir / default_file_name(dataset_id),
-                                seed=args.seed, progress=not args.no_progress)
+        try:
+            path = generate(dataset_id, out_dir / dataset_file_name(dataset_id),
+                            progress=_progress(args))
+        except GeneratorUnavailableError as exc:
+            raise UserError(str(exc)) from None
         took = time.perf_counter() - start
         with open_dataset(path) as ds:
             summary = ds.summary()
@@ -329,13 +351,7 @@ def run_generate(args: argparse.Namespace) -> int:
         print(f"{dataset_id}: {path} ({path.stat().st_size / 1024:.0f} KiB, {took:.1f} s, "
               f"min converged fraction {conv:.3f})")
         if args.publish:
-            manifest_file = out_dir / "manifest.json"
-            data = (load_manifest(manifest_file).to_json() if manifest_file.exists()
-                    else {"format": "kcpo-gym-manifest", "manifest_version": 1, "datasets": {}})
-            key, entry = make_entry(path, stats=summary,
-                                    description=f"Box-DDP expert plans, {dataset_id}")
-            data["datasets"][key] = entry
-            write_manifest(manifest_file, data)
+            _publish(out_dir, path, dataset_id, summary)
     return EXIT_OK
 
 
@@ -356,24 +372,28 @@ def _configure_export_minari(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-@command
 def run_export_minari(args: argparse.Namespace) -> int:
-    """Closed-loop expert episodes as a Minari dataset (``minari.load_dataset`` opens it)."""
+    """Closed-loop episodes of the dataset's own expert (with its horizon, tolerance and
+    iteration cap) as a Minari dataset (``minari.load_dataset`` opens it)."""
     try:
         import minari  # noqa: F401
     except ModuleNotFoundError:
-        raise ValueError("Minari is not installed: pip install 'kcpo-gym[minari]'") from None
+        raise UserError("Minari is not installed: pip install 'kcpo-gym[minari]'") from None
     from .dataset import open_dataset
     from .minari_export import export_minari
-    from .registry import load
+    from .registry import expert_policy, load
 
     if args.episodes < 1 or (args.steps is not None and args.steps < 1):
-        raise ValueError("--episodes and --steps must be >= 1")
-    ds = (open_dataset(args.target) if os.path.exists(args.target) else load(args.target))
+        raise UserError("--episodes and --steps must be >= 1")
+    ds = open_dataset(args.target) if os.path.exists(args.target) else load(args.target)
     with ds:
-        out = export_minari(ds, args.minari_id, splits=args.splits, episodes=args.episodes,
-                            max_episode_steps=args.steps, overwrite=args.force,
-                            progress=not args.no_progress)
+        try:
+            policy = expert_policy(ds)
+        except GeneratorUnavailableError as exc:
+            raise UserError(str(exc)) from None
+        out = export_minari(ds, policy, args.minari_id, splits=args.splits,
+                            episodes=args.episodes, max_episode_steps=args.steps,
+                            overwrite=args.force, progress=not args.no_progress)
     print(f"{out.spec.dataset_id}: {out.total_episodes} episodes, {out.total_steps} steps "
           f"(minari.load_dataset({out.spec.dataset_id!r}))")
     return EXIT_OK
@@ -426,8 +446,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     """
     parser = subparsers.add_parser(
         "datasets",
-        help="expert datasets: list, download, verify",
-        description="Expert datasets: list, download (verified by sha256), verify.",
+        help="expert datasets: list, download, verify, generate, export",
+        description="Expert datasets: list, download (verified by sha256), verify, generate, "
+                    "export to Minari.",
     )
     sub = parser.add_subparsers(dest="datasets_command", metavar="COMMAND")
     sub.required = True
@@ -448,13 +469,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` (e.g. ``["datasets", "list"]``) and run the command; returns the exit code."""
+    """Parse ``argv`` (e.g. ``["datasets", "list"]``) and run the command with
+    :func:`kcpo_gym.core.cli.run`; returns the exit code."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0)
-    return int(args.func(args))
+    return run(args.func, args)
 
 
 if __name__ == "__main__":

@@ -1,31 +1,33 @@
 """Reading and writing kcpo-gym dataset files (the HDF5 schema of :mod:`kcpo_gym.data.schema`).
 
-``write_dataset(path, splits, metadata)`` validates the arrays, writes them to a temporary file in
-the target directory and renames it into place (``os.replace``), so a failed or killed write never
-leaves a file under the final name and never damages an existing one. The content is deterministic:
-the same arrays and metadata (including ``created``) give a byte-identical file.
+``write_dataset(path, splits, metadata)`` validates the arrays and writes them through
+:func:`kcpo_gym.core.files.atomic_path` (a unique temporary file beside the target, fsynced, then
+renamed; removed on failure), so a failed or killed write never leaves a file under the final name
+and never damages an existing one, and two writers never share a temporary file. The content is
+deterministic: the same arrays and metadata (including ``created``) give a byte-identical file.
 
 ``open_dataset(path)`` verifies the file before returning anything: that it is HDF5, not truncated,
 has the kcpo-gym layout, a ``format_version`` this reader supports, and arrays whose shapes and
 dtypes match the schema. A split's arrays are read on first access and validated again (finite
 values, bounds), and HDF5's Fletcher-32 checksums catch corrupted bytes; every failure is a
 :class:`DatasetFormatError` whose message names the file and what is wrong. A bad array is never
-returned.
+returned. The arrays handed out are read-only (``flags.writeable`` is false), so an in-place edit
+cannot change what later reads of the same :class:`Dataset` see.
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import errno
 import os
 import re
-import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from kcpo_gym.core.files import atomic_path
 
 from .errors import DatasetFormatError
 from .schema import (
@@ -142,23 +144,6 @@ def _write_split(f: Any, name: str, arrays: Mapping[str, np.ndarray]) -> None:
         )
 
 
-def _fsync_dir(directory: Path) -> None:
-    if os.name != "posix":
-        return
-    with contextlib.suppress(OSError):
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def write_dataset(
     path: str | os.PathLike[str],
     splits: Mapping[str, Mapping[str, Any]],
@@ -198,24 +183,11 @@ def write_dataset(
         raise IsADirectoryError(
             errno.EISDIR, "cannot write a dataset over a directory", str(target)
         )
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        with h5py.File(tmp, "w", libver=_LIBVER, track_order=False) as f:
-            _write_attrs(f, meta)
-            for name, split_arrays in arrays.items():
-                _write_split(f, name, split_arrays)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a dataset is an ordinary file
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(target.parent)
+    with atomic_path(target) as tmp, h5py.File(tmp, "w", libver=_LIBVER,
+                                                track_order=False) as f:
+        _write_attrs(f, meta)
+        for name, split_arrays in arrays.items():
+            _write_split(f, name, split_arrays)
     return target
 
 
@@ -365,12 +337,22 @@ def _open_h5(path: Path) -> Any:
         ) from None
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
 class Split(Mapping[str, np.ndarray]):
-    """One split of a dataset: a read-only mapping ``field -> numpy array`` (validated)."""
+    """One split of a dataset: a read-only mapping ``field -> numpy array`` (validated).
+
+    The arrays are read-only views (``flags.writeable`` false): copy one (``np.array(a)``) to
+    modify it.
+    """
 
     def __init__(self, name: str, arrays: Mapping[str, np.ndarray]):
         self.name = name
-        self._arrays = dict(arrays)
+        self._arrays = {field: _read_only(np.asarray(a)) for field, a in arrays.items()}
 
     def __getitem__(self, field: str) -> np.ndarray:
         try:

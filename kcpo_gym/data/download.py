@@ -2,9 +2,10 @@
 
 :func:`fetch` copies one URL (``http://``, ``https://`` or ``file://``) to a destination path:
 
-* the bytes go to ``<dest>.part`` in the destination's directory; the final name is only ever
-  created by ``os.replace`` after the size and sha256 match, so no partial or corrupt file appears
-  under it;
+* the bytes go to ``<dest>.part`` in the destination's directory (fsynced after every attempt);
+  the final name is only ever created by :func:`kcpo_gym.core.files.commit` (fsync, rename, fsync
+  of the directory) after the size and sha256 match, so no partial or corrupt file appears under
+  it;
 * an interrupted transfer (connection dropped, timeout, short body, HTTP 5xx) is retried up to
   ``retries`` times; each retry resumes with an HTTP ``Range`` request from the bytes already in the
   ``.part`` file when the server answers ``206 Partial Content``, and restarts from zero when it
@@ -12,15 +13,15 @@
   is resumed the same way;
 * a size or sha256 mismatch deletes the ``.part`` file; if the bad bytes came partly from a resumed
   transfer, it restarts once from scratch, otherwise it raises :class:`ChecksumError`;
-* concurrent downloads of one file (several processes) are serialised with an advisory lock
-  (``.<name>.lock``, POSIX only);
+* concurrent downloads of one file (several processes) are serialised with
+  :func:`kcpo_gym.core.files.file_lock` on the destination (``.<name>.lock``, POSIX only), so they
+  never share the ``.part`` file;
 * a progress bar (tqdm) is shown on a terminal; ``progress=False`` hides it, ``True`` forces it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import http.client
 import os
 import re
@@ -28,9 +29,11 @@ import sys
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO
+
+from kcpo_gym.core.files import commit, file_lock, sha256_file
 
 from .errors import ChecksumError, DownloadError
 
@@ -109,22 +112,6 @@ class _Bar:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
-
-
-@contextlib.contextmanager
-def _lock(dest: Path) -> Iterator[None]:
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: no cross-process lock
-        yield
-        return
-    lock_file = dest.with_name(f".{dest.name}.lock")
-    with open(lock_file, "a+b") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
 
 def _copy(src: BinaryIO, fh: BinaryIO, bar: _Bar, limit: int | None) -> int:
@@ -243,14 +230,6 @@ def _transfer_file(url: str, part: Path, expected: int | None, bar_on: bool, des
     return resumed
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 def fetch(
     url: str,
     dest: str | os.PathLike[str],
@@ -282,9 +261,9 @@ def fetch(
     part = part_path(dest)
     bar_on = _progress_enabled(progress)
     desc = desc or dest.name
-    with _lock(dest):
+    with file_lock(dest):
         if dest.exists() and not force:
-            if (size is None or dest.stat().st_size == size) and _digest(dest) == sha256:
+            if (size is None or dest.stat().st_size == size) and sha256_file(dest) == sha256:
                 return dest
         if force and part.exists():
             part.unlink()
@@ -324,11 +303,10 @@ def fetch(
             if size is not None and got_size != size:
                 problem = f"size {got_size} bytes, expected {size}"
             else:
-                digest = _digest(part)
+                digest = sha256_file(part)
                 problem = None if digest == sha256 else f"sha256 {digest}, expected {sha256}"
             if problem is None:
-                os.replace(part, dest)
-                return dest
+                return commit(part, dest)
             part.unlink()
             if resumed_any and not restarted_clean:
                 restarted_clean = True  # the resumed bytes may be stale: one clean restart

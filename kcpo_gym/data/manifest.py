@@ -34,17 +34,17 @@ dataset file and :func:`write_manifest` writes a manifest atomically, sorted and
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import json
 import math
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from kcpo_gym.core.files import sha256_file, write_text
+from kcpo_gym.core.validation import check_box
 
 from .errors import ManifestError
 from .schema import IN_DIST_SPLITS, OOD_SPLITS, SPLITS, validate_dataset_id
@@ -59,8 +59,6 @@ __all__ = [
     "parse_manifest",
     "make_entry",
     "write_manifest",
-    "sha256_file",
-    "default_file_name",
 ]
 
 MANIFEST_FORMAT = "kcpo-gym-manifest"
@@ -70,21 +68,6 @@ _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)$")
 _REQUIRED = ("file", "format_version", "env_id", "horizon", "seed", "splits", "bounds", "expert")
 _OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "description", "stats")
-
-
-def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, streamed."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def default_file_name(dataset_id: str) -> str:
-    """The conventional file name of a dataset id: ``pendulum/boxddp-T10-v0`` ->
-    ``pendulum_boxddp-T10-v0.h5``."""
-    return validate_dataset_id(dataset_id).replace("/", "_") + ".h5"
 
 
 @dataclass(frozen=True)
@@ -219,9 +202,11 @@ def _parse_bounds(value: Any, where: str) -> dict[str, Bounds]:
         lo, hi = _floats(box["lower"], f"{w}.lower"), _floats(box["upper"], f"{w}.upper")
         if len(lo) != len(hi) or (m is not None and len(lo) != m):
             raise _fail(w, "lower and upper must have the same length m in both boxes")
-        if not all(a < b for a, b in zip(lo, hi)):
-            raise _fail(w, f"lower must be < upper elementwise, got {list(lo)} and {list(hi)}")
         m = len(lo)
+        try:
+            check_box(lo, hi, m, name="bounds", where=w)
+        except ValueError as exc:
+            raise ManifestError(str(exc)) from None
         out[key] = Bounds(lo, hi)
     return out
 
@@ -355,20 +340,7 @@ def write_manifest(path: str | os.PathLike[str], manifest: Manifest | Mapping[st
     p = Path(os.fspath(path))
     data = manifest.to_json() if isinstance(manifest, Manifest) else dict(manifest)
     parsed = parse_manifest(data, p)
-    text = json.dumps(parsed.to_json(), indent=2, sort_keys=False) + "\n"
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return p
+    return write_text(p, json.dumps(parsed.to_json(), indent=2, sort_keys=False) + "\n")
 
 
 def make_entry(

@@ -1,10 +1,13 @@
-"""Export closed-loop expert episodes of a dataset as a Minari dataset.
+"""Export closed-loop episodes of a dataset's expert as a Minari dataset.
 
 Each episode starts from a dataset sample: ``reset(options={"state": x_init, "u_bounds": (lo, hi),
 "goal": goal})`` (the per-episode bounds travel through the reset options, so the recorded
-observations carry them), and the Box-DDP expert with the dataset's parameters acts in closed loop
-(receding horizon, warm-started) until the episode ends. ``minari.load_dataset(minari_id)`` opens
-the result; its ``env_spec`` re-creates the env.
+observations carry them), and the given policy acts in closed loop until the episode ends. The
+caller supplies the policy (any object with ``act(obs)``, ``reset()``, ``name`` and ``env_id``, the
+:class:`kcpo_gym.policies.BasePolicy` protocol); ``kcpo-gym datasets export-minari`` passes the
+dataset's own expert (:func:`kcpo_gym.data.registry.expert_policy`: for Box-DDP datasets the
+receding-horizon ``ExpertPolicy`` with the dataset's horizon, tolerance and iteration cap).
+``minari.load_dataset(minari_id)`` opens the result; its ``env_spec`` re-creates the env.
 """
 
 from __future__ import annotations
@@ -14,22 +17,24 @@ from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from tqdm import tqdm
 
 from kcpo_gym.data.dataset import Dataset
 
+__all__ = ["default_minari_id", "export_minari"]
 
-def _record_episode(env: gym.Env, expert: Any, episode_id: int, seed: int, options: dict) -> Any:
-    """One closed-loop expert episode as a Minari ``EpisodeBuffer`` (T+1 observations, T steps)."""
-    import numpy as np
+
+def _record_episode(env: gym.Env, policy: Any, episode_id: int, seed: int, options: dict) -> Any:
+    """One closed-loop episode as a Minari ``EpisodeBuffer`` (T+1 observations, T steps)."""
     from minari.data_collector import EpisodeBuffer
 
     obs, _ = env.reset(seed=seed, options=options)
-    expert.reset()
+    policy.reset()
     observations, actions, rewards, terms, truncs = [obs], [], [], [], []
     done = False
     while not done:
-        action = expert.act(obs)
+        action = policy.act(obs)
         obs, reward, terminated, truncated, _ = env.step(action)
         observations.append(obs)
         actions.append(action)
@@ -49,19 +54,31 @@ def default_minari_id(dataset_id: str) -> str:
     return f"kcpo-gym/{env}-{name}"
 
 
-def export_minari(ds: Dataset, minari_id: str | None = None,
+def export_minari(ds: Dataset, policy: Any, minari_id: str | None = None,
                   splits: Sequence[str] = ("test", "test_ood"), episodes: int | None = 10,
                   max_episode_steps: int | None = None, overwrite: bool = False,
-                  progress: bool = True) -> Any:
-    """Record ``episodes`` closed-loop expert episodes per split; returns the MinariDataset.
+                  progress: bool = True, algorithm_name: str | None = None) -> Any:
+    """Record ``episodes`` closed-loop episodes of ``policy`` per split; returns the
+    MinariDataset.
 
-    episodes: per split (None: every sample of the split). Raises ``ValueError`` if
-    ``minari_id`` exists and ``overwrite`` is false, or for an unknown split.
+    Args:
+        ds: the dataset whose initial states, goals and per-sample bounds start the episodes.
+        policy: the acting policy (``act(obs)``, ``reset()``, ``name``, ``env_id``) for
+            ``ds.env_id``, e.g. ``kcpo_gym.policies.ExpertPolicy(env_id, horizon, tol=...,
+            max_iter=...)`` built from ``ds.metadata["expert"]["parameters"]``.
+        minari_id: default ``kcpo-gym/<env>-<name>`` (:func:`default_minari_id`).
+        episodes: per split (None: every sample of the split).
+        algorithm_name: recorded in the Minari metadata (default from ``policy.name``).
+
+    Raises ``ValueError`` if ``minari_id`` exists and ``overwrite`` is false, for an unknown split,
+    or for a policy of another env; ``TypeError`` for an object without ``act``/``reset``.
     """
     import minari
 
-    from kcpo_gym.experts import BoxDDPExpert
-
+    if not (callable(getattr(policy, "act", None)) and callable(getattr(policy, "reset", None))):
+        raise TypeError(f"policy must have act(obs) and reset(), got {type(policy).__name__}")
+    if getattr(policy, "env_id", ds.env_id) != ds.env_id:
+        raise ValueError(f"policy acts in {policy.env_id!r}, the dataset is of {ds.env_id!r}")
     minari_id = minari_id or default_minari_id(ds.dataset_id)
     for split in splits:
         if split not in ds:
@@ -70,9 +87,10 @@ def export_minari(ds: Dataset, minari_id: str | None = None,
         if not overwrite:
             raise ValueError(f"Minari dataset {minari_id!r} exists; pass overwrite to replace it")
         minari.delete_dataset(minari_id)
-    params = dict(ds.metadata["expert"]["parameters"])
-    expert = BoxDDPExpert(ds.env_id, horizon=ds.horizon, tol=params.get("tol"),
-                          max_iter=params.get("max_iter"))
+    if algorithm_name is None:
+        horizon = getattr(policy, "horizon", None)
+        algorithm_name = f"{getattr(policy, 'name', type(policy).__name__)} (closed loop" + \
+            (f", receding horizon T={horizon})" if horizon else ")")
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = gym.make(ds.env_id, **kwargs)
     plan = [(split, i) for split in splits
@@ -85,7 +103,7 @@ def export_minari(ds: Dataset, minari_id: str | None = None,
         options = {"state": s["x_init"][i], "u_bounds": (s["u_lower"][i], s["u_upper"][i])}
         if "goal" in s:
             options["goal"] = s["goal"][i]
-        buffers.append(_record_episode(env, expert, k, int(i), options))
+        buffers.append(_record_episode(env, policy, k, int(i), options))
     # Minari's DataCollector needs jax to append steps; whole episodes go in directly.
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*author_email.*")  # no contact address to give
@@ -94,10 +112,10 @@ def export_minari(ds: Dataset, minari_id: str | None = None,
             buffer=buffers,
             env=env.spec,
             eval_env=env.spec,
-            algorithm_name=f"{expert.name} (receding horizon, T={expert.horizon})",
+            algorithm_name=algorithm_name,
             author="kcpo-gym",
             code_permalink="https://pypi.org/project/kcpo-gym/",
-            description=(f"Closed-loop {expert.name} episodes from the initial states and "
+            description=(f"Closed-loop {algorithm_name} episodes from the initial states and "
                          f"per-episode control bounds of {ds.dataset_id} (splits: "
                          f"{', '.join(splits)}); bounds passed through reset options and "
                          "observed as u_lower/u_upper."),

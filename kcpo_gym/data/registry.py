@@ -2,23 +2,31 @@
 
 Where files live
 ----------------
-* **Manifest**: ``manifest.json`` in the first *shipped directory* that has one (below).
-* **Shipped directories**, searched in order: ``kcpo_gym/_datasets/`` (package data, for a built
-  wheel that bundles the published files), then ``<repo>/datasets/`` next to the package (a source
-  checkout or an editable install). Missing directories are skipped.
+* **Shipped directory**: ``kcpo_gym/_datasets/`` inside the package -- package data in a wheel, a
+  link to the repository's ``datasets/`` in a source checkout. Only the package's own folder is
+  searched (never a ``datasets`` folder beside the package: in ``site-packages`` that is another
+  distribution, Hugging Face's ``datasets``).
+* **Manifest**: ``manifest.json`` in the shipped directory.
 * **Cache**: ``$KCPO_GYM_HOME/datasets/`` (``$KCPO_GYM_HOME`` read at every call; default
   ``~/.cache/kcpo-gym``). Downloads land here; locally generated files in its ``generated/``
   subdirectory.
 
+Which ids resolve
+-----------------
+Every id in the manifest, and every expert-dataset id of the grammar in
+:mod:`kcpo_gym.data.schema` (``<env>/boxddp-T<T>-v0``, ``<env>/boxddp-T<T>-seed<k>-v0``) even when
+no manifest lists it: such a file is named :func:`~kcpo_gym.data.schema.dataset_file_name` of its
+id, has no known checksum, and can be generated but not downloaded.
+
 Resolution of ``load(dataset_id, remote=None, generate=False)``
 --------------------------------------------------------------
 1. the cache: ``<cache>/<file>``;
-2. the shipped directories: ``<dir>/<file>``;
-3. a remote, when ``remote=`` or ``$KCPO_GYM_REMOTE`` (read at call time) names one: downloaded
-   into the cache from ``<remote>/<file>`` (``http(s)://``, ``file://`` or a directory path),
-   sha256-checked;
+2. the shipped directory: ``<dir>/<file>``;
+3. a remote, when ``remote=`` or ``$KCPO_GYM_REMOTE`` (read at call time) names one and the
+   manifest publishes the id: downloaded into the cache from ``<remote>/<file>`` (``http(s)://``,
+   ``file://`` or a directory path), sha256-checked;
 4. a locally generated copy ``<cache>/generated/<file>``, and, if there is none and
-   ``generate=True``, the generator hook writes one (the expert runs locally).
+   ``generate=True``, the generator writes one (the expert runs locally).
 
 A copy in 1 or 2 is used only if its size and sha256 match the manifest (when the manifest knows
 them) and the file verifies as a dataset with the right id; a copy that fails is skipped with a
@@ -28,20 +36,31 @@ tried.
 
 Generator hook
 --------------
-``generate=True`` calls ``generator(dataset_id: str, path: pathlib.Path) -> pathlib.Path``, which
-must write a complete dataset file for ``dataset_id`` at ``path`` (atomically, e.g. with
-:func:`kcpo_gym.data.write_dataset`) and return the path written. The generator is the callable
-registered with :func:`set_generator`, else ``kcpo_gym.experts.generation.generate_dataset``
-imported lazily; :class:`GeneratorUnavailableError` when neither exists.
+The generator is ``generator(dataset_id: str, path: pathlib.Path, *, progress: bool | None) ->
+pathlib.Path``: it writes a complete dataset file for ``dataset_id`` at ``path`` (atomically, e.g.
+with :func:`kcpo_gym.data.write_dataset`) and returns the path written; ``progress`` shows a
+progress bar (``None``: on a terminal). It is the callable registered with :func:`set_generator`,
+else the entry point of the group :data:`GENERATOR_GROUP` named after the id's expert
+(``boxddp`` -> ``kcpo_gym.experts.generation:generate_dataset``, declared by the kcpo-gym
+distribution): the data layer never imports the packages that generate. Two processes generating
+the same id are serialised by :func:`kcpo_gym.core.files.file_lock` on the target
+(``.<file>.lock``); the second one finds the first one's file and uses it.
+
+The entry point group :data:`POLICY_GROUP` gives, under the dataset's expert name
+(``metadata["expert"]["name"]``), a factory ``factory(metadata) -> BasePolicy`` of the policy that
+acts like the expert in closed loop (:func:`expert_policy`, used by the Minari export).
 """
 
 from __future__ import annotations
 
-import importlib
+import importlib.metadata
 import os
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
+
+from kcpo_gym.core.files import file_lock, sha256_file
 
 from .dataset import Dataset, open_dataset
 from .download import fetch, remote_url
@@ -52,13 +71,16 @@ from .errors import (
     DownloadError,
     GeneratorUnavailableError,
 )
-from .manifest import DatasetEntry, Manifest, load_manifest, sha256_file
+from .manifest import DatasetEntry, Manifest, load_manifest
+from .schema import dataset_file_name, format_dataset_id, parse_dataset_id
 
 __all__ = [
     "ENV_HOME",
     "ENV_REMOTE",
-    "GENERATOR_MODULE",
-    "GENERATOR_FUNCTION",
+    "GENERATOR_GROUP",
+    "POLICY_GROUP",
+    "DEFAULT_EXPERT",
+    "DEFAULT_HORIZONS",
     "Generator",
     "home_dir",
     "cache_dir",
@@ -68,6 +90,8 @@ __all__ = [
     "get_manifest",
     "get_entry",
     "list_datasets",
+    "default_dataset_ids",
+    "dataset_file",
     "local_copies",
     "check_copy",
     "load",
@@ -75,21 +99,32 @@ __all__ = [
     "generate",
     "set_generator",
     "get_generator",
+    "expert_policy",
     "default_remote",
 ]
 
 ENV_HOME = "KCPO_GYM_HOME"
 ENV_REMOTE = "KCPO_GYM_REMOTE"
-GENERATOR_MODULE = "kcpo_gym.experts.generation"
-GENERATOR_FUNCTION = "generate_dataset"
+#: Entry point group of dataset generators, one per expert name of the id grammar.
+GENERATOR_GROUP = "kcpo_gym.dataset_generators"
+#: Entry point group of closed-loop expert policies, one per ``metadata["expert"]["name"]``.
+POLICY_GROUP = "kcpo_gym.dataset_policies"
+#: The expert of the default protocol, and its horizons.
+DEFAULT_EXPERT = "boxddp"
+DEFAULT_HORIZONS: tuple[int, ...] = (10, 20)
 
-#: ``generator(dataset_id, path) -> path``: writes the dataset file for ``dataset_id`` at ``path``.
-Generator = Callable[[str, Path], "Path | str | os.PathLike[str] | None"]
+#: ``generator(dataset_id, path, *, progress) -> path``: writes ``dataset_id`` at ``path``.
+Generator = Callable[..., "Path | str | os.PathLike[str] | None"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent  # .../kcpo_gym
 _generator: Generator | None = None
 _manifest_cache: dict[tuple[str, int, int], Manifest] = {}
 _sha_cache: dict[tuple[str, int, int], str] = {}
+
+
+def _entry_points(group: str) -> Sequence[importlib.metadata.EntryPoint]:
+    """The installed entry points of ``group`` (a seam for tests)."""
+    return tuple(importlib.metadata.entry_points(group=group))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -113,17 +148,9 @@ def generated_dir() -> Path:
 
 
 def shipped_dirs() -> list[Path]:
-    """Existing directories with shipped dataset files, in search order (see the module
-    docstring)."""
-    out: list[Path] = []
-    seen: set[Path] = set()
-    for d in (_PACKAGE_DIR / "_datasets", _PACKAGE_DIR.parent / "datasets"):
-        if d.is_dir():
-            key = d.resolve()
-            if key not in seen:
-                seen.add(key)
-                out.append(d)
-    return out
+    """The package's own dataset folder ``kcpo_gym/_datasets`` when it exists (else ``[]``)."""
+    folder = _PACKAGE_DIR / "_datasets"
+    return [folder] if folder.is_dir() else []
 
 
 def manifest_path() -> Path | None:
@@ -172,6 +199,39 @@ def list_datasets(manifest: Manifest | str | os.PathLike[str] | None = None) -> 
     return get_manifest(manifest).ids()
 
 
+def default_dataset_ids(horizons: Sequence[int] = DEFAULT_HORIZONS) -> list[str]:
+    """The ids of the default protocol (seed 0, the Box-DDP expert): every analytic env
+    (``system.differentiable``; the physics-engine variants are left out) at each horizon, e.g.
+    ``pendulum/boxddp-T10-v0``."""
+    from kcpo_gym.envs import env_ids, system  # the env layer sits below data
+
+    return [format_dataset_id(system(e).short_name, h, expert=DEFAULT_EXPERT)
+            for h in horizons for e in env_ids() if system(e).differentiable]
+
+
+def dataset_file(
+    dataset_id: str, manifest: Manifest | str | os.PathLike[str] | None = None
+) -> tuple[str, DatasetEntry | None]:
+    """``(file name, manifest entry or None)`` of ``dataset_id``: a manifest id, or an id of the
+    expert-dataset grammar that no manifest lists. ``ValueError`` listing the known ids for
+    anything else."""
+    m = get_manifest(manifest)
+    if dataset_id in m:
+        entry = m.entries[dataset_id]
+        return entry.file, entry
+    try:
+        parse_dataset_id(dataset_id)
+    except ValueError:
+        known = ", ".join(m.ids()) or "none"
+        where = f" (manifest {m.path})" if m.path else ""
+        raise ValueError(
+            f"unknown dataset id {dataset_id!r}; known ids: {known}{where}; ids outside the "
+            "manifest must follow '<env>/boxddp-T<horizon>-v0' or "
+            "'<env>/boxddp-T<horizon>-seed<seed>-v0'"
+        ) from None
+    return dataset_file_name(dataset_id), None
+
+
 # --------------------------------------------------------------------------------------------------
 # verification of local copies
 
@@ -186,14 +246,14 @@ def _sha256_cached(path: Path) -> str:
     return _sha_cache[key]
 
 
-def check_copy(path: Path, entry: DatasetEntry, *, checksum: bool = True) -> str | None:
-    """Why the local file ``path`` is not a good copy of ``entry`` (``None`` when it is).
+def check_copy(path: Path, dataset_id: str, entry: DatasetEntry | None = None) -> str | None:
+    """Why the local file ``path`` is not a good copy of ``dataset_id`` (``None`` when it is).
 
-    Checks size and sha256 against the manifest (when ``checksum`` and the manifest knows them),
-    then that the file opens as a dataset whose ``dataset_id`` is the entry's.
+    Checks size and sha256 against ``entry`` (when given and published), then that the file opens
+    as a dataset whose ``dataset_id`` is ``dataset_id``.
     """
     try:
-        if checksum and entry.sha256 is not None:
+        if entry is not None and entry.sha256 is not None:
             size = path.stat().st_size
             if entry.size is not None and size != entry.size:
                 return f"size {size} bytes, the manifest says {entry.size}"
@@ -203,8 +263,8 @@ def check_copy(path: Path, entry: DatasetEntry, *, checksum: bool = True) -> str
         ds = open_dataset(path)
     except (OSError, DatasetFormatError) as exc:
         return str(exc)
-    if ds.dataset_id != entry.dataset_id:
-        return f"holds dataset {ds.dataset_id!r}, not {entry.dataset_id!r}"
+    if ds.dataset_id != dataset_id:
+        return f"holds dataset {ds.dataset_id!r}, not {dataset_id!r}"
     return None
 
 
@@ -213,10 +273,10 @@ def local_copies(
 ) -> list[tuple[str, Path]]:
     """``(source, path)`` of every place a copy of ``dataset_id`` may be, in resolution order
     (``cache``, ``shipped`` per directory, ``generated``), whether present or not."""
-    entry = get_entry(dataset_id, manifest)
-    out = [("cache", cache_dir() / entry.file)]
-    out += [("shipped", d / entry.file) for d in shipped_dirs()]
-    out.append(("generated", generated_dir() / entry.file))
+    file, _ = dataset_file(dataset_id, manifest)
+    out = [("cache", cache_dir() / file)]
+    out += [("shipped", d / file) for d in shipped_dirs()]
+    out.append(("generated", generated_dir() / file))
     return out
 
 
@@ -225,8 +285,8 @@ def local_copies(
 
 
 def set_generator(fn: Generator | None) -> Generator | None:
-    """Register the dataset generator (``fn(dataset_id, path) -> path``); ``None`` restores the
-    default (lazy import of ``kcpo_gym.experts.generation.generate_dataset``). Returns the previous
+    """Register the dataset generator (``fn(dataset_id, path, *, progress) -> path``) for every
+    id; ``None`` restores the entry points of :data:`GENERATOR_GROUP`. Returns the previous
     registration."""
     global _generator
     if fn is not None and not callable(fn):
@@ -235,48 +295,77 @@ def set_generator(fn: Generator | None) -> Generator | None:
     return previous
 
 
-def get_generator() -> Generator:
-    """The registered generator, else ``kcpo_gym.experts.generation.generate_dataset``."""
-    if _generator is not None:
-        return _generator
-    try:
-        module = importlib.import_module(GENERATOR_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name and (
-            GENERATOR_MODULE == exc.name or GENERATOR_MODULE.startswith(exc.name + ".")
-        ):
-            raise GeneratorUnavailableError(
-                f"no dataset generator: {GENERATOR_MODULE} is not available and none was "
-                "registered with kcpo_gym.data.registry.set_generator()"
-            ) from None
-        raise
-    fn = getattr(module, GENERATOR_FUNCTION, None)
+def _load_entry_point(group: str, name: str, what: str) -> Callable[..., Any]:
+    found = [ep for ep in _entry_points(group) if ep.name == name]
+    if not found:
+        raise GeneratorUnavailableError(
+            f"no {what} for {name!r}: no entry point {name!r} in the group {group!r} (is kcpo-gym "
+            "installed? pip install -e . declares it)"
+            + (" and none registered with kcpo_gym.data.set_generator()"
+               if group == GENERATOR_GROUP else "")
+        )
+    fn = found[0].load()  # an import error inside the plugin is not masked
     if not callable(fn):
         raise GeneratorUnavailableError(
-            f"no dataset generator: {GENERATOR_MODULE} has no callable {GENERATOR_FUNCTION}()"
+            f"no {what} for {name!r}: the entry point {found[0].value!r} is not callable"
         )
     return fn
+
+
+def get_generator(dataset_id: str | None = None) -> Generator:
+    """The generator for ``dataset_id``: the one registered with :func:`set_generator`, else the
+    :data:`GENERATOR_GROUP` entry point named after the id's expert (:data:`DEFAULT_EXPERT` when
+    ``dataset_id`` is ``None``). :class:`GeneratorUnavailableError` when there is none."""
+    if _generator is not None:
+        return _generator
+    if dataset_id is None:
+        name = DEFAULT_EXPERT
+    else:
+        try:
+            name = parse_dataset_id(dataset_id).expert
+        except ValueError:
+            raise GeneratorUnavailableError(
+                f"no dataset generator for {dataset_id!r}: generators produce ids like "
+                "'<env>/boxddp-T<horizon>-v0', and none was registered with "
+                "kcpo_gym.data.set_generator()"
+            ) from None
+    return _load_entry_point(GENERATOR_GROUP, name, "dataset generator")
+
+
+def expert_policy(dataset: Dataset) -> Any:
+    """A fresh closed-loop policy (a ``kcpo_gym.policies.BasePolicy``) acting like the expert
+    that labelled ``dataset``, from the :data:`POLICY_GROUP` entry point named after
+    ``metadata["expert"]["name"]``. :class:`GeneratorUnavailableError` when there is none."""
+    name = dataset.metadata["expert"]["name"]
+    return _load_entry_point(POLICY_GROUP, name, "closed-loop expert policy")(dataset.metadata)
 
 
 def generate(
     dataset_id: str,
     path: str | os.PathLike[str] | None = None,
     *,
+    progress: bool | None = None,
     manifest: Manifest | str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Run the generator for ``dataset_id`` (known to the manifest) and verify what it wrote.
+    """Run the generator for ``dataset_id`` and verify what it wrote; returns the file's path.
 
-    ``path`` defaults to ``<cache>/generated/<file>``. Returns the path of the verified file.
+    ``dataset_id``: a manifest id or any id of the expert-dataset grammar. ``path`` defaults to
+    ``<cache>/generated/<file>``. An existing file there is regenerated.
     """
-    entry = get_entry(dataset_id, manifest)
-    target = Path(os.fspath(path)) if path is not None else generated_dir() / entry.file
-    return _run_generator(dataset_id, target)
+    file, _ = dataset_file(dataset_id, manifest)
+    target = Path(os.fspath(path)) if path is not None else generated_dir() / file
+    return _run_generator(dataset_id, target, progress=progress, reuse=False)
 
 
-def _run_generator(dataset_id: str, target: Path) -> Path:
-    fn = get_generator()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    result = fn(dataset_id, target)
+def _run_generator(dataset_id: str, target: Path, *, progress: bool | None,
+                   reuse: bool) -> Path:
+    """Generate under the target's lock; with ``reuse``, a good file that another process wrote
+    meanwhile is taken instead."""
+    fn = get_generator(dataset_id)
+    with file_lock(target):
+        if reuse and target.is_file() and check_copy(target, dataset_id) is None:
+            return target
+        result = fn(dataset_id, target, progress=progress)
     written = Path(os.fspath(result)) if result is not None else target
     ds = open_dataset(written)
     if ds.dataset_id != dataset_id:
@@ -344,26 +433,30 @@ def load(
 ) -> Dataset:
     """Find, verify and open ``dataset_id`` (resolution order in the module docstring).
 
-    Returns a :class:`Dataset` whose ``source`` says where it came from. Raises ``ValueError``
-    listing the known ids for an unknown id, :class:`ChecksumError` when a download does not match
-    (and ``generate`` is false), :class:`DatasetNotFoundError` listing what was tried when no source
-    has it.
+    ``dataset_id``: a manifest id, or any id of the expert-dataset grammar (e.g.
+    ``pendulum/boxddp-T7-v0``, ``pendulum/boxddp-T10-seed3-v0``; with ``generate=True`` the
+    expert writes it when no copy exists). Returns a :class:`Dataset` whose ``source`` says where
+    it came from. Raises ``ValueError`` listing the known ids for an unknown id,
+    :class:`ChecksumError` when a download does not match (and ``generate`` is false),
+    :class:`DatasetNotFoundError` listing what was tried when no source has it.
     """
-    entry = get_entry(dataset_id, manifest)
+    file, entry = dataset_file(dataset_id, manifest)
     tried: list[str] = []
 
     for source, path in local_copies(dataset_id, manifest)[:-1]:
         if not path.is_file():
             tried.append(f"{source} {path}: not present")
             continue
-        problem = check_copy(path, entry)
+        problem = check_copy(path, dataset_id, entry)
         if problem is None:
             return open_dataset(path, source=source)
         tried.append(f"{source} {path}: {problem}")
         warnings.warn(f"skipping {source} copy of {dataset_id!r}: {path}: {problem}", stacklevel=2)
 
     url_base = remote if remote is not None else default_remote()
-    if url_base and entry.sha256 is None:
+    if entry is None:
+        tried.append("remote: not in the manifest (only published ids download)")
+    elif url_base and entry.sha256 is None:
         tried.append("remote: not published (no sha256 in the manifest)")
     elif url_base:
         try:
@@ -377,17 +470,17 @@ def load(
     else:
         tried.append(f"remote: none (pass remote= or set ${ENV_REMOTE})")
 
-    gen_path = generated_dir() / entry.file
+    gen_path = generated_dir() / file
     if gen_path.is_file():
-        problem = check_copy(gen_path, entry, checksum=False)
+        problem = check_copy(gen_path, dataset_id)
         if problem is None:
             return open_dataset(gen_path, source="generated")
         tried.append(f"generated {gen_path}: {problem}")
         warnings.warn(f"skipping generated copy of {dataset_id!r}: {problem}", stacklevel=2)
     if generate:
-        written = _run_generator(dataset_id, gen_path)
+        written = _run_generator(dataset_id, gen_path, progress=progress, reuse=True)
         return open_dataset(written, source="generated")
     tried.append("generate: not requested (pass generate=True to run the expert locally)")
     raise DatasetNotFoundError(
-        f"dataset {dataset_id!r} ({entry.file}) is not available: " + "; ".join(tried)
+        f"dataset {dataset_id!r} ({file}) is not available: " + "; ".join(tried)
     )

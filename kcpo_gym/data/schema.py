@@ -45,6 +45,19 @@ along the sample axis (a chunk holds whole samples; see :func:`chunk_shape`). Ob
 not recorded, so writing the same arrays with the same metadata (including ``created``) gives a
 byte-identical file.
 
+Dataset ids
+-----------
+Every id is ``<env-slug>/<name>`` (:data:`DATASET_ID_PATTERN`). Expert datasets -- the ones a
+generator can (re)produce -- follow one grammar, written and read only by
+:func:`format_dataset_id` and :func:`parse_dataset_id`::
+
+    <env>/<expert>-T<horizon>-v<version>              seed 0, e.g. pendulum/boxddp-T10-v0
+    <env>/<expert>-T<horizon>-seed<seed>-v<version>   seed > 0, e.g. pendulum/boxddp-T10-seed3-v0
+
+``<env>`` is the env's short name, ``<expert>`` names the generator that produces it (``boxddp``).
+The file of an id is :func:`dataset_file_name` (``pendulum_boxddp-T10-v0.h5``). A file whose id
+follows the grammar must carry the same ``horizon`` and ``seed`` as its id.
+
 Validation
 ----------
 :func:`validate_split` and :func:`validate_metadata` check everything above -- field names, shapes
@@ -59,9 +72,11 @@ import json
 import math
 import re
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+
+from kcpo_gym.core.validation import check_box, check_int
 
 __all__ = [
     "FORMAT",
@@ -76,6 +91,11 @@ __all__ = [
     "FLOAT_FIELDS",
     "BOUND_TOLERANCE",
     "DATASET_ID_PATTERN",
+    "EXPERT_ID_PATTERN",
+    "DatasetName",
+    "format_dataset_id",
+    "parse_dataset_id",
+    "dataset_file_name",
     "field_shape",
     "chunk_shape",
     "validate_dataset_id",
@@ -137,6 +157,13 @@ BOUND_TOLERANCE = 1e-9
 #: Dataset ids look like ``<env-slug>/<name>``, e.g. ``pendulum/boxddp-T10-v0``.
 DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 
+#: The expert-dataset grammar (see the module docstring); seed 0 has no ``-seed`` part, so every
+#: dataset has exactly one id.
+EXPERT_ID_PATTERN = re.compile(
+    r"^(?P<env>[a-z0-9][a-z0-9-]*)/(?P<expert>[a-z][a-z0-9]*)-T(?P<horizon>[1-9][0-9]*)"
+    r"(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)$"
+)
+
 _ISO8601 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)$")
 
 #: Target size of one compressed chunk before compression (bytes); see :func:`chunk_shape`.
@@ -188,6 +215,54 @@ def validate_dataset_id(dataset_id: Any) -> str:
             "(expected '<env-slug>/<name>', e.g. 'pendulum/boxddp-T10-v0')"
         )
     return dataset_id
+
+
+class DatasetName(NamedTuple):
+    """The parts of an expert-dataset id (:func:`parse_dataset_id`)."""
+
+    env: str  #: the env's short name, e.g. "pendulum"
+    expert: str  #: the generator's name, e.g. "boxddp"
+    horizon: int  #: T
+    seed: int  #: the protocol seed
+    version: int  #: the dataset version (the ``-v<k>`` suffix)
+
+
+def format_dataset_id(env: str, horizon: int, seed: int = 0, *, expert: str = "boxddp",
+                      version: int = 0) -> str:
+    """The id of an expert dataset: ``("pendulum", 10)`` -> ``"pendulum/boxddp-T10-v0"``,
+    ``("pendulum", 10, seed=3)`` -> ``"pendulum/boxddp-T10-seed3-v0"``."""
+    horizon = check_int("horizon", horizon, minimum=1)
+    seed = check_int("seed", seed, minimum=0)
+    version = check_int("version", version, minimum=0)
+    seed_part = f"-seed{seed}" if seed else ""
+    dataset_id = f"{env}/{expert}-T{horizon}{seed_part}-v{version}"
+    if not EXPERT_ID_PATTERN.match(dataset_id):
+        raise ValueError(f"env {env!r} / expert {expert!r}: not valid in a dataset id "
+                         "(lowercase letters, digits and '-'; the expert name without '-')")
+    return dataset_id
+
+
+def parse_dataset_id(dataset_id: Any) -> DatasetName:
+    """Split an expert-dataset id into its parts (inverse of :func:`format_dataset_id`).
+
+    ``ValueError`` naming ``dataset_id`` for anything else (including ``-seed0``: seed 0 has no
+    seed part).
+    """
+    m = EXPERT_ID_PATTERN.match(dataset_id) if isinstance(dataset_id, str) else None
+    if m is None:
+        raise ValueError(
+            f"dataset_id {dataset_id!r} is not an expert dataset id "
+            "('<env>/<expert>-T<horizon>-v<version>' or "
+            "'<env>/<expert>-T<horizon>-seed<seed>-v<version>', e.g. 'pendulum/boxddp-T10-v0')"
+        )
+    return DatasetName(m["env"], m["expert"], int(m["horizon"]), int(m["seed"] or 0),
+                       int(m["version"]))
+
+
+def dataset_file_name(dataset_id: str) -> str:
+    """The file name of a dataset id: ``pendulum/boxddp-T10-v0`` -> ``pendulum_boxddp-T10-v0.h5``
+    (in ``datasets/``, the cache and on a remote)."""
+    return validate_dataset_id(dataset_id).replace("/", "_") + ".h5"
 
 
 def encode_expert(expert: Any) -> str:
@@ -284,6 +359,7 @@ def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
             f"got {created!r}"
         )
     out["created"] = created
+    _check_id_matches(out)
     for key, value in meta.items():
         if key in out:
             continue
@@ -299,6 +375,18 @@ def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
             )
         out[key] = value
     return out
+
+
+def _check_id_matches(meta: Mapping[str, Any]) -> None:
+    """An id of the expert grammar names its horizon and seed: the attributes must agree."""
+    try:
+        name = parse_dataset_id(meta["dataset_id"])
+    except ValueError:
+        return
+    for key in ("horizon", "seed"):
+        if meta[key] != getattr(name, key):
+            raise ValueError(f"{key}: {meta[key]} does not match dataset_id "
+                             f"{meta['dataset_id']!r} ({key} {getattr(name, key)})")
 
 
 def _as_array(value: Any, where: str) -> np.ndarray:
@@ -383,12 +471,8 @@ def validate_split(
         arrays[field] = arr
 
     lo, hi, u = arrays["u_lower"], arrays["u_upper"], arrays["u"]
-    if not (lo < hi).all():
-        i = int(np.argwhere(~(lo < hi))[0][0])
-        raise ValueError(
-            f"split {name!r}, field 'u_lower': u_lower must be < u_upper elementwise "
-            f"(sample {i}: {lo[i].tolist()} vs {hi[i].tolist()})"
-        )
+    check_box(lo, hi, n_ctrl, shape=(lo.shape[0],), name="u_lower/u_upper",
+              where=f"split {name!r}")
     tol_lo = BOUND_TOLERANCE * (1.0 + np.abs(lo))[:, None, :]
     tol_hi = BOUND_TOLERANCE * (1.0 + np.abs(hi))[:, None, :]
     outside = (u < lo[:, None, :] - tol_lo) | (u > hi[:, None, :] + tol_hi)

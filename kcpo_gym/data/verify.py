@@ -4,8 +4,10 @@
 when the manifest knows its dataset id and checksum, match the published size and sha256 (a copy
 that was generated locally is not expected to be byte-identical; pass ``checksum=False``).
 
-:func:`regenerate_and_compare` runs the generator hook (see :mod:`kcpo_gym.data.registry`) into a
-temporary directory and compares the result with a dataset within these documented tolerances:
+:func:`regenerate_and_compare` runs the generator hook (see :mod:`kcpo_gym.data.registry`) for the
+file's own dataset id -- which names its horizon and seed, so a seed-3 file is regenerated with
+seed 3 -- into a temporary directory and compares the result with the file within these documented
+tolerances:
 
 * metadata: ``dataset_id``, ``env_id``, ``horizon``, ``n_state``, ``n_ctrl``, ``seed``, ``expert``
   and the split names and sample counts must be equal;
@@ -26,9 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from kcpo_gym.core.files import sha256_file
+
 from .dataset import Dataset, open_dataset
 from .errors import DatasetFormatError
-from .manifest import DatasetEntry, Manifest, sha256_file
+from .manifest import DatasetEntry, Manifest
 from .registry import get_generator, get_manifest
 
 __all__ = [
@@ -168,18 +172,20 @@ def regenerate_and_compare(
     dataset: Dataset | str | os.PathLike[str],
     *,
     workdir: str | os.PathLike[str] | None = None,
+    progress: bool | None = False,
 ) -> Comparison:
-    """Regenerate ``dataset`` (same id) with the generator hook and compare it with the file.
+    """Regenerate ``dataset`` (same id, hence same horizon and seed) with the generator hook and
+    compare it with the file.
 
     Raises :class:`kcpo_gym.data.GeneratorUnavailableError` when no generator exists. The
     regenerated file is written to a temporary directory (inside ``workdir`` if given) and deleted
     afterwards.
     """
     ds = dataset if isinstance(dataset, Dataset) else open_dataset(dataset)
-    fn = get_generator()
+    fn = get_generator(ds.dataset_id)
     with tempfile.TemporaryDirectory(prefix="kcpo-gym-verify-", dir=workdir) as tmp:
         target = Path(tmp) / ds.path.name
-        result = fn(ds.dataset_id, target)
+        result = fn(ds.dataset_id, target, progress=progress)
         fresh = open_dataset(Path(os.fspath(result)) if result is not None else target)
         try:
             return compare_datasets(fresh, ds)

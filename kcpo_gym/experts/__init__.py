@@ -12,8 +12,8 @@ from kcpo_gym.experts.generation import (
     draw_initial_states,
     generate_dataset,
     generate_splits,
-    parse_dataset_id,
+    resolve_dataset_id,
 )
 
 __all__ = ["BoxDDPExpert", "dataset_id_for", "default_dataset_ids", "draw_initial_states",
-           "generate_dataset", "generate_splits", "parse_dataset_id"]
+           "generate_dataset", "generate_splits", "resolve_dataset_id"]

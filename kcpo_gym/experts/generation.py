@@ -1,16 +1,28 @@
-"""Expert-dataset generation by the SPEC §4 protocol, resumable, deterministic for its seed.
+"""Expert-dataset generation by the default protocol, resumable, deterministic for its seed.
 
-Protocol (per env, ``seed`` 0, horizon T=10 by default): one ``numpy.random.default_rng(seed)``
+Protocol (per env, seed 0, horizon T=10 by default): one ``numpy.random.default_rng(seed)``
 draws 1000 train, then 100 val, then 100 test initial states (Reacher: and goals) from the env's
 sampler; the Box-DDP expert plans all three with the in-dist bounds; ``val_ood``/``test_ood`` reuse
-the val/test initial states with the OOD bounds. Horizon, counts and bounds are parameters.
+the val/test initial states with the OOD bounds. Horizon, seed, counts and bounds are parameters.
 
-Dataset ids: ``<short name>/boxddp-T<T>-v0``, e.g. ``pendulum/boxddp-T10-v0``.
+Dataset ids follow the one grammar of :mod:`kcpo_gym.data.schema`: ``<env>/boxddp-T<T>-v0`` for
+seed 0 (``pendulum/boxddp-T10-v0``, the published ids), ``<env>/boxddp-T<T>-seed<k>-v0`` for seed
+k (file ``pendulum_boxddp-T10-seed3-v0.h5``). The id is the whole request: :func:`generate_dataset`
+reads the env, horizon and seed from it.
 
-Resuming: plans are solved in chunks (elements are independent, so chunking does not change any
-number) and each finished chunk is saved atomically under ``<path>.parts/``, keyed by a hash of
-the generation parameters. A killed run started again reuses the finished chunks; the parts folder
-is removed once the dataset file has been written (atomically) and verified.
+Plugging in: the kcpo-gym distribution declares :func:`generate_dataset` as the entry point
+``boxddp`` of the group ``kcpo_gym.dataset_generators`` and :func:`expert_policy` as
+``BoxDDPExpert`` of ``kcpo_gym.dataset_policies``; :mod:`kcpo_gym.data.registry` finds them there,
+so the data layer never imports this package.
+
+Resuming and concurrency: plans are solved in chunks (elements are independent, so chunking does
+not change any number) and each finished chunk is written atomically (fsynced, renamed; see
+:mod:`kcpo_gym.core.files`) under ``<path>.parts/<key>/``, keyed by a hash of the generation
+parameters. A run holds :func:`kcpo_gym.core.files.file_lock` on ``<path>.parts`` (the lock file
+``.<name>.parts.lock`` stays beside the dataset), so two processes generating the same file take
+turns instead of sharing the parts folder. A killed run started again reuses the finished chunks
+(a chunk that cannot be read is solved again); the parts folder is removed once the dataset file
+has been written (atomically) and verified.
 """
 
 from __future__ import annotations
@@ -18,9 +30,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import shutil
-import tempfile
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,87 +39,114 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kcpo_gym.envs import env_ids, system
+from kcpo_gym.core.files import atomic_path, file_lock
+from kcpo_gym.data.registry import default_dataset_ids as _registry_default_ids
+from kcpo_gym.data.schema import format_dataset_id, parse_dataset_id
+from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
+__all__ = ["DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "dataset_id_for",
+           "default_dataset_ids", "draw_initial_states", "expert_policy", "generate_dataset",
+           "generate_splits", "generation_metadata", "resolve_dataset_id"]
+
+#: The ``-v<k>`` of the ids this generator writes, and the expert part of their name.
 DATASET_VERSION = 0
+EXPERT_NAME = "boxddp"
 DEFAULT_COUNTS = {"train": 1000, "val": 100, "test": 100}
-_ID_RE = re.compile(r"^(?P<env>[a-z0-9-]+)/boxddp-T(?P<T>[1-9][0-9]*)-v(?P<v>[0-9]+)$")
+_CHUNK_FIELDS = ("x", "u", "cost", "converged", "iterations")
 
 
-def dataset_id_for(env_id: str, horizon: int = 10) -> str:
-    """``"KCPO/Pendulum-v0", 10`` -> ``"pendulum/boxddp-T10-v0"``."""
-    return f"{system(env_id).short_name}/boxddp-T{horizon}-v{DATASET_VERSION}"
+def dataset_id_for(env_id: str, horizon: int = 10, seed: int = 0) -> str:
+    """``"KCPO/Pendulum-v0", 10`` -> ``"pendulum/boxddp-T10-v0"``; ``seed=3`` ->
+    ``"pendulum/boxddp-T10-seed3-v0"``."""
+    return format_dataset_id(system(env_id).short_name, horizon, seed, expert=EXPERT_NAME,
+                             version=DATASET_VERSION)
 
 
-def parse_dataset_id(dataset_id: str) -> tuple[str, int]:
-    """``"pendulum/boxddp-T10-v0"`` -> (env id, horizon). ValueError for other ids."""
-    m = _ID_RE.match(dataset_id) if isinstance(dataset_id, str) else None
-    if m is None or int(m["v"]) != DATASET_VERSION:
-        raise ValueError(f"dataset_id {dataset_id!r} is not a Box-DDP expert dataset id "
-                         f"('<env>/boxddp-T<horizon>-v{DATASET_VERSION}')")
-    for env_id in env_ids():
-        if system(env_id).short_name == m["env"]:
-            return env_id, int(m["T"])
-    raise ValueError(f"dataset_id {dataset_id!r}: unknown env {m['env']!r}")
+def resolve_dataset_id(dataset_id: str) -> tuple[str, int, int]:
+    """``"pendulum/boxddp-T10-seed3-v0"`` -> ``("KCPO/Pendulum-v0", 10, 3)`` (env id, horizon,
+    seed). ``ValueError`` naming ``dataset_id`` for ids this generator does not write."""
+    name = parse_dataset_id(dataset_id)
+    if name.expert != EXPERT_NAME or name.version != DATASET_VERSION:
+        raise ValueError(f"dataset_id {dataset_id!r}: this generator writes "
+                         f"'<env>/{EXPERT_NAME}-T<horizon>[-seed<k>]-v{DATASET_VERSION}' ids")
+    try:
+        env_id = canonical_env_id(name.env)
+    except ValueError as exc:
+        raise ValueError(f"dataset_id {dataset_id!r}: {exc}") from None
+    return env_id, name.horizon, name.seed
 
 
 def default_dataset_ids(horizons: Sequence[int] = (10, 20)) -> list[str]:
-    """The published ids: every env at T=10 and T=20."""
-    return [dataset_id_for(e, h) for h in horizons for e in env_ids()]
+    """The published ids: every env at T=10 and T=20, seed 0 (see
+    :func:`kcpo_gym.data.registry.default_dataset_ids`)."""
+    return _registry_default_ids(horizons)
 
 
 def draw_initial_states(env_id: str, seed: int = 0, counts: dict[str, int] | None = None
                         ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """split -> (x_init [N, n], goal [N, n] or None), drawn train, val, test in that order."""
-    sys = system(env_id)
+    env_system = system(env_id)
     rng = np.random.default_rng(seed)
     out = {}
     for split, n in (counts or DEFAULT_COUNTS).items():
-        drawn = sys.sample_initial_states(n, rng)
-        out[split] = (drawn[0], drawn[1]) if sys.goal_conditioned else (drawn, None)
+        drawn = env_system.sample_initial_states(n, rng)
+        out[split] = (drawn[0], drawn[1]) if env_system.goal_conditioned else (drawn, None)
     return out
 
 
 def _plan_requests(env_id: str, seed: int, counts: dict[str, int], bounds_in_dist, bounds_ood):
-    """The (split, x_init, goal, lo, hi) to plan: in-dist splits, then their OOD twins."""
-    sys = system(env_id)
-    m = sys.n_ctrl
+    """The (split, x_init [N, n], goal or None, lo [N, m], hi [N, m]) to plan: in-dist splits,
+    then their OOD twins."""
+    env_system = system(env_id)
     states = draw_initial_states(env_id, seed, counts)
-    boxes = {"in": bounds_in_dist or sys.bounds_in_dist, "ood": bounds_ood or sys.bounds_ood}
-    requests = []
-    for split, (x0, goal) in states.items():
-        requests.append((split, x0, goal, boxes["in"]))
-        if split in ("val", "test"):
-            requests.append((f"{split}_ood", x0, goal, boxes["ood"]))
+    boxes = {"in": bounds_in_dist or env_system.bounds_in_dist,
+             "ood": bounds_ood or env_system.bounds_ood}
     out = []
-    for split, x0, goal, (lo, hi) in requests:
-        N = x0.shape[0]
-        lo = np.broadcast_to(np.asarray(lo, np.float64), (m,))
-        hi = np.broadcast_to(np.asarray(hi, np.float64), (m,))
-        out.append((split, x0, goal, np.tile(lo, (N, 1)), np.tile(hi, (N, 1))))
+    for split, (x0, goal) in states.items():
+        twins = [(split, "in")] + ([(f"{split}_ood", "ood")] if split in ("val", "test") else [])
+        for name, box in twins:
+            lo, hi = env_system.check_box(*boxes[box], shape=(x0.shape[0],),
+                                          name=f"bounds_{'in_dist' if box == 'in' else 'ood'}")
+            out.append((name, x0, goal, lo, hi))
     return out
 
 
-def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as fh:
+def _save_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
-    os.replace(tmp, path)
+
+
+def _load_chunk(path: Path, n: int, horizon: int, n_state: int, n_ctrl: int
+                ) -> dict[str, np.ndarray] | None:
+    """A finished chunk of ``n`` plans, or None when it is missing or unreadable."""
+    want = {"x": (n, horizon + 1, n_state), "u": (n, horizon, n_ctrl), "cost": (n,),
+            "converged": (n,), "iterations": (n,)}
+    try:
+        with np.load(path) as z:
+            chunk = {f: z[f] for f in _CHUNK_FIELDS}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    if any(chunk[f].shape != shape for f, shape in want.items()):
+        return None
+    return chunk
 
 
 def generate_splits(env_id: str, horizon: int = 10, seed: int = 0,
                     counts: dict[str, int] | None = None, bounds_in_dist=None, bounds_ood=None,
                     expert: BoxDDPExpert | None = None, chunk_size: int = 400,
-                    parts_dir: str | os.PathLike | None = None, progress: bool = True
+                    parts_dir: str | os.PathLike | None = None, progress: bool | None = True
                     ) -> dict[str, dict[str, np.ndarray]]:
     """Plan every split of the protocol; returns {split: {field: array}} in the schema's fields.
 
-    ``parts_dir``: where finished chunks are checkpointed (resume); None keeps nothing.
+    ``parts_dir``: where finished chunks are checkpointed (resume); None keeps nothing. The
+    caller serialises processes that share a ``parts_dir`` (:func:`generate_dataset` locks it).
+    ``progress``: a bar (None: on a terminal).
     """
     counts = dict(DEFAULT_COUNTS if counts is None else counts)
+    env_system = system(env_id)
     expert = expert or BoxDDPExpert(env_id, horizon=horizon)
-    if expert.horizon != horizon or expert.env_id != system(env_id).env_id:
+    if expert.horizon != horizon or expert.env_id != env_system.env_id:
         raise ValueError("expert's env or horizon differs from the requested one")
     requests = _plan_requests(env_id, seed, counts, bounds_in_dist, bounds_ood)
     key = hashlib.sha256(json.dumps({
@@ -121,27 +159,27 @@ def generate_splits(env_id: str, horizon: int = 10, seed: int = 0,
         parts.mkdir(parents=True, exist_ok=True)
     total = sum(r[1].shape[0] for r in requests)
     out: dict[str, dict[str, np.ndarray]] = {}
-    with tqdm(total=total, desc=f"{system(env_id).short_name} T={horizon}", unit="plan",
-              disable=not progress, leave=False) as bar:
+    with tqdm(total=total, desc=f"{env_system.short_name} T={horizon}", unit="plan",
+              disable=None if progress is None else not progress, leave=False) as bar:
         for split, x0, goal, lo, hi in requests:
             chunks = []
             for k, start in enumerate(range(0, x0.shape[0], chunk_size)):
                 sl = slice(start, start + chunk_size)
+                n = x0[sl].shape[0]
                 part = None if parts is None else parts / f"{split}-{k:04d}.npz"
-                if part is not None and part.exists():
-                    with np.load(part) as z:
-                        chunks.append({f: z[f] for f in z.files})
-                else:
+                chunk = None if part is None or not part.exists() else _load_chunk(
+                    part, n, horizon, env_system.n_state, env_system.n_ctrl)
+                if chunk is None:
                     sol = expert.plan(x0[sl], lo[sl], hi[sl], None if goal is None else goal[sl])
                     chunk = {"x": sol.x.detach().numpy(), "u": sol.u.detach().numpy(),
                              "cost": sol.cost.detach().numpy(),
                              "converged": sol.converged.numpy().astype(bool),
                              "iterations": sol.iterations.numpy().astype(np.int64)}
                     if part is not None:
-                        _save_npz_atomic(part, chunk)
-                    chunks.append(chunk)
-                bar.update(x0[sl].shape[0])
-            arrays = {f: np.concatenate([c[f] for c in chunks]) for f in chunks[0]}
+                        _save_chunk(part, chunk)
+                chunks.append(chunk)
+                bar.update(n)
+            arrays = {f: np.concatenate([c[f] for c in chunks]) for f in _CHUNK_FIELDS}
             # the plan's controls lie in the box by construction; remove float round-off
             arrays["u"] = np.clip(arrays["u"], lo[:, None], hi[:, None])
             fields = {"x_init": x0, "u_lower": lo, "u_upper": hi}
@@ -152,31 +190,48 @@ def generate_splits(env_id: str, horizon: int = 10, seed: int = 0,
 
 
 def generation_metadata(dataset_id: str, expert: BoxDDPExpert, seed: int) -> dict[str, Any]:
+    """The root attributes of a generated dataset (``created`` and the version are added by the
+    writer)."""
     return {"dataset_id": dataset_id, "env_id": expert.env_id, "horizon": expert.horizon,
             "seed": seed, "expert": {"name": expert.name, "parameters": expert.parameters}}
 
 
-def generate_dataset(dataset_id: str, path: str | os.PathLike, *, seed: int = 0,
-                     counts: dict[str, int] | None = None, progress: bool = True,
+def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
+                     counts: dict[str, int] | None = None, progress: bool | None = True,
                      created: str | None = None) -> Path:
-    """The generator hook of :mod:`kcpo_gym.data.registry`: write ``dataset_id`` at ``path``.
+    """The registry's generator: write ``dataset_id`` (env, horizon and seed from the id) at
+    ``path``; returns ``path``.
 
-    Atomic (written to a temporary name, renamed) and resumable (see the module docstring).
+    Atomic (the file appears complete or not at all), resumable and safe for concurrent calls
+    on one path (see the module docstring). ``counts``: the in-dist split sizes (default
+    :data:`DEFAULT_COUNTS`); ``created``: the time stamp to record (default now, or
+    ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal).
     """
     from kcpo_gym.data import open_dataset, write_dataset
 
-    env_id, horizon = parse_dataset_id(dataset_id)
+    env_id, horizon, seed = resolve_dataset_id(dataset_id)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     parts_dir = path.with_name(path.name + ".parts")
     expert = BoxDDPExpert(env_id, horizon=horizon)
-    splits = generate_splits(env_id, horizon, seed, counts, expert=expert, parts_dir=parts_dir,
-                             progress=progress)
-    meta = generation_metadata(dataset_id, expert, seed)
-    if created is not None:
-        meta["created"] = created
-    write_dataset(path, splits, meta)
-    with open_dataset(path):
-        pass  # verifies what was written
-    shutil.rmtree(parts_dir, ignore_errors=True)
+    with file_lock(parts_dir):
+        splits = generate_splits(env_id, horizon, seed, counts, expert=expert,
+                                 parts_dir=parts_dir, progress=progress)
+        meta = generation_metadata(dataset_id, expert, seed)
+        if created is not None:
+            meta["created"] = created
+        write_dataset(path, splits, meta)
+        open_dataset(path).load_all().close()  # verifies what was written
+        shutil.rmtree(parts_dir, ignore_errors=True)
     return path
+
+
+def expert_policy(metadata: dict[str, Any]) -> Any:
+    """The closed-loop policy of a Box-DDP dataset: ``kcpo_gym.policies.ExpertPolicy`` with the
+    dataset's env, horizon, tolerance and iteration cap (``metadata`` as
+    :attr:`kcpo_gym.data.Dataset.metadata`). The registry's ``BoxDDPExpert`` policy entry point.
+    """
+    from kcpo_gym.policies import ExpertPolicy  # policies sit above experts: imported on use
+
+    params = metadata["expert"]["parameters"]
+    return ExpertPolicy(metadata["env_id"], horizon=int(metadata["horizon"]),
+                        tol=params.get("tol"), max_iter=params.get("max_iter"))

@@ -1,9 +1,7 @@
-"""Test helpers: synthetic datasets that satisfy the schema, and a local HTTP server with faults.
+"""Test helpers for the data tests: synthetic datasets that satisfy the schema, and a local HTTP
+server with faults. They live in tests/ (pytest puts it on ``sys.path``), not in the package::
 
-Used by kcpo-gym's own tests and available to anyone who needs a small valid dataset file without
-running the expert, or a misbehaving remote::
-
-    from kcpo_gym.data.testing import synthetic_splits, synthetic_metadata, serve_directory
+    from data_support import synthetic_splits, synthetic_metadata, serve_directory
     write_dataset(path, synthetic_splits(n_state=3, n_ctrl=1, horizon=10), synthetic_metadata())
     with serve_directory(folder) as server:   # http://127.0.0.1:<port>
         download(dataset_id, remote=server.url)
@@ -25,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .schema import IN_DIST_SPLITS, SPLITS
+from kcpo_gym.data.schema import IN_DIST_SPLITS, SPLITS
 
 __all__ = [
     "synthetic_splits",
@@ -93,7 +91,7 @@ def synthetic_splits(
 
 
 def synthetic_metadata(
-    dataset_id: str = "synthetic/test-T10-v0",
+    dataset_id: str = "synthetic/random-plans-v0",
     env_id: str = "KCPO/Pendulum-v0",
     **extra: Any,
 ) -> dict[str, Any]:
@@ -111,17 +109,18 @@ def synthetic_metadata(
 
 def make_published_dataset(
     directory: str | os.PathLike[str],
-    dataset_id: str = "synthetic/test-T10-v0",
+    dataset_id: str = "synthetic/random-plans-v0",
     *,
     published: bool = True,
     **synthetic: Any,
 ) -> tuple[Path, dict[str, Any]]:
     """Write a synthetic dataset file named as the manifest would name it into ``directory`` and
     return ``(path, manifest entry JSON)``; ``synthetic`` goes to :func:`synthetic_splits`."""
-    from .dataset import write_dataset
-    from .manifest import default_file_name, make_entry
+    from kcpo_gym.data.dataset import write_dataset
+    from kcpo_gym.data.manifest import make_entry
+    from kcpo_gym.data.schema import dataset_file_name
 
-    path = Path(os.fspath(directory)) / default_file_name(dataset_id)
+    path = Path(os.fspath(directory)) / dataset_file_name(dataset_id)
     write_dataset(path, synthetic_splits(**synthetic), synthetic_metadata(dataset_id))
     _, entry = make_entry(path, published=published)
     return path, entry
@@ -129,7 +128,7 @@ def make_published_dataset(
 
 def manifest_with(entries: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Manifest JSON holding ``entries`` (``{dataset_id: entry JSON}``)."""
-    from .manifest import MANIFEST_FORMAT, MANIFEST_VERSION
+    from kcpo_gym.data.manifest import MANIFEST_FORMAT, MANIFEST_VERSION
 
     return {"format": MANIFEST_FORMAT, "manifest_version": MANIFEST_VERSION, "datasets": entries}
 
