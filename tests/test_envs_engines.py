@@ -25,6 +25,7 @@ from test_envs_vector import test_identical_to_single_envs as vector_identity_co
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym.envs import rollout, system
+from kcpo_gym.envs.engine import EngineSystem
 from kcpo_gym.experts import BoxDDPExpert
 from kcpo_gym.policies import FeedbackController, RandomPolicy
 
@@ -178,6 +179,9 @@ def test_dynamics_batched_numpy_and_torch(env_id):
                                                       u.reshape(4, 10, -1)), y.reshape(4, 10, -1))
     for i in (0, 17):
         np.testing.assert_array_equal(env_system.step_one(tuple(x[i]), list(u[i])), y[i])
+        # the fast single-row path is the generic one (dynamics of one row), bit for bit
+        assert env_system.step_one(tuple(x[i]), list(u[i])) == \
+            EngineSystem.step_one(env_system, tuple(x[i]), list(u[i]))
     # a non-finite row gives NaN, the others are untouched
     xb = x.copy()
     xb[3, 0] = math.nan

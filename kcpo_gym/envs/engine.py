@@ -165,6 +165,12 @@ class EngineSystem(ControlSystem):
             A, B = self._jacobians_batch(xn, un)
         return self._like(A, like), self._like(B, like)
 
+    def step_one(self, x: tuple[float, ...], u: Any) -> tuple[float, ...]:
+        """One step on Python floats (what ``env.step`` calls): :meth:`dynamics` of one row.
+        Subclasses may override it with a faster path that gives exactly the same result."""
+        return tuple(self.dynamics(np.array([x], dtype=np.float64),
+                                   np.array([u], dtype=np.float64))[0].tolist())
+
     # -- engine-specific -----------------------------------------------------------------------
     def _step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One env step of K systems with finite x [K, n], u [K, m] (float64) -> [K, n]."""

@@ -287,5 +287,7 @@ class ReacherMujocoVectorEnv(BoxConstrainedVectorEnv):
     system = SYSTEM
 
     def __init__(self, *args: Any, render_backend: str = "auto", **kwargs: Any):
+        # render_backend is accepted (and unused: the vector env does not render) so that
+        # gym.make_vec takes the single env's kwargs.
         self.system.require_engine()
         super().__init__(*args, **kwargs)
