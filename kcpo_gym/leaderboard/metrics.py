@@ -36,11 +36,11 @@ def _numpy(a: Any) -> np.ndarray:
 def plan_split(policy: Any, split: Mapping[str, Any]) -> np.ndarray:
     """``policy.plan`` on a whole split (no gradient): ``u [N, T, m]`` float64 numpy."""
     goal = split["goal"] if "goal" in split else None
-    args = [torch.as_tensor(np.asarray(split[k], dtype=np.float64))
+    args = [torch.from_numpy(np.array(split[k], dtype=np.float64))  # a copy: may be read-only
             for k in ("x_init", "u_lower", "u_upper")]
     with torch.no_grad():
         u = policy.plan(*args, None if goal is None else
-                        torch.as_tensor(np.asarray(goal, dtype=np.float64)))
+                        torch.from_numpy(np.array(goal, dtype=np.float64)))
     return _numpy(u)
 
 
@@ -82,6 +82,8 @@ class ClosedLoopResult(NamedTuple):
     cost: np.ndarray  #: [B] episode cost Σ c(x_t, u_t) (inf where diverged)
     violation: float  #: the largest constraint violation the env reported
     diverged: np.ndarray  #: [B] bool
+    final_state: np.ndarray  #: [B, n] the observed state after the last step (NaN if diverged)
+    goal: np.ndarray  #: [B, n] the episodes' goals
 
 
 class _LockstepEnvs:
@@ -143,16 +145,21 @@ def closed_loop(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
         cost = np.zeros(B)
         alive = np.ones(B, np.bool_)
         worst = 0.0
+        final = np.full((B, env_system.n_state), np.nan)
         for _ in range(steps):
             obs, reward, terminated, _, info = env.step(policy.act(obs))
             cost[alive] -= reward[alive]
             worst = max(worst, float(np.max(np.where(alive, info["constraint_violation"], 0.0))))
             alive &= ~np.asarray(terminated, np.bool_)
+            state = _numpy(obs["state"])
+            final[alive] = state[alive]
     finally:
         env.close()
     diverged = ~alive
     cost[diverged] = np.inf
-    return ClosedLoopResult(cost, worst, diverged)
+    goals = np.broadcast_to(np.asarray(env_system.goal_values, np.float64), final.shape) \
+        if goal is None else _numpy(goal)
+    return ClosedLoopResult(cost, worst, diverged, final, np.array(goals))
 
 
 def closed_loop_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],

@@ -89,6 +89,15 @@ def parse_observation(system: ControlSystem, obs: Any) -> Observation:
     return Observation(arrays[0], arrays[1], arrays[2], goal, single)
 
 
+def _float32_inside(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 bounds rounded inwards to float32 (where the box holds two float32 values)."""
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    lo_in = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
+    hi_in = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+    ok = lo_in <= hi_in
+    return np.where(ok, lo_in, lo32), np.where(ok, hi_in, hi32)
+
+
 class BasePolicy(ABC):
     """Anything that acts in a kcpo-gym env.
 
@@ -118,8 +127,9 @@ class BasePolicy(ABC):
                                f"expected {[B, m]}")
         if not np.isfinite(u).all():
             raise RuntimeError(f"{type(self).__name__}._act returned NaN or inf")
-        # float32 rounding must not push an action outside the box the env enforces
-        lo, hi = o.u_lower.astype(np.float32), o.u_upper.astype(np.float32)
+        # float32 rounding must not push an action outside the box the env enforces: clip into
+        # the observed box rounded inwards to float32 (the box itself for a float32 observation)
+        lo, hi = _float32_inside(o.u_lower, o.u_upper)
         a = np.minimum(np.maximum(u.astype(np.float32), lo), hi)
         return a[0] if o.single else a
 
@@ -156,6 +166,14 @@ def round_box_inward(u_lower: np.ndarray, u_upper: np.ndarray, dtype: torch.dtyp
                          f"resolution of the policy's {dtype} (lo={u_lower[tuple(i)]!r}, "
                          f"hi={u_upper[tuple(i)]!r})")
     return lo, hi
+
+
+def _as_tensor(value: Any, dtype: torch.dtype) -> torch.Tensor:
+    """A tensor input as ``dtype`` (keeping its graph), anything else copied into a new tensor
+    (numpy arrays may be read-only)."""
+    if isinstance(value, torch.Tensor):
+        return value.to(dtype)
+    return torch.from_numpy(np.array(value, dtype=np.float64)).to(dtype)
 
 
 def squash_into_box(y: torch.Tensor, u_lower: torch.Tensor, u_upper: torch.Tensor,
@@ -280,7 +298,7 @@ class Policy(BasePolicy, torch.nn.Module):
         lo64, hi64 = check_box(u_lower, u_upper, m, shape=(B,), name="u_lower, u_upper",
                                where=f"{self.name}.plan")
         lo, hi = round_box_inward(lo64, hi64, self.dtype)
-        x = torch.as_tensor(x_init).to(self.dtype)
+        x = _as_tensor(x_init, self.dtype)
         g = None
         if self.system.goal_conditioned:
             if goal is None:
@@ -288,7 +306,7 @@ class Policy(BasePolicy, torch.nn.Module):
             check_finite("goal", goal)
             if tuple(np.shape(goal)) != (B, n):
                 raise ValueError(f"goal must have shape [{B}, {n}], got {list(np.shape(goal))}")
-            g = torch.as_tensor(goal).to(self.dtype)
+            g = _as_tensor(goal, self.dtype)
         elif goal is not None:
             raise ValueError(f"goal: {self.env_id} is not goal-conditioned; pass goal=None")
         return x, lo, hi, g

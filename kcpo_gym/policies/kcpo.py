@@ -13,8 +13,10 @@ from kcpo_gym.policies.networks import KoopmanModel
 
 __all__ = ["KCPOPolicy", "LATENT_DIMS", "PlanDiagnostics"]
 
-#: Default latent size z per env (the paper's code; the dataset-id prefix as key).
-LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 4}
+#: Default latent size z per env (the paper's code; the dataset-id prefix as key; the
+#: physics-engine twins as their analytic envs).
+LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 4,
+               "cartpole-swingup-pymunk": 8, "reacher-mujoco": 4}
 
 
 class PlanDiagnostics(NamedTuple):

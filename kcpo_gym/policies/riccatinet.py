@@ -11,7 +11,8 @@ from kcpo_gym.policies.networks import KoopmanModel
 __all__ = ["RiccatiNetPolicy", "finite_horizon_lqr"]
 
 #: Default latent size z per env (the paper's code: differential-drive uses 6 here, 4 in KCPO).
-LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 6}
+LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 6,
+               "cartpole-swingup-pymunk": 8, "reacher-mujoco": 4}
 
 
 def finite_horizon_lqr(z0: Tensor, A: Tensor, B: Tensor, C: Tensor, c: Tensor, horizon: int,
@@ -22,31 +23,35 @@ def finite_horizon_lqr(z0: Tensor, A: Tensor, B: Tensor, C: Tensor, c: Tensor, h
     ``z_{t+1} = A z_t + B u_t``. z0: ``[N, z]``, A: ``[N, z, z]``, B: ``[N, z, m]``, C:
     ``[N, z+m, z+m]`` (symmetric, control block positive definite), c: ``[N, z+m]``, C_final
     ``[N, z, z]``, c_final ``[N, z]`` (default 0). Returns ``u [N, T, m]``; differentiable
-    (plain autograd through ``T`` steps). Backward: ``Q_uu = C_uu + BᵀPB``, gains
-    ``K = −Q_uu⁻¹ Q_ux``, ``k = −Q_uu⁻¹ q_u``; then ``u_t = K_t z_t + k_t`` forward.
+    (plain autograd through the ``T`` steps).
+
+    Backward over t with the value function ``½ zᵀP z + pᵀz`` and ``F = [A B]``:
+    ``Q = C + FᵀPF``, ``q = c + Fᵀp``, gains ``[K k] = −Q_uu⁻¹ [Q_ux q_u]``,
+    ``[P p] = [Q_xx q_x] + Q_xu [K k]``; then ``u_t = K_t z_t + k_t`` forward.
     """
     N, z = z0.shape
-    Cxx, Cux, Cuu = C[:, :z, :z], C[:, z:, :z], C[:, z:, z:]  # (C symmetric)
-    cx, cu = c[:, :z, None], c[:, z:, None]
-    P = torch.zeros_like(Cxx) if C_final is None else C_final
-    p = torch.zeros_like(cx) if c_final is None else c_final.unsqueeze(-1)
-    At, Bt = A.transpose(-1, -2), B.transpose(-1, -2)
+    F = torch.cat([A, B], -1)  # [N, z, z+m]
+    Ft = F.transpose(-1, -2)
+    P = torch.zeros_like(A) if C_final is None else C_final
+    p = torch.zeros_like(z0).unsqueeze(-1) if c_final is None else c_final.unsqueeze(-1)
+    c = c.unsqueeze(-1)
     gains = []
     for _ in range(horizon):
-        PA, PB = P @ A, P @ B
-        Qxx, Qux, Quu = Cxx + At @ PA, Cux + Bt @ PA, Cuu + Bt @ PB
-        qx, qu = cx + At @ p, cu + Bt @ p
+        G = Ft @ torch.cat([P @ F, p], -1)  # [FᵀPF | Fᵀp]
+        Q, q = C + G[..., :-1], c + G[..., -1:]
+        Qux, Quu = Q[:, z:, :z], Q[:, z:, z:]
         chol = torch.linalg.cholesky(0.5 * (Quu + Quu.transpose(-1, -2)))
-        K, k = torch.cholesky_solve(torch.cat([Qux, qu], -1), chol).neg().split([z, 1], -1)
-        gains.append((K, k))
-        P = Qxx + Qux.transpose(-1, -2) @ K
+        gain = -torch.cholesky_solve(torch.cat([Qux, q[:, z:]], -1), chol)  # [K | k]
+        gains.append(gain)
+        value = torch.cat([Q[:, :z, :z], q[:, :z]], -1) + Qux.transpose(-1, -2) @ gain
+        P, p = value[..., :z], value[..., z:]
         P = 0.5 * (P + P.transpose(-1, -2))
-        p = qx + Qux.transpose(-1, -2) @ k
     us, state = [], z0.unsqueeze(-1)
-    for K, k in reversed(gains):
-        u = K @ state + k
+    one = torch.ones_like(state[:, :1])
+    for gain in reversed(gains):
+        u = gain @ torch.cat([state, one], 1)
         us.append(u.squeeze(-1))
-        state = A @ state + B @ u
+        state = F @ torch.cat([state, u], 1)
     return torch.stack(us, 1)
 
 

@@ -44,10 +44,10 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from kcpo_gym.core.files import file_lock, sha256_file, write_json
-from kcpo_gym.envs import canonical_env_id, env_ids, system
+from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.policies.base import BasePolicy, Policy
 
-__all__ = ["DEFAULT_EPOCHS", "FLOAT16_TOLERANCE", "ZooEntry", "ZooError", "build",
+__all__ = ["DEFAULT_EPOCHS", "FLOAT16_TOLERANCE", "ZOO_ENVS", "ZooEntry", "ZooError", "build",
            "default_ids", "list_pretrained", "load_pretrained", "parse_zoo_id", "resolve",
            "zoo_id"]
 
@@ -58,6 +58,9 @@ DEFAULT_SEED = 0
 #: A checkpoint is stored in float16 when its plans on the test splits stay this close (max
 #: absolute difference) to the float32 weights' plans; otherwise in float32.
 FLOAT16_TOLERANCE = 1e-3
+#: The envs of the shipped zoo (the paper's four analytic envs).
+ZOO_ENVS = ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+            "KCPO/DifferentialDrive-v0")
 _ID = re.compile(r"^(?P<policy>[A-Za-z0-9_.\-]+)/(?P<env>[a-z0-9\-]+)-T(?P<horizon>[1-9][0-9]*)"
                  r"-v(?P<version>0)$")
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent
@@ -104,10 +107,11 @@ def parse_zoo_id(value: str) -> ZooEntry:
 
 
 def default_ids(horizon: int = 10) -> list[str]:
-    """The ids of the shipped zoo: every built-in policy on every env at ``horizon``."""
+    """The ids of the shipped zoo: every built-in policy on every env of :data:`ZOO_ENVS` at
+    ``horizon``."""
     from kcpo_gym.policies.registry import BUILTIN_POLICIES
 
-    return [zoo_id(p, e, horizon) for p in sorted(BUILTIN_POLICIES) for e in env_ids()]
+    return [zoo_id(p, e, horizon) for p in sorted(BUILTIN_POLICIES) for e in ZOO_ENVS]
 
 
 # -- locations and manifest -------------------------------------------------------------------
@@ -205,7 +209,7 @@ def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = Fal
         return load(trained)
     tried.append(f"trained {trained}")
     if train:
-        build([entry_id.id], progress=bool(progress))
+        build([entry_id.id], epochs=DEFAULT_EPOCHS, progress=bool(progress))
         return load(trained)
     listed = "" if entry is not None else " (not in the zoo manifest)"
     raise ZooError(f"pretrained policy {entry_id.id!r}{listed} not found; tried: "

@@ -1,0 +1,116 @@
+"""``kcpo-gym leaderboard {run,show,references}``.
+
+Bad input (an unknown env or policy, a negative seed, zero epochs, an unwritable ``--out``)
+prints one line and exits 2 (:mod:`kcpo_gym.core.cli`).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from kcpo_gym.core.cli import UserError
+
+__all__ = ["add_subparsers"]
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from kcpo_gym.leaderboard import run
+
+    if args.seeds is not None and any(s < 0 for s in args.seeds):
+        raise UserError(f"--seeds must be non-negative, got {args.seeds}")
+    if args.epochs is not None and args.epochs < 1:
+        raise UserError(f"--epochs must be >= 1, got {args.epochs}")
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    if args.address is not None and args.executor != "ray":
+        raise UserError("--address is only for --executor ray")
+    board = run(envs=args.envs, policies=args.policies, seeds=args.seeds, epochs=args.epochs,
+                horizon=args.horizon, executor=args.executor, workers=args.workers,
+                address=args.address, out_dir=args.out, preset=args.preset,
+                progress=not args.no_progress, figures=not args.no_figures)
+    print(board.markdown)
+    print(f"results in {board.out_dir}/ (leaderboard.json, leaderboard.csv, leaderboard.md, "
+          f"runs/, checkpoints/{'' if args.no_figures else ', figures/'})")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from kcpo_gym.leaderboard import show
+
+    print(show(args.dir))
+    return 0
+
+
+def _cmd_references(args: argparse.Namespace) -> int:
+    from kcpo_gym.data.schema import format_dataset_id
+    from kcpo_gym.envs import canonical_env_id, system
+    from kcpo_gym.leaderboard import default_envs
+    from kcpo_gym.leaderboard.references import publish_references, references
+    from kcpo_gym.leaderboard.tracks import TRACKS
+
+    envs = [canonical_env_id(e) for e in (args.envs or default_envs(args.horizon))]
+    targets: list[tuple[str, str | None]] = []
+    twins = TRACKS["mismatch"].twins  # type: ignore[attr-defined]
+    for env_id in envs:
+        dataset_id = format_dataset_id(system(env_id).short_name, args.horizon)
+        targets.append((dataset_id, None))
+        if env_id in twins:
+            targets.append((dataset_id, twins[env_id]))
+    if args.publish:
+        path = publish_references(targets, args.publish, progress=not args.no_progress)
+        print(f"wrote {path}")
+        return 0
+    for dataset_id, env_id in targets:
+        value = references(dataset_id, env_id, progress=not args.no_progress)
+        for box, entry in value["boxes"].items():
+            costs = ", ".join(f"{k} {v:.4g}" for k, v in entry["J"].items())
+            print(f"{dataset_id}{'' if env_id is None else ' in ' + env_id} [{box}]: {costs}; "
+                  f"100 mark: {entry['ref']}")
+    return 0
+
+
+def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``leaderboard {run,show,references}`` on the ``kcpo-gym`` command."""
+    from kcpo_gym.leaderboard import PRESETS
+    from kcpo_gym.leaderboard.executors import EXECUTORS
+
+    lb = subparsers.add_parser("leaderboard", help="score every policy on every env: run, show",
+                               description="The leaderboard: imitation (in-dist and OOD), the "
+                                           "OOD curve and the closed loop, over seeds.")
+    sub = lb.add_subparsers(dest="leaderboard_command", metavar="COMMAND", required=True)
+    p = sub.add_parser("run", help="train and score a sweep (resumable)",
+                       description="Train and score every (env, policy, seed) of a sweep, then "
+                                   "write leaderboard.json/.csv/.md and figures. A killed sweep "
+                                   "resumes: finished runs are not redone.")
+    p.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                   help="smoke (1 seed, 2 epochs), quick (3 seeds, 30 epochs) or paper (10 "
+                        "seeds, 250 epochs; the default); explicit options override it")
+    p.add_argument("--envs", nargs="+", default=None, metavar="ENV",
+                   help="env ids or short names (default: every env with a published dataset)")
+    p.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
+                   help="registered policies (default: all, plug-ins included)")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="K",
+                   help="seeds (default: the preset's)")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
+    p.add_argument("--horizon", type=int, default=10, help="horizon T (default 10)")
+    p.add_argument("--executor", choices=EXECUTORS, default="process",
+                   help="local, process (default: a worker pool) or ray")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes / local Ray CPUs (default: all cores)")
+    p.add_argument("--address", default=None, help="a Ray cluster's address (--executor ray)")
+    p.add_argument("--out", default="results/leaderboard", help="output directory")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("show", help="print the markdown table of a finished sweep")
+    p.add_argument("dir", metavar="DIR", help="the sweep's output directory")
+    p.set_defaults(func=_cmd_show)
+    p = sub.add_parser("references", help="the closed-loop reference costs (0 and 100 marks)",
+                       description="Compute (or show the published) closed-loop references of "
+                                   "each env's dataset; --publish writes DIR/references.json "
+                                   "(maintainers: DIR=datasets).")
+    p.add_argument("--envs", nargs="+", default=None, metavar="ENV")
+    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--publish", metavar="DIR", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_references)

@@ -1,0 +1,163 @@
+"""Aggregate run files into ``leaderboard.json``, ``leaderboard.csv`` and ``leaderboard.md``.
+
+Per (env, policy, horizon) and metric, over seeds: ``mean``, ``std`` (sample standard deviation,
+0 for one seed), ``median`` and ``ci95``, a percentile bootstrap over seeds (10 000 resamples,
+generator seed 0, so the interval is reproducible; one seed gives ``[x, x]``). The markdown table
+shows mean ± std, marks the best value of each column per env in bold (lowest for costs, MSEs,
+violations and times, highest for scores and success), and puts the paper's published numbers
+beside ours.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
+
+__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "markdown_table", "to_csv",
+           "summarise"]
+
+#: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
+#: (its data and dynamics differ from ours, so they are a reference, not a target).
+PAPER_REFERENCE: list[dict[str, Any]] = [
+    {"env_id": env, "policy": policy, "mse_test": ind, "mse_test_ood": ood}
+    for env, row in {
+        "KCPO/Pendulum-v0": {"kcpo": (7.9e-4, 1.47e-2), "rnn": (8.1e-4, 5.4e-2),
+                             "reflexnet": (2.8e-3, 4.6e-2), "riccatinet": (3.1e-2, 4.6e-2)},
+        "KCPO/CartpoleSwingUp-v0": {"kcpo": (0.045, 1.31), "rnn": (0.025, 2.77),
+                                    "reflexnet": (0.059, 3.11), "riccatinet": (0.44, 3.08)},
+        "KCPO/Reacher-v0": {"kcpo": (0.0115, 0.0064), "rnn": (0.0110, 0.0075),
+                            "reflexnet": (0.0121, 0.0096), "riccatinet": (0.071, 0.019)},
+        "KCPO/DifferentialDrive-v0": {"kcpo": (17.4, 16.4), "rnn": (0.44, 107),
+                                      "reflexnet": (0.23, 107), "riccatinet": (154, 250)},
+    }.items()
+    for policy, (ind, ood) in row.items()
+]
+
+#: Metrics where higher is better (the rest: lower is better).
+HIGHER_IS_BETTER = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
+                    "success_ood", "mismatch_closed_loop_score_test",
+                    "mismatch_closed_loop_score_ood")
+#: The columns of the markdown table.
+TABLE_METRICS = ("mse_test", "mse_test_ood", "max_violation", "closed_loop_score_test",
+                 "closed_loop_score_ood", "success_test", "success_ood", "inference_ms",
+                 "train_s")
+
+
+def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[float]:
+    """Percentile bootstrap 95% interval of the mean (generator seed 0)."""
+    x = np.asarray(list(values), dtype=np.float64)
+    if x.size == 1:
+        return [float(x[0]), float(x[0])]
+    rng = np.random.default_rng(0)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def summarise(values: Iterable[float]) -> dict[str, Any]:
+    """``{"mean", "std", "median", "ci95"}`` of the values (``n`` of them)."""
+    x = np.asarray(list(values), dtype=np.float64)
+    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+            "median": float(np.median(x)), "ci95": bootstrap_ci95(x), "n": int(x.size)}
+
+
+def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[str, Any]:
+    """The ``leaderboard.json`` object (layout in :mod:`~kcpo_gym.leaderboard.schema`)."""
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    for run in runs:
+        groups[(run["env_id"], run["policy"], run["horizon"])].append(run)
+    rows = []
+    for (env_id, policy, horizon), members in sorted(groups.items()):
+        members.sort(key=lambda r: r["seed"])
+        row: dict[str, Any] = {"env_id": env_id, "policy": policy, "horizon": horizon,
+                               "n_seeds": len(members), "seeds": [r["seed"] for r in members],
+                               "metrics": {}}
+        for name in SCALAR_METRICS:
+            vals = [r["metrics"].get(name) for r in members]
+            vals = [v for v in vals if v is not None and math.isfinite(v)]
+            if vals:
+                row["metrics"][name] = summarise(vals)
+        curves = [r["metrics"].get("ood_curve") for r in members]
+        if curves and all(curves):
+            row["ood_curve"] = [
+                {"label": p["label"], "scale": p["scale"], "box": p["box"],
+                 "mse": summarise(c[i]["mse"] for c in curves)}
+                for i, p in enumerate(curves[0])]
+        rows.append(row)
+    return {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
+            "rows": rows, "reference": PAPER_REFERENCE}
+
+
+def _fmt(x: float) -> str:
+    if x == 0:
+        return "0"
+    if abs(x) >= 1e4 or abs(x) < 1e-3:
+        return f"{x:.2e}"
+    return f"{x:.4g}"
+
+
+def _best(rows: list[dict[str, Any]], metric: str) -> float | None:
+    vals = [r["metrics"][metric]["mean"] for r in rows if metric in r["metrics"]]
+    if not vals:
+        return None
+    return max(vals) if metric in HIGHER_IS_BETTER else min(vals)
+
+
+def markdown_table(board: dict[str, Any]) -> str:
+    """The leaderboard as a markdown table (mean ± std over seeds, best per env in bold, the
+    paper's imitation MSEs beside ours)."""
+    paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
+    cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
+    head = ["env", "policy", "seeds"] + cols + ["paper mse_test", "paper mse_test_ood"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in board["rows"]:
+        by_env[row["env_id"]].append(row)
+    for env_id, rows in by_env.items():
+        best = {m: _best(rows, m) for m in cols}
+        for row in rows:
+            cells = [env_id, f"{row['policy']} (T={row['horizon']})", str(row["n_seeds"])]
+            for m in cols:
+                s = row["metrics"].get(m)
+                if s is None:
+                    cells.append("–")
+                    continue
+                text = f"{_fmt(s['mean'])} ± {_fmt(s['std'])}"
+                cells.append(f"**{text}**" if best[m] is not None and s["mean"] == best[m]
+                             else text)
+            ref = paper.get((env_id, row["policy"]))
+            cells += [_fmt(ref["mse_test"]), _fmt(ref["mse_test_ood"])] if ref else ["–", "–"]
+            lines.append("| " + " | ".join(cells) + " |")
+    proto = board.get("protocol", {})
+    lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
+                  f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
+                  "Mean ± std over seeds; bold: best per env and column. Closed-loop score: "
+                  "0 = random actions, 100 = the best reference controller. The paper's columns "
+                  "are its published test MSEs (other data and dynamics: a reference, not a "
+                  "target).", ""]
+    return "\n".join(lines)
+
+
+def to_csv(board: dict[str, Any]) -> str:
+    """One line per (env, policy, horizon): mean, std, median, ci95 of every metric."""
+    metrics = [m for m in SCALAR_METRICS if any(m in r["metrics"] for r in board["rows"])]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    header = ["env_id", "policy", "horizon", "n_seeds"]
+    for m in metrics:
+        header += [f"{m}_mean", f"{m}_std", f"{m}_median", f"{m}_ci95_lo", f"{m}_ci95_hi"]
+    writer.writerow(header)
+    for row in board["rows"]:
+        line = [row["env_id"], row["policy"], row["horizon"], row["n_seeds"]]
+        for m in metrics:
+            s = row["metrics"].get(m)
+            line += ([s["mean"], s["std"], s["median"], *s["ci95"]] if s else [""] * 5)
+        writer.writerow(line)
+    return buf.getvalue()

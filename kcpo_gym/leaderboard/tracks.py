@@ -1,0 +1,188 @@
+"""Leaderboard tracks: small declared objects, scored by one ``evaluate(policy, context)``.
+
+After dm_control's ``@SUITE.add``: a track says *what* is measured (which splits, boxes, envs,
+episodes); :mod:`kcpo_gym.leaderboard.metrics` says *how* (the metric definitions), and the
+protocol (:mod:`kcpo_gym.leaderboard.protocol`) runs every track of a sweep on every trained
+policy. Tracks are registered in :data:`TRACKS` by name; a sweep names the tracks it runs.
+
+* ``imitation`` — :class:`ImitationTrack`: ``mse_test``, ``mse_test_ood``, ``max_violation``.
+* ``ood_curve`` — :class:`OODCurveTrack`: the imitation MSE on the test initial states under boxes
+  ``s × (in-dist box)`` for ``s ∈ {1.0, 0.8, 0.6, 0.5, 0.4, 0.3}`` and two asymmetric boxes (the
+  lower bound shrunk to 25%, then the upper), against Box-DDP expert labels stored as a dataset
+  (``<env>/oodcurve-T<T>-v0``, :mod:`kcpo_gym.experts.ood_curve`).
+* ``closed_loop`` — :class:`ClosedLoopTrack`: ``closed_loop_cost_{test,ood}``, the D4RL-style
+  ``closed_loop_score_{test,ood}`` = 100·(J_random − J_policy)/(J_random − J_ref) (``null`` with
+  a reason when J_random − J_ref < 5% of |J_random|), ``closed_loop_vs_expert_{test,ood}`` =
+  J_policy / J_expert, and ``success_{test,ood}`` (:func:`~.references.success`).
+* ``timing`` — :class:`TimingTrack`: ``inference_ms``, the median time of one ``plan`` on the
+  100-sample test batch.
+* ``mismatch`` — :class:`MismatchTrack`: the closed-loop track run in another env with the same
+  state and control (a physics-engine twin), ``mismatch_*`` metrics; it applies only to envs
+  that have a twin (``twins``).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from kcpo_gym.leaderboard import metrics
+from kcpo_gym.leaderboard.references import references, success
+
+__all__ = ["TRACKS", "ClosedLoopTrack", "EvalContext", "ImitationTrack", "MismatchTrack",
+           "OODCurveTrack", "TimingTrack", "Track"]
+
+#: The score is undefined (null) when the references are closer than this share of |J_random|.
+MIN_REFERENCE_SPREAD = 0.05
+
+
+@dataclass
+class EvalContext:
+    """What a track may read: the run's env, horizon and dataset (loaded)."""
+
+    env_id: str
+    horizon: int
+    dataset: Any
+
+
+class Track(ABC):
+    """A leaderboard track: ``name`` and :meth:`evaluate` -> ``{metric: value}``."""
+
+    name: str = "track"
+
+    def applies_to(self, env_id: str) -> bool:  # noqa: ARG002 - most tracks apply everywhere
+        """Whether this track scores runs of ``env_id``."""
+        return True
+
+    @abstractmethod
+    def evaluate(self, policy: Any, context: EvalContext) -> dict[str, Any]:
+        """The track's metrics for a trained policy."""
+
+
+@dataclass(frozen=True)
+class ImitationTrack(Track):
+    """Imitation MSE on the test splits and the largest bound violation of the plans."""
+
+    splits: tuple[str, ...] = ("test", "test_ood")
+    name: str = "imitation"
+
+    def evaluate(self, policy, context):
+        return metrics.imitation_metrics(policy, context.dataset, self.splits)
+
+
+@dataclass(frozen=True)
+class OODCurveTrack(Track):
+    """Imitation MSE as the box shrinks (and turns asymmetric), against expert labels."""
+
+    name: str = "ood_curve"
+
+    def evaluate(self, policy, context):
+        from kcpo_gym.data import load
+        from kcpo_gym.experts.ood_curve import ood_curve_boxes, ood_curve_dataset_id
+
+        curve_ds = load(ood_curve_dataset_id(context.env_id, context.horizon), generate=True)
+        s = curve_ds["test"]
+        u = metrics.plan_split(policy, s)
+        points, worst = [], 0.0
+        for box in ood_curve_boxes(context.env_id):
+            rows = (np.all(s["u_lower"] == box["lower"], axis=1)
+                    & np.all(s["u_upper"] == box["upper"], axis=1))
+            if not rows.any():
+                raise ValueError(f"{curve_ds.path}: no samples with the box {box['label']}")
+            points.append({"label": box["label"], "scale": box["scale"],
+                           "box": {"lower": box["lower"], "upper": box["upper"]},
+                           "mse": metrics.imitation_mse(u[rows], s["u"][rows])})
+            worst = max(worst, metrics.max_violation(u[rows], s["u_lower"][rows],
+                                                     s["u_upper"][rows]))
+        return {"ood_curve": points, "ood_curve_max_violation": worst}
+
+
+def _closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
+                        ) -> dict[str, Any]:
+    refs = references(dataset.dataset_id, None if env_id == dataset.env_id else env_id)
+    out: dict[str, Any] = {}
+    worst = 0.0
+    for box, tag in (("test", "test"), ("test_ood", "ood")):
+        s = dataset[box]
+        goal = s["goal"] if "goal" in s else None
+        r = metrics.closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"], goal)
+        J = float(np.mean(r.cost))
+        ref = refs["boxes"][box]
+        spread = ref["J_random"] - ref["J_ref"]
+        key = f"{prefix}closed_loop_score_{tag}"
+        if not np.isfinite(J):
+            out[key], out[f"{key}_reason"] = None, "an episode diverged"
+        elif spread < MIN_REFERENCE_SPREAD * abs(ref["J_random"]):
+            out[key] = None
+            out[f"{key}_reason"] = (f"J_random − J_ref = {spread:.3g} is under "
+                                    f"{MIN_REFERENCE_SPREAD:.0%} of |J_random|")
+        else:
+            out[key] = 100.0 * (ref["J_random"] - J) / spread
+        out[f"{prefix}closed_loop_cost_{tag}"] = J if np.isfinite(J) else None
+        out[f"{prefix}closed_loop_vs_expert_{tag}"] = J / ref["J_expert"] if np.isfinite(J) \
+            else None
+        out[f"{prefix}success_{tag}"] = float(np.mean(success(env_id, r.final_state, r.goal)))
+        worst = max(worst, r.violation)
+    out[f"{prefix}closed_loop_max_violation"] = worst
+    return out
+
+
+@dataclass(frozen=True)
+class ClosedLoopTrack(Track):
+    """Closed-loop episodes in the Gymnasium env from the test initial states, in-dist and OOD
+    box, scored against the reference controllers (:mod:`~.references`)."""
+
+    name: str = "closed_loop"
+
+    def evaluate(self, policy, context):
+        return _closed_loop_scores(policy, context.env_id, context.dataset)
+
+
+@dataclass(frozen=True)
+class TimingTrack(Track):
+    """``inference_ms``: median wall time of one ``plan`` on the whole test split."""
+
+    repeats: int = 7
+    name: str = "timing"
+
+    def evaluate(self, policy, context):
+        s = context.dataset["test"]
+        args = [torch.as_tensor(s[k]) for k in ("x_init", "u_lower", "u_upper")]
+        goal = torch.as_tensor(s["goal"]) if "goal" in s else None
+        times = []
+        with torch.no_grad():
+            policy.plan(*args, goal)  # warm-up
+            for _ in range(self.repeats):
+                start = time.perf_counter()
+                policy.plan(*args, goal)
+                times.append(time.perf_counter() - start)
+        return {"inference_ms": 1e3 * statistics.median(times)}
+
+
+@dataclass(frozen=True)
+class MismatchTrack(Track):
+    """The closed-loop track in a twin env (same state, control and parameters, another
+    simulator): a policy trained on the analytic model, scored in a physics engine."""
+
+    twins: dict[str, str] = field(default_factory=lambda: {
+        "KCPO/CartpoleSwingUp-v0": "KCPO/CartpoleSwingUpPymunk-v0"})
+    name: str = "mismatch"
+
+    def applies_to(self, env_id):
+        return env_id in self.twins
+
+    def evaluate(self, policy, context):
+        return _closed_loop_scores(policy, self.twins[context.env_id], context.dataset,
+                                   prefix="mismatch_")
+
+
+#: name -> track (the protocol runs the tracks a sweep names, in this order).
+TRACKS: dict[str, Track] = {t.name: t for t in (ImitationTrack(), OODCurveTrack(),
+                                                ClosedLoopTrack(), TimingTrack(),
+                                                MismatchTrack())}

@@ -1,0 +1,191 @@
+"""The zoo (resolution cache -> shipped -> remote -> train, identical rebuilds), ``resolve``,
+and a plug-in distribution installed at test time."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import kcpo_gym  # noqa: F401 - registers the envs
+from kcpo_gym import policies
+from kcpo_gym.core.files import sha256_file
+from kcpo_gym.policies import zoo
+
+ID = "reflexnet/pendulum-T10-v0"
+
+
+@pytest.fixture
+def places(tmp_path, monkeypatch):
+    """An empty cache and an empty shipped zoo folder."""
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    monkeypatch.setattr(zoo, "shipped_dir", lambda: shipped)
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    return shipped
+
+
+def test_ids():
+    e = zoo.parse_zoo_id("kcpo/cartpole-swingup-T20-v0")
+    assert e == ("kcpo", "KCPO/CartpoleSwingUp-v0", 20)
+    assert e.file == "kcpo_cartpole-swingup-T20-v0.safetensors"
+    assert e.dataset_id == "cartpole-swingup/boxddp-T20-v0"
+    assert zoo.zoo_id("rnn", "KCPO/Reacher-v0") == "rnn/reacher-T10-v0"
+    with pytest.raises(zoo.ZooError, match="bad zoo id"):
+        zoo.parse_zoo_id("kcpo-pendulum")
+    assert len(zoo.default_ids()) == 16
+
+
+def test_rebuild_gives_identical_weights_and_files(places, tmp_path):
+    a = zoo.build([ID], epochs=2, publish=tmp_path / "a", progress=False)[ID]
+    b = zoo.build([ID], epochs=2, publish=tmp_path / "b", progress=False)[ID]
+    assert a["sha256"] == b["sha256"] == sha256_file(tmp_path / "a" / a["file"])
+    assert a["dataset_id"] == "pendulum/boxddp-T10-v0" and len(a["dataset_sha256"]) == 64
+    assert a["weights_dtype"] in ("float16", "float32") and a["epochs"] == 2
+    if a["weights_dtype"] == "float16":
+        assert a["float16_plan_difference"] <= zoo.FLOAT16_TOLERANCE
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["format"] == "kcpo-gym-zoo" and list(manifest["policies"]) == [ID]
+    assert set(a["metrics"]) >= {"mse_test", "mse_test_ood", "max_violation"}
+    assert a["metrics"]["max_violation"] == 0.0
+
+
+def test_resolution_order(places, tmp_path, monkeypatch):
+    entry = zoo.build([ID], epochs=1, publish=places, progress=False)[ID]
+    shipped_file = places / entry["file"]
+    p = policies.load_pretrained("reflexnet", "pendulum")
+    assert p.name == "reflexnet" and p.dataset_id == "pendulum/boxddp-T10-v0"
+    x = torch.tensor([[1.0, 0.0, 0.3]])
+    with torch.no_grad():
+        reference = p.plan(x, -torch.ones(1, 1), torch.ones(1, 1))
+    # a damaged shipped copy is skipped (warning); with no remote, resolution fails
+    good = shipped_file.read_bytes()
+    shipped_file.write_bytes(good[:-10] + b"0123456789")
+    with pytest.warns(RuntimeWarning, match="skipping the shipped copy"), \
+            pytest.raises(zoo.ZooError, match="not found; tried"):
+        policies.load_pretrained("reflexnet", "pendulum")
+    # a remote (file:// or a folder) serves the file into the cache
+    remote = tmp_path / "remote"
+    remote.mkdir()
+    (remote / entry["file"]).write_bytes(good)
+    monkeypatch.setenv("KCPO_GYM_REMOTE", remote.as_uri())
+    with pytest.warns(RuntimeWarning):
+        q = policies.load_pretrained("reflexnet", "pendulum")
+    cached = zoo.cache_dir() / entry["file"]
+    assert cached.read_bytes() == good
+    with torch.no_grad():
+        assert torch.equal(q.plan(x, -torch.ones(1, 1), torch.ones(1, 1)), reference)
+    # now the cache answers first (no warning, no remote needed)
+    monkeypatch.delenv("KCPO_GYM_REMOTE")
+    assert policies.load_pretrained("reflexnet", "KCPO/Pendulum-v0").name == "reflexnet"
+
+
+def test_train_true_builds_locally(places, monkeypatch):
+    with pytest.raises(zoo.ZooError, match="not in the zoo manifest.*train=True"):
+        policies.load_pretrained("reflexnet", "pendulum")
+    monkeypatch.setattr(zoo, "DEFAULT_EPOCHS", 1)
+    p = policies.load_pretrained("reflexnet", "pendulum", train=True)
+    trained = zoo.cache_dir() / "trained" / "reflexnet_pendulum-T10-v0.safetensors"
+    assert trained.is_file() and p.dataset_id == "pendulum/boxddp-T10-v0"
+    assert policies.load_pretrained("reflexnet", "pendulum").name == "reflexnet"  # found now
+
+
+def test_resolve(places, tmp_path):
+    from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
+
+    assert isinstance(policies.resolve("controller", "pendulum"), FeedbackController)
+    assert isinstance(policies.resolve("random", "pendulum", seed=3), RandomPolicy)
+    assert isinstance(policies.resolve("expert", "pendulum"), ExpertPolicy)
+    path = policies.make("rnn", "reacher", hidden_dim=4).save(tmp_path / "r.safetensors")
+    assert policies.resolve(str(path), "reacher").name == "rnn"
+    with pytest.raises(ValueError, match="cannot act in KCPO/Pendulum-v0"):
+        policies.resolve(str(path), "pendulum")
+    zoo.build([ID], epochs=1, publish=places, progress=False)
+    assert policies.resolve("reflexnet", "pendulum").name == "reflexnet"
+    assert policies.resolve(ID, "pendulum").name == "reflexnet"
+    with pytest.raises(ValueError, match="expected controller, random, expert"):
+        policies.resolve("nonsense", "pendulum")
+
+
+# -- plug-ins -------------------------------------------------------------------------------------
+PLUGIN = '''
+import torch
+from kcpo_gym.policies import Policy
+from kcpo_gym.policies.base import squash_into_box
+
+
+class LinearPolicy(Policy):
+    """A plug-in: one linear layer from the initial state to the plan."""
+
+    name = "tinylinear"
+
+    def __init__(self, env_id, horizon=10, scale=1.0):
+        super().__init__(env_id, horizon)
+        self.layer = torch.nn.Linear(self.input_dim, self.horizon * self.n_ctrl)
+        self.scale = float(scale)
+        self._config = {"scale": self.scale}
+
+    def _plan(self, x_init, u_lower, u_upper, goal):
+        y = self.scale * self.layer(self.network_input(x_init, goal))
+        return squash_into_box(y.view(-1, self.horizon, self.n_ctrl), u_lower, u_upper)
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """A distribution ``tiny-plugin`` with an entry point in ``kcpo_gym.policies``, on a
+    temporary ``sys.path`` entry (as ``pip install --target`` would leave it)."""
+    site = tmp_path / "site"
+    (site / "tiny_plugin").mkdir(parents=True)
+    (site / "tiny_plugin" / "__init__.py").write_text(textwrap.dedent(PLUGIN))
+    info = site / "tiny_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tiny-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(
+        "[kcpo_gym.policies]\ntinylinear = tiny_plugin:LinearPolicy\n")
+    monkeypatch.syspath_prepend(str(site))
+    importlib.invalidate_caches()
+    yield "tinylinear"
+    sys.modules.pop("tiny_plugin", None)
+
+
+def test_a_plugin_is_listed_made_trained_saved_and_loaded(plugin, tmp_path):
+    assert plugin in policies.list_policies()
+    assert policies.list_policies() == sorted(policies.list_policies())
+    p = policies.make(plugin, "pendulum", seed=1, scale=0.5)
+    assert type(p).__module__ == "tiny_plugin" and p.config == {"scale": 0.5}
+    history = policies.fit(p, "pendulum/boxddp-T10-v0", epochs=2, progress=False)
+    assert len(history) == 2 and np.isfinite(history[-1]["val_mse"])
+    q = policies.load(p.save(tmp_path / "plugin.safetensors"))
+    assert type(q).__name__ == "LinearPolicy" and q.config == {"scale": 0.5}
+    x = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    lo, hi = torch.tensor([[-0.5], [-2.0]]), torch.tensor([[0.1], [0.3]])
+    with torch.no_grad():
+        u = q.plan(x, lo, hi)
+        assert torch.equal(u, p.plan(x, lo, hi))
+    assert ((u >= lo[:, None]) & (u <= hi[:, None])).all()
+
+
+def test_a_plugin_that_is_not_a_policy_is_refused(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    (site / "bad_plugin").mkdir(parents=True)
+    (site / "bad_plugin" / "__init__.py").write_text("class NotAPolicy:\n    pass\n")
+    info = site / "bad_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: bad-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(
+        "[kcpo_gym.policies]\nnotapolicy = bad_plugin:NotAPolicy\n")
+    monkeypatch.syspath_prepend(str(site))
+    importlib.invalidate_caches()
+    try:
+        assert "notapolicy" in policies.list_policies()
+        with pytest.raises(TypeError, match="not a subclass"):
+            policies.make("notapolicy", "pendulum")
+    finally:
+        sys.modules.pop("bad_plugin", None)
