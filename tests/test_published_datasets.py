@@ -11,8 +11,6 @@ from kcpo_gym.envs import system
 from kcpo_gym.experts import BoxDDPExpert, default_dataset_ids
 
 IDS = default_dataset_ids()
-#: samples per split checked against the tight re-solve (keeps the test to seconds)
-RESOLVE_SAMPLES = 20
 
 
 @pytest.fixture(autouse=True)
@@ -93,23 +91,23 @@ def _plan_inputs(s, samples):
 @pytest.mark.filterwarnings("ignore:box_ddp.*not certified:RuntimeWarning")
 @pytest.mark.parametrize("dataset_id", IDS)
 def test_labels_match_a_tight_re_solve(dataset_id):
-    """Box-DDP at tol 1e-9 (500 iterations), warm-started from each label, finds no plan
-    cheaper than the label by more than 1e-6 relative: the labels are (local) optima, not just
-    better than zero or random controls. (At 1e-9 many elements cannot be certified in float64;
-    they keep their cheapest plan, which is what is compared.)"""
+    """Box-DDP at tol 1e-9 (500 iterations), warm-started from every test/test_ood label, finds
+    no plan cheaper than the label by more than the dataset's own certificate tolerance
+    (relative to 1 + |cost|), and 99% of the labels are within 1e-6 of the tight cost: the
+    labels are (local) optima, not just better than zero or random controls. (At 1e-9 many
+    elements cannot be certified in float64; they keep their cheapest plan, which is compared.)"""
     ds = kd.load(dataset_id)
-    params = ds.metadata["expert"]["parameters"]
-    assert params["tol"] == system(ds.env_id).expert_tol
+    tol = ds.metadata["expert"]["parameters"]["tol"]
+    assert tol == system(ds.env_id).expert_tol  # labelled with the env's current settings
     tight = BoxDDPExpert(ds.env_id, horizon=ds.horizon, tol=1e-9, max_iter=500)
     for split in ("test", "test_ood"):
         s = ds[split]
-        sol = tight.plan(*_plan_inputs(s, RESOLVE_SAMPLES),
-                         u_init=np.array(s["u"][:RESOLVE_SAMPLES]))
-        best = sol.cost.numpy()
-        label = s["cost"][:RESOLVE_SAMPLES]
+        sol = tight.plan(*_plan_inputs(s, None), u_init=np.array(s["u"]))
+        best, label = sol.cost.numpy(), s["cost"]
         assert (best <= label + 1e-12 * (1 + np.abs(label))).all()  # it keeps its best plan
         gap = (label - best) / (1.0 + np.abs(best))
-        assert gap.max() <= 1e-6, (split, float(gap.max()))
+        assert gap.max() <= tol, (split, float(gap.max()))
+        assert (gap <= 1e-6).mean() >= 0.99, (split, np.sort(gap)[-5:])
 
 
 @pytest.mark.parametrize("dataset_id", [i for i in IDS if i.startswith("reacher/")])
