@@ -7,6 +7,7 @@ tolerances, DPP-compiled once per shape); nothing of the module's condensing is 
 from __future__ import annotations
 
 import functools
+import warnings
 import zlib
 
 import cvxpy as cp
@@ -741,31 +742,6 @@ def test_only_symmetric_parts_of_costs_matter():
     torch.testing.assert_close(sol.u, base.u, rtol=1e-9, atol=1e-10)
 
 
-def test_box_qp_direct_matches_reference_and_gradcheck():
-    from kcpo_gym.control import box_qp
-
-    rng = np.random.default_rng(41)
-    N, M = 4, 6
-    L = torch.as_tensor(np.tril(rng.standard_normal((N, M, M))) + 3 * np.eye(M), dtype=F64)
-    q = torch.as_tensor(4 * rng.standard_normal((N, M)), dtype=F64)
-    lo = torch.full((N, M), -1.0, dtype=F64)
-    hi = torch.full((N, M), 0.5, dtype=F64)
-    u, active, conv, kkt = box_qp(L @ L.mT, q, lo, hi)
-    assert bool(conv.all()) and bool(active.any()) and not bool(active.all())
-    for i in range(N):
-        x = cp.Variable(M)
-        Hn = (L[i] @ L[i].T).numpy()
-        cp.Problem(
-            cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(Hn)) + q[i].numpy() @ x),
-            [x >= -1.0, x <= 0.5],
-        ).solve(solver=cp.CLARABEL, tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13)
-        assert np.abs(u[i].numpy() - x.value).max() < 1e-6
-    inputs = tuple(t.clone().requires_grad_(True) for t in (L, q, lo, hi))
-    assert torch.autograd.gradcheck(
-        lambda L, q, lo, hi: box_qp(L @ L.mT, q, lo, hi)[0], inputs, eps=1e-6, atol=1e-6, rtol=1e-5
-    )
-
-
 def _kcpo_like(N, T, n, m, seed, x0_scale):
     """Block-rotation A, C = LLᵀ + 1e-3 I (the benchmark's problems)."""
     g = torch.Generator().manual_seed(seed)
@@ -818,17 +794,18 @@ def test_saturated_problems_where_pdas_cycles_are_still_exact(monkeypatch):
         assert np.abs(sol.u[i].numpy() - Ur).max() <= 1e-6
 
 
-def test_gradcheck_batch_mixing_few_some_and_many_active():
-    """One batch whose elements have few (Schur complement through L), some and many (Cholesky
-    of the free block) active controls: the backward solves each element by its own path, and
-    the gradient must still match finite differences for every element."""
+def test_gradcheck_batch_mixing_none_few_and_many_active():
+    """One batch whose elements have no active control (the batched solve alone), a few (the
+    Schur complement with the columns of H⁻¹ kept by the forward) and many (a Cholesky of the
+    free block): the backward solves each element by its own path, and the gradient must still
+    match finite differences for every element."""
     x0, A, B, L, c = _kcpo_like(3, 20, 4, 2, 5, 1.0)
-    x0 = x0 * torch.tensor([[30.0], [8.0], [1.0]], dtype=F64)
+    x0 = x0 * torch.tensor([[30.0], [0.3], [2.0]], dtype=F64)
     C = L @ L.mT + 1e-3 * torch.eye(6, dtype=F64)
     sol = box_lq(x0, A, B, C, c, -1.0, 1.0, horizon=20)
     n_act = sol.active.sum((1, 2)).tolist()
-    schur_max = qp_kernels._SCHUR_MAX_BWD
-    assert n_act[0] > 20 and schur_max < n_act[1] <= 20 and 0 < n_act[2] <= schur_max, n_act
+    schur_max = qp_kernels._SCHUR_MAX
+    assert n_act[0] > schur_max and n_act[1] == 0 and 0 < n_act[2] <= schur_max, n_act
 
     def fn(x0, c, lo, hi):
         s = box_lq(x0, A, B, C, c, lo, hi, horizon=20)
@@ -909,3 +886,320 @@ def test_work_arrays_reused_across_calls_do_not_change_earlier_gradients():
         return x0g.grad
 
     torch.testing.assert_close(grads(True), grads(False), rtol=0, atol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Per-element answers: scales, tolerances and the KKT residual are the element's own
+# --------------------------------------------------------------------------------------------
+
+
+def _mixed_magnitude_batch(seed: int, N: int = 12, T: int = 6, n: int = 4, m: int = 2):
+    """Boxes from ±1 to ±1e8 (per element, asymmetric, per time step), free and saturated
+    elements, A dense or 2×2-block diagonal; element 0 has a control 1e-4 inside a ±10 box
+    and element 1 a ±1e7 box."""
+    rng = np.random.default_rng(seed)
+    A = _stable(rng, (N,), n)
+    A[::3] *= np.kron(np.eye(n // 2), np.ones((2, 2)))
+    B = rng.standard_normal((N, n, m))
+    L = np.tril(rng.standard_normal((N, n + m, n + m)))
+    C = L @ np.swapaxes(L, -1, -2) + 0.1 * np.eye(n + m)
+    c = rng.standard_normal((N, n + m))
+    x0 = 3.0 * rng.standard_normal((N, n))
+    mags = 10.0 ** (np.arange(N) % 9)[:, None, None]
+    lo = -mags * rng.uniform(0.3, 1.0, (N, T, m))
+    hi = mags * rng.uniform(0.3, 1.0, (N, T, m))
+    x0[::4] *= 30.0  # saturate some of the small boxes
+    t = lambda a: torch.as_tensor(a, dtype=F64)  # noqa: E731
+    args = dict(x0=t(x0), A=t(A), B=t(B), C=t(C), c=t(c), u_lower=t(lo), u_upper=t(hi))
+    # Element 0: its free optimum's largest control sits 1e-4 inside a ±10 box.
+    free = box_lq(**{k: v[:1] for k, v in args.items() if k not in ("u_lower", "u_upper")},
+                  u_lower=-1e6, u_upper=1e6, horizon=T)
+    args["x0"][0] *= (10.0 - 1e-4) / float(free.u[0].abs().max())
+    args["u_lower"][0], args["u_upper"][0] = -10.0, 10.0
+    args["u_lower"][1], args["u_upper"][1] = -1e7, 1e7
+    return args
+
+
+def test_batch_mates_never_change_an_answer_or_gradient():
+    """Every element of a batch mixing bound magnitudes 1e0..1e8 (and free / saturated
+    elements, dense / structured A) equals, bit for bit, the element solved alone: solution,
+    active set, residual, flag and gradients."""
+    args = _mixed_magnitude_batch(3)
+    N, T, m = args["u_lower"].shape
+    n = args["x0"].shape[1]
+    rng = np.random.default_rng(4)
+    wu = torch.as_tensor(rng.standard_normal((N, T, m)))
+    wx = torch.as_tensor(rng.standard_normal((N, T + 1, n)))
+
+    def solve(sl):
+        leaves = {k: v[sl].clone().requires_grad_(True) for k, v in args.items()}
+        sol = box_lq(**leaves)
+        ((sol.u * wu[sl]).sum() + (sol.x * wx[sl]).sum()).backward()
+        return sol, {k: v.grad for k, v in leaves.items()}
+
+    batch, gbatch = solve(slice(None))
+    assert bool(batch.converged.all())
+    n_act = batch.active.sum((1, 2))
+    assert bool((n_act == 0).any()) and bool((n_act > 0).any())
+    assert not bool(batch.active[0].any())  # 1e-4 inside ±10: free, whatever element 1's box
+    for i in range(N):
+        alone, galone = solve(slice(i, i + 1))
+        for field in ("x", "u", "converged", "kkt_residual", "active"):
+            assert torch.equal(getattr(alone, field)[0], getattr(batch, field)[i]), (i, field)
+        for k in args:
+            assert torch.equal(galone[k][0], gbatch[k][i]), (i, k)
+
+
+def test_kkt_residual_is_the_documented_dimensionless_residual(monkeypatch):
+    """With the solver stopped early (clipped unconstrained solution, no fallback), the reported
+    residual equals max_i |u_i − clip(u_i − g_i/H_ii, lo_i, hi_i)| / (1 + max(|lo_i|, |hi_i|))
+    computed independently (H, g by autograd), and `converged` is exactly residual <= 1e-9."""
+    rng = np.random.default_rng(13)
+    N, T, n, m = 6, 5, 3, 2
+    x0, A, B, C, c = _small(rng, N, T, n, m)
+    x0 = x0 * torch.tensor([0.01, 1.0, 3.0, 3.0, 10.0, 10.0], dtype=F64)[:, None]
+    mag = torch.tensor([1.0, 1.0, 1.0, 1e3, 1.0, 1e5], dtype=F64).view(N, 1, 1)
+    lo = -mag * torch.as_tensor(rng.uniform(0.2, 1.0, (N, T, m)))
+    hi = torch.as_tensor(rng.uniform(0.2, 1.0, (N, T, m))).expand(N, T, m).clone()
+    monkeypatch.setattr(boxqp_mod, "PDAS_MAX_ITER", 0)
+    monkeypatch.setattr(boxqp_mod, "PN_MAX_ITER", 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sol = box_lq(x0, A, B, C, c, lo, hi, horizon=T)
+    for e in range(N):
+
+        def J(U, e=e):
+            x, total = x0[e], 0.0
+            for t in range(T):
+                tau = torch.cat([x, U[t]])
+                total = total + 0.5 * tau @ C @ tau + c @ tau
+                x = A @ x + B @ U[t]
+            return total
+
+        U = sol.u[e].clone()
+        H = torch.autograd.functional.hessian(J, U).reshape(T * m, T * m)
+        g = torch.autograd.functional.jacobian(J, U).reshape(T * m)
+        u, l, h = U.reshape(-1), lo[e].reshape(-1), hi[e].reshape(-1)
+        step = u - torch.minimum(torch.maximum(u - g / H.diagonal(), l), h)
+        res = float((step.abs() / (1.0 + torch.maximum(l.abs(), h.abs()))).max())
+        assert float(sol.kkt_residual[e]) == pytest.approx(res, rel=1e-6, abs=1e-11)
+        assert bool(sol.converged[e]) == (res <= 1e-9)
+    assert not bool(sol.converged.all()) and bool(sol.converged.any())
+
+
+# --------------------------------------------------------------------------------------------
+# float32: the float64 answer of the rounded data
+# --------------------------------------------------------------------------------------------
+
+
+def _env_like(seed: int, N: int, T: int, n: int, m: int):
+    """Discretised linear systems with the envs' kind of cost: state weights 1e-1..1e2, control
+    penalty 1e-4..1e-3, a goal term, boxes from ±1 to ±100 (float32-representable data)."""
+    rng = np.random.default_rng(seed)
+    dt = 0.05
+    A = np.eye(n) + dt * rng.standard_normal((N, n, n))
+    B = dt * rng.standard_normal((N, n, m))
+    q = 10.0 ** rng.uniform(-1, 2, (N, n))
+    r = 10.0 ** rng.uniform(-4, -3, (N, m))
+    C = np.zeros((N, n + m, n + m))
+    C[:, range(n), range(n)] = q
+    C[:, range(n, n + m), range(n, n + m)] = r
+    goal = rng.standard_normal((N, n))
+    c = np.concatenate([-q * goal, np.zeros((N, m))], -1)
+    x0 = 2.0 * rng.standard_normal((N, n))
+    half = 10.0 ** rng.uniform(0, 2, (N, 1, m))
+    lo = -half * rng.uniform(0.5, 1.0, (N, T, m))
+    hi = half * rng.uniform(0.5, 1.0, (N, T, m))
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return dict(x0=t(x0), A=t(A), B=t(B), C=t(C), c=t(c), u_lower=t(lo), u_upper=t(hi),
+                C_final=t(C[:, :n, :n]), c_final=t(c[:, :n]))
+
+
+def test_float32_is_the_float64_answer_of_the_rounded_data_with_env_costs():
+    """Env-like costs (weights 1e2, control penalty 1e-4..1e-3) and boxes ±1..±100: the float32
+    solve equals the float64 solve of the same (rounded) data to 1e-5 of the box width, and so
+    do its gradients (relative to their size)."""
+    args32 = _env_like(17, 16, 10, 4, 2)
+    args64 = {k: v.double() for k, v in args32.items()}
+    rng = np.random.default_rng(18)
+    wu = torch.as_tensor(rng.standard_normal((16, 10, 2)))
+
+    def solve(args):
+        leaves = {k: v.clone().requires_grad_(True) for k, v in args.items()}
+        sol = box_lq(**leaves)
+        ((sol.u * wu.to(sol.u.dtype)).sum() + sol.x.sum()).backward()
+        return sol, {k: v.grad for k, v in leaves.items()}
+
+    s32, g32 = solve(args32)
+    s64, g64 = solve(args64)
+    assert s32.u.dtype == torch.float32 and s64.u.dtype == F64
+    assert bool(s32.converged.all()) and bool(s64.converged.all())
+    assert 0.05 < float(s64.active.double().mean()) < 0.95
+    width = (args64["u_upper"] - args64["u_lower"]).amax((1, 2), keepdim=True)
+    assert float(((s32.u.detach().double() - s64.u.detach()).abs() / width).max()) <= 1e-5
+    assert torch.equal(s32.active, s64.active)
+    lo, hi = args32["u_lower"], args32["u_upper"]
+    assert bool((s32.u >= lo).all() and (s32.u <= hi).all())
+    for k in args32:
+        scale = float(g64[k].abs().max())
+        assert scale > 0, k
+        assert float((g32[k].double() - g64[k]).abs().max()) <= 1e-5 * scale, k
+
+
+def test_regularisation_is_relative_to_the_control_block():
+    """Scaling the whole cost by any factor scales nothing in the answer (ε is relative to the
+    element's own control block, not to |C| nor to an absolute floor)."""
+    args = _env_like(19, 4, 8, 4, 2)
+    args = {k: v.double() for k, v in args.items()}
+    base = box_lq(**args)
+    for factor in (1e-6, 1e6):
+        scaled = dict(args, C=args["C"] * factor, c=args["c"] * factor,
+                      C_final=args["C_final"] * factor, c_final=args["c_final"] * factor)
+        torch.testing.assert_close(box_lq(**scaled).u, base.u, rtol=0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# gradcheck at a larger shape
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("time_varying", [False, True], ids=["shared-over-time", "time-varying"])
+def test_gradcheck_larger_shape(time_varying):
+    """N=3, T=8, n=6, m=2 (T=5 when A, B, C vary over time), free and active controls, gradcheck
+    w.r.t. every input (A, B, C shared over time, or time-varying)."""
+    N, n, m = 3, 6, 2
+    T = 5 if time_varying else 8
+    shp = (N, T) if time_varying else (N,)
+    for seed in range(40):
+        rng = np.random.default_rng(1000 + seed)
+        A = _stable(rng, shp, n)
+        B = rng.standard_normal(shp + (n, m))
+        L = np.tril(rng.standard_normal(shp + (n + m, n + m))) * 0.5
+        C = L @ np.swapaxes(L, -1, -2) + 0.3 * np.eye(n + m)
+        vals = dict(x0=rng.standard_normal((N, n)), A=A, B=B, f=0.3 * rng.standard_normal((N, n)),
+                    C=C, c=rng.standard_normal(shp + (n + m,)),
+                    C_final=(C[:, 0, :n, :n] if time_varying else C[:, :n, :n]).copy(),
+                    c_final=rng.standard_normal((N, n)),
+                    u_lower=-rng.uniform(0.3, 0.8, (N, T, m)),
+                    u_upper=rng.uniform(0.3, 0.8, (N, T, m)))
+        inputs = {k: torch.as_tensor(v, dtype=F64).requires_grad_(True) for k, v in vals.items()}
+        with torch.no_grad():
+            sol = box_lq(**inputs)
+        Cx = inputs["C"].detach()
+        d_free, lam, _ = _margins(
+            sol, tuple(inputs[k].detach() for k in ("x0", "A", "B", "f")) + (Cx,)
+            + tuple(inputs[k].detach() for k in ("c", "C_final", "c_final")),
+            inputs["u_lower"].detach(), inputs["u_upper"].detach())
+        per_elem = sol.active.sum((1, 2))
+        if bool((per_elem > 0).all()) and not bool(sol.active.all()) \
+                and d_free > 1e-3 and lam > 1e-3:
+            break
+    else:
+        pytest.fail("no well-separated problem found")
+    names = list(inputs)
+
+    def fn(*values):
+        s = box_lq(**dict(zip(names, values)))
+        return s.u, s.x
+
+    assert torch.autograd.gradcheck(fn, tuple(inputs.values()), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Property tests against the independent reference QP
+# --------------------------------------------------------------------------------------------
+
+REF_SHAPES = [(3, 2, 1), (5, 3, 2), (4, 4, 3)]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    shape=st.sampled_from(REF_SHAPES),
+    N=st.integers(1, 3),
+    seed=st.integers(0, 2**32 - 1),
+    cost_scale=st.floats(0.1, 10.0),
+    centre=st.floats(-3.0, 3.0),
+    log_width=st.floats(-2.0, 1.0),
+    bound_form=st.sampled_from(["per-time", "per-element", "vector", "scalar"]),
+    x0_scale=st.floats(0.1, 10.0),
+)
+def test_property_matches_reference_and_certifies(shape, N, seed, cost_scale, centre, log_width,
+                                                  bound_form, x0_scale):
+    """Random dynamics, costs and boxes (asymmetric, per element, per time step): every
+    element is converged with kkt_residual <= 1e-9 exactly as it agrees with the independent
+    reference QP within 1e-6."""
+    T, n, m = shape
+    rng = np.random.default_rng(seed)
+    A = _stable(rng, (N, T), n)
+    B = rng.standard_normal((N, T, n, m))
+    L = _chol_factor(rng, (N, T), n + m, n) * np.sqrt(cost_scale)
+    c = cost_scale * rng.standard_normal((N, T, n + m))
+    Lf = _chol_factor(rng, (N,), n, 0)
+    cf = rng.standard_normal((N, n))
+    f = 0.3 * rng.standard_normal((N, T, n))
+    x0 = x0_scale * rng.standard_normal((N, n))
+    width = 10.0 ** log_width
+    lo = centre - width * rng.uniform(0.0, 1.0, (N, T, m))
+    hi = lo + width * rng.uniform(0.05, 1.0, (N, T, m))
+    if bound_form == "per-element":
+        lo, hi = lo[:, :1], hi[:, :1]
+    elif bound_form == "vector":
+        lo, hi = lo[0, 0], hi[0, 0]
+    elif bound_form == "scalar":
+        lo, hi = float(lo.min()), float(hi.max())
+    t = lambda a: a if isinstance(a, float) else torch.as_tensor(a, dtype=F64)  # noqa: E731
+    C = L @ np.swapaxes(L, -1, -2)
+    sol = box_lq(t(x0), t(A), t(B), t(C), t(c), t(lo), t(hi), f=t(f),
+                 C_final=t(Lf @ np.swapaxes(Lf, -1, -2)), c_final=t(cf), horizon=T)
+    assert bool((sol.converged == (sol.kkt_residual <= 1e-9)).all())
+    lo_full = np.broadcast_to(lo, (N, T, m))
+    hi_full = np.broadcast_to(hi, (N, T, m))
+    for i in range(N):
+        e = {"x0": x0[i], "A": A[i], "B": B[i], "f": f[i], "L": L[i], "c": c[i], "Lf": Lf[i],
+             "cf": cf[i], "lo": lo_full[i], "hi": hi_full[i]}
+        _, Ur, _ = reference_solve(e, T, n, m)
+        agrees = float(np.abs(sol.u[i].numpy() - Ur).max()) <= 1e-6
+        assert agrees and bool(sol.converged[i]), (i, float(np.abs(sol.u[i].numpy() - Ur).max()))
+        assert np.all(sol.u[i].numpy() >= lo_full[i]) and np.all(sol.u[i].numpy() <= hi_full[i])
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input: the message names the argument (and the index where it helps)
+# --------------------------------------------------------------------------------------------
+
+
+def test_bad_bounds_name_the_argument_and_index():
+    kw = _valid()
+    lo = torch.full((2, 4, 2), -1.0, dtype=F64)
+    lo[1, 2, 0] = 1.0  # = u_upper
+    kw["u_lower"] = lo
+    with pytest.raises(ValueError, match=r"u_lower, u_upper.*lo < hi.*\[1, 2, 0\]"):
+        box_lq(**kw)
+    for name in ("u_lower", "u_upper"):
+        kw = _valid()
+        bad = torch.full((2, 4, 2), -1.0 if name == "u_lower" else 1.0, dtype=F64)
+        bad[0, 3, 1] = float("nan")
+        kw[name] = bad
+        with pytest.raises(ValueError, match=rf"^{name} must be finite.*\[0, 3, 1\]"):
+            box_lq(**kw)
+
+
+@pytest.mark.parametrize("name", ["C_final", "c_final", "f"])
+def test_non_finite_optional_inputs_are_named(name):
+    kw = _valid()
+    value = {"C_final": torch.eye(3, dtype=F64), "c_final": torch.zeros(3, dtype=F64),
+             "f": torch.zeros(2, 4, 3, dtype=F64)}[name]
+    value.view(-1)[-1] = float("inf")
+    kw[name] = value
+    with pytest.raises(ValueError, match=rf"^{name} must be finite"):
+        box_lq(**kw)
+
+
+def test_zero_control_block_is_refused():
+    kw = _valid()
+    C = kw["C"].clone()
+    C[3:, :] = 0.0
+    C[:, 3:] = 0.0
+    kw["C"] = C
+    with pytest.raises(ValueError, match=r"^C: the control block"):
+        box_lq(**kw)

@@ -2,11 +2,9 @@
 
 - :func:`box_lq` — exact, differentiable box-constrained LQ (see :mod:`kcpo_gym.control.lq`).
 - :func:`box_ddp` — batched control-limited iLQR / Box-DDP (see :mod:`kcpo_gym.control.ddp`).
-- :func:`box_qp` — the underlying exact, differentiable batched box QP.
 """
 
-from kcpo_gym.control.boxqp import box_qp
 from kcpo_gym.control.ddp import BoxDDPResult, box_ddp
 from kcpo_gym.control.lq import BoxLQResult, box_lq
 
-__all__ = ["box_lq", "BoxLQResult", "box_ddp", "BoxDDPResult", "box_qp"]
+__all__ = ["box_lq", "BoxLQResult", "box_ddp", "BoxDDPResult"]

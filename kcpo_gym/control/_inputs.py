@@ -1,4 +1,4 @@
-"""Input validation and broadcasting shared by :func:`box_lq` and :func:`box_ddp`.
+"""Input canonicalisation and broadcasting shared by :func:`box_lq` and :func:`box_ddp`.
 
 Canonical internal layouts (all float64, on one device):
 
@@ -17,6 +17,14 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+
+# The project's one finite check (box_ddp calls it as ``_inputs.check_finite``).
+from kcpo_gym.core.validation import check_finite
+
+__all__ = [
+    "batch_last", "batch_matrix", "batch_vector", "bound", "check_finite", "common_batch",
+    "common_horizon", "numpy_f64", "result_dtype", "time_matrix", "time_vector", "to_tensor",
+]
 
 _FLOATS = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 
@@ -50,35 +58,6 @@ def to_tensor(name: str, value: Any, device: torch.device | None = None) -> Tens
 
 def _is_int(t: Tensor) -> bool:
     return t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
-
-
-def check_finite(name: str, t: Tensor) -> None:
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} contains NaN or inf")
-
-
-_NUMPY_OK = (torch.float32, torch.float64)
-
-
-def check_all_finite(named: dict[str, Tensor | None]) -> None:
-    """Check all inputs for NaN/inf; on failure, name the first offending argument.
-
-    CPU float32/float64 tensors are checked through numpy sums (a few µs each, against tens of
-    µs for the torch reduction); others with one fused torch check.
-    """
-    ts = [t.detach() for t in named.values() if t is not None]
-    if all(t.device.type == "cpu" and t.dtype in _NUMPY_OK for t in ts):
-        # A sum is finite iff no element is NaN/inf, barring overflow of huge finite values
-        # (then the exact per-argument check below decides).
-        if np.isfinite([t.numpy().sum(dtype=np.float64) for t in ts]).all():
-            return
-    elif ts:
-        flat = torch.cat([t.reshape(-1).to(torch.float64) for t in ts])
-        if bool(torch.isfinite(flat).all()):
-            return
-    for k, t in named.items():
-        if t is not None:
-            check_finite(k, t)
 
 
 def result_dtype(*tensors: Tensor | None) -> torch.dtype:

@@ -2,21 +2,28 @@
 
 Two kinds, both one compiled loop over the batch (no Python loop over it):
 
-- *batch-last sweeps* (:func:`riccati_factor`): the batch is the last axis of every array, so
-  each inner loop is one contiguous vector operation over the batch; the recursion over time is
-  the only other loop;
-- *per-element kernels* (:func:`pdas`, :func:`projected_newton`, :func:`free_solve`,
-  :func:`rollout`): each element's active set differs, so the loop over the batch is outside
-  and everything inside is small dense linear algebra on ``M = T·m`` variables.
+- *batch-last sweeps* (:func:`riccati_factor_kernel`, :func:`rollout_kernel`,
+  :func:`sensitivity_rhs_kernel`, :func:`lq_gradients_kernel`): the batch is the last axis of
+  every array, so each inner loop is one contiguous vector operation over the batch; the
+  recursion over time is the only other loop.  Every sum is accumulated term by term in a fixed
+  order (fused multiply-add, no reassociation), so skipping a term that is an exact zero (the
+  sparsity of ``A``, which is taken over the whole batch) leaves every bit of every element's
+  result unchanged: an element's answer does not depend on its batch mates;
+- *per-element kernels* (:func:`pdas_kernel`, :func:`projected_newton_kernel`,
+  :func:`finish_kernel`, :func:`gram_kernel`, and :func:`free_solve_kernel` after its
+  batch-last first step): each element's active set differs, so the loop over the batch is
+  outside and everything inside is small dense linear algebra on ``M = T·m`` variables, with
+  the element's own tolerances.
 
 Compiled code is used because the active-set iterations are a few dozen tiny operations per
 element, which as batched torch ops cost their dispatch overhead (≈10 µs each) many times over.
 
 Box QP: ``min ½ uᵀ H u + qᵀ u  s.t. lo ≤ u ≤ hi`` with ``H = L Lᵀ`` given by its lower
-Cholesky factor ``L [N, M, M]`` (row-major; from :func:`riccati_factor` or LAPACK); the dense
+Cholesky factor ``L [N, M, M]`` (row-major; from :func:`riccati_factor_kernel` or LAPACK); the dense
 ``H`` is formed from ``L`` only on the rare paths that need its entries.  ``state`` is ``int8``,
-``+1`` at the upper bound, ``−1`` at the lower bound, ``0`` free.  The algorithm and the
-tolerances are documented in :mod:`kcpo_gym.control.boxqp`, which calls these kernels.
+``+1`` at the upper bound, ``−1`` at the lower bound, ``0`` free.  Tolerances are relative to
+each control's own scale ``sᵢ = 1 + max(|loᵢ|, |hiᵢ|)``.  The algorithm and the tolerances are
+documented in :mod:`kcpo_gym.control.boxqp`, which calls these kernels.
 """
 
 from __future__ import annotations
@@ -28,8 +35,9 @@ from numba import njit
 # kept (no "nnan"/"ninf"), since the kernels test for them. error_model="numpy": a division by zero
 # gives inf/NaN (caught by the KKT check) instead of a per-division Python exception check.
 _FAST = {"reassoc", "contract"}
-_SCHUR_MAX = 8  # forward: Schur complement (cached columns of H⁻¹) up to this many actives
-_SCHUR_MAX_BWD = 3  # backward: beyond this a Cholesky of the free block is cheaper
+# Batch-last sweeps: fused multiply-add only; each sum keeps its written order (see above).
+_EXACT = {"contract"}
+_SCHUR_MAX = 8  # Schur complement (cached columns of H⁻¹) up to this many actives
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
@@ -69,20 +77,22 @@ def _chol_solve(L, b, x, f, start=0):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def regularised_costs(C, n, rho, Cs, ok):  # pragma: no cover - compiled
+def regularised_costs_kernel(C, n, rho, Cs, ok):  # pragma: no cover - compiled
     """``Cs[k] = ½(C[k] + C[k]ᵀ) + ε_k I_u`` (``C [K, n+m, n+m]``; ``I_u`` the control block,
-    ``ε_k = rho·max(1, max|Cs[k]|)``) and ``ok[k]``: its control block is positive definite."""
+    ``ε_k = rho·max_ij |R_k,ij|`` with ``R_k`` the control block of ``½(C[k] + C[k]ᵀ)``) and
+    ``ok[k]``: the regularised control block is positive definite."""
     K, d, _ = C.shape
     m = d - n
     Lk = np.empty((m, m))
     idx = np.arange(n, d)
     for k in range(K):
-        big = 1.0
+        big = 0.0
         for i in range(d):
             for j in range(d):
                 v = 0.5 * (C[k, i, j] + C[k, j, i])
                 Cs[k, i, j] = v
-                big = max(big, abs(v))
+                if i >= n and j >= n:
+                    big = max(big, abs(v))
         for i in range(n, d):
             Cs[k, i, i] += rho * big
         ok[k] = _chol(Cs[k], Lk, idx, m)
@@ -177,11 +187,12 @@ def _hmv(L, u, q, g, y):  # pragma: no cover - compiled
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _kkt(g, d, lo, hi, u):  # pragma: no cover - compiled
-    """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/d_i, lo_i, hi_i)|`` (``g = Hu + q``,
-    ``d = diag H``); NaN if any term is NaN."""
+    """Scaled KKT residual ``max_i |u_i − clip(u_i − g_i/d_i, lo_i, hi_i)| / s_i`` (``g = Hu + q``,
+    ``d = diag H``, ``s_i = 1 + max(|lo_i|, |hi_i|)``), dimensionless; NaN if any term is NaN."""
     r = 0.0
     for i in range(u.shape[0]):
         t = abs(u[i] - min(max(u[i] - g[i] / d[i], lo[i]), hi[i]))
+        t /= 1.0 + max(abs(lo[i]), abs(hi[i]))
         if t != t:
             return np.nan
         r = max(r, t)
@@ -190,13 +201,14 @@ def _kkt(g, d, lo, hi, u):  # pragma: no cover - compiled
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
-    """Tie rule: clip, then controls within ``tol`` of a bound are put on it (state ±1)."""
+    """Tie rule: clip, then controls within ``tol·s_i`` of a bound are put on it (state ±1)."""
     for i in range(u.shape[0]):
         v = min(max(u[i], lo[i]), hi[i])
-        if v <= lo[i] + tol:
+        ti = tol * (1.0 + max(abs(lo[i]), abs(hi[i])))
+        if v <= lo[i] + ti:
             u[i] = lo[i]
             st[i] = -1
-        elif v >= hi[i] - tol:
+        elif v >= hi[i] - ti:
             u[i] = hi[i]
             st[i] = 1
         else:
@@ -205,23 +217,30 @@ def _snap(u, lo, hi, st, tol):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out, lo_out, hi_out,
-         kkt_out):  # pragma: no cover - compiled
+def pdas_kernel(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, u_out, lo_out, hi_out,
+                kkt_out, Z_keep, Z_count):  # pragma: no cover - compiled
     """Primal-dual active set per element, then snap, verify and polish.
 
+    ``tol_u`` (set updates and snapping) and ``tol_kkt`` (accepted residual of :func:`_kkt`) are
+    relative to each control's scale ``s_i = 1 + max(|lo_i|, |hi_i|)``.
+
     ``H[perm][:, perm] = L_e L_eᵀ`` with ``L`` per element ``[N, M, M]`` or, if ``batch_last``,
-    ``[M, M, N]`` (each element's factor is then gathered once, and copied to ``L_keep [N, M, M]``
-    unless that has no rows).  ``q, lo, hi [N, M]`` and the outputs are in the natural order:
-    ``u_out [N, M]``, ``lo_out``/``hi_out [N, M]`` bool (at the lower/upper bound, tie rule
-    applied) and ``kkt_out [N]``.
+    ``[M, M, N]`` (each element's factor is then gathered once, eight elements at a time).
+    ``q, lo, hi [N, M]`` and the outputs are in the natural order: ``u_out [N, M]``,
+    ``lo_out``/``hi_out [N, M]`` bool (at the lower/upper bound, tie rule applied) and
+    ``kkt_out [N]``.  Unless ``Z_keep`` has no rows: for the backward, the columns of ``H⁻¹``
+    (factor order) of the ``k ≤ _SCHUR_MAX`` active controls of element ``e``, in increasing
+    factor order, in ``Z_keep[e, :k] [N, _SCHUR_MAX, M]``, and ``Z_count[e] = k`` (``-1``: more
+    active controls, none kept).
     """
     N, M = q.shape
-    keep = L_keep.shape[0] == N
+    keep = Z_keep.shape[0] == N
     G = 8  # batch-last factors are gathered for 8 elements at a time (one cache line per entry)
     Lgrp = np.zeros((G, M, M))
     qe = np.empty(M)
     le = np.empty(M)
     he = np.empty(M)
+    tu = np.empty(M)
     u0 = np.empty(M)
     u = np.empty(M)
     lam = np.empty(M)
@@ -252,14 +271,13 @@ def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out
                         for w in range(ng):
                             Lgrp[w, a, c] = L[a, c, e + w]
             Le = Lgrp[e % G]
-            if keep:
-                L_keep[e] = Le
         else:
             Le = L[e]
         for i in range(M):
             qe[i] = q[e, perm[i]]
             le[i] = lo[e, perm[i]]
             he[i] = hi[e, perm[i]]
+            tu[i] = tol_u * (1.0 + max(abs(le[i]), abs(he[i])))
         _diag(Le, dH)
         dense = False  # He = L Lᵀ formed (only for large active sets and the polish)
         for i in range(M):
@@ -312,7 +330,7 @@ def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out
             nact = 0
             for i in range(M):
                 p = u[i] + lam[i] / dH[i]
-                new[i] = 1 if p > he[i] + tol_u else (-1 if p < le[i] - tol_u else 0)
+                new[i] = 1 if p > he[i] + tu[i] else (-1 if p < le[i] - tu[i] else 0)
                 changed |= new[i] != st[i]
                 nact += new[i] != 0
                 st[i] = new[i]
@@ -340,10 +358,24 @@ def pdas(L, batch_last, perm, q, lo, hi, tol_u, tol_kkt, max_iter, L_keep, u_out
             lo_out[e, perm[i]] = st[i] < 0
             hi_out[e, perm[i]] = st[i] > 0
         kkt_out[e] = res
+        if keep:
+            k = 0
+            for i in range(M):
+                k += st[i] != 0
+            if k > _SCHUR_MAX:
+                Z_count[e] = -1
+            else:
+                Z_count[e] = k
+                k = 0
+                for i in range(M):
+                    if st[i] != 0:
+                        _hinv_column(Le, i, Z, have, M, y)
+                        Z_keep[e, k] = Z[i]
+                        k += 1
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def gram(L, H):  # pragma: no cover - compiled
+def gram_kernel(L, H):  # pragma: no cover - compiled
     """``H[e] = L[e] L[e]ᵀ`` for every element."""
     for e in range(L.shape[0]):
         _gram(L[e], H[e])
@@ -362,7 +394,7 @@ def _dense_kkt(H, q, lo, hi, u, g, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
+def finish_kernel(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
     """Tie rule and KKT residual for every element (after the projected-Newton fallback)."""
     M = q.shape[1]
     g = np.empty(M)
@@ -373,9 +405,10 @@ def finish(H, q, lo, hi, u, st, kkt, tol_u):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FAST, error_model="numpy")
-def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover - compiled
+def projected_newton_kernel(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover - compiled
     """Projected Newton with an Armijo search along the projection arc (Bertsekas 1982), per
-    element, from ``u_io`` (overwritten with the result)."""
+    element, from ``u_io`` (overwritten with the result); stops at the scaled residual
+    ``tol_kkt`` of :func:`_kkt`."""
     N, M = q.shape
     g = np.empty(M)
     d = np.empty(M)
@@ -397,12 +430,12 @@ def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover
             res = _dense_kkt(He, qe, le, he, u, gk, dk)
             if res <= tol_kkt:
                 break
-            eps = min(res, 1e-3)
             for i in range(M):
                 s = qe[i]
                 for j in range(M):
                     s += He[i, j] * u[j]
                 g[i] = s
+                eps = min(res, 1e-3) * (1.0 + max(abs(le[i]), abs(he[i])))
                 binding = (u[i] <= le[i] + eps and s > 0) or (u[i] >= he[i] - eps and s < 0)
                 st[i] = 1 if binding else 0
             # Newton step on the free set, scaled gradient step on the ε-binding set (the
@@ -431,23 +464,75 @@ def projected_newton(H, q, lo, hi, u_io, tol_kkt, max_iter):  # pragma: no cover
                 u[i] += cand[i]
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
-def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
-    """``out[e]`` with ``out_A = 0`` and ``H_FF out_F = rhs_F`` (``act [N, M]`` bool).
+@njit(cache=True, fastmath=_EXACT, error_model="numpy")
+def _batch_chol_solve(L, z):  # pragma: no cover - compiled
+    """``z ← (L Lᵀ)⁻¹ z`` for every element at once: ``L [M, M, N]`` lower (batch-last),
+    ``z [M, N]``; each row operation is one vector operation over the batch."""
+    M, N = z.shape
+    for i in range(M):  # L y = z, four terms per pass
+        zi = z[i]
+        k = 0
+        while k + 4 <= i:
+            L0, L1, L2, L3 = L[i, k], L[i, k + 1], L[i, k + 2], L[i, k + 3]
+            z0, z1, z2, z3 = z[k], z[k + 1], z[k + 2], z[k + 3]
+            for e in range(N):
+                acc = zi[e]
+                acc -= L0[e] * z0[e]
+                acc -= L1[e] * z1[e]
+                acc -= L2[e] * z2[e]
+                acc -= L3[e] * z3[e]
+                zi[e] = acc
+            k += 4
+        while k < i:
+            Lk, zk = L[i, k], z[k]
+            for e in range(N):
+                zi[e] -= Lk[e] * zk[e]
+            k += 1
+        Li = L[i, i]
+        for e in range(N):
+            zi[e] /= Li[e]
+    for i in range(M - 1, -1, -1):  # Lᵀ x = y, row i of L once per i
+        zi = z[i]
+        Li = L[i, i]
+        for e in range(N):
+            zi[e] /= Li[e]
+        for k in range(i):
+            Lk, zk = L[i, k], z[k]
+            for e in range(N):
+                zk[e] -= Lk[e] * zi[e]
 
-    No active control: the factor ``L`` of ``H = L Lᵀ``; up to ``_SCHUR_MAX_BWD``: the Schur
-    complement on the active set through ``L``; more: a Cholesky of the free block of ``L Lᵀ``.
+
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
+def free_solve_kernel(L, perm, rhs, act, Z_keep, Z_count, out):  # pragma: no cover - compiled
+    """``out`` with ``out_A = 0`` and ``H_FF out_F = rhs_F``, per element.
+
+    ``L [M, M, N]``: batch-last lower factors of ``H[perm][:, perm]`` (as from
+    :func:`riccati_factor_kernel`); ``rhs`` and ``out`` batch-last in the natural order,
+    ``[m, T, N]`` (control ``a`` at time ``t`` of element ``e`` at ``[a, t, e]``, ``M = T·m``);
+    ``act [N, M]`` bool, natural order; ``Z_keep``, ``Z_count``: the columns of ``H⁻¹`` on the
+    active set kept by :func:`pdas_kernel` (``Z_count[e] = -1``: none kept).
+
+    First ``z = H⁻¹ r̃`` (``r̃ = rhs`` with the active controls zeroed) for the whole batch at
+    once; an element with no active control is then done.  With kept columns, the Schur
+    complement on the active set, ``out = z − H⁻¹E_A (E_Aᵀ H⁻¹ E_A)⁻¹ z_A``; otherwise a
+    Cholesky of the element's free block.
     """
-    N, M = rhs.shape
-    Z = np.empty((M, M))
-    have = np.zeros(M, np.bool_)
+    M, _, N = L.shape
+    m = rhs.shape[0]
+    z = np.empty((M, N))
+    for i in range(M):
+        p = perm[i]
+        for e in range(N):
+            z[i, e] = 0.0 if act[e, p] else rhs[p % m, p // m, e]
+    _batch_chol_solve(L, z)
     aidx = np.empty(M, np.int64)
-    kidx = np.arange(M)
-    S = np.empty((_SCHUR_MAX_BWD, _SCHUR_MAX_BWD))
-    Ls = np.empty((_SCHUR_MAX_BWD, _SCHUR_MAX_BWD))
+    kidx = np.arange(_SCHUR_MAX)
+    S = np.empty((_SCHUR_MAX, _SCHUR_MAX))
+    Ls = np.empty((_SCHUR_MAX, _SCHUR_MAX))
+    nu = np.empty(_SCHUR_MAX)
+    w = np.empty(_SCHUR_MAX)
+    Le = np.zeros((M, M))
     r = np.empty(M)
-    z = np.empty(M)
-    nu = np.empty(M)
     idx = np.empty(M, np.int64)
     Lf = np.empty((M, M))
     y = np.empty(M)
@@ -455,43 +540,48 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
     for e in range(N):
         k = 0
         for i in range(M):
-            if act[e, i]:
+            if act[e, perm[i]]:
                 aidx[k] = i
                 k += 1
-        if k <= _SCHUR_MAX_BWD:
-            for i in range(M):
-                r[i] = 0.0 if act[e, i] else rhs[e, i]
-            _chol_solve(L[e], r, z, M)
-            if k > 0:
-                have[:] = False
-                for a in range(k):
-                    _hinv_column(L[e], aidx[a], Z, have, M, y)
-                    nu[a] = z[aidx[a]]
-                    for c in range(a + 1):
-                        S[a, c] = Z[aidx[a], aidx[c]]
-                        S[c, a] = S[a, c]
-                _chol(S, Ls, kidx, k)
-                _chol_solve(Ls, nu, y, k)
-                for a in range(k):
-                    za, ya = Z[aidx[a]], y[a]
-                    for i in range(M):
-                        z[i] -= za[i] * ya
-            for i in range(M):
-                out[e, i] = 0.0 if act[e, i] else z[i]
+        if k == 0:
+            continue
+        if Z_count[e] == k:
+            Ze = Z_keep[e]
+            for a in range(k):
+                nu[a] = z[aidx[a], e]
+                for c in range(a + 1):
+                    S[a, c] = Ze[a, aidx[c]]
+                    S[c, a] = S[a, c]
+            _chol(S, Ls, kidx, k)
+            _chol_solve(Ls, nu, w, k)
+            for a in range(k):
+                za, wa = Ze[a], w[a]
+                for i in range(M):
+                    z[i, e] -= za[i] * wa
         else:
+            for a in range(M):
+                for c in range(a + 1):
+                    Le[a, c] = L[a, c, e]
             f = 0
             for i in range(M):
-                if not act[e, i]:
+                z[i, e] = 0.0
+                if not act[e, perm[i]]:
+                    p = perm[i]
                     idx[f] = i
-                    r[f] = rhs[e, i]
+                    r[f] = rhs[p % m, p // m, e]
                     f += 1
-                out[e, i] = 0.0
             if f > 0:
-                _gram(L[e], He)
+                _gram(Le, He)
                 _chol(He, Lf, idx, f)
                 _chol_solve(Lf, r, y, f)
                 for a in range(f):
-                    out[e, idx[a]] = y[a]
+                    z[idx[a], e] = y[a]
+    for i in range(M):
+        p = perm[i]
+        o = out[p % m, p // m]
+        zi = z[i]
+        for e in range(N):
+            o[e] = 0.0 if act[e, p] else zi[e]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -500,25 +590,27 @@ def free_solve(L, rhs, act, out):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
+@njit(cache=True, fastmath=_EXACT, error_model="numpy", inline="always")
 def _dot_acc(out, X, i, Y, j, ks, kn):  # pragma: no cover - compiled
     """``out[e] += Σ_{k ∈ ks[:kn]} X[k, i, e] Y[k, j, e]`` for C-contiguous ``X, Y [·, ·, N]``.
 
     Four terms per pass over ``e`` (``out`` loaded and stored once per four multiply-adds), by
-    direct indexing (array views in the inner loop cost more than the arithmetic at N ≈ 100).
-    ``ks`` lists the ``k`` whose terms can be nonzero (all of them for dense operands).
+    direct indexing (array views in the inner loop cost more than the arithmetic at N ≈ 100),
+    added one after the other in the order of ``ks`` (so that leaving out an exact-zero term
+    changes no bit).  ``ks`` lists the ``k`` whose terms can be nonzero (all of them for dense
+    operands).
     """
     N = out.shape[0]
     a = 0
     while a + 4 <= kn:
         k0, k1, k2, k3 = ks[a], ks[a + 1], ks[a + 2], ks[a + 3]
         for e in range(N):
-            out[e] += (
-                X[k0, i, e] * Y[k0, j, e]
-                + X[k1, i, e] * Y[k1, j, e]
-                + X[k2, i, e] * Y[k2, j, e]
-                + X[k3, i, e] * Y[k3, j, e]
-            )
+            acc = out[e]
+            acc += X[k0, i, e] * Y[k0, j, e]
+            acc += X[k1, i, e] * Y[k1, j, e]
+            acc += X[k2, i, e] * Y[k2, j, e]
+            acc += X[k3, i, e] * Y[k3, j, e]
+            out[e] = acc
         a += 4
     while a < kn:
         k0 = ks[a]
@@ -527,10 +619,10 @@ def _dot_acc(out, X, i, Y, j, ks, kn):  # pragma: no cover - compiled
         a += 1
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
+@njit(cache=True, fastmath=_EXACT, error_model="numpy", inline="always")
 def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, ks, kn):  # pragma: no cover - compiled
-    """A 2×2 block of :func:`_dot_acc` (``o_ab += Σ_k X[k, i_a] Y[k, j_b]``): every loaded
-    vector serves two products."""
+    """A 2×2 block of :func:`_dot_acc` (``o_ab += Σ_k X[k, i_a] Y[k, j_b]``, the terms in the
+    order of ``ks``): every loaded vector serves two products."""
     N = o00.shape[0]
     a = 0
     while a + 2 <= kn:
@@ -538,10 +630,14 @@ def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, ks, kn):  # pragma: no cove
         for e in range(N):
             xa0, xa1, xb0, xb1 = X[k, i0, e], X[k, i1, e], X[kk, i0, e], X[kk, i1, e]
             ya0, ya1, yb0, yb1 = Y[k, j0, e], Y[k, j1, e], Y[kk, j0, e], Y[kk, j1, e]
-            o00[e] += xa0 * ya0 + xb0 * yb0
-            o01[e] += xa0 * ya1 + xb0 * yb1
-            o10[e] += xa1 * ya0 + xb1 * yb0
-            o11[e] += xa1 * ya1 + xb1 * yb1
+            s00 = o00[e] + xa0 * ya0
+            s01 = o01[e] + xa0 * ya1
+            s10 = o10[e] + xa1 * ya0
+            s11 = o11[e] + xa1 * ya1
+            o00[e] = s00 + xb0 * yb0
+            o01[e] = s01 + xb0 * yb1
+            o10[e] = s10 + xb1 * yb0
+            o11[e] = s11 + xb1 * yb1
         a += 2
     if a < kn:
         k = ks[a]
@@ -553,7 +649,7 @@ def _dot22(o00, o01, o10, o11, X, i0, i1, Y, j0, j1, ks, kn):  # pragma: no cove
             o11[e] += x1 * y1
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy", inline="always")
+@njit(cache=True, fastmath=_EXACT, error_model="numpy", inline="always")
 def _prod(out, X, Y, I, J, upper, kl, kn, by_x):  # pragma: no cover - compiled
     """``out[i, j] += Σ_k X[k, i] Y[k, j]`` (vectors over the batch) for ``i < I, j < J``, in
     2×2 blocks; ``upper``: only blocks on or above the diagonal (symmetric results).  The ``k``
@@ -602,8 +698,8 @@ def _sparsity(X, K, J):  # pragma: no cover - compiled
     return kl, kn
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
-def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
+@njit(cache=True, fastmath=_EXACT, error_model="numpy")
+def riccati_factor_kernel(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover - compiled
     """Cholesky factor of the condensed box-QP Hessian by a Riccati sweep, and ``q = ∇J(0)``.
 
     Batch-last layout (every inner loop is a contiguous vector operation over the batch):
@@ -752,9 +848,10 @@ def riccati_factor(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: no cover
     ok[:] = pd
 
 
-@njit(cache=True, fastmath=_FAST, error_model="numpy")
-def rollout(x0, AT, B, f, U, x):  # pragma: no cover - compiled
-    """States of ``x_{t+1} = A_t x_t + B_t u_t + f_t``, batch-last like :func:`riccati_factor`:
+@njit(cache=True, fastmath=_EXACT, error_model="numpy")
+def rollout_kernel(x0, AT, B, f, U, x):  # pragma: no cover - compiled
+    """States of ``x_{t+1} = A_t x_t + B_t u_t + f_t``, batch-last like
+    :func:`riccati_factor_kernel`:
     ``x0 [n, N]``, ``AT [TA, n, n, N]`` (the transposes of ``A``), ``B [TB, n, m, N]``,
     ``f [TF, n, N]``, ``U [m, T, N]``; writes ``x [n, T+1, N]`` (``x_t[k]`` at ``[k, t]``)."""
     n, N = x0.shape
@@ -772,3 +869,202 @@ def rollout(x0, AT, B, f, U, x):  # pragma: no cover - compiled
             for b in range(m):
                 for e in range(N):
                     xi[e] += Bt[i, b, e] * U[b, t, e]
+
+
+# ---------------------------------------------------------------------------------------------
+# The backward of the box-LQ layer (batch-last, like the forward sweeps).
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, fastmath=_EXACT, error_model="numpy")
+def sensitivity_rhs_kernel(A, B, gx, gU, rhs):  # pragma: no cover - compiled
+    """``rhs = ū + Gᵀ x̄``: the cotangent of the controls plus the adjoint of the control-to-state
+    map applied to the cotangent of the states, by the recursion ``μ_T = x̄_T``,
+    ``rhs_s = ū_s + B_sᵀ μ_{s+1}``, ``μ_s = x̄_s + A_sᵀ μ_{s+1}``.
+
+    ``A [TA, n, n, N]``, ``B [TB, n, m, N]`` (time axes of size 1 or T), ``gx [n, T+1, N]``
+    (``x̄_t[k]`` at ``[k, t]``), ``gU [m, T, N]``; writes ``rhs [m, T, N]``.
+    """
+    n, _, N = gx.shape
+    m, T, _ = gU.shape
+    mu = np.empty((n, 1, N))
+    mnew = np.empty((n, N))
+    none = np.empty((0, n, n, N))
+    dn = _sparsity(none, n, max(n, m))
+    ac = _sparsity(A, n, n)
+    for k in range(n):
+        mu[k, 0] = gx[k, T]
+    for s in range(T - 1, -1, -1):
+        Bs = B[s % B.shape[0]]
+        for b in range(m):
+            r = rhs[b, s]
+            r[:] = gU[b, s]
+            _dot_acc(r, Bs, b, mu, 0, dn[0][0], n)
+        if s > 0:
+            As = A[s % A.shape[0]]
+            for i in range(n):
+                mnew[i] = gx[i, s]
+                _dot_acc(mnew[i], As, i, mu, 0, ac[0][i // 2], ac[1][i // 2])
+            for i in range(n):
+                mu[i, 0] = mnew[i]
+
+
+@njit(cache=True, fastmath=_EXACT, error_model="numpy")
+def lq_gradients_kernel(A, AT, B, C, c, Cf, cf, x, U, gx, gU, wu, at_lo, at_hi, need, g_x0,
+                        g_A, g_B, g_f, g_C, g_c, g_Cf, g_cf, g_lo, g_hi):  # pragma: no cover
+    """Gradients of the box-LQ layer from the sensitivity controls ``w_u`` (batch-last).
+
+    Inputs as in :func:`riccati_factor_kernel` (``C``, ``Cf`` the symmetric costs solved),
+    the solution ``x [n, T+1, N]``, ``U [m, T, N]``, the cotangents ``gx [n, T+1, N]``,
+    ``gU [m, T, N]``, ``wu [m, T, N]`` (the sensitivity controls, zero on the active set),
+    ``at_lo``, ``at_hi [N, T, m]`` bool.  With ``w_x`` the states of ``w_u`` from ``w_x,0 = 0``
+    (``w_x,t+1 = A_t w_x,t + B_t w_u,t``), ``τ = (x, u)``, ``wτ = (w_x, w_u)`` and the costates
+    ``λ_T = C_f x_T + c_f``, ``λ_t = (C_t τ_t + c_t)_x + A_tᵀ λ_{t+1}``,
+    ``wλ_T = C_f w_x,T + x̄_T``, ``wλ_t = (C_t wτ_t)_x + x̄_t + A_tᵀ wλ_{t+1}``, writes (where
+    ``need[k]``, in the order ``x0, A, B, f, C, c, C_final, c_final, u_lower, u_upper``)::
+
+        g_x0 = wλ_0                             [n, N]
+        g_A[t] = λ_{t+1} w_x,tᵀ + wλ_{t+1} x_tᵀ   [TA, n, n, N]
+        g_B[t] = λ_{t+1} w_u,tᵀ + wλ_{t+1} u_tᵀ   [TB, n, m, N]
+        g_f[t] = wλ_{t+1}                       [TF, n, N]
+        g_C[t] = ½(wτ_t τ_tᵀ + τ_t wτ_tᵀ)        [TC, n+m, n+m, N]
+        g_c[t] = wτ_t                           [Tc, n+m, N]
+        g_Cf = ½(w_x,T x_Tᵀ + x_T w_x,Tᵀ)        [n, n, N]
+        g_cf = w_x,T                            [n, N]
+        g_lo, g_hi [T, m, N]: r = (C_t wτ_t)_u + ū_t + B_tᵀ wλ_{t+1} on the controls at
+            that bound, 0 elsewhere (the multipliers of the sensitivity problem)
+
+    A time axis of size 1 (shared over time) receives the sum over ``t``.
+    """
+    n, T1, N = x.shape
+    T = T1 - 1
+    m = U.shape[0]
+    d = n + m
+    wx = np.empty((n, T + 1, N))
+    lam = np.empty((n, 1, N))
+    wlam = np.empty((n, 1, N))
+    lnew = np.empty((n, N))
+    wnew = np.empty((n, N))
+    Ct_tau = np.empty((d, N))
+    Ct_wtau = np.empty((d, N))
+    tau = np.empty((d, N))
+    wtau = np.empty((d, N))
+    r = np.empty(N)
+    none = np.empty((0, n, n, N))
+    dn = _sparsity(none, n, max(n, m))
+    ac = _sparsity(A, n, n)
+    ar = _sparsity(AT, n, n)
+    if need[1]:
+        g_A[:] = 0.0
+    if need[2]:
+        g_B[:] = 0.0
+    if need[3]:
+        g_f[:] = 0.0
+    if need[4]:
+        g_C[:] = 0.0
+    if need[5]:
+        g_c[:] = 0.0
+    # States of the sensitivity controls.
+    wx[:, 0] = 0.0
+    for t in range(T):
+        ATt = AT[t % AT.shape[0]]
+        Bt = B[t % B.shape[0]]
+        for i in range(n):
+            xi = wx[i, t + 1]
+            xi[:] = 0.0
+            _dot_acc(xi, ATt, i, wx, t, ar[0][i // 2], ar[1][i // 2])
+            for b in range(m):
+                for e in range(N):
+                    xi[e] += Bt[i, b, e] * wu[b, t, e]
+    # Terminal costates, then backward in time: the outer products at t use λ_{t+1}, wλ_{t+1}.
+    for i in range(n):
+        lam[i, 0] = cf[i]
+        wlam[i, 0] = gx[i, T]
+        _dot_acc(lam[i, 0], Cf, i, x, T, dn[0][0], n)
+        _dot_acc(wlam[i, 0], Cf, i, wx, T, dn[0][0], n)
+    for t in range(T - 1, -1, -1):
+        At = A[t % A.shape[0]]
+        Bt = B[t % B.shape[0]]
+        Ct = C[t % C.shape[0]]
+        ct = c[t % c.shape[0]]
+        for i in range(n):
+            tau[i] = x[i, t]
+            wtau[i] = wx[i, t]
+        for b in range(m):
+            tau[n + b] = U[b, t]
+            wtau[n + b] = wu[b, t]
+        for i in range(d):  # C_t τ and C_t wτ (C_t symmetric: column i = row i)
+            Ct_tau[i] = 0.0
+            Ct_wtau[i] = 0.0
+            for k in range(d):
+                Cki = Ct[k, i]
+                tk = tau[k]
+                wk = wtau[k]
+                for e in range(N):
+                    Ct_tau[i, e] += Cki[e] * tk[e]
+                    Ct_wtau[i, e] += Cki[e] * wk[e]
+        if need[1]:
+            gA = g_A[t % g_A.shape[0]]
+            for i in range(n):
+                for j in range(n):
+                    for e in range(N):
+                        gA[i, j, e] += lam[i, 0, e] * wx[j, t, e] + wlam[i, 0, e] * x[j, t, e]
+        if need[2]:
+            gB = g_B[t % g_B.shape[0]]
+            for i in range(n):
+                for b in range(m):
+                    for e in range(N):
+                        gB[i, b, e] += lam[i, 0, e] * wu[b, t, e] + wlam[i, 0, e] * U[b, t, e]
+        if need[3]:
+            gf = g_f[t % g_f.shape[0]]
+            for i in range(n):
+                for e in range(N):
+                    gf[i, e] += wlam[i, 0, e]
+        if need[4]:  # ½(wτ τᵀ + τ wτᵀ): the upper triangle, mirrored below
+            gC = g_C[t % g_C.shape[0]]
+            for i in range(d):
+                for j in range(i, d):
+                    for e in range(N):
+                        gC[i, j, e] += 0.5 * (wtau[i, e] * tau[j, e] + tau[i, e] * wtau[j, e])
+        if need[5]:
+            gc = g_c[t % g_c.shape[0]]
+            for i in range(d):
+                for e in range(N):
+                    gc[i, e] += wtau[i, e]
+        if need[8] or need[9]:
+            for b in range(m):
+                r[:] = Ct_wtau[n + b]
+                for e in range(N):
+                    r[e] += gU[b, t, e]
+                _dot_acc(r, Bt, b, wlam, 0, dn[0][0], n)
+                for e in range(N):
+                    if need[8]:
+                        g_lo[t, b, e] = r[e] if at_lo[e, t, b] else 0.0
+                    if need[9]:
+                        g_hi[t, b, e] = r[e] if at_hi[e, t, b] else 0.0
+        # λ_t, wλ_t from λ_{t+1}, wλ_{t+1}.
+        for i in range(n):
+            for e in range(N):
+                lnew[i, e] = Ct_tau[i, e] + ct[i, e]
+                wnew[i, e] = Ct_wtau[i, e] + gx[i, t, e]
+            _dot_acc(lnew[i], At, i, lam, 0, ac[0][i // 2], ac[1][i // 2])
+            _dot_acc(wnew[i], At, i, wlam, 0, ac[0][i // 2], ac[1][i // 2])
+        for i in range(n):
+            lam[i, 0] = lnew[i]
+            wlam[i, 0] = wnew[i]
+    if need[0]:
+        for i in range(n):
+            g_x0[i] = wlam[i, 0]
+    if need[4]:
+        for s in range(g_C.shape[0]):
+            for i in range(d):
+                for j in range(i):
+                    g_C[s, i, j] = g_C[s, j, i]
+    if need[6]:
+        for i in range(n):
+            for j in range(n):
+                for e in range(N):
+                    g_Cf[i, j, e] = 0.5 * (wx[i, T, e] * x[j, T, e] + x[i, T, e] * wx[j, T, e])
+    if need[7]:
+        for i in range(n):
+            g_cf[i] = wx[i, T]

@@ -15,30 +15,45 @@ Method
    ``O(T n² (n+m) + T² n m²)`` per element, one loop over ``T`` (the recursion).
 2. *Solve exactly* (:mod:`kcpo_gym.control.boxqp`): unconstrained solution from ``L``,
    primal-dual active-set iterations warm-started from the clipped solution (Schur complements
-   on the active set through ``L``), a projected-Newton fallback; converged when the active sets
-   are stable **and** the scaled KKT residual is below ``1e-9·(1 + max|bound|)`` (the residual
-   is returned).  Agreement with an independent QP solver is within 1e-6 (tests).
-3. *Differentiate implicitly* (one autograd node for the layer, :class:`_BoxLQFunction`): for
-   output cotangents ``(x̄, ū)`` the backward solves the sensitivity LQ problem at the solution
-   with the active set fixed (one free-set solve with the saved ``L``), takes its costates and
-   the forward costates, and returns the derivatives of the Lagrangian in that direction as
-   outer products: gradients w.r.t. ``x0, A, B, f, C, c, C_final, c_final`` and both bounds
-   (an active control's sensitivity multiplier goes to the bound it sits on) equal the
-   implicit-function-theorem derivative with the active set fixed.
+   on the active set through ``L``), a projected-Newton fallback.  Agreement with an
+   independent QP solver is within 1e-6 (tests).
+3. *Differentiate implicitly* (one autograd node for the layer, :class:`_BoxLQFunction`,
+   compiled like the forward): for output cotangents ``(x̄, ū)`` the backward solves the
+   sensitivity LQ problem at the solution with the active set fixed (one free-set solve with
+   the saved ``L``), takes its costates and the forward costates, and returns the derivatives of
+   the Lagrangian in that direction as outer products: gradients w.r.t. ``x0, A, B, f, C, c,
+   C_final, c_final`` and both bounds (an active control's sensitivity multiplier goes to the
+   bound it sits on) equal the implicit-function-theorem derivative with the active set fixed.
 
-Tie rule: a control at a bound is active (see :mod:`kcpo_gym.control.boxqp`), so its gradient
-goes to that bound.
+Convergence (``converged``, ``kkt_residual``)
+---------------------------------------------
+Per element and per control, from the element's own data only: with ``g = H U + q`` the
+gradient of the condensed QP at the returned ``U`` and ``s_i = 1 + max(|lo_i|, |hi_i|)`` the
+scale of control ``i`` (one ``(t, a)`` pair), ::
 
-Precision: all computation is in float64; results are returned in the promoted dtype of the array
-inputs (float32 if every tensor input is float32, float64 if any is float64).  Masks are bool.
+    kkt_residual = max_i |U_i − clip(U_i − g_i / H_ii, lo_i, hi_i)| / s_i
+
+(dimensionless; zero exactly at the optimum) and the element is **converged** iff
+``kkt_residual <= 1e-9``.  The snap distance of the tie rule and the active-set update threshold
+are ``1e-10·s_i``.  No scale is taken over the batch: an element's answer is the same, bit for
+bit, whatever the other elements of its batch are.
+
+Tie rule: a control within ``1e-10·s_i`` of a bound is put exactly on it and is active, so its
+gradient goes to that bound.
+
+Precision: all computation is in float64 on the data as given (a float32 input is converted
+exactly), so a float32 problem gets the float64 answer of its own (rounded) data, rounded to
+float32; results are returned in the promoted dtype of the array inputs (float32 if every
+tensor input is float32 or lower, float64 if any is float64).  Masks are bool.
 
 Regularisation: ``C`` is symmetrised (``½(C + Cᵀ)``; only its symmetric part enters the cost)
-and ``ε_t·I`` is added to its control block ``C_t[n:, n:]`` with ``ε_t = ρ·max(1, max|C_t|)``,
-``ρ = 1e-12`` for a float64 ``C`` and ``1e-6`` for a float32 (or lower precision) ``C``
-(absorbing the round-off of ``L Lᵀ`` products).  If a control block is not positive definite
-after that, ``ValueError`` names ``C``.  ``C_t`` itself must be positive semidefinite (then the
-condensed Hessian is positive definite); if the condensed Hessian is not positive definite,
-``ValueError`` names ``C``/``C_final``.
+and ``ε_t·I`` is added to its control block ``R_t = C_t[n:, n:]`` with
+``ε_t = 1e-12·max_ij |R_t,ij|``, relative to the element's own control block and the same for
+every input dtype (it only absorbs the round-off of the factorisation).  If a control block is
+not positive definite after that (a zero block included), ``ValueError`` names ``C``.  ``C_t``
+itself must be positive semidefinite (then the condensed Hessian is positive definite); if the
+condensed Hessian is not positive definite, ``ValueError`` names ``C``/``C_final``.
+``C_final`` is symmetrised and not regularised.
 
 Unconverged elements (never expected for valid input; possible only through extreme
 ill-conditioning) are flagged in ``converged``, counted by :attr:`BoxLQResult.num_unconverged`
@@ -58,19 +73,20 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kcpo_gym.control import _inputs as inp
-from kcpo_gym.control import _qp_kernels
+from kcpo_gym.control import _inputs, _qp_kernels
 from kcpo_gym.control._condense import (
-    Trajectory,
+    BatchLastLQ,
     batch_last_lq,
     factored_qp,
     riccati_order,
     rollout_states,
 )
-from kcpo_gym.control._inputs import numpy_f64
 from kcpo_gym.control.boxqp import free_solve, solve_factored
+from kcpo_gym.core.validation import check_box, check_finite
 
 __all__ = ["box_lq", "BoxLQResult"]
+
+REGULARISATION = 1e-12  # ε_t = REGULARISATION·max|C_t[n:, n:]| (module docstring)
 
 
 class BoxLQResult(NamedTuple):
@@ -79,9 +95,9 @@ class BoxLQResult(NamedTuple):
     Attributes:
         x: ``[N, T+1, n]`` states, ``x[:, 0] = x0``.
         u: ``[N, T, m]`` optimal controls (exactly inside ``[u_lower, u_upper]``).
-        converged: ``[N]`` bool, KKT conditions verified.
-        kkt_residual: ``[N]`` scaled KKT residual ``max |u − clip(u − g/diag(H), lo, hi)|`` of the
-            condensed QP (units of ``u``).
+        converged: ``[N]`` bool, ``kkt_residual <= 1e-9``.
+        kkt_residual: ``[N]`` dimensionless KKT residual of the condensed QP,
+            ``max_i |u_i − clip(u_i − g_i/H_ii, lo_i, hi_i)| / (1 + max(|lo_i|, |hi_i|))``.
         active: ``[N, T, m]`` bool, controls at a bound (the active set used by the backward).
     """
 
@@ -97,26 +113,25 @@ class BoxLQResult(NamedTuple):
         return int((~self.converged).sum())
 
 
-def _reg_rel(dtype: torch.dtype) -> float:
-    return 1e-12 if dtype == torch.float64 else 1e-6
+def prepare_cost(C: Tensor, n: int) -> Tensor:
+    """The cost matrix the solvers use: ``½(C + Cᵀ)`` plus ``ε·I`` on its control block,
+    ``ε = 1e-12·max|½(C + Cᵀ)[n:, n:]|`` per matrix (float64, no autograd; the layer's backward
+    differentiates w.r.t. the ``C`` given, whose symmetric part is all that enters the cost).
 
-
-def prepare_cost(C: Tensor, c: Tensor | None, n: int, C_dtype: torch.dtype) -> Tensor:
-    """The cost matrix the solvers use: ``½(C + Cᵀ)`` plus the documented regularisation of its
-    control block (float64, no autograd; the layer's backward differentiates w.r.t. the ``C``
-    given, whose symmetric part is all that enters the cost).  ``ValueError`` if a control block
-    is not positive definite."""
-    Cn = numpy_f64(C)
+    ``C [..., n+m, n+m]`` → the same shape.  ``ValueError`` naming ``C`` if a control block is
+    not positive definite after that.
+    """
+    Cn = _inputs.numpy_f64(C)
     d = Cn.shape[-1]
     Cs = np.empty(Cn.shape)
     ok = np.empty(Cn.size // (d * d), np.bool_)
-    rho = _reg_rel(C_dtype)
-    _qp_kernels.regularised_costs(Cn.reshape(-1, d, d), n, rho, Cs.reshape(-1, d, d), ok)
+    _qp_kernels.regularised_costs_kernel(Cn.reshape(-1, d, d), n, REGULARISATION,
+                                         Cs.reshape(-1, d, d), ok)
     if not ok.all():
         bad = list(np.unravel_index(int(np.flatnonzero(~ok)[0]), Cs.shape[:-2]))
         raise ValueError(
             f"C: the control block C[..., n:, n:] is not positive definite (after adding "
-            f"{_reg_rel(C_dtype):g}·max(1,|C|)·I) at index {bad} (batch, time)"
+            f"{REGULARISATION:g}·max|C[..., n:, n:]|·I) at index {bad}"
         )
     return torch.from_numpy(Cs).to(C.device)
 
@@ -134,7 +149,15 @@ def parse_lq_args(
     c_final: Any,
     horizon: int | None,
 ) -> dict[str, Any]:
-    """Validate and canonicalise the arguments of :func:`box_lq` (see module docstring)."""
+    """Validate and canonicalise the arguments of :func:`box_lq` (see its docstring).
+
+    Returns a dict: the canonical float64 tensors ``x0 [N, n]``, ``A [NB, TA, n, n]``,
+    ``B [NB, TB, n, m]``, ``f [NB, TF, n]`` or None, ``C [NB, TC, n+m, n+m]``, ``c``,
+    ``Cf [NB, n, n]``, ``cf [NB, n]``, ``lo``, ``hi [N, T, m]`` (what the autograd node
+    differentiates), the symmetrised costs the solver uses (``Cs``, ``Cfs``), the validated
+    bounds as numpy ``lo_np``, ``hi_np [N, T·m]``, the sizes ``N, T, n, m`` and the result
+    ``dtype``.
+    """
     raw = {
         "x0": x0,
         "A": A,
@@ -150,13 +173,15 @@ def parse_lq_args(
     for req in ("x0", "A", "B", "C", "c", "u_lower", "u_upper"):
         if raw[req] is None:
             raise TypeError(f"{req} is required, got None")
-    x0t = inp.to_tensor("x0", x0)
+    x0t = _inputs.to_tensor("x0", x0)
     dev = x0t.device
-    ts = {k: (inp.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
+    ts = {k: (_inputs.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
     ts["x0"] = x0t
     arrays = [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
-    out_dtype = inp.result_dtype(*arrays)
-    inp.check_all_finite(ts)
+    out_dtype = _inputs.result_dtype(*arrays)
+    for name, t in ts.items():
+        if t is not None:
+            check_finite(name, t)
     if x0t.ndim not in (1, 2):
         raise ValueError(f"x0 must have shape [n] or [N,n], got {list(x0t.shape)}")
     n = x0t.shape[-1]
@@ -166,17 +191,18 @@ def parse_lq_args(
     m = Bt.shape[-1]
     if m < 1:
         raise ValueError("B: the control dimension m must be >= 1")
-    xb = inp.batch_vector("x0", x0t, n)
-    At = inp.time_matrix("A", ts["A"], n, n)
-    Bc = inp.time_matrix("B", Bt, n, m)
-    Ct = inp.time_matrix("C", ts["C"], n + m, n + m)
-    ct = inp.time_vector("c", ts["c"], n + m)
-    ft = inp.time_vector("f", ts["f"], n) if ts["f"] is not None else None
-    Cf = inp.batch_matrix("C_final", ts["C_final"], n, n) if ts["C_final"] is not None else None
-    cf = inp.batch_vector("c_final", ts["c_final"], n) if ts["c_final"] is not None else None
-    lo = inp.bound("u_lower", ts["u_lower"], m)
-    hi = inp.bound("u_upper", ts["u_upper"], m)
-    N = inp.common_batch(
+    xb = _inputs.batch_vector("x0", x0t, n)
+    At = _inputs.time_matrix("A", ts["A"], n, n)
+    Bc = _inputs.time_matrix("B", Bt, n, m)
+    Ct = _inputs.time_matrix("C", ts["C"], n + m, n + m)
+    ct = _inputs.time_vector("c", ts["c"], n + m)
+    ft = _inputs.time_vector("f", ts["f"], n) if ts["f"] is not None else None
+    Cf = (_inputs.batch_matrix("C_final", ts["C_final"], n, n)
+          if ts["C_final"] is not None else None)
+    cf = _inputs.batch_vector("c_final", ts["c_final"], n) if ts["c_final"] is not None else None
+    lo = _inputs.bound("u_lower", ts["u_lower"], m)
+    hi = _inputs.bound("u_upper", ts["u_upper"], m)
+    N = _inputs.common_batch(
         {
             "A": At,
             "B": Bc,
@@ -190,7 +216,7 @@ def parse_lq_args(
         },
         xb.shape[0],
     )
-    T = inp.common_horizon(
+    T = _inputs.common_horizon(
         {
             "A": (At, ts["A"].ndim == 4),
             "B": (Bc, Bt.ndim == 4),
@@ -203,16 +229,11 @@ def parse_lq_args(
         horizon,
     )
     f64 = torch.float64
-    lo64 = lo.to(f64).expand(N, T, m)
-    hi64 = hi.to(f64).expand(N, T, m)
-    if not (lo64.detach().cpu().numpy() < hi64.detach().cpu().numpy()).all():
-        bad = torch.nonzero(~(lo64 < hi64))[0].tolist()
-        raise ValueError(
-            f"u_lower must be < u_upper elementwise; violated at index {bad} (batch, time, ctrl)"
-        )
-    Cs = prepare_cost(Ct, ct, n, ts["C"].dtype)
+    lo_np, hi_np = check_box(lo.to(f64), hi.to(f64), m, shape=(N, T), name="(u_lower, u_upper)",
+                             where="box_lq")
+    Cs = prepare_cost(Ct, n)
     if Cf is not None:
-        Cfn = numpy_f64(Cf)
+        Cfn = _inputs.numpy_f64(Cf)
         Cfs = torch.from_numpy(0.5 * (Cfn + Cfn.swapaxes(-1, -2))).to(dev)
     else:
         Cfs = torch.zeros(1, n, n, dtype=f64, device=dev)
@@ -227,8 +248,10 @@ def parse_lq_args(
         "Cf": Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev),
         "Cfs": Cfs,
         "cf": cf.to(f64) if cf is not None else torch.zeros(1, n, dtype=f64, device=dev),
-        "lo": lo64,
-        "hi": hi64,
+        "lo": lo.to(f64).expand(N, T, m),
+        "hi": hi.to(f64).expand(N, T, m),
+        "lo_np": lo_np.reshape(N, T * m),
+        "hi_np": hi_np.reshape(N, T * m),
         "N": N,
         "T": T,
         "n": n,
@@ -260,7 +283,7 @@ def box_lq(
             positive definite control block (after the documented regularisation).
         c: ``[N, T, n+m]`` / ``[N, n+m]`` / ``[n+m]``.
         u_lower, u_upper: scalar, ``[m]``, ``[N, m]`` (shared over time) or ``[N, T, m]``;
-            ``lo < hi``.
+            finite, ``lo < hi``.
         f: optional affine term, ``[N, T, n]`` / ``[N, n]`` / ``[n]`` (default 0).
         C_final: optional terminal ``[N, n, n]`` / ``[n, n]`` (default 0).
         c_final: optional terminal ``[N, n]`` / ``[n]`` (default 0).
@@ -270,12 +293,22 @@ def box_lq(
 
     Returns:
         :class:`BoxLQResult` with ``x [N,T+1,n]``, ``u [N,T,m]``, ``converged [N]``,
-        ``kkt_residual [N]``, ``active [N,T,m]``.
+        ``kkt_residual [N]``, ``active [N,T,m]`` (module docstring: convergence, tie rule).
 
     Raises:
         ValueError: bad shapes, NaN/inf, ``u_lower >= u_upper``, non-positive-definite control
             block of ``C`` or non-convex problem (the message names the argument).
         TypeError: non-numeric inputs.
+
+    Example::
+
+        >>> import torch
+        >>> from kcpo_gym.control import box_lq
+        >>> A, B = torch.eye(2), torch.tensor([[0.0], [1.0]])
+        >>> C = torch.diag(torch.tensor([1.0, 1.0, 0.1]))
+        >>> sol = box_lq(torch.ones(4, 2), A, B, C, torch.zeros(3), -0.5, 0.5, horizon=10)
+        >>> sol.u.shape, bool(sol.converged.all())
+        (torch.Size([4, 10, 1]), True)
     """
     p = parse_lq_args(x0, A, B, C, c, u_lower, u_upper, f, C_final, c_final, horizon)
     args = (p["x0"], p["A"], p["B"], p["f"], p["C"], p["c"], p["Cf"], p["cf"], p["lo"], p["hi"])
@@ -283,9 +316,9 @@ def box_lq(
         isinstance(t, Tensor) and t.requires_grad for t in args
     )
     if need_grad:
-        x, U, conv, kkt, active = _BoxLQFunction.apply(*args, p["Cs"], p["Cfs"])
+        x, U, conv, kkt, active = _BoxLQFunction.apply(*args, p)
     else:
-        x, U, conv, kkt, active = _solve(*args, p["Cs"], p["Cfs"], keep_factor=False)[:5]
+        x, U, conv, kkt, active = _forward(p, keep_factor=False).outputs
     N = p["N"]
     if not bool(conv.all()):
         warnings.warn(
@@ -300,155 +333,152 @@ def box_lq(
     )
 
 
-def _solve(x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs, keep_factor=True):
-    """Forward solve on canonical float64 inputs (see :func:`parse_lq_args`), no autograd.
+class _Forward(NamedTuple):
+    """The forward solve: torch ``outputs`` ``(x [N,T+1,n], U [N,T,m], converged [N],
+    kkt_residual [N], active [N,T,m])`` and what the backward needs (numpy): the batch-last
+    problem ``data``, ``x [n, T+1, N]``, ``U [m, T, N]``, the batch-last factors ``L [M, M, N]``
+    of the condensed Hessian in the order ``perm`` and the ``columns`` of its inverse on the active
+    sets (:func:`kcpo_gym.control.boxqp.solve_factored`), the masks ``active``, ``at_lo``, ``at_hi``
+    ``[N, M]`` (natural order) and ``converged [N]``."""
 
-    ``Cs``, ``Cfs`` are the symmetrised (and regularised) costs the solve uses; ``C``, ``Cf``
-    as given (only for the autograd signature).
-
-    Returns ``(x [N,T+1,n], U [N,T,m], converged [N], kkt [N], active [N,T,m], at_lo, at_hi,
-    L, perm)`` with ``L [N, Tm, Tm]`` the factor of the condensed Hessian in the order ``perm``
-    (None unless ``keep_factor``).
-    """
-    N, T, m = lo.shape
-    dev = x0.device
-    with torch.no_grad():
-        try:
-            bl = batch_last_lq(x0, A, B, f, Cs, c, Cfs, cf)
-            L, q = factored_qp(bl, T)
-        except torch.linalg.LinAlgError as exc:
-            raise ValueError(
-                f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
-                "C_final must be positive semidefinite"
-            ) from None
-        perm = riccati_order(T, m)
-        lo_n = numpy_f64(lo).reshape(N, T * m)
-        hi_n = numpy_f64(hi).reshape(N, T * m)
-        u, at_lo, at_hi, conv, kkt, Lk = solve_factored(
-            L, q, lo_n, hi_n, perm, batch_last=True, keep_factor=keep_factor
-        )
-        U = torch.from_numpy(u).view(N, T, m).to(dev)
-        x = torch.from_numpy(rollout_states(bl, u.reshape(N, T, m))).to(dev)
-        masks = (at_lo | at_hi, at_lo, at_hi)
-        active, at_lo, at_hi = (torch.from_numpy(a).view(N, T, m).to(dev) for a in masks)
-        conv, kkt = torch.from_numpy(conv).to(dev), torch.from_numpy(kkt).to(dev)
-        Lt = torch.from_numpy(Lk).to(dev) if Lk is not None else None
-    return x, U, conv, kkt, active, at_lo, at_hi, Lt, perm
+    outputs: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None
+    data: BatchLastLQ
+    x: np.ndarray
+    U: np.ndarray
+    L: np.ndarray | None
+    columns: tuple[np.ndarray, np.ndarray] | None
+    perm: np.ndarray
+    active: np.ndarray
+    at_lo: np.ndarray
+    at_hi: np.ndarray
+    converged: np.ndarray
 
 
-def _sum_to(g: Tensor, shape: torch.Size) -> Tensor:
-    """Sum the broadcast (size-1 in ``shape``) leading dims of ``g`` away."""
-    dims = [i for i, (a, b) in enumerate(zip(g.shape, shape)) if b == 1 and a != 1]
-    return g.sum(dims, keepdim=True) if dims else g
+def _forward(p: dict[str, Any], keep_factor: bool) -> _Forward:
+    """Forward solve of the canonical problem ``p`` (:func:`parse_lq_args`), no autograd."""
+    N, T, m = p["N"], p["T"], p["m"]
+    dev = p["x0"].device
+    try:
+        data = batch_last_lq(p["x0"], p["A"], p["B"], p["f"], p["Cs"], p["c"], p["Cfs"], p["cf"])
+        L, q = factored_qp(data, T)
+    except torch.linalg.LinAlgError as exc:
+        raise ValueError(
+            f"C, C_final: the condensed Hessian is not positive definite ({exc}); C_t and "
+            "C_final must be positive semidefinite"
+        ) from None
+    perm = riccati_order(T, m)
+    u, at_lo, at_hi, conv, kkt, columns = solve_factored(L, q, p["lo_np"], p["hi_np"], perm,
+                                                         batch_last=True,
+                                                         keep_columns=keep_factor)
+    U_bl = np.ascontiguousarray(u.reshape(N, T, m).transpose(2, 1, 0))
+    x_bl = rollout_states(data, U_bl)
+    active = at_lo | at_hi
+    outputs = (
+        torch.from_numpy(np.ascontiguousarray(x_bl.transpose(2, 1, 0))).to(dev),
+        torch.from_numpy(u).view(N, T, m).to(dev),
+        torch.from_numpy(conv).to(dev),
+        torch.from_numpy(kkt).to(dev),
+        torch.from_numpy(active).view(N, T, m).to(dev),
+    )
+    return _Forward(outputs, data, x_bl, U_bl, L if keep_factor else None, columns, perm, active,
+                    at_lo, at_hi, conv)
+
+
+def _batch_last(g: Tensor | None, shape: tuple[int, ...], keep: np.ndarray) -> np.ndarray:
+    """Cotangent ``g [N, a, b]`` (or None: zeros) → C-contiguous float64 ``[b, a, N]``, zero for
+    the elements with ``keep`` False."""
+    if g is None:
+        return np.zeros(shape)
+    a = g.detach().to("cpu", torch.float64).numpy()
+    out = np.ascontiguousarray(a.transpose(2, 1, 0))
+    if not keep.all():
+        out[..., ~keep] = 0.0
+    return out
+
+
+def _to_canonical(g: np.ndarray, shape: torch.Size, device: torch.device) -> Tensor:
+    """Per-element gradient ``g [*rest, N]`` → the canonical ``[NB, *rest]`` (summed over the
+    batch where ``NB == 1``)."""
+    if shape[0] == 1:
+        out = g.sum(-1)[None]
+    else:
+        out = np.ascontiguousarray(np.moveaxis(g, -1, 0))
+    return torch.from_numpy(out).to(device)
 
 
 class _BoxLQFunction(torch.autograd.Function):
     """``(x, u) = box_lq(θ)`` with the implicit-differentiation backward of the whole layer.
 
-    Inputs are the canonical float64 tensors of :func:`parse_lq_args` (``f`` may be None).  For
-    output cotangents ``(x̄, ū)`` the backward solves the sensitivity LQ problem at the solution
-    with the active set fixed, ``min ½ Σ wτᵀ C wτ + ūᵀ w_u + x̄ᵀ w_x`` s.t. ``w_x₀ = 0``,
-    ``w_x,t+1 = A w_x,t + B w_u,t``, ``w_u = 0`` on the active set (one free-set solve with the
-    saved Cholesky factor of the condensed Hessian), takes its costates ``w_λ`` and the forward
-    costates ``λ`` (``λ_T = C_f x_T + c_f``, ``λ_t = ∂J/∂x_t + A_tᵀ λ_{t+1}``), and returns the
-    derivatives of the Lagrangian in the direction ``w``:
-    ``∂C_t = ½(wτ_t τ_tᵀ + τ_t wτ_tᵀ)``, ``∂c_t = wτ_t``, ``∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ``,
-    ``∂B_t = λ_{t+1} w_u,tᵀ + w_λ,t+1 u_tᵀ``, ``∂f_t = w_λ,t+1``, ``∂x₀ = w_λ,0``, and for an
-    active control the multiplier of the sensitivity problem goes to the bound it sits on.
-    Unconverged elements get zero for every input.
+    Inputs are the canonical float64 tensors of :func:`parse_lq_args` (``f`` may be None) and
+    the parsed problem itself.  For output cotangents ``(x̄, ū)`` the backward solves the
+    sensitivity LQ problem at the solution with the active set fixed,
+    ``min ½ Σ wτᵀ C wτ + ūᵀ w_u + x̄ᵀ w_x`` s.t. ``w_x₀ = 0``, ``w_x,t+1 = A w_x,t + B w_u,t``,
+    ``w_u = 0`` on the active set: ``w_u = −H_FF⁻¹ (ū + Gᵀ x̄)_F`` (one free-set solve with the
+    saved Cholesky factor of the condensed Hessian; ``G`` the control-to-state map), takes its
+    costates ``w_λ`` and the forward costates ``λ`` (``λ_T = C_f x_T + c_f``,
+    ``λ_t = ∂J/∂x_t + A_tᵀ λ_{t+1}``), and returns the derivatives of the Lagrangian in the
+    direction ``w``: ``∂C_t = ½(wτ_t τ_tᵀ + τ_t wτ_tᵀ)``, ``∂c_t = wτ_t``,
+    ``∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ``, ``∂B_t = λ_{t+1} w_u,tᵀ + w_λ,t+1 u_tᵀ``,
+    ``∂f_t = w_λ,t+1``, ``∂x₀ = w_λ,0``, and for an active control the multiplier of the
+    sensitivity problem goes to the bound it sits on (compiled:
+    :func:`kcpo_gym.control._qp_kernels.lq_gradients_kernel`).  Unconverged elements get zero
+    for every input.
     """
 
     @staticmethod
-    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs):  # type: ignore[override]
-        x, U, conv, kkt, active, at_lo, at_hi, L, perm = _solve(
-            x0, A, B, f, C, c, Cf, cf, lo, hi, Cs, Cfs
-        )
-        ctx.save_for_backward(x0, A, B, f, Cs, c, Cfs, cf)
-        ctx.L, ctx.perm = L, perm
-        ctx.sol = (x, U, conv, active, at_lo, at_hi)
+    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi, problem):  # type: ignore[override]
+        fw = _forward(problem, keep_factor=True)
+        x, U, conv, kkt, active = fw.outputs
+        # The backward's state without the outputs (outputs kept on ctx would form a reference
+        # cycle through their grad_fn, which is never freed).
+        ctx.fw = fw._replace(outputs=None)
         ctx.shapes = [t.shape if t is not None else None for t in (x0, A, B, f, C, c, Cf, cf)]
+        ctx.device = x0.device
         ctx.mark_non_differentiable(conv, kkt, active)
         return x, U, conv, kkt, active
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gx, gU, _gc, _gk, _ga):  # type: ignore[override]
-        x0, A, B, f, C, c, Cf, cf = ctx.saved_tensors  # (C, Cf: the symmetrised costs)
-        x, U, conv, active, at_lo, at_hi = ctx.sol
-        sh, need = ctx.shapes, ctx.needs_input_grad
-        N, T, m = U.shape
-        n = x.shape[-1]
-        traj = Trajectory(A, B, N, T)
-        ok = conv.to(x.dtype).view(N, 1, 1)
-        # (Products also make stride-0 cotangents such as those of x.sum() contiguous, on which
-        # batched matmul would fall back to a loop over matrices.)
-        gx = x.new_zeros(N, T + 1, n) if gx is None else gx * ok
-        gU = U.new_zeros(N, T, m) if gU is None else gU * ok
-        # Sensitivity problem: w_u = −H_FF⁻¹ (ū + Gᵀ x̄)_F, zero on the active set.
-        gtot = (gU + traj.adj(gx[:, 1:])).reshape(N, T * m)
-        wu = -free_solve(ctx.L, gtot, active.reshape(N, T * m), ctx.perm).view(N, T, m)
-        wx = traj.response(wu)  # [N, T+1, n], wx[:, 0] = 0
-        # τ_t = (x_t, u_t) of the solution and of w, t < T, stacked on the last axis.
-        tau = torch.stack([torch.cat([x[:, :T], U], -1), torch.cat([wx[:, :T], wu], -1)], -1)
-        if C.shape[1] == 1:  # shared over time: one bmm over (t, k)
-            Ctau = torch.bmm(C[:, 0].expand(N, n + m, n + m),
-                             tau.permute(0, 2, 1, 3).reshape(N, n + m, 2 * T))
-            Ctau = Ctau.view(N, n + m, T, 2).transpose(1, 2)  # [N, T, n+m, 2] (C symmetric)
-        else:
-            Ctau = C.expand(N, T, n + m, n + m) @ tau
-        xT = torch.stack([x[:, T], wx[:, T]], -1)  # [N, n, 2]
-        CfxT = torch.bmm(Cf.expand(N, n, n), xT)
-        # ∂J/∂x_t of the problem (col 0) and of the sensitivity objective (col 1), t = 0..T.
-        v = torch.cat([Ctau[:, :, :n], CfxT.unsqueeze(1)], 1)
-        v[..., 0] += torch.cat([c[..., :n].expand(N, T, n), cf.expand(N, n).unsqueeze(1)], 1)
-        v[..., 1] += gx
-        lam = traj.costates(v)  # [N, T+1, n, 2]: (λ, w_λ)
-        lam1 = lam[:, 1:]  # at t+1 for t < T
-        grads: list[Tensor | None] = [None] * 12
-        if need[0]:
-            grads[0] = _sum_to(lam[:, 0, :, 1], sh[0])
-        if need[1]:  # ∂A_t = λ_{t+1} w_x,tᵀ + w_λ,t+1 x_tᵀ
-            grads[1] = _outer(lam1, torch.stack([wx[:, :T], x[:, :T]], -1), sh[1])
-        if need[2]:  # ∂B_t = λ_{t+1} w_u,tᵀ + w_λ,t+1 u_tᵀ
-            grads[2] = _outer(lam1, torch.stack([wu, U], -1), sh[2])
-        if need[3]:  # ∂f_t = w_λ,t+1
-            grads[3] = _sum_time(lam1[..., 1], sh[3])
-        if need[4]:  # ∂C_t = ½(wτ τᵀ + τ wτᵀ)
-            g = _outer(tau[..., 1:], tau[..., :1], sh[4])
-            grads[4] = 0.5 * (g + g.transpose(-1, -2))
-        if need[5]:
-            grads[5] = _sum_time(tau[..., 1], sh[5])
-        if need[6]:
-            g = wx[:, T].unsqueeze(-1) * x[:, T].unsqueeze(-2)
-            grads[6] = _sum_to(0.5 * (g + g.transpose(-1, -2)), sh[6])
-        if need[7]:
-            grads[7] = _sum_to(wx[:, T], sh[7])
-        if need[8] or need[9]:
-            # Multipliers of the sensitivity problem on the active controls, (H w + ū + Gᵀx̄)_A.
-            Bt = B.expand(N, T, n, m).transpose(-1, -2)
-            r = Ctau[:, :, n:, 1] + gU + (Bt @ lam1[..., 1:]).squeeze(-1)
-            grads[8] = r * at_lo.to(r.dtype) if need[8] else None
-            grads[9] = r * at_hi.to(r.dtype) if need[9] else None
+        fw, sh, dev = ctx.fw, ctx.shapes, ctx.device
+        need = np.array(ctx.needs_input_grad[:10], np.bool_)
+        data = fw.data
+        n, T1, N = fw.x.shape
+        m, T = fw.U.shape[0], T1 - 1
+        d = n + m
+        gx_bl = _batch_last(gx, (n, T1, N), fw.converged)
+        gU_bl = _batch_last(gU, (m, T, N), fw.converged)
+        rhs = np.empty((m, T, N))
+        _qp_kernels.sensitivity_rhs_kernel(data.A, data.B, gx_bl, gU_bl, rhs)
+        wu = free_solve(fw.L, fw.perm, rhs, fw.active, fw.columns)
+        np.negative(wu, out=wu)
+
+        def out(k: int, shape: tuple[int, ...]) -> np.ndarray:
+            return np.empty(shape if need[k] else (0,) * len(shape))
+
+        g = [
+            out(0, (n, N)),
+            out(1, (sh[1][1], n, n, N)),
+            out(2, (sh[2][1], n, m, N)),
+            out(3, (sh[3][1] if sh[3] is not None else 1, n, N)),
+            out(4, (sh[4][1], d, d, N)),
+            out(5, (sh[5][1], d, N)),
+            out(6, (n, n, N)),
+            out(7, (n, N)),
+            out(8, (T, m, N)),
+            out(9, (T, m, N)),
+        ]
+        at_lo = fw.at_lo.reshape(N, T, m)
+        at_hi = fw.at_hi.reshape(N, T, m)
+        _qp_kernels.lq_gradients_kernel(
+            data.A, data.AT, data.B, data.C, data.c, data.Cf, data.cf, fw.x, fw.U, gx_bl, gU_bl,
+            wu, at_lo, at_hi, need, *g
+        )
+        grads: list[Tensor | None] = [None] * 11
+        for k in range(8):
+            if need[k]:
+                grads[k] = _to_canonical(g[k], sh[k], dev)
+        for k in (8, 9):
+            if need[k]:
+                grads[k] = torch.from_numpy(np.ascontiguousarray(g[k].transpose(2, 0, 1))).to(dev)
         return tuple(grads)
-
-
-def _sum_time(g: Tensor, shape: torch.Size) -> Tensor:
-    """``g [N, T, ...]`` reduced to a canonical ``[NB, TB, ...]`` shape."""
-    if shape[1] == 1:
-        g = g.sum(1, keepdim=True)
-    return _sum_to(g, shape)
-
-
-def _outer(a: Tensor, b: Tensor, shape: torch.Size) -> Tensor:
-    """``Σ_k a[..., k] ⊗ b[..., k]`` for ``a [N, T, p, k]``, ``b [N, T, q, k]``, reduced to
-    the canonical ``[NB, TB, p, q]`` shape (shared over time: one matmul over ``(t, k)``)."""
-    N, T, p, k = a.shape
-    q = b.shape[2]
-    if shape[1] == 1:
-        g = torch.bmm(
-            a.transpose(1, 2).reshape(N, p, T * k).contiguous(),
-            b.permute(0, 1, 3, 2).reshape(N, T * k, q).contiguous(),
-        ).unsqueeze(1)
-    else:
-        g = a @ b.transpose(-1, -2)
-    return _sum_to(g, shape)

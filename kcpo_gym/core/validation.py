@@ -36,7 +36,18 @@ def as_float_array(name: str, value: Any) -> np.ndarray:
 
 def check_finite(name: str, value: Any) -> None:
     """``ValueError`` naming ``name`` if ``value`` (array-like or tensor) holds NaN or inf."""
-    a = as_float_array(name, value)
+    if hasattr(value, "detach") and hasattr(value, "cpu") and value.device.type == "cpu" \
+            and str(value.dtype) in ("torch.float32", "torch.float64"):
+        a = value.detach().numpy()  # a view: no copy, no conversion
+    elif isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        a = value
+    else:
+        a = as_float_array(name, value)
+    # Fast path: a sum is finite iff no term is NaN/inf, barring overflow of huge finite values
+    # (then the elementwise test below decides).
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(a.sum(dtype=np.float64)):
+            return
     if not np.isfinite(a).all():
         bad = np.argwhere(~np.isfinite(a))
         where = f" at index {bad[0].tolist()}" if a.ndim else ""
