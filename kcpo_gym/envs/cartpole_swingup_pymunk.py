@@ -9,7 +9,7 @@ of the analytic model's explicit Euler step. Needs the ``pymunk`` extra
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -282,18 +282,14 @@ class PymunkCartpoleSystem(EngineSystem):
         return d_out @ Je @ d_in, d_out @ Ju
 
 
-SYSTEM = PymunkCartpoleSystem(
-    env_id="KCPO/CartpoleSwingUpPymunk-v0", short_name="cartpole-swingup-pymunk",
-    n_state=ANALYTIC.n_state, n_ctrl=ANALYTIC.n_ctrl, dt=DT,
-    max_episode_steps=ANALYTIC.max_episode_steps, state_labels=ANALYTIC.state_labels,
-    ctrl_labels=ANALYTIC.ctrl_labels, step_fn=None, goal_values=ANALYTIC.goal_values,
-    weight_values=ANALYTIC.weight_values, ctrl_penalty=ANALYTIC.ctrl_penalty,
-    bounds_in_dist_values=ANALYTIC.bounds_in_dist_values,
-    bounds_ood_values=ANALYTIC.bounds_ood_values, sampler=ANALYTIC.sampler,
-    unit_pairs=ANALYTIC.unit_pairs, feedback_law=ANALYTIC.feedback_law,
-    expert_tol=ANALYTIC.expert_tol, expert_max_iter=ANALYTIC.expert_max_iter,
-    engine="pymunk", engine_min_version="7.4.0", extra="pymunk", substeps=SUBSTEPS,
-)
+#: Everything of the analytic twin's system (constants, cost, sampler, boxes, feedback law, expert
+#: and evaluation settings) but its id and its dynamics.
+SYSTEM = PymunkCartpoleSystem(**{
+    **{f.name: getattr(ANALYTIC, f.name) for f in fields(ANALYTIC)},
+    "env_id": "KCPO/CartpoleSwingUpPymunk-v0", "short_name": "cartpole-swingup-pymunk",
+    "step_fn": None, "engine": "pymunk", "engine_min_version": "7.4.0", "extra": "pymunk",
+    "substeps": SUBSTEPS,
+})
 
 
 class CartpoleSwingUpPymunkEnv(CartpoleSwingUpEnv):
