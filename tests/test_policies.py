@@ -408,3 +408,25 @@ def test_a_failed_save_leaves_nothing(tmp_path, monkeypatch):
         p.save(target)
     assert target.read_bytes() == before
     assert [f.name for f in tmp_path.iterdir()] == ["p.safetensors"]
+
+
+def test_koopman_operator_is_block_diagonal_scaled_rotations():
+    p = small("kcpo", "cartpole-swingup")
+    m = p.model
+    x = torch.randn(3, 5)
+    q = m.problem(x)
+    ab = m.dynamics_net(x).view(3, 4, 2).detach()
+    for i in range(4):
+        a, b = ab[:, i, 0] * m.dt, ab[:, i, 1] * m.dt
+        block = q.A[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2].detach()
+        expected = torch.exp(a)[:, None, None] * torch.stack(
+            [torch.stack([torch.cos(b), -torch.sin(b)], -1),
+             torch.stack([torch.sin(b), torch.cos(b)], -1)], -2)
+        assert torch.allclose(block, expected)
+    off = q.A.detach().clone()
+    for i in range(4):
+        off[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2] = 0
+    assert (off == 0).all()
+    C = q.C.detach().double()
+    assert torch.linalg.eigvalsh(C).min() > -1e-5
+    assert torch.linalg.eigvalsh(C[:, 8:, 8:]).min() >= 0.9 * m.cost_floor

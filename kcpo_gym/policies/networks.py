@@ -76,8 +76,15 @@ class KoopmanModel(nn.Module):
         self.cost_diag_net = mlp([aux_in, a, a, d], nn.GELU)
         self.cost_lower_net = mlp([aux_in, a, a, d * (d - 1) // 2], nn.GELU)
         self.cost_linear_net = mlp([aux_in, a, a, d], nn.GELU)
+        # flat positions of the 2x2 blocks of A (cos, −sin, sin, cos per block) and of the
+        # diagonal, then the strictly lower part, of L
+        k = torch.arange(z // 2)
+        r0, r1 = 2 * k * z + 2 * k, (2 * k + 1) * z + 2 * k
+        self.register_buffer("_block_index", torch.stack([r0, r0 + 1, r1, r1 + 1], -1).flatten(),
+                             persistent=False)
         rows, cols = torch.tril_indices(d, d, offset=-1)
-        self.register_buffer("_lower_index", rows * d + cols, persistent=False)
+        self.register_buffer("_tril_index", torch.cat([torch.arange(d) * (d + 1), rows * d + cols]),
+                             persistent=False)
         floor = torch.zeros(d, d)
         floor[z:, z:] = torch.eye(m) * self.cost_floor
         self.register_buffer("_floor", floor, persistent=False)
@@ -93,15 +100,13 @@ class KoopmanModel(nn.Module):
         radius = torch.exp(ab[..., 0] * self.dt)
         angle = ab[..., 1] * self.dt
         cos, sin = radius * torch.cos(angle), radius * torch.sin(angle)
-        blocks = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
-        eye = torch.eye(z // 2, dtype=blocks.dtype, device=blocks.device)
-        # A[n, 2i+r, 2j+s] = δ_ij blocks[n, i, r, s]
-        A = (blocks[:, :, :, None, :] * eye[None, :, None, :, None]).reshape(N, z, z)
+        blocks = torch.stack([cos, -sin, sin, cos], -1).view(N, 2 * z)
+        zeros = features.new_zeros(N, z * z)
+        A = zeros.index_copy(1, self._block_index, blocks).view(N, z, z)
         B = self.control_net(aux).view(N, z, m)
-        lower = torch.zeros(N, d * d, dtype=features.dtype, device=features.device)
-        lower = lower.index_copy(1, self._lower_index, self.cost_lower_net(aux))
-        L = lower.view(N, d, d) + torch.diag_embed(self.cost_diag_net(aux))
-        C = L @ L.transpose(-1, -2) + self._floor.to(L.dtype)
+        entries = torch.cat([self.cost_diag_net(aux), self.cost_lower_net(aux)], -1)
+        L = features.new_zeros(N, d * d).index_copy(1, self._tril_index, entries).view(N, d, d)
+        C = torch.baddbmm(self._floor.to(L.dtype), L, L.transpose(-1, -2))
         c = self.cost_linear_net(aux)
         return LatentProblem(z0, A, B, C, c)
 

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+import torch
 
 from kcpo_gym.core.files import file_lock, sha256_file, write_json
 from kcpo_gym.envs import canonical_env_id, system
@@ -252,7 +253,6 @@ def build(ids: Iterable[str], epochs: int = DEFAULT_EPOCHS,
     entry (size, sha256, dataset, metrics) is merged into ``DIR/manifest.json``. Returns the
     entries built.
     """
-    from kcpo_gym.leaderboard.metrics import imitation_metrics
     from kcpo_gym.policies.registry import policy_class
 
     entries = [parse_zoo_id(i) for i in ids]
@@ -260,25 +260,40 @@ def build(ids: Iterable[str], epochs: int = DEFAULT_EPOCHS,
         policy_class(e.policy)  # unknown names fail before any training
     out_dir = Path(os.fspath(publish)) if publish is not None else cache_dir() / "trained"
     built: dict[str, dict[str, Any]] = {}
-    for e in entries:
-        policy, dataset, history = _train(e, epochs, progress)
-        metrics = imitation_metrics(policy, dataset)
-        dtype, plan_diff = _storage_dtype(policy, dataset)
-        path = policy.save(out_dir / e.file, weights_dtype=dtype)
-        last = history[-1] if history else {}
-        built[e.id] = {
-            "file": e.file, "size": path.stat().st_size, "sha256": sha256_file(path),
-            "policy": e.policy, "env_id": e.env_id, "horizon": e.horizon, "seed": DEFAULT_SEED,
-            "epochs": epochs, "dataset_id": e.dataset_id,
-            "dataset_sha256": sha256_file(dataset.path), "weights_dtype": dtype,
-            "float16_plan_difference": plan_diff,
-            "metrics": {**metrics, "val_mse": last.get("val_mse"),
-                        "val_ood_mse": last.get("val_ood_mse"),
-                        "train_seconds": sum(h["seconds"] for h in history)},
-        }
-        if publish is not None:
-            _merge_manifest(out_dir / "manifest.json", {e.id: built[e.id]})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the same floating-point sums on any core count
+    try:
+        for e in entries:
+            built[e.id] = _build_one(e, epochs, out_dir, publish is not None, progress)
+    finally:
+        torch.set_num_threads(threads)
     return built
+
+
+def _build_one(e: ZooEntry, epochs: int, out_dir: Path, publish: bool,
+               progress: bool) -> dict[str, Any]:
+    """Train one id, write its checkpoint, return its manifest entry (merged into the manifest
+    of ``out_dir`` when publishing)."""
+    from kcpo_gym.leaderboard.metrics import imitation_metrics
+
+    policy, dataset, history = _train(e, epochs, progress)
+    metrics = imitation_metrics(policy, dataset)
+    dtype, plan_diff = _storage_dtype(policy, dataset)
+    path = policy.save(out_dir / e.file, weights_dtype=dtype)
+    last = history[-1] if history else {}
+    entry = {
+        "file": e.file, "size": path.stat().st_size, "sha256": sha256_file(path),
+        "policy": e.policy, "env_id": e.env_id, "horizon": e.horizon, "seed": DEFAULT_SEED,
+        "epochs": epochs, "dataset_id": e.dataset_id,
+        "dataset_sha256": sha256_file(dataset.path), "weights_dtype": dtype,
+        "float16_plan_difference": plan_diff,
+        "metrics": {**metrics, "val_mse": last.get("val_mse"),
+                    "val_ood_mse": last.get("val_ood_mse"),
+                    "train_seconds": sum(h["seconds"] for h in history)},
+    }
+    if publish:
+        _merge_manifest(out_dir / "manifest.json", {e.id: entry})
+    return entry
 
 
 def _merge_manifest(path: Path, new: dict[str, dict[str, Any]]) -> None:
