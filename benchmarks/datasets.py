@@ -21,7 +21,7 @@ from common import machine, write_results  # benchmarks/ is the script's dir
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym.data import open_dataset
-from kcpo_gym.data.manifest import default_file_name
+from kcpo_gym.data.schema import dataset_file_name
 from kcpo_gym.envs import system
 from kcpo_gym.experts import dataset_id_for, generate_dataset
 from kcpo_gym.policies import ExpertPolicy
@@ -63,7 +63,7 @@ def main() -> None:
             for env_id in ANALYTIC:
                 did = dataset_id_for(env_id, T)
                 t = time.perf_counter()
-                path = generate_dataset(did, Path(tmp) / default_file_name(did), progress=False)
+                path = generate_dataset(did, Path(tmp) / dataset_file_name(did), progress=False)
                 took = time.perf_counter() - t
                 total += took
                 with open_dataset(path) as ds:

@@ -109,7 +109,7 @@ def _add_optional_subcommands(sub) -> None:
     """Capabilities that bring their own subcommands (``<capability>/cli.py``)."""
     import importlib
 
-    for module in ("kcpo_gym.data.cli", "kcpo_gym.policies.cli"):
+    for module in ("kcpo_gym.data.cli", "kcpo_gym.policies.cli", "kcpo_gym.leaderboard.cli"):
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:

@@ -57,7 +57,7 @@ SYSTEM = ControlSystem(
     weight_values=(0.1, 0.1, 1.0, 1.0, 0.1), ctrl_penalty=1e-3,
     bounds_in_dist_values=(-10.0, 10.0), bounds_ood_values=(-5.0, 5.0),
     sampler=sample_cartpole_states, unit_pairs=((2, 3),), feedback_law=cartpole_feedback,
-    expert_tol=1e-4, expert_max_iter=500,
+    expert_tol=1e-4, expert_max_iter=500, mpc_horizon=40, success_cost=0.05,
 )
 
 
@@ -95,6 +95,8 @@ class CartpoleSwingUpEnv(BoxConstrainedEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+    An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.05 at its end (the pole
+    within about 0.3 rad of upright, the cart near the centre).
 
     ## Bounds
     In-distribution (−10, 10), out-of-distribution (−5, 5).

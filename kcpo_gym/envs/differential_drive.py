@@ -56,7 +56,7 @@ SYSTEM = ControlSystem(
     # The paper's code gives no tolerance here. This problem is ill-conditioned (ρ = 1e-4 on a
     # ±100 box): at a certificate of 1e-4 plans lie up to 14 from the optimum (cost gap 0.3%),
     # at 1e-6 within 0.013.
-    expert_tol=1e-6, expert_max_iter=500,
+    expert_tol=1e-6, expert_max_iter=500, mpc_horizon=20, success_cost=0.05,
 )
 
 
@@ -89,6 +89,8 @@ class DifferentialDriveEnv(BoxConstrainedEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+    An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.05 at its end (within about
+    0.3 of the goal position).
 
     ## Bounds
     In-distribution (−100, 100), out-of-distribution (−80, 80), per wheel.

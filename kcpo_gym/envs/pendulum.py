@@ -52,7 +52,7 @@ SYSTEM = ControlSystem(
     step_fn=pendulum_dynamics, goal_values=(1.0, 0.0, 0.0), weight_values=(1.0, 1.0, 0.1),
     ctrl_penalty=1e-3, bounds_in_dist_values=(-2.0, 2.0), bounds_ood_values=(-1.0, 1.0),
     sampler=sample_pendulum_states, unit_pairs=((0, 1),), feedback_law=pendulum_feedback,
-    expert_tol=1e-3, expert_max_iter=500,
+    expert_tol=1e-3, expert_max_iter=500, mpc_horizon=40, success_cost=0.05,
 )
 
 
@@ -87,7 +87,8 @@ class PendulumEnv(BoxConstrainedEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only if the state becomes non-finite
-    (``info["diverged"]``).
+    (``info["diverged"]``). An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.05 at
+    its end (about |θ| ≤ 0.3 at rest).
 
     ## Bounds
     In-distribution (−2, 2), out-of-distribution (−1, 1).

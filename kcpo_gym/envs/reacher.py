@@ -45,7 +45,7 @@ SYSTEM = ControlSystem(
     weight_values=(1.0, 1.0, 0.1, 0.1), ctrl_penalty=1e-3,
     bounds_in_dist_values=(-1.0, 1.0), bounds_ood_values=(-0.5, 0.5),
     sampler=sample_reacher_states, goal_conditioned=True, feedback_law=reacher_feedback,
-    expert_tol=1e-3, expert_max_iter=500,
+    expert_tol=1e-3, expert_max_iter=500, mpc_horizon=40, success_cost=0.02,
 )
 
 
@@ -76,6 +76,8 @@ class ReacherEnv(BoxConstrainedEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+    An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.02 at its end (both joints
+    within about 0.14 rad of the goal, slow).
 
     ## Bounds
     In-distribution (−1, 1), out-of-distribution (−0.5, 0.5), per joint.

@@ -132,6 +132,10 @@ class ControlSystem:
         feedback_law: the env's hand-designed controller (see :data:`FeedbackLaw`).
         expert_tol, expert_max_iter: the Box-DDP expert's default stopping tolerance (its
             certificate, see :func:`kcpo_gym.control.box_ddp`) and iteration cap for this env.
+        mpc_horizon: the horizon of the long-horizon Box-DDP MPC, one of the leaderboard's
+            closed-loop reference controllers.
+        success_cost: an episode succeeds when the state part of the cost at its final state,
+            ½ Σ wᵢ (xᵢ − goalᵢ)², is at most this.
         differentiable: :meth:`dynamics` supports torch autograd (analytic systems); otherwise
             :meth:`jacobians` gives the linearisation.
     """
@@ -156,6 +160,8 @@ class ControlSystem:
     feedback_law: FeedbackLaw = field(default=None, repr=False)  # type: ignore[assignment]
     expert_tol: float = 1e-3
     expert_max_iter: int = 500
+    mpc_horizon: int = 40
+    success_cost: float = 0.05
 
     differentiable = True
 

@@ -25,8 +25,8 @@ def _batch(name: str, value: Any, width: int, N: int | None) -> torch.Tensor:
     """value ``[N, width]`` or ``[width]`` (shared) as float64 ``[N, width]``; ``N=None`` takes
     the batch size from value."""
     check_finite(name, value)
-    t = torch.as_tensor(value if isinstance(value, torch.Tensor) else np.asarray(value),
-                        dtype=torch.float64)
+    t = torch.as_tensor(value if isinstance(value, torch.Tensor) else np.array(value),
+                        dtype=torch.float64)  # a copy: dataset arrays are read-only
     if t.ndim == 1:
         t = t.unsqueeze(0)
     if t.ndim != 2 or t.shape[1] != width or (N is not None and t.shape[0] not in (1, N)):
@@ -89,7 +89,7 @@ class BoxDDPExpert:
         c = c.expand(N, n + m) if c.ndim == 1 else c
         if u_init is not None:
             check_finite("u_init", u_init)
-            u_init = torch.as_tensor(np.asarray(u_init) if not isinstance(u_init, torch.Tensor)
+            u_init = torch.as_tensor(np.array(u_init) if not isinstance(u_init, torch.Tensor)
                                      else u_init, dtype=torch.float64)
             if u_init.shape not in ((N, T, m), (T, m)):
                 raise ValueError(f"u_init must have shape [{N}, {T}, {m}], "

@@ -11,9 +11,10 @@ k (file ``pendulum_boxddp-T10-seed3-v0.h5``). The id is the whole request: :func
 reads the env, horizon and seed from it.
 
 Plugging in: the kcpo-gym distribution declares :func:`generate_dataset` as the entry point
-``boxddp`` of the group ``kcpo_gym.dataset_generators`` and :func:`expert_policy` as
-``BoxDDPExpert`` of ``kcpo_gym.dataset_policies``; :mod:`kcpo_gym.data.registry` finds them there,
-so the data layer never imports this package.
+``boxddp`` of the group ``kcpo_gym.dataset_generators`` (and
+:meth:`kcpo_gym.policies.ExpertPolicy.from_dataset_metadata` as ``BoxDDPExpert`` of
+``kcpo_gym.dataset_policies``); :mod:`kcpo_gym.data.registry` finds them there, so the data layer
+never imports this package.
 
 Resuming and concurrency: plans are solved in chunks (elements are independent, so chunking does
 not change any number) and each finished chunk is written atomically (fsynced, renamed; see
@@ -46,7 +47,7 @@ from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
 __all__ = ["DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "dataset_id_for",
-           "default_dataset_ids", "draw_initial_states", "expert_policy", "generate_dataset",
+           "default_dataset_ids", "draw_initial_states", "generate_dataset",
            "generate_splits", "generation_metadata", "resolve_dataset_id"]
 
 #: The ``-v<k>`` of the ids this generator writes, and the expert part of their name.
@@ -223,15 +224,3 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
         open_dataset(path).load_all().close()  # verifies what was written
         shutil.rmtree(parts_dir, ignore_errors=True)
     return path
-
-
-def expert_policy(metadata: dict[str, Any]) -> Any:
-    """The closed-loop policy of a Box-DDP dataset: ``kcpo_gym.policies.ExpertPolicy`` with the
-    dataset's env, horizon, tolerance and iteration cap (``metadata`` as
-    :attr:`kcpo_gym.data.Dataset.metadata`). The registry's ``BoxDDPExpert`` policy entry point.
-    """
-    from kcpo_gym.policies import ExpertPolicy  # policies sit above experts: imported on use
-
-    params = metadata["expert"]["parameters"]
-    return ExpertPolicy(metadata["env_id"], horizon=int(metadata["horizon"]),
-                        tol=params.get("tol"), max_iter=params.get("max_iter"))

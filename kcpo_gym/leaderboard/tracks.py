@@ -153,8 +153,8 @@ class TimingTrack(Track):
 
     def evaluate(self, policy, context):
         s = context.dataset["test"]
-        args = [torch.as_tensor(s[k]) for k in ("x_init", "u_lower", "u_upper")]
-        goal = torch.as_tensor(s["goal"]) if "goal" in s else None
+        args = [torch.from_numpy(np.array(s[k])) for k in ("x_init", "u_lower", "u_upper")]
+        goal = torch.from_numpy(np.array(s["goal"])) if "goal" in s else None
         times = []
         with torch.no_grad():
             policy.plan(*args, goal)  # warm-up

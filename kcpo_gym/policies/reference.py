@@ -61,6 +61,15 @@ class ExpertPolicy(BasePolicy):
         self._warm: np.ndarray | None = None
         self.last_plan = None  #: the Box-DDP result of the latest step (diagnostics)
 
+    @classmethod
+    def from_dataset_metadata(cls, metadata: dict[str, Any]) -> ExpertPolicy:
+        """The closed-loop expert of a Box-DDP dataset: its env, horizon, tolerance and iteration
+        cap (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`). The ``BoxDDPExpert`` entry
+        point of the ``kcpo_gym.dataset_policies`` group (the Minari export uses it)."""
+        params = metadata["expert"]["parameters"]
+        return cls(metadata["env_id"], horizon=int(metadata["horizon"]), tol=params.get("tol"),
+                   max_iter=params.get("max_iter"))
+
     def reset(self) -> None:
         self._warm = None
 
