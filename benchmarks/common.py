@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
@@ -45,12 +44,13 @@ def median_time(fn: Callable[[], object], repeats: int = 7, number: int = 1,
 
 
 def write_results(name: str, payload: dict, markdown: str) -> Path:
+    """Write ``results/<name>.json`` (with the machine description) and ``results/<name>.md``,
+    each atomically (:mod:`kcpo_gym.core.files`)."""
+    from kcpo_gym.core.files import write_json, write_text
+
     RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {"machine": machine(), "recorded": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                time.gmtime()), **payload}
-    for path, text in ((RESULTS / f"{name}.json", json.dumps(payload, indent=2) + "\n"),
-                       (RESULTS / f"{name}.md", markdown)):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    write_json(RESULTS / f"{name}.json", payload)
+    write_text(RESULTS / f"{name}.md", markdown)
     return RESULTS / f"{name}.json"

@@ -1,29 +1,45 @@
-"""Box-LQ layer benchmark: ``kcpo_gym.control.box_lq`` against mpc.pytorch on the same problems.
+"""Box-LQ layer benchmark: ``kcpo_gym.control.box_lq`` against the anchors, in one run.
 
-    python benchmarks/control.py              # full table, writes benchmarks/results/control.*
-    python benchmarks/control.py --quick      # fewer repeats (smoke run)
-    python benchmarks/control.py --no-mpc     # ours only
+    python benchmarks/control.py                 # all, writes benchmarks/results/control.*
+    python benchmarks/control.py --quick         # fewer repeats (smoke run)
+    python benchmarks/control.py --anchors mpc,proxsuite   # some anchors ('' for none)
 
-Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, one thread, float64,
-plus two "saturated" problems (T=20, N=100, x0 five times larger: ~30-40% of the controls at a
-bound) and three "hard" ones (other seeds, x0 5x and 7.5x larger: 32-55% at a bound) on which
-mpc.pytorch's default 10 iterations are visibly off the optimum.  Problems have the KCPO shape
-(SPEC §5): block-rotation ``A`` (shared over time), random
-``B``, ``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``, ``x0 ~ N(0, 2²)``, terminal cost =
-the state block of ``C``/``c``, box ±1.  Forward = solve; forward+backward = solve and
-``(u.sum() + x.sum()).backward()`` w.r.t. ``x0, A, B, C, c``.
+Anchors, each on the same problems, one thread, float64:
 
-mpc.pytorch (PyPI ``mpc==0.0.6``) pins numpy<2 and breaks on current torch (``.byte()`` masks), so
-it runs in its own venv, ``benchmarks/.bench-venv`` (git-ignored): created on first use, it sees
-this interpreter's packages (torch, numpy) through a ``.pth`` file, gets ``mpc==0.0.6 --no-deps``,
-``.byte()`` → ``.bool()`` patched in ``mpc/util.py`` and ``mpc/pnqp.py`` and ``mpc/__pycache__``
-deleted.  The mpc side runs there as a subprocess on the serialised problems.
+- **mpc.pytorch** (PyPI ``mpc==0.0.6``): its differentiable box-constrained LQ solver, forward
+  and forward+backward (w.r.t. ``x0, A, B, C, c``, like ours).
+- **proxsuite** (``proxsuite==0.8.0``): the C++ differentiable QP layer
+  ``proxsuite.torch.qplayer.QPFunction`` given the condensed box QP ready-made (``H, q``, the box
+  as ``l ≤ I u ≤ u``; condensing is not timed), forward and forward+backward (w.r.t.
+  ``H, q, l, u``).
+- **qpth** (``qpth==0.0.18``): ``qpth.qp.QPFunction`` (batched interior point) on the same
+  condensed QP (the box as ``[I; −I] u ≤ [hi; −lo]``), forward and forward+backward.
+- **crocoddyl** (``crocoddyl==3.2.1``): the C++ ``SolverBoxDDP`` on the LQ problem with a linear
+  action model (``ActionModelLQR``, control limits ``u_lb, u_ub``), forward only, one problem at
+  a time over the batch (problems and solvers built before timing; each solve from ``u = 0``).
 
-Horizon mapping: our horizon-T problem (T controls, terminal cost on ``x_T``) is exactly
-mpc.pytorch's (T+1)-stage problem whose last stage is ``blockdiag(C_f, I)`` with ``c = (c_f, 0)``
-(the extra control is decoupled; its optimum is 0).  mpc.pytorch runs with its defaults
-(``lqr_iter=10``, ``eps=1e-7``) and ``exit_unconverged=False``; its error is the largest
-``|u_mpc − u_exact|`` over all elements and configurations.
+Ours is timed before and after the anchors (the machine is shared); medians and minima are over
+both halves.  Ratios are anchor time / our time from the same run (medians, and the ratio of the
+per-side minima).  Each anchor's controls are compared with ours (largest ``|u − u_ours|``).
+
+Configurations: T ∈ {10, 20}, N ∈ {1, 100}, (n, m) ∈ {(6, 1), (8, 2)}, plus two "saturated"
+problems (T=20, N=100, x0 five times larger: ~30-40% of the controls at a bound) and three
+"hard" ones (other seeds, x0 5x and 7.5x larger: 32-55% at a bound) on which mpc.pytorch's
+default 10 iterations are visibly off the optimum.  Problems have the KCPO shape: block-rotation
+``A`` (shared over time), random ``B``, ``C = L Lᵀ + 10⁻³ I`` shared over time, random ``c``,
+``x0 ~ N(0, 2²)``, terminal cost = the state block of ``C``/``c``, box ±1.  Forward = solve;
+forward+backward = solve and ``(u.sum() + x.sum()).backward()`` w.r.t. ``x0, A, B, C, c``.
+
+The anchors run in the benchmark's own venv, ``benchmarks/.bench-venv`` (git-ignored), built on
+first use: it sees this interpreter's packages (torch, numpy, scipy) through a ``.pth`` file and
+gets the anchors from PyPI with pip (mpc and qpth without their dependencies: they pin
+``numpy<2``); ``.byte()`` → ``.bool()`` is patched in mpc's ``util.py`` and ``pnqp.py`` (it
+breaks on current torch).  The anchors run there as a subprocess on the serialised problems.
+
+mpc.pytorch horizon mapping: our horizon-T problem (T controls, terminal cost on ``x_T``) is
+exactly mpc.pytorch's (T+1)-stage problem whose last stage is ``blockdiag(C_f, I)`` with
+``c = (c_f, 0)`` (the extra control is decoupled; its optimum is 0).  mpc.pytorch runs with its
+defaults (``lqr_iter=10``, ``eps=1e-7``) and ``exit_unconverged=False``.
 """
 
 from __future__ import annotations
@@ -38,10 +54,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 HERE = Path(__file__).resolve().parent
 BENCH_VENV = HERE / ".bench-venv"
+ANCHOR_PACKAGES = {"proxsuite": "proxsuite==0.8.0", "crocoddyl": "crocoddyl==3.2.1"}
+NO_DEPS_PACKAGES = {"mpc": "mpc==0.0.6", "qpth": "qpth==0.0.18"}
+ANCHORS = ("mpc", "proxsuite", "qpth", "crocoddyl")
+BACKWARD = {"mpc": True, "proxsuite": True, "qpth": True, "crocoddyl": False}
 # (T, N, n, m, x0 scale): the main grid (a few % of the controls active), then two "saturated"
 # problems (x0 five times larger, ~40% of the controls at a bound).
 CONFIGS = [(T, N, n, m, 2.0) for T in (10, 20) for N in (1, 100) for (n, m) in ((6, 1), (8, 2))]
@@ -53,7 +74,10 @@ HARD = [((20, 100, 8, 2, 10.0), 2000), ((20, 100, 8, 2, 15.0), 2000), ((20, 100,
 CONFIGS += [c for c, _ in HARD]
 SEEDS += [sd for _, sd in HARD]
 N_HARD = len(HARD)
-TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 10.0, "ratio": 50.0}  # T=20, N=100, 1 core (SPEC §8)
+# At T=20, N=100, one core: our absolute targets at (8, 2), and the ratio targets on the main
+# (6, 1) and (8, 2) problems.
+TARGETS = {"fwd_ms": 2.0, "fwdbwd_ms": 2.5, "ratio_mpc": 50.0, "ratio_proxsuite": 10.0,
+           "ratio_crocoddyl": 10.0}
 
 
 # --------------------------------------------------------------------------------------------
@@ -79,6 +103,23 @@ def make_problem(T: int, N: int, n: int, m: int, seed: int, x0_scale: float = 2.
     c = torch.randn(N, n + m, generator=g, dtype=d)
     x0 = x0_scale * torch.randn(N, n, generator=g, dtype=d)
     return {"T": T, "x0": x0, "A": A, "B": B, "C": C, "c": c}
+
+
+def condensed_qp(p: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The condensed box QP of problem ``p``: ``H [N, Tm, Tm]``, ``q [N, Tm]`` (natural order),
+    from the layer's own Riccati factor (``H = L Lᵀ`` unpermuted)."""
+    from kcpo_gym.control import lq
+    from kcpo_gym.control._condense import batch_last_lq, factored_qp, riccati_order
+
+    T, n, m = p["T"], p["x0"].shape[1], p["B"].shape[-1]
+    a = lq.parse_lq_args(p["x0"], p["A"], p["B"], p["C"], p["c"], -1.0, 1.0, None,
+                         p["C"][:, :n, :n], p["c"][:, :n], T)
+    data = batch_last_lq(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"], a["cf"])
+    L, q = factored_qp(data, T)
+    Lp = np.tril(L.transpose(2, 0, 1))
+    inv = np.argsort(riccati_order(T, m))
+    H = (Lp @ Lp.transpose(0, 2, 1))[:, inv][:, :, inv]
+    return torch.from_numpy(np.ascontiguousarray(H)), torch.from_numpy(q.copy())
 
 
 # --------------------------------------------------------------------------------------------
@@ -120,42 +161,38 @@ def ours(p: dict, repeats: int) -> dict:
 
 
 def stage_profile(p: dict, repeats: int) -> dict:
-    """Median ms of each stage of ``box_lq`` (forward) and of the backward pass alone, at one
-    problem: what the time is spent on (SPEC §8 asks for the profile of any missed target)."""
-    from kcpo_gym.control import boxqp, lq
+    """Median ms of each stage of ``box_lq`` (forward, then the backward pass alone and its
+    compiled kernels) at one problem: where the time goes."""
+    from kcpo_gym.control import _qp_kernels, box_lq, boxqp, lq
     from kcpo_gym.control._condense import (
         batch_last_lq,
         factored_qp,
         riccati_order,
         rollout_states,
     )
-    from kcpo_gym.control._inputs import numpy_f64
 
     T, (N, n), m = p["T"], p["x0"].shape, p["B"].shape[-1]
     perm = riccati_order(T, m)
-    st: dict[str, list[float]] = {k: [] for k in ("parse", "factor", "box_qp", "states")}
+    names = ("parse", "factor", "box_qp", "states")
+    st: dict[str, list[float]] = {k: [] for k in names}
     for i in range(repeats + 2):
         t0 = time.perf_counter()
         a = lq.parse_lq_args(p["x0"], p["A"], p["B"], p["C"], p["c"], -1.0, 1.0, None,
                              p["C"][:, :n, :n], p["c"][:, :n], T)
         t1 = time.perf_counter()
         with torch.no_grad():
-            bl = batch_last_lq(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"],
-                               a["cf"])
-            L, q = factored_qp(bl, T)
+            data = batch_last_lq(a["x0"], a["A"], a["B"], a["f"], a["Cs"], a["c"], a["Cfs"],
+                                 a["cf"])
+            L, q = factored_qp(data, T)
             t2 = time.perf_counter()
-            u = boxqp.solve_factored(L, q, numpy_f64(a["lo"]).reshape(N, T * m),
-                                     numpy_f64(a["hi"]).reshape(N, T * m), perm,
-                                     batch_last=True)[0]
+            u = boxqp.solve_factored(L, q, a["lo_np"], a["hi_np"], perm, batch_last=True)[0]
             t3 = time.perf_counter()
-            rollout_states(bl, u.reshape(N, T, m))
+            rollout_states(data, np.ascontiguousarray(u.reshape(N, T, m).transpose(2, 1, 0)))
             t4 = time.perf_counter()
         if i >= 2:
-            for k, dt in zip(st, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            for k, dt in zip(names, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 st[k].append(1e3 * dt)
     out = {k: statistics.median(v) for k, v in st.items()}
-    from kcpo_gym.control import box_lq
-
     leaves = {k: p[k].clone().requires_grad_(True) for k in ("x0", "A", "B", "C", "c")}
     bw = []
     for i in range(repeats + 2):
@@ -167,11 +204,36 @@ def stage_profile(p: dict, repeats: int) -> dict:
         if i >= 2:
             bw.append(1e3 * (time.perf_counter() - t0))
     out["backward_only"] = statistics.median(bw)
+    # The backward's compiled kernels alone, on one saved forward.
+    fw = lq._forward(a, keep_factor=True)
+    d = fw.data
+    gx, gU = np.ones((n, T + 1, N)), np.ones((m, T, N))
+    rhs = np.empty((m, T, N))
+    need = np.ones(10, np.bool_)
+    g = [np.empty(s) for s in ((n, N), (1, n, n, N), (1, n, m, N), (1, n, N),
+                                (1, n + m, n + m, N), (1, n + m, N), (n, n, N), (n, N),
+                                (T, m, N), (T, m, N))]
+    lo3, hi3 = fw.at_lo.reshape(N, T, m), fw.at_hi.reshape(N, T, m)
+    kernels = {
+        "bwd_rhs": lambda: _qp_kernels.sensitivity_rhs_kernel(d.A, d.B, gx, gU, rhs),
+        "bwd_free_solve": lambda: boxqp.free_solve(fw.L, fw.perm, rhs, fw.active, fw.columns),
+        "bwd_gradients": lambda: _qp_kernels.lq_gradients_kernel(
+            d.A, d.AT, d.B, d.C, d.c, d.Cf, d.cf, fw.x, fw.U, gx, gU, rhs, lo3, hi3, need, *g),
+    }
+    for k, fn in kernels.items():
+        out[k] = 1e3 * statistics.median(sample_times(fn, repeats))
     return out
 
 
-def _mpc_one(mpc, p: dict, repeats: int) -> dict:
+# --------------------------------------------------------------------------------------------
+# Anchors (run inside the bench venv)
+# --------------------------------------------------------------------------------------------
+
+
+def _mpc_one(p: dict, repeats: int) -> dict:
     """mpc.pytorch on one problem: timings and its controls (see the module docstring)."""
+    from mpc import mpc
+
     T, x0, A, B, C, c = p["T"], p["x0"], p["A"], p["B"], p["C"], p["c"]
     N, n = x0.shape
     m = B.shape[-1]
@@ -210,33 +272,123 @@ def _mpc_one(mpc, p: dict, repeats: int) -> dict:
             "u": us[:T].transpose(0, 1).contiguous()}
 
 
-def mpc_worker(problems_path: str, out_path: str, repeats: int) -> None:
-    """Runs inside the bench venv: mpc.pytorch on the serialised problems."""
-    torch.set_num_threads(1)
-    import mpc as mpc_pkg
-    from mpc import mpc
+def _proxsuite_one(p: dict, repeats: int) -> dict:
+    from proxsuite.torch.qplayer import QPFunction
 
+    H, q = p["H"], p["q"]
+    N, M = q.shape
+    G = torch.eye(M, dtype=H.dtype).expand(N, M, M)
+    lo, hi = -torch.ones(N, M, dtype=H.dtype), torch.ones(N, M, dtype=H.dtype)
+    empty = torch.empty(0, dtype=H.dtype)
+
+    def fwd():
+        with torch.no_grad():
+            return QPFunction()(H, q, empty, empty, G, lo, hi)[0]
+
+    leaves = [t.clone().requires_grad_(True) for t in (H, q, lo, hi)]
+
+    def fwdbwd():
+        z = QPFunction()(leaves[0], leaves[1], empty, empty, G, leaves[2], leaves[3])[0]
+        z.sum().backward()
+
+    return {"fwd": sample_times(fwd, repeats, warmup=1),
+            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
+
+
+def _qpth_one(p: dict, repeats: int) -> dict:
+    from qpth.qp import QPFunction
+
+    H, q = p["H"], p["q"]
+    N, M = q.shape
+    eye = torch.eye(M, dtype=H.dtype)
+    G = torch.cat([eye, -eye], 0)
+    lo, hi = -torch.ones(N, M, dtype=H.dtype), torch.ones(N, M, dtype=H.dtype)
+    empty = torch.empty(0, dtype=H.dtype)
+
+    def fwd():
+        with torch.no_grad():
+            return QPFunction(verbose=-1)(H, q, G, torch.cat([hi, -lo], 1), empty, empty)
+
+    leaves = [t.clone().requires_grad_(True) for t in (H, q, lo, hi)]
+
+    def fwdbwd():
+        h = torch.cat([leaves[3], -leaves[2]], 1)
+        QPFunction(verbose=-1)(leaves[0], leaves[1], G, h, empty, empty).sum().backward()
+
+    return {"fwd": sample_times(fwd, repeats, warmup=1),
+            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
+
+
+def _crocoddyl_one(p: dict, repeats: int) -> dict:
+    import crocoddyl
+
+    T, x0, A, B, C, c = p["T"], p["x0"], p["A"], p["B"], p["C"], p["c"]
+    N, n = x0.shape
+    m = B.shape[-1]
+    solvers = []
+    for i in range(N):
+        Ci, ci = C[i].numpy(), c[i].numpy()
+        args = (A[i].numpy(), B[i].numpy(), Ci[:n, :n], Ci[n:, n:], Ci[:n, n:], np.zeros(n),
+                ci[:n], ci[n:])
+        running = crocoddyl.ActionModelLQR(*args)
+        running.u_lb, running.u_ub = -np.ones(m), np.ones(m)
+        terminal = crocoddyl.ActionModelLQR(*args)  # terminal: ½xᵀC_xx x + c_xᵀx
+        problem = crocoddyl.ShootingProblem(x0[i].numpy(), [running] * T, terminal)
+        solvers.append(crocoddyl.SolverBoxDDP(problem))
+    xs0 = [[x0[i].numpy()] * (T + 1) for i in range(N)]
+    us0 = [np.zeros(m)] * T
+
+    def fwd():
+        for i, s in enumerate(solvers):
+            s.solve(xs0[i], us0, 100)
+
+    times = sample_times(fwd, repeats, warmup=3)
+    u = torch.as_tensor(np.array([np.array(s.us) for s in solvers]))
+    return {"fwd": times, "fwdbwd": None, "u": u}
+
+
+def anchor_worker(problems_path: str, out_path: str, repeats: int, anchors: str) -> None:
+    """Runs inside the bench venv: the anchors on the serialised problems."""
+    torch.set_num_threads(1)
     problems = torch.load(problems_path)
-    results = [_mpc_one(mpc, p, repeats) for p in problems]
-    torch.save({"results": results, "mpc_file": mpc_pkg.__file__}, out_path)
+    runners = {"mpc": _mpc_one, "proxsuite": _proxsuite_one, "qpth": _qpth_one,
+               "crocoddyl": _crocoddyl_one}
+    reps = {"mpc": repeats, "proxsuite": max(repeats, 7), "qpth": max(repeats // 2, 2),
+            "crocoddyl": max(repeats, 7)}
+    results = {}
+    for name in anchors.split(","):
+        results[name] = [runners[name](p, reps[name]) for p in problems]
+        print(f"  {name}: done", flush=True)
+    torch.save({"results": results, "versions": _versions(anchors)}, out_path)
+
+
+def _versions(anchors: str) -> dict:
+    from importlib.metadata import version
+
+    return {a: version(a) for a in anchors.split(",")}
 
 
 def ensure_bench_venv() -> Path:
-    """Create/patch ``benchmarks/.bench-venv`` with mpc==0.0.6 (see the module docstring)."""
+    """Create ``benchmarks/.bench-venv`` with the anchors (see the module docstring)."""
     py = BENCH_VENV / "bin" / "python"
-    marker = BENCH_VENV / ".mpc-patched"
-    if marker.exists() and py.exists():
+    marker = BENCH_VENV / ".anchors-installed"
+    want = ", ".join(sorted({**ANCHOR_PACKAGES, **NO_DEPS_PACKAGES}.values()))
+    if marker.exists() and py.exists() and marker.read_text().startswith(want):
         return py
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(BENCH_VENV)], check=True)
+    if not py.exists():
+        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(BENCH_VENV)],
+                       check=True)
     site = subprocess.run(
         [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
         check=True, capture_output=True, text=True,
     ).stdout.strip()
     here_site = [p for p in sys.path if p.endswith("site-packages") and Path(p).is_dir()]
     Path(site, "_kcpo_bench_parent.pth").write_text("\n".join(here_site) + "\n")
-    # pip from this interpreter installs into the bench venv only (--target), mpc without deps.
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target",
-                    site, "mpc==0.0.6"], check=True)
+    # This interpreter's pip, run by the bench venv's python: installs into the bench venv and
+    # counts the parent's packages (numpy, scipy, torch) as installed.
+    pip = [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    subprocess.run(pip + list(ANCHOR_PACKAGES.values()), check=True)
+    subprocess.run(pip + ["--no-deps"] + list(NO_DEPS_PACKAGES.values()), check=True)
     pkg = Path(site) / "mpc"
     for name in ("util.py", "pnqp.py"):
         f = pkg / name
@@ -246,20 +398,20 @@ def ensure_bench_venv() -> Path:
         for f in cache.iterdir():
             f.unlink()
         cache.rmdir()
-    marker.write_text("mpc==0.0.6, .byte() -> .bool() in util.py, pnqp.py\n")
+    marker.write_text(want + "\nmpc: .byte() -> .bool() in util.py, pnqp.py\n")
     return py
 
 
-def run_mpc(problems: list[dict], repeats: int) -> tuple[list[dict], str]:
+def run_anchors(problems: list[dict], repeats: int, anchors: str) -> tuple[dict, dict]:
     py = ensure_bench_venv()
     with tempfile.TemporaryDirectory() as tmp:
-        pin, pout = os.path.join(tmp, "problems.pt"), os.path.join(tmp, "mpc.pt")
+        pin, pout = os.path.join(tmp, "problems.pt"), os.path.join(tmp, "anchors.pt")
         torch.save(problems, pin)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        subprocess.run([str(py), __file__, "--mpc-worker", pin, pout, str(repeats)], check=True,
-                       env=env)
+        subprocess.run([str(py), __file__, "--anchor-worker", pin, pout, str(repeats), anchors],
+                       check=True, env=env)
         out = torch.load(pout)
-    return out["results"], out["mpc_file"]
+    return out["results"], out["versions"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -267,16 +419,26 @@ def run_mpc(problems: list[dict], repeats: int) -> tuple[list[dict], str]:
 # --------------------------------------------------------------------------------------------
 
 
+def _ms(v: list[float]) -> tuple[float, float]:
+    return 1e3 * statistics.median(v), 1e3 * min(v)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats")
-    ap.add_argument("--no-mpc", action="store_true", help="skip mpc.pytorch")
-    ap.add_argument("--mpc-worker", nargs=3, metavar=("PROBLEMS", "OUT", "REPEATS"),
+    ap.add_argument("--anchors", default=",".join(ANCHORS),
+                    help=f"comma-separated subset of {','.join(ANCHORS)} ('' for none)")
+    ap.add_argument("--anchor-worker", nargs=4, metavar=("PROBLEMS", "OUT", "REPEATS", "ANCHORS"),
                     help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.mpc_worker:
-        mpc_worker(args.mpc_worker[0], args.mpc_worker[1], int(args.mpc_worker[2]))
+    if args.anchor_worker:
+        pin, pout, reps, names = args.anchor_worker
+        anchor_worker(pin, pout, int(reps), names)
         return
+    anchors = [a for a in args.anchors.split(",") if a]
+    unknown = set(anchors) - set(ANCHORS)
+    if unknown:
+        ap.error(f"unknown anchors {sorted(unknown)}; choose from {','.join(ANCHORS)}")
     torch.set_num_threads(1)
     sys.path.insert(0, str(HERE))
     from common import machine, write_results
@@ -286,114 +448,129 @@ def main() -> None:
     kinds = ["main" if sc == 2.0 else "saturated" for (_, _, _, _, sc) in CONFIGS]
     kinds[len(CONFIGS) - N_HARD:] = ["hard"] * N_HARD
     reps_ours = 10 if args.quick else 40
-    reps_mpc = 2 if args.quick else 7
-    # Ours before and after the mpc run; medians over both halves (the machine is shared).
+    reps_anchor = 2 if args.quick else 7
     first = [ours(p, reps_ours // 2) for p in problems]
-    mres, mfile = ([], None) if args.no_mpc else run_mpc(problems, reps_mpc)
+    if anchors:
+        for p in problems:
+            p["H"], p["q"] = condensed_qp(p)
+        ares, versions = run_anchors(problems, reps_anchor, ",".join(anchors))
+    else:
+        ares, versions = {}, {}
     second = [ours(p, reps_ours - reps_ours // 2) for p in problems]
     i_tgt = CONFIGS.index((20, 100, 8, 2, 2.0))
     profile = stage_profile(problems[i_tgt], reps_ours)
     print("stage profile (T=20, N=100, (8,2)), median ms:",
           json.dumps({k: round(v, 3) for k, v in profile.items()}))
     rows = []
-    worst = {"main": 0.0, "saturated": 0.0, "hard": 0.0}
     for i, (T, N, n, m, sc) in enumerate(CONFIGS):
         fw = first[i]["fwd"] + second[i]["fwd"]
         fb = first[i]["fwdbwd"] + second[i]["fwdbwd"]
-        row = {"set": kinds[i], "seed": SEEDS[i], "T": T, "N": N, "n": n, "m": m, "x0_scale": sc,
-               "ours_fwd_ms": 1e3 * statistics.median(fw), "ours_fwd_min_ms": 1e3 * min(fw),
-               "ours_fwdbwd_ms": 1e3 * statistics.median(fb),
-               "ours_fwdbwd_min_ms": 1e3 * min(fb),
-               "ours_converged": first[i]["converged"],
-               "active_fraction": first[i]["active_frac"]}
-        if mres:
-            mr = mres[i]
-            du = (mr["u"] - first[i]["u"]).abs()
-            err = float(du.max())
-            worst[kinds[i]] = max(worst[kinds[i]], err)
-            row["mpc_frac_elements_err_gt_1e-3"] = float((du.amax((1, 2)) > 1e-3).double().mean())
-            row.update({"mpc_fwd_ms": 1e3 * statistics.median(mr["fwd"]),
-                        "mpc_fwd_min_ms": 1e3 * min(mr["fwd"]),
-                        "mpc_fwdbwd_ms": 1e3 * statistics.median(mr["fwdbwd"]),
-                        "mpc_fwdbwd_min_ms": 1e3 * min(mr["fwdbwd"]),
-                        "mpc_u_error": err})
-            row["ratio_fwd"] = row["mpc_fwd_ms"] / row["ours_fwd_ms"]
-            row["ratio_fwdbwd"] = row["mpc_fwdbwd_ms"] / row["ours_fwdbwd_ms"]
-            row["ratio_fwd_min"] = row["mpc_fwd_min_ms"] / row["ours_fwd_min_ms"]
-            row["ratio_fwdbwd_min"] = row["mpc_fwdbwd_min_ms"] / row["ours_fwdbwd_min_ms"]
+        row = {"set": kinds[i], "seed": SEEDS[i], "T": T, "N": N, "n": n, "m": m,
+               "x0_scale": sc, "active_fraction": first[i]["active_frac"],
+               "ours_converged": first[i]["converged"]}
+        row["ours_fwd_ms"], row["ours_fwd_min_ms"] = _ms(fw)
+        row["ours_fwdbwd_ms"], row["ours_fwdbwd_min_ms"] = _ms(fb)
+        for a in anchors:
+            r = ares[a][i]
+            row[f"{a}_u_error"] = float((r["u"].to(torch.float64) - first[i]["u"]).abs().max())
+            for mode in ("fwd", "fwdbwd"):
+                if r[mode] is None:
+                    continue
+                med, mn = _ms(r[mode])
+                row[f"{a}_{mode}_ms"], row[f"{a}_{mode}_min_ms"] = med, mn
+                row[f"ratio_{a}_{mode}"] = med / row[f"ours_{mode}_ms"]
+                row[f"ratio_{a}_{mode}_min"] = mn / row[f"ours_{mode}_min_ms"]
         rows.append(row)
         line = (f"T={T:2d} N={N:3d} n={n} m={m} x0x{sc:g} act {row['active_fraction']:.2f}: ours"
-                f" fwd {row['ours_fwd_ms']:7.3f} ms, fwd+bwd {row['ours_fwdbwd_ms']:7.3f} ms")
-        if mres:
-            line += (f" | mpc fwd {row['mpc_fwd_ms']:8.2f} ms, fwd+bwd {row['mpc_fwdbwd_ms']:8.2f}"
-                     f" ms | ratio {row['ratio_fwd']:6.1f}x / {row['ratio_fwdbwd']:6.1f}x (min"
-                     f" {row['ratio_fwd_min']:.0f}x / {row['ratio_fwdbwd_min']:.0f}x)"
-                     f" | mpc |du| {row['mpc_u_error']:.1e}")
+                f" {row['ours_fwd_ms']:6.3f} / {row['ours_fwdbwd_ms']:6.3f} ms")
+        for a in anchors:
+            line += f" | {a} {row[f'ratio_{a}_fwd']:5.0f}x"
+            if BACKWARD[a]:
+                line += f" / {row[f'ratio_{a}_fwdbwd']:4.0f}x"
         print(line, flush=True)
     tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"], r["x0_scale"]) ==
                (20, 100, 8, 2, 2.0))
     met = {"fwd_ms": tgt["ours_fwd_ms"] <= TARGETS["fwd_ms"],
            "fwdbwd_ms": tgt["ours_fwdbwd_ms"] <= TARGETS["fwdbwd_ms"]}
     t20 = [r for r in rows if r["T"] == 20 and r["N"] == 100 and r["x0_scale"] == 2.0]
-    if mres:
-        met["ratio_fwd"] = all(r["ratio_fwd"] >= TARGETS["ratio"] for r in t20)
-        met["ratio_fwdbwd"] = all(r["ratio_fwdbwd"] >= TARGETS["ratio"] for r in t20)
-    if mres:
-        print(f"mpc.pytorch worst |u - u_exact| at 10 iterations: {worst['main']:.3e} (main "
-              f"grid), {worst['saturated']:.3e} (saturated), {worst['hard']:.3e} (hard)")
-    print("targets (T=20, N=100, (8,2)):", json.dumps(met))
+    for a in anchors:
+        if f"ratio_{a}" in TARGETS:
+            for mode in ("fwd", "fwdbwd") if BACKWARD[a] else ("fwd",):
+                met[f"ratio_{a}_{mode}"] = all(r[f"ratio_{a}_{mode}"] >= TARGETS[f"ratio_{a}"]
+                                               for r in t20)
+    worst = {a: {k: max((r[f"{a}_u_error"] for r in rows if r["set"] == k), default=0.0)
+                 for k in ("main", "saturated", "hard")} for a in anchors}
+    for a in anchors:
+        print(f"{a} worst |u - u_ours|: " + ", ".join(f"{v:.1e} ({k})"
+                                                     for k, v in worst[a].items()))
+    print("targets (T=20, N=100):", json.dumps(met))
     mach = machine()
-    payload = {"command": "python benchmarks/control.py" + (" --quick" if args.quick else ""),
-               "dtype": "float64", "threads": 1, "repeats_ours": reps_ours,
-               "repeats_mpc": reps_mpc if mres else 0, "mpc": "mpc==0.0.6 (patched)"
-               if mres else None, "mpc_file": mfile, "rows": rows,
-               "mpc_worst_u_error": worst["main"] if mres else None,
-               "mpc_worst_u_error_saturated": worst["saturated"] if mres else None,
-               "mpc_worst_u_error_hard": worst["hard"] if mres else None,
-               "stage_profile_ms": profile, "targets": TARGETS,
-               "targets_met": met}
+    command = "python benchmarks/control.py" + (" --quick" if args.quick else "") + (
+        f" --anchors {args.anchors}" if args.anchors != ",".join(ANCHORS) else "")
+    payload = {"command": command, "dtype": "float64", "threads": 1, "repeats_ours": reps_ours,
+               "repeats_anchors": reps_anchor if anchors else 0, "anchors": versions,
+               "rows": rows, "anchor_worst_u_error": worst, "stage_profile_ms": profile,
+               "targets": TARGETS, "targets_met": met}
+    write_results("control", payload, _markdown(payload, mach, anchors))
+    print(f"wrote {HERE / 'results' / 'control.json'}")
+
+
+def _markdown(payload: dict, mach: dict, anchors: list[str]) -> str:
+    rows, profile, met = payload["rows"], payload["stage_profile_ms"], payload["targets_met"]
     md = [f"# Box-LQ layer benchmark (`{payload['command']}`)", "",
           f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']}, 1 thread, "
-          "float64. Medians (ms); our samples are taken before and after the mpc run. The "
-          "machine is shared and its speed drifts by up to 2x, so the ratio of the per-side "
-          "minima is given too.", "",
-          "| set | T | N | n | m | x0 scale | active | ours fwd | ours fwd+bwd | mpc fwd | "
-          "mpc fwd+bwd | ratio fwd | ratio fwd+bwd | ratio of minima fwd / fwd+bwd | "
-          "mpc max abs u err | mpc elements off by > 1e-3 |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "float64. Anchors: " + (", ".join(f"{a} {v}" for a, v in payload["anchors"].items())
+                                  or "none") + ". Medians (ms), minima in parentheses; our "
+          "samples are taken before and after the anchors. The machine is shared and its speed "
+          "drifts, so the ratio of the per-side minima is given too.", "",
+          "## Times (ms): forward / forward+backward", ""]
+    head = ["set", "T", "N", "n", "m", "x0", "active", "ours"] + anchors
+    md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        if mres:
-            md.append(f"| {r['set']} | {r['T']} | {r['N']} | {r['n']} | {r['m']} | "
-                      f"{r['x0_scale']:g} | {r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
-                      f"{r['ours_fwdbwd_ms']:.3f} | {r['mpc_fwd_ms']:.1f} | "
-                      f"{r['mpc_fwdbwd_ms']:.1f} | {r['ratio_fwd']:.0f}x | "
-                      f"{r['ratio_fwdbwd']:.0f}x | {r['ratio_fwd_min']:.0f}x / "
-                      f"{r['ratio_fwdbwd_min']:.0f}x | {r['mpc_u_error']:.1e} | "
-                      f"{100 * r['mpc_frac_elements_err_gt_1e-3']:.0f}% |")
-        else:
-            md.append(f"| {r['set']} | {r['T']} | {r['N']} | {r['n']} | {r['m']} | "
-                      f"{r['x0_scale']:g} | {r['active_fraction']:.2f} | {r['ours_fwd_ms']:.3f} | "
-                      f"{r['ours_fwdbwd_ms']:.3f} | – | – | – | – | – | – | – |")
-    md += ["", f"Targets (T=20, N=100, one core): forward ≤ {TARGETS['fwd_ms']} ms, "
-           f"forward+backward ≤ {TARGETS['fwdbwd_ms']} ms, ≥ {TARGETS['ratio']:.0f}× faster than "
-           f"mpc.pytorch: `{json.dumps(met)}`.", ""]
-    md += ["What bounds the time at T=20, N=100, (n, m)=(8, 2) (median ms per stage of the "
-           "forward, then the backward pass alone): "
-           + ", ".join(f"{k} {v:.2f}" for k, v in profile.items())
-           + ". `parse` is argument validation and canonicalisation (Python and numpy); "
-           "`factor` the compiled Riccati sweep, vectorised over the batch, that yields the "
-           "Cholesky factor of the 40×40 condensed Hessian and q; `box_qp` the per-element "
-           "active-set kernel (unconstrained solve, PDAS with Schur complements, KKT check); "
-           "`states` the rollout; `backward_only` the sensitivity solve and the outer products "
-           "of the layer's backward (batched torch ops).", ""]
-    if mres:
-        md.append(f"mpc.pytorch worst control error vs the exact optimum at its default 10 "
-                  f"iterations (box ±1): {worst['main']:.3e} on the main grid, "
-                  f"{worst['saturated']:.3e} on the saturated problems, {worst['hard']:.3e} on "
-                  "the hard problems (SPEC §8 quotes 5e-2). Ours converged on every element "
-                  "of every problem (`ours_converged` in the json).")
-    path = write_results("control", payload, "\n".join(md) + "\n")
-    print(f"wrote {path}")
+        cells = [r["set"], r["T"], r["N"], r["n"], r["m"], f"{r['x0_scale']:g}",
+                 f"{r['active_fraction']:.2f}",
+                 f"{r['ours_fwd_ms']:.3f} ({r['ours_fwd_min_ms']:.3f}) / "
+                 f"{r['ours_fwdbwd_ms']:.3f} ({r['ours_fwdbwd_min_ms']:.3f})"]
+        for a in anchors:
+            cell = f"{r[f'{a}_fwd_ms']:.2f} ({r[f'{a}_fwd_min_ms']:.2f})"
+            if BACKWARD[a]:
+                cell += f" / {r[f'{a}_fwdbwd_ms']:.2f} ({r[f'{a}_fwdbwd_min_ms']:.2f})"
+            cells.append(cell)
+        md.append("| " + " | ".join(str(c) for c in cells) + " |")
+    if anchors:
+        md += ["", "## Ratios (anchor time / ours, same run): forward / forward+backward "
+               "(ratio of minima in parentheses); largest |u − u_ours|", ""]
+        head = ["set", "T", "N", "n", "m", "x0"] + anchors
+        md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in rows:
+            cells = [r["set"], r["T"], r["N"], r["n"], r["m"], f"{r['x0_scale']:g}"]
+            for a in anchors:
+                cell = f"{r[f'ratio_{a}_fwd']:.0f}x ({r[f'ratio_{a}_fwd_min']:.0f}x)"
+                if BACKWARD[a]:
+                    cell += (f" / {r[f'ratio_{a}_fwdbwd']:.0f}x "
+                             f"({r[f'ratio_{a}_fwdbwd_min']:.0f}x)")
+                cells.append(cell + f"; {r[f'{a}_u_error']:.0e}")
+            md.append("| " + " | ".join(str(c) for c in cells) + " |")
+    t = payload["targets"]
+    md += ["", f"Targets at T=20, N=100, one core: ours forward ≤ {t['fwd_ms']} ms and "
+           f"forward+backward ≤ {t['fwdbwd_ms']} ms at (8, 2); at least {t['ratio_mpc']:.0f}× "
+           f"mpc.pytorch both ways, {t['ratio_proxsuite']:.0f}× proxsuite both ways and "
+           f"{t['ratio_crocoddyl']:.0f}× crocoddyl (forward) on the main (6, 1) and (8, 2) "
+           f"problems (medians): `{json.dumps(met)}`.", "",
+           "Where the time goes at T=20, N=100, (n, m)=(8, 2) (median ms): "
+           + ", ".join(f"{k} {v:.3f}" for k, v in profile.items())
+           + ". `parse` is argument validation and canonicalisation; `factor` the compiled "
+           "Riccati sweep, vectorised over the batch, that yields the Cholesky factor of the "
+           "40×40 condensed Hessian and q; `box_qp` the per-element active-set kernel; `states` "
+           "the rollout; `backward_only` the whole backward pass (autograd included), of which "
+           "`bwd_rhs`, `bwd_free_solve` and `bwd_gradients` are the compiled kernels.", ""]
+    if anchors:
+        md.append("Largest control difference from ours, per anchor (main / saturated / hard): "
+                  + "; ".join(f"{a} " + " / ".join(f"{v:.1e}" for v in w.values())
+                              for a, w in payload["anchor_worst_u_error"].items())
+                  + ". mpc.pytorch runs its default 10 iterations; ours converged on every "
+                  "element of every problem (`ours_converged` in the json).")
+    return "\n".join(md) + "\n"
 
 
 if __name__ == "__main__":
