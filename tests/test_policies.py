@@ -342,6 +342,38 @@ def test_float16_storage_stays_close(tmp_path):
         assert (p.plan(x, lo, hi) - q.plan(x, lo, hi)).abs().max() < 1e-2
 
 
+def test_int16_encoding(tmp_path):
+    from kcpo_gym.policies.checkpoint import decode, encode, stored_value
+
+    w = torch.randn(7, 5) * torch.logspace(-3, 2, 7)[:, None]  # rows of very different scales
+    back = stored_value(w, "int16")
+    assert ((back - w).abs() <= w.abs().amax(1, keepdim=True) / 32767).all()
+    assert ((back - w).abs() / w.abs().amax(1, keepdim=True)).max() < \
+        ((w.half().float() - w).abs() / w.abs().amax(1, keepdim=True)).max()
+    assert torch.equal(stored_value(torch.zeros(3), "int16"), torch.zeros(3))
+    stored = encode("b", torch.randn(4), "int16")
+    assert sorted(stored) == ["b::int16", "b::scale"] and stored["b::int16"].dtype == torch.int16
+    with pytest.raises(ValueError, match="scale"):
+        decode({"b::int16": stored["b::int16"]})
+    p = small("kcpo", "pendulum")
+    q = policies.load(p.save(tmp_path / "q.safetensors", weights_dtype="int16"))
+    assert policies.read_metadata(tmp_path / "q.safetensors")["weights_dtype"] == "int16"
+    for k, v in p.state_dict().items():
+        assert torch.equal(q.state_dict()[k], stored_value(v, "int16")), k
+
+
+def test_mixed_storage(tmp_path):
+    p = small("reflexnet", "pendulum")
+    q = policies.load(p.save(tmp_path / "m.safetensors", weights_dtype={"net.0.weight": "float16"}))
+    assert policies.read_metadata(tmp_path / "m.safetensors")["weights_dtype"] == "mixed"
+    assert torch.equal(q.net[0].weight, p.net[0].weight.half().float())
+    assert torch.equal(q.net[2].weight, p.net[2].weight)
+    with pytest.raises(ValueError, match="lacks"):
+        p.save(tmp_path / "x.safetensors", weights_dtype={"nope": "float16"})
+    with pytest.raises(ValueError, match="weights_dtype"):
+        p.save(tmp_path / "x.safetensors", weights_dtype="int8")
+
+
 def _with_metadata(path, meta):
     from safetensors.torch import save_file
 

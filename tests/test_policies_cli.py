@@ -83,3 +83,18 @@ def test_zoo_build_and_list(home, capsys, monkeypatch):
     assert main(["zoo", "list"]) == 0
     listed = capsys.readouterr().out
     assert "reflexnet/pendulum-T10-v0" in listed and "shipped" in listed
+
+
+def test_evaluate_in_the_physics_engine_twin(home, capsys):
+    """A policy trained on the analytic cart-pole scored closed loop in the pymunk twin."""
+    pytest.importorskip("pymunk")
+    out = home / "cp.safetensors"
+    assert main(["train", "reflexnet", "cartpole-swingup", "--epochs", "1", "--out", str(out),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(out), "--env", "KCPO/CartpoleSwingUpPymunk-v0", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["env_id"] == "KCPO/CartpoleSwingUpPymunk-v0"
+    assert result["trained_env_id"] == "KCPO/CartpoleSwingUp-v0"
+    assert result["metrics"]["closed_loop_max_violation"] == 0.0
+    assert result["metrics"]["closed_loop_cost_test"] > 0

@@ -47,9 +47,11 @@ def test_rebuild_gives_identical_weights_and_files(places, tmp_path):
     b = zoo.build([ID], epochs=2, publish=tmp_path / "b", progress=False)[ID]
     assert a["sha256"] == b["sha256"] == sha256_file(tmp_path / "a" / a["file"])
     assert a["dataset_id"] == "pendulum/boxddp-T10-v0" and len(a["dataset_sha256"]) == 64
-    assert a["weights_dtype"] in ("float16", "float32") and a["epochs"] == 2
-    if a["weights_dtype"] == "float16":
-        assert a["float16_plan_difference"] <= zoo.FLOAT16_TOLERANCE
+    assert a["weights_dtype"] in ("int16", "float32", "mixed") and a["epochs"] == 2
+    assert 0.5 < a["compact_share"] <= 1.0  # most of a ReflexNet fits in two bytes a weight
+    assert a["compact_plan_difference"] <= zoo.PLAN_TOLERANCE
+    assert a["size"] < 0.6 * 4 * sum(v.numel() for v in policies.make(
+        "reflexnet", "pendulum").state_dict().values())
     manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
     assert manifest["format"] == "kcpo-gym-zoo" and list(manifest["policies"]) == [ID]
     assert set(a["metrics"]) >= {"mse_test", "mse_test_ood", "max_violation"}
@@ -61,6 +63,15 @@ def test_resolution_order(places, tmp_path, monkeypatch):
     shipped_file = places / entry["file"]
     p = policies.load_pretrained("reflexnet", "pendulum")
     assert p.name == "reflexnet" and p.dataset_id == "pendulum/boxddp-T10-v0"
+    # the stored (partly two-byte) weights plan within the tolerance of the trained float32 ones
+    trained = policies.make("reflexnet", "pendulum")
+    policies.fit(trained, "pendulum/boxddp-T10-v0", epochs=1, progress=False)
+    from kcpo_gym.data import load as load_dataset
+    from kcpo_gym.leaderboard.metrics import plan_split
+
+    test = load_dataset("pendulum/boxddp-T10-v0")["test"]
+    assert np.abs(plan_split(p, test) - plan_split(trained, test)).max() <= \
+        zoo.PLAN_TOLERANCE
     x = torch.tensor([[1.0, 0.0, 0.3]])
     with torch.no_grad():
         reference = p.plan(x, -torch.ones(1, 1), torch.ones(1, 1))

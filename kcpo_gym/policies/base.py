@@ -327,9 +327,11 @@ class Policy(BasePolicy, torch.nn.Module):
         return u[:, 0].double().numpy()
 
     # -- checkpoints ---------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike[str], weights_dtype: str = "float32") -> Path:
+    def save(self, path: str | os.PathLike[str],
+             weights_dtype: str | Mapping[str, str] = "float32") -> Path:
         """Write a checkpoint (weights and metadata, one file, atomically); see
-        :mod:`kcpo_gym.policies.checkpoint`. ``weights_dtype="float16"`` halves the file."""
+        :mod:`kcpo_gym.policies.checkpoint`. ``weights_dtype="float16"`` halves the file (or
+        ``{weight name: "float16"}`` for some weights)."""
         from kcpo_gym.policies import checkpoint
 
         return checkpoint.save(self, path, weights_dtype=weights_dtype)

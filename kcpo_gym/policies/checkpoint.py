@@ -1,23 +1,31 @@
 """Policy checkpoints: one safetensors file, weights plus JSON metadata.
 
-Layout: the policy's ``state_dict`` tensors (float32, or float16 with ``weights_dtype=
-"float16"``), and in the safetensors header's metadata one key, ``"kcpo_gym"``, holding a JSON
-object::
+Layout: the policy's ``state_dict`` weights, each stored in one of three encodings (chosen per
+weight with ``weights_dtype``; float32 by default):
+
+* ``float32`` — tensor ``<name>`` as is;
+* ``float16`` — tensor ``<name>`` rounded to float16;
+* ``int16`` — tensors ``<name>::int16`` (int16, the weight's shape) and ``<name>::scale``
+  (float32, one per row of the first axis; one for a vector): ``w = q · scale`` with
+  ``scale = max|row| / 32767`` — two bytes a weight like float16, with 15 bits of resolution
+  per row instead of float16's 11 (the zoo uses it where the plans allow);
+
+and, in the safetensors header's metadata, one key ``"kcpo_gym"`` holding a JSON object::
 
     {"format": "kcpo-gym-policy", "format_version": 1, "policy": "kcpo",
      "class": "kcpo_gym.policies.kcpo:KCPOPolicy", "env_id": "KCPO/Pendulum-v0", "horizon": 10,
      "config": {...}, "dataset_id": "pendulum/boxddp-T10-v0" | null, "seed": 0 | null,
-     "weights_dtype": "float32", "weights_sha256": "<hex>",
+     "weights_dtype": "float32" | "float16" | "int16" | "mixed", "weights_sha256": "<hex>",
      "versions": {"kcpo_gym": "...", "torch": "..."}}
 
-``weights_sha256`` is the sha256 of the tensors (names, dtypes, shapes and bytes, by sorted name),
-so flipped bytes are caught. Loading reads tensors only (safetensors never executes code from a
-file), rebuilds the policy with its registered class's constructor (``cls(env_id,
-horizon=horizon, **config)``) and loads the weights. A file that is not a safetensors file, a
-foreign safetensors file, a newer ``format_version``, a checksum mismatch or weights that do not
-fit the class raise :class:`CheckpointError` (a ``ValueError``) naming the file. Files are written
-atomically (:func:`kcpo_gym.core.files.atomic_path`); the same weights and metadata give the same
-bytes.
+``weights_sha256`` is the sha256 of the stored tensors (names, dtypes, shapes and bytes, by
+sorted name), so flipped bytes are caught. Loading reads tensors only (safetensors never
+executes code from a file), rebuilds the policy with its registered class's constructor
+(``cls(env_id, horizon=horizon, **config)``), decodes the weights into the networks' dtype and
+loads them. A file that is not a safetensors file, a foreign safetensors file, a newer
+``format_version``, a checksum mismatch or weights that do not fit the class raise
+:class:`CheckpointError` (a ``ValueError``) naming the file. Files are written atomically
+(:func:`kcpo_gym.core.files.atomic_path`); the same weights and metadata give the same bytes.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +42,15 @@ import torch
 from kcpo_gym.core.files import atomic_path
 from kcpo_gym.policies.base import Policy
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "CheckpointError", "load", "read_metadata", "save",
-           "weights_sha256"]
+__all__ = ["ENCODINGS", "FORMAT", "FORMAT_VERSION", "CheckpointError", "decode", "encode", "load",
+           "read_metadata", "save", "stored_value", "weights_sha256"]
 
 FORMAT = "kcpo-gym-policy"
 FORMAT_VERSION = 1
 _META_KEY = "kcpo_gym"
-_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+#: The per-weight storage encodings (see the module docstring).
+ENCODINGS = ("float32", "float16", "int16")
+_INT16, _SCALE = "::int16", "::scale"
 
 
 class CheckpointError(ValueError):
@@ -62,23 +73,76 @@ def weights_sha256(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
+def encode(name: str, weight: torch.Tensor, encoding: str) -> dict[str, torch.Tensor]:
+    """The stored tensors of one weight in ``encoding`` (see the module docstring)."""
+    w = weight.detach().to("cpu", torch.float32).contiguous()
+    if encoding == "float32" or not weight.is_floating_point():
+        return {name: weight.detach().cpu().contiguous().clone()}
+    if encoding == "float16":
+        return {name: w.to(torch.float16)}
+    rows = w.reshape(1 if w.ndim < 2 else w.shape[0], -1)
+    scale = rows.abs().amax(dim=1) / 32767.0
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    q = torch.round(rows / scale[:, None]).clamp(-32767, 32767).to(torch.int16)
+    return {name + _INT16: q.reshape(w.shape).contiguous(), name + _SCALE: scale.contiguous()}
+
+
+def decode(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The weights (float32 for the lossy encodings) from stored tensors; ``ValueError`` for an
+    int16 weight without its scale (or one of the wrong size)."""
+    out: dict[str, torch.Tensor] = {}
+    for key, t in tensors.items():
+        if key.endswith(_SCALE):
+            continue
+        if key.endswith(_INT16):
+            name = key[: -len(_INT16)]
+            scale = tensors.get(name + _SCALE)
+            rows = t.reshape(1 if t.ndim < 2 else t.shape[0], -1)
+            if scale is None or scale.shape != (rows.shape[0],):
+                raise ValueError(f"weight {name!r}: int16 values without a matching scale")
+            out[name] = (rows.to(torch.float32) * scale[:, None]).reshape(t.shape)
+        else:
+            out[key] = t.to(torch.float32) if t.dtype == torch.float16 else t
+    return out
+
+
+def stored_value(weight: torch.Tensor, encoding: str) -> torch.Tensor:
+    """What loading returns for ``weight`` stored in ``encoding`` (in the weight's dtype)."""
+    return decode(encode("w", weight, encoding))["w"].to(weight.dtype)
+
+
 def save(policy: Policy, path: str | os.PathLike[str],
-                    weights_dtype: str = "float32") -> Path:
-    """Write ``policy`` to ``path`` (see the module docstring); returns the path."""
+         weights_dtype: str | Mapping[str, str] = "float32") -> Path:
+    """Write ``policy`` to ``path`` (see the module docstring); returns the path.
+
+    ``weights_dtype``: an encoding of :data:`ENCODINGS` for every weight, or a mapping from
+    weight names to encodings (unnamed weights stay float32).
+    """
     from safetensors.torch import save_file
 
     if not isinstance(policy, Policy):
         raise TypeError(f"policy must be a kcpo_gym.policies.Policy, got {type(policy).__name__}")
-    if weights_dtype not in _DTYPES:
-        raise ValueError(f"weights_dtype must be one of {sorted(_DTYPES)}, got {weights_dtype!r}")
-    dtype = _DTYPES[weights_dtype]
-    tensors = {k: v.detach().to("cpu", dtype if v.is_floating_point() else v.dtype).contiguous()
-               .clone() for k, v in policy.state_dict().items()}
+    state = policy.state_dict()
+    if isinstance(weights_dtype, Mapping):
+        unknown = sorted(set(weights_dtype) - set(state))
+        if unknown:
+            raise ValueError(f"weights_dtype names weights the policy lacks: {unknown[:4]}")
+        per_tensor = {k: weights_dtype.get(k, "float32") for k in state}
+    else:
+        per_tensor = {k: weights_dtype for k in state}
+    bad = sorted({d for d in per_tensor.values() if d not in ENCODINGS})
+    if bad:
+        raise ValueError(f"weights_dtype must be one of {list(ENCODINGS)}, got {bad[0]!r}")
+    tensors: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        tensors.update(encode(k, v, per_tensor[k]))
+    kinds = sorted(set(per_tensor.values()))
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "policy": policy.name,
         "class": f"{type(policy).__module__}:{type(policy).__qualname__}",
         "env_id": policy.env_id, "horizon": policy.horizon, "config": policy.config,
-        "dataset_id": policy.dataset_id, "seed": policy.seed, "weights_dtype": weights_dtype,
+        "dataset_id": policy.dataset_id, "seed": policy.seed,
+        "weights_dtype": kinds[0] if len(kinds) == 1 else "mixed",
         "weights_sha256": weights_sha256(tensors), "versions": _versions(),
     }
     try:
@@ -155,6 +219,10 @@ def load(path: str | os.PathLike[str]) -> Policy:
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: cannot rebuild {cls.__name__} from its metadata: "
                               f"{exc}") from None
+    try:
+        tensors = decode(tensors)
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: corrupt checkpoint ({exc})") from None
     own = policy.state_dict()
     if set(own) != set(tensors):
         missing, extra = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))

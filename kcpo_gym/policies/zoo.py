@@ -12,6 +12,7 @@ for 250 epochs on the env's ``<env-short>/boxddp-T<T>-v0`` dataset. Its checkpoi
     {"format": "kcpo-gym-zoo", "manifest_version": 1,
      "policies": {"<id>": {"file", "size", "sha256", "policy", "env_id", "horizon", "seed",
                            "epochs", "dataset_id", "dataset_sha256", "weights_dtype",
+                           "compact_share", "compact_plan_difference",
                            "metrics": {"mse_test", "mse_test_ood", "max_violation", ...}}}}
 
 Resolution of ``load_pretrained(name, env_id, horizon=10, train=False, remote=None)``
@@ -26,16 +27,20 @@ Resolution of ``load_pretrained(name, env_id, horizon=10, train=False, remote=No
 
 Copies in 1–3 are used only when their size and sha256 match the manifest (a bad copy is skipped
 with a warning). Ids the manifest does not list (other horizons, plug-ins) resolve through 4
-only. :func:`build` trains ids by the protocol (``kcpo-gym zoo build``); with ``publish=DIR`` it
-writes the checkpoints and the manifest entries there. Rebuilding gives the same weights.
+only. :func:`build` trains ids by the protocol (``kcpo-gym zoo build``, on one torch thread);
+with ``publish=DIR`` it writes the checkpoints and the manifest entries there. Rebuilding gives
+the same weights. To keep the shipped files small, a weight is stored in two bytes (the ``int16``
+encoding) where the plans on the test splits stay within :data:`PLAN_TOLERANCE` of the float32
+weights' plans (``compact_share``: the share of weights stored so; ``compact_plan_difference``:
+the largest difference); loading gives exactly the stored policy.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -48,7 +53,7 @@ from kcpo_gym.core.files import file_lock, sha256_file, write_json
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.policies.base import BasePolicy, Policy
 
-__all__ = ["DEFAULT_EPOCHS", "FLOAT16_TOLERANCE", "ZOO_ENVS", "ZooEntry", "ZooError", "build",
+__all__ = ["DEFAULT_EPOCHS", "PLAN_TOLERANCE", "ZOO_ENVS", "ZooEntry", "ZooError", "build",
            "default_ids", "list_pretrained", "load_pretrained", "parse_zoo_id", "resolve",
            "zoo_id"]
 
@@ -56,9 +61,9 @@ FORMAT = "kcpo-gym-zoo"
 MANIFEST_VERSION = 1
 DEFAULT_EPOCHS = 250
 DEFAULT_SEED = 0
-#: A checkpoint is stored in float16 when its plans on the test splits stay this close (max
-#: absolute difference) to the float32 weights' plans; otherwise in float32.
-FLOAT16_TOLERANCE = 1e-3
+#: A zoo checkpoint stores a weight in two bytes when the plans on the test splits stay this
+#: close (max absolute difference) to the float32 weights' plans; the others stay float32.
+PLAN_TOLERANCE = 1e-3
 #: The envs of the shipped zoo (the paper's four analytic envs).
 ZOO_ENVS = ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
             "KCPO/DifferentialDrive-v0")
@@ -229,18 +234,31 @@ def _train(entry: ZooEntry, epochs: int, progress: bool) -> tuple[Policy, Any, l
     return policy, dataset, history
 
 
-def _storage_dtype(policy: Policy, dataset: Any) -> tuple[str, float]:
-    """float16 when its plans stay within :data:`FLOAT16_TOLERANCE` of float32's on the test
-    splits, else float32; and that largest difference."""
+def _storage(policy: Policy, dataset: Any) -> tuple[dict[str, str], float]:
+    """How to store each weight: greedily, largest first, in two bytes (the ``int16``
+    encoding of :mod:`~kcpo_gym.policies.checkpoint`) when that, with the weights already
+    chosen, keeps every plan on the test splits within :data:`PLAN_TOLERANCE` of the float32
+    weights' plans; float32 otherwise. Returns ``{weight: encoding}`` and the largest plan
+    difference of that choice."""
     from kcpo_gym.leaderboard.metrics import plan_split
-    from kcpo_gym.policies.checkpoint import load
+    from kcpo_gym.policies.checkpoint import stored_value
 
-    with tempfile.TemporaryDirectory() as tmp:
-        half = load(policy.save(Path(tmp) / "half.safetensors", weights_dtype="float16"))
-    worst = max(float(np.max(np.abs(plan_split(half, dataset[s]) - plan_split(policy,
-                                                                                dataset[s]))))
-                for s in ("test", "test_ood"))
-    return ("float16" if worst <= FLOAT16_TOLERANCE else "float32"), worst
+    splits = [dataset[s] for s in ("test", "test_ood")]
+    reference = [plan_split(policy, s) for s in splits]
+    state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    compact = {k: stored_value(v, "int16") for k, v in state.items() if v.is_floating_point()}
+    trial = copy.deepcopy(policy)
+    chosen: set[str] = set()
+    worst = 0.0
+    for key in sorted(compact, key=lambda k: (-state[k].numel(), k)):
+        trial.load_state_dict({k: compact[k] if k in chosen or k == key else v
+                               for k, v in state.items()})
+        diff = max(float(np.max(np.abs(plan_split(trial, s) - r)))
+                   for s, r in zip(splits, reference))
+        if diff <= PLAN_TOLERANCE:
+            chosen.add(key)
+            worst = max(worst, diff)
+    return {k: "int16" if k in chosen else "float32" for k in state}, worst
 
 
 def build(ids: Iterable[str], epochs: int = DEFAULT_EPOCHS,
@@ -278,15 +296,20 @@ def _build_one(e: ZooEntry, epochs: int, out_dir: Path, publish: bool,
 
     policy, dataset, history = _train(e, epochs, progress)
     metrics = imitation_metrics(policy, dataset)
-    dtype, plan_diff = _storage_dtype(policy, dataset)
-    path = policy.save(out_dir / e.file, weights_dtype=dtype)
+    dtypes, plan_diff = _storage(policy, dataset)
+    path = policy.save(out_dir / e.file, weights_dtype=dtypes)
+    kinds = sorted(set(dtypes.values()))
+    stored = kinds[0] if len(kinds) == 1 else "mixed"
+    sizes = {k: v.numel() for k, v in policy.state_dict().items()}
     last = history[-1] if history else {}
     entry = {
         "file": e.file, "size": path.stat().st_size, "sha256": sha256_file(path),
         "policy": e.policy, "env_id": e.env_id, "horizon": e.horizon, "seed": DEFAULT_SEED,
         "epochs": epochs, "dataset_id": e.dataset_id,
-        "dataset_sha256": sha256_file(dataset.path), "weights_dtype": dtype,
-        "float16_plan_difference": plan_diff,
+        "dataset_sha256": sha256_file(dataset.path), "weights_dtype": stored,
+        "compact_share": sum(sizes[k] for k, d in dtypes.items() if d != "float32")
+        / sum(sizes.values()),
+        "compact_plan_difference": plan_diff,
         "metrics": {**metrics, "val_mse": last.get("val_mse"),
                     "val_ood_mse": last.get("val_ood_mse"),
                     "train_seconds": sum(h["seconds"] for h in history)},
