@@ -7,10 +7,13 @@ import torch
 
 import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
-from kcpo_gym.envs import system
-from kcpo_gym.experts import BoxDDPExpert, default_dataset_ids
+from kcpo_gym.envs import env_ids, system
+from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
 
 IDS = default_dataset_ids()
+#: Published beside the default ids: the physics-engine variants' T=10 datasets (tested in
+#: tests/test_envs_engines.py).
+ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differentiable]
 
 
 @pytest.fixture(autouse=True)
@@ -20,7 +23,7 @@ def offline(monkeypatch, tmp_path):
 
 
 def test_manifest_lists_all_default_ids():
-    assert sorted(kd.list_datasets()) == sorted(IDS)
+    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS)
 
 
 @pytest.mark.parametrize("dataset_id", IDS)
