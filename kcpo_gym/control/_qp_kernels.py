@@ -833,11 +833,18 @@ def riccati_factor_kernel(x0, A, AT, B, f, C, c, Cf, cf, L, q, ok):  # pragma: n
             V[:] = B[s0 % B.shape[0]]
         for t in range(s0 + 1, T):
             G = Pw[t - s0 - 1] if invariant else V
+            rs, cs = (T - 1 - s0) * m, (T - 1 - t) * m
             for b in range(m):
                 for a in range(m):
-                    Lo = L[(T - 1 - s0) * m + b, (T - 1 - t) * m + a]
-                    Lo[:] = 0.0
-                    _dot_acc(Lo, G, b, KtT[t], a, dn[0][0], n)
+                    L[rs + b, cs + a] = 0.0
+            for b in range(0, m - 1, 2):  # 2×2 blocks: every loaded vector serves two products
+                for a in range(0, m - 1, 2):
+                    _dot22(L[rs + b, cs + a], L[rs + b, cs + a + 1], L[rs + b + 1, cs + a],
+                           L[rs + b + 1, cs + a + 1], G, b, b + 1, KtT[t], a, a + 1, dn[0][0], n)
+            for b in range(m):  # the odd row / column
+                for a in range(m):
+                    if (m % 2 == 1) and (b == m - 1 or a == m - 1):
+                        _dot_acc(L[rs + b, cs + a], G, b, KtT[t], a, dn[0][0], n)
             if not invariant and t < T - 1:
                 ATt = AT[t % AT.shape[0]]
                 for i in range(n):

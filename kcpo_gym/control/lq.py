@@ -136,6 +136,9 @@ def prepare_cost(C: Tensor, n: int) -> Tensor:
     return torch.from_numpy(Cs).to(C.device)
 
 
+_ARG_NAMES = ("x0", "A", "B", "f", "C", "c", "C_final", "c_final", "u_lower", "u_upper")
+
+
 def parse_lq_args(
     x0: Any,
     A: Any,
@@ -151,12 +154,14 @@ def parse_lq_args(
 ) -> dict[str, Any]:
     """Validate and canonicalise the arguments of :func:`box_lq` (see its docstring).
 
-    Returns a dict: the canonical float64 tensors ``x0 [N, n]``, ``A [NB, TA, n, n]``,
-    ``B [NB, TB, n, m]``, ``f [NB, TF, n]`` or None, ``C [NB, TC, n+m, n+m]``, ``c``,
-    ``Cf [NB, n, n]``, ``cf [NB, n]``, ``lo``, ``hi [N, T, m]`` (what the autograd node
-    differentiates), the symmetrised costs the solver uses (``Cs``, ``Cfs``), the validated
-    bounds as numpy ``lo_np``, ``hi_np [N, T·m]``, the sizes ``N, T, n, m`` and the result
-    ``dtype``.
+    Returns a dict: ``raw``, the arguments as given, in the order ``x0, A, B, f, C, c,
+    C_final, c_final, u_lower, u_upper`` (what the autograd node differentiates); the
+    canonical float64 tensors without autograd ``x0 [N, n]``, ``A [NB, TA, n, n]``,
+    ``B [NB, TB, n, m]``, ``f [NB, TF, n]`` or None, ``c [NB, Tc, n+m]``, ``cf [NB, n]`` and the
+    symmetrised costs the solver uses, ``Cs [NB, TC, n+m, n+m]`` (regularised) and
+    ``Cfs [NB, n, n]``; the validated bounds as numpy ``lo_np``, ``hi_np [N, T·m]``; the
+    canonical ``shapes`` of the ten arguments (None where absent); the sizes ``N, T, n, m``, the
+    result ``dtype`` and the ``device``.
     """
     raw = {
         "x0": x0,
@@ -173,9 +178,10 @@ def parse_lq_args(
     for req in ("x0", "A", "B", "C", "c", "u_lower", "u_upper"):
         if raw[req] is None:
             raise TypeError(f"{req} is required, got None")
-    x0t = _inputs.to_tensor("x0", x0)
+    x0t = _inputs.to_tensor("x0", x0).detach()
     dev = x0t.device
-    ts = {k: (_inputs.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
+    ts = {k: (_inputs.to_tensor(k, v, dev).detach() if v is not None else None)
+          for k, v in raw.items()}
     ts["x0"] = x0t
     arrays = [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
     out_dtype = _inputs.result_dtype(*arrays)
@@ -229,27 +235,25 @@ def parse_lq_args(
         horizon,
     )
     f64 = torch.float64
-    lo_np, hi_np = check_box(lo.to(f64), hi.to(f64), m, shape=(N, T), name="(u_lower, u_upper)",
-                             where="box_lq")
+    lo_np, hi_np = check_box(lo, hi, m, shape=(N, T), name="(u_lower, u_upper)", where="box_lq")
     Cs = prepare_cost(Ct, n)
     if Cf is not None:
         Cfn = _inputs.numpy_f64(Cf)
         Cfs = torch.from_numpy(0.5 * (Cfn + Cfn.swapaxes(-1, -2))).to(dev)
     else:
         Cfs = torch.zeros(1, n, n, dtype=f64, device=dev)
+    canonical = (xb, At, Bc, ft, Ct, ct, Cf, cf, lo, hi)
     return {
+        "raw": tuple(raw[k] for k in _ARG_NAMES),
+        "shapes": tuple(t.shape if t is not None else None for t in canonical),
         "x0": xb.to(f64).expand(N, n),
         "A": At.to(f64),
         "B": Bc.to(f64),
         "f": ft.to(f64) if ft is not None else None,
-        "C": Ct.to(f64),
         "Cs": Cs,
         "c": ct.to(f64),
-        "Cf": Cf.to(f64) if Cf is not None else torch.zeros(1, n, n, dtype=f64, device=dev),
         "Cfs": Cfs,
         "cf": cf.to(f64) if cf is not None else torch.zeros(1, n, dtype=f64, device=dev),
-        "lo": lo.to(f64).expand(N, T, m),
-        "hi": hi.to(f64).expand(N, T, m),
         "lo_np": lo_np.reshape(N, T * m),
         "hi_np": hi_np.reshape(N, T * m),
         "N": N,
@@ -257,6 +261,7 @@ def parse_lq_args(
         "n": n,
         "m": m,
         "dtype": out_dtype,
+        "device": dev,
     }
 
 
@@ -311,12 +316,11 @@ def box_lq(
         (torch.Size([4, 10, 1]), True)
     """
     p = parse_lq_args(x0, A, B, C, c, u_lower, u_upper, f, C_final, c_final, horizon)
-    args = (p["x0"], p["A"], p["B"], p["f"], p["C"], p["c"], p["Cf"], p["cf"], p["lo"], p["hi"])
-    need_grad = torch.is_grad_enabled() and any(
-        isinstance(t, Tensor) and t.requires_grad for t in args
-    )
+    # The autograd node takes the arguments as given (tensors; anything else enters as None).
+    args = tuple(t if isinstance(t, Tensor) else None for t in p["raw"])
+    need_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in args)
     if need_grad:
-        x, U, conv, kkt, active = _BoxLQFunction.apply(*args, p)
+        x, U, conv, kkt, active = _BoxLQFunction.apply(p, *args)
     else:
         x, U, conv, kkt, active = _forward(p, keep_factor=False).outputs
     N = p["N"]
@@ -357,7 +361,7 @@ class _Forward(NamedTuple):
 def _forward(p: dict[str, Any], keep_factor: bool) -> _Forward:
     """Forward solve of the canonical problem ``p`` (:func:`parse_lq_args`), no autograd."""
     N, T, m = p["N"], p["T"], p["m"]
-    dev = p["x0"].device
+    dev = p["device"]
     try:
         data = batch_last_lq(p["x0"], p["A"], p["B"], p["f"], p["Cs"], p["c"], p["Cfs"], p["cf"])
         L, q = factored_qp(data, T)
@@ -396,22 +400,34 @@ def _batch_last(g: Tensor | None, shape: tuple[int, ...], keep: np.ndarray) -> n
     return out
 
 
-def _to_canonical(g: np.ndarray, shape: torch.Size, device: torch.device) -> Tensor:
-    """Per-element gradient ``g [*rest, N]`` → the canonical ``[NB, *rest]`` (summed over the
-    batch where ``NB == 1``)."""
-    if shape[0] == 1:
-        out = g.sum(-1)[None]
+def _to_argument(g: np.ndarray, canonical: torch.Size, like: tuple) -> Tensor:
+    """Per-element gradient ``g [*rest, N]`` (``rest`` the canonical shape without its batch
+    dimension) → the gradient of the argument as given, ``like = (shape, dtype, device)``:
+    summed over the batch where the canonical batch dimension is 1, reshaped to the argument's
+    shape (the canonical shapes only add leading size-1 dimensions)."""
+    if canonical[0] == 1:
+        out = g.sum(-1)
     else:
-        out = np.ascontiguousarray(np.moveaxis(g, -1, 0))
-    return torch.from_numpy(out).to(device)
+        out = np.ascontiguousarray(g.transpose((g.ndim - 1,) + tuple(range(g.ndim - 1))))
+    return torch.from_numpy(out).reshape(like[0]).to(like[2], like[1])
+
+
+def _bound_to_argument(g: np.ndarray, canonical: torch.Size, like: tuple) -> Tensor:
+    """Gradient ``g [T, m, N]`` of a bound → the bound as given (canonical ``[NB, TB, m or 1]``,
+    broadcast to ``[N, T, m]``)."""
+    full = g.transpose(2, 0, 1)  # [N, T, m]
+    dims = tuple(i for i in range(3) if canonical[i] == 1 and full.shape[i] != 1)
+    out = full.sum(dims, keepdims=True) if dims else np.ascontiguousarray(full)
+    return torch.from_numpy(out).reshape(like[0]).to(like[2], like[1])
 
 
 class _BoxLQFunction(torch.autograd.Function):
     """``(x, u) = box_lq(θ)`` with the implicit-differentiation backward of the whole layer.
 
-    Inputs are the canonical float64 tensors of :func:`parse_lq_args` (``f`` may be None) and
-    the parsed problem itself.  For output cotangents ``(x̄, ū)`` the backward solves the
-    sensitivity LQ problem at the solution with the active set fixed,
+    Inputs are the parsed problem (:func:`parse_lq_args`) and the arguments as given (tensors, or
+    None); the gradients are returned in their shapes and dtypes.  For output cotangents
+    ``(x̄, ū)`` the backward solves the sensitivity LQ problem at the solution with the active
+    set fixed,
     ``min ½ Σ wτᵀ C wτ + ūᵀ w_u + x̄ᵀ w_x`` s.t. ``w_x₀ = 0``, ``w_x,t+1 = A w_x,t + B w_u,t``,
     ``w_u = 0`` on the active set: ``w_u = −H_FF⁻¹ (ū + Gᵀ x̄)_F`` (one free-set solve with the
     saved Cholesky factor of the condensed Hessian; ``G`` the control-to-state map), takes its
@@ -426,22 +442,22 @@ class _BoxLQFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x0, A, B, f, C, c, Cf, cf, lo, hi, problem):  # type: ignore[override]
+    def forward(ctx, problem, *args):  # type: ignore[override]
         fw = _forward(problem, keep_factor=True)
         x, U, conv, kkt, active = fw.outputs
         # The backward's state without the outputs (outputs kept on ctx would form a reference
         # cycle through their grad_fn, which is never freed).
         ctx.fw = fw._replace(outputs=None)
-        ctx.shapes = [t.shape if t is not None else None for t in (x0, A, B, f, C, c, Cf, cf)]
-        ctx.device = x0.device
+        ctx.shapes = problem["shapes"]
+        ctx.args = tuple(None if t is None else (t.shape, t.dtype, t.device) for t in args)
         ctx.mark_non_differentiable(conv, kkt, active)
         return x, U, conv, kkt, active
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gx, gU, _gc, _gk, _ga):  # type: ignore[override]
-        fw, sh, dev = ctx.fw, ctx.shapes, ctx.device
-        need = np.array(ctx.needs_input_grad[:10], np.bool_)
+        fw, sh, like = ctx.fw, ctx.shapes, ctx.args
+        need = np.array(ctx.needs_input_grad[1:], np.bool_)
         data = fw.data
         n, T1, N = fw.x.shape
         m, T = fw.U.shape[0], T1 - 1
@@ -475,10 +491,8 @@ class _BoxLQFunction(torch.autograd.Function):
             wu, at_lo, at_hi, need, *g
         )
         grads: list[Tensor | None] = [None] * 11
-        for k in range(8):
+        for k in range(10):
             if need[k]:
-                grads[k] = _to_canonical(g[k], sh[k], dev)
-        for k in (8, 9):
-            if need[k]:
-                grads[k] = torch.from_numpy(np.ascontiguousarray(g[k].transpose(2, 0, 1))).to(dev)
+                to_arg = _bound_to_argument if k >= 8 else _to_argument
+                grads[k + 1] = to_arg(g[k], sh[k], like[k])
         return tuple(grads)
