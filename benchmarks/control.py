@@ -128,13 +128,32 @@ def condensed_qp(p: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def sample_times(fn, repeats: int, warmup: int = 2) -> list[float]:
+    """Wall-clock seconds of ``repeats`` calls (after ``warmup``); with :func:`sample_cpu`."""
+    return sample_cpu(fn, repeats, warmup)[0]
+
+
+def sample_cpu(fn, repeats: int, warmup: int = 2) -> tuple[list[float], list[float]]:
+    """``(wall, cpu)`` seconds of ``repeats`` calls: wall clock and the calling thread's CPU
+    time (every solver here runs on the calling thread; CPU time leaves out the time the
+    process was descheduled, which on a shared machine dominates the spread)."""
     for _ in range(warmup):
         fn()
-    out = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        c, t = time.thread_time(), time.perf_counter()
         fn()
-        out.append(time.perf_counter() - t)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.thread_time() - c)
+    return wall, cpu
+
+
+def _timed(fwd, fwdbwd, repeats: int, warmup: int = 2) -> dict:
+    out = {}
+    for mode, fn in (("fwd", fwd), ("fwdbwd", fwdbwd)):
+        if fn is None:
+            out[mode] = out[mode + "_cpu"] = None
+        else:
+            out[mode], out[mode + "_cpu"] = sample_cpu(fn, repeats, warmup)
     return out
 
 
@@ -155,8 +174,7 @@ def ours(p: dict, repeats: int) -> dict:
         (s.u.sum() + s.x.sum()).backward()
 
     sol = fwd()
-    return {"fwd": sample_times(fwd, repeats), "fwdbwd": sample_times(fwdbwd, repeats),
-            "u": sol.u, "converged": bool(sol.converged.all()),
+    return {**_timed(fwd, fwdbwd, repeats), "u": sol.u, "converged": bool(sol.converged.all()),
             "active_frac": float(sol.active.double().mean())}
 
 
@@ -267,9 +285,7 @@ def _mpc_one(p: dict, repeats: int) -> dict:
         (us[:T].sum() + xs.sum()).backward()
 
     _, us, _ = fwd()
-    return {"fwd": sample_times(fwd, repeats, warmup=1),
-            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1),
-            "u": us[:T].transpose(0, 1).contiguous()}
+    return {**_timed(fwd, fwdbwd, repeats, warmup=1), "u": us[:T].transpose(0, 1).contiguous()}
 
 
 def _proxsuite_one(p: dict, repeats: int) -> dict:
@@ -291,8 +307,7 @@ def _proxsuite_one(p: dict, repeats: int) -> dict:
         z = QPFunction()(leaves[0], leaves[1], empty, empty, G, leaves[2], leaves[3])[0]
         z.sum().backward()
 
-    return {"fwd": sample_times(fwd, repeats, warmup=1),
-            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
+    return {**_timed(fwd, fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
 
 
 def _qpth_one(p: dict, repeats: int) -> dict:
@@ -315,8 +330,7 @@ def _qpth_one(p: dict, repeats: int) -> dict:
         h = torch.cat([leaves[3], -leaves[2]], 1)
         QPFunction(verbose=-1)(leaves[0], leaves[1], G, h, empty, empty).sum().backward()
 
-    return {"fwd": sample_times(fwd, repeats, warmup=1),
-            "fwdbwd": sample_times(fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
+    return {**_timed(fwd, fwdbwd, repeats, warmup=1), "u": fwd().view(N, p["T"], -1)}
 
 
 def _crocoddyl_one(p: dict, repeats: int) -> dict:
@@ -342,9 +356,9 @@ def _crocoddyl_one(p: dict, repeats: int) -> dict:
         for i, s in enumerate(solvers):
             s.solve(xs0[i], us0, 100)
 
-    times = sample_times(fwd, repeats, warmup=3)
+    times = _timed(fwd, None, repeats, warmup=3)
     u = torch.as_tensor(np.array([np.array(s.us) for s in solvers]))
-    return {"fwd": times, "fwdbwd": None, "u": u}
+    return {**times, "u": u}
 
 
 def anchor_worker(problems_path: str, out_path: str, repeats: int, anchors: str) -> None:
@@ -463,26 +477,28 @@ def main() -> None:
           json.dumps({k: round(v, 3) for k, v in profile.items()}))
     rows = []
     for i, (T, N, n, m, sc) in enumerate(CONFIGS):
-        fw = first[i]["fwd"] + second[i]["fwd"]
-        fb = first[i]["fwdbwd"] + second[i]["fwdbwd"]
         row = {"set": kinds[i], "seed": SEEDS[i], "T": T, "N": N, "n": n, "m": m,
                "x0_scale": sc, "active_fraction": first[i]["active_frac"],
                "ours_converged": first[i]["converged"]}
-        row["ours_fwd_ms"], row["ours_fwd_min_ms"] = _ms(fw)
-        row["ours_fwdbwd_ms"], row["ours_fwdbwd_min_ms"] = _ms(fb)
+        for mode in ("fwd", "fwdbwd", "fwd_cpu", "fwdbwd_cpu"):
+            base, clock = mode.split("_")[0], "_cpu" if mode.endswith("_cpu") else ""
+            row[f"ours_{base}{clock}_ms"], row[f"ours_{base}{clock}_min_ms"] = _ms(
+                first[i][mode] + second[i][mode])
         for a in anchors:
             r = ares[a][i]
             row[f"{a}_u_error"] = float((r["u"].to(torch.float64) - first[i]["u"]).abs().max())
-            for mode in ("fwd", "fwdbwd"):
+            for mode in ("fwd", "fwdbwd", "fwd_cpu", "fwdbwd_cpu"):
                 if r[mode] is None:
                     continue
+                base, clock = mode.split("_")[0], "_cpu" if mode.endswith("_cpu") else ""
                 med, mn = _ms(r[mode])
-                row[f"{a}_{mode}_ms"], row[f"{a}_{mode}_min_ms"] = med, mn
-                row[f"ratio_{a}_{mode}"] = med / row[f"ours_{mode}_ms"]
-                row[f"ratio_{a}_{mode}_min"] = mn / row[f"ours_{mode}_min_ms"]
+                row[f"{a}_{base}{clock}_ms"], row[f"{a}_{base}{clock}_min_ms"] = med, mn
+                row[f"ratio_{a}_{base}{clock}"] = med / row[f"ours_{base}{clock}_ms"]
+                row[f"ratio_{a}_{base}{clock}_min"] = mn / row[f"ours_{base}{clock}_min_ms"]
         rows.append(row)
         line = (f"T={T:2d} N={N:3d} n={n} m={m} x0x{sc:g} act {row['active_fraction']:.2f}: ours"
-                f" {row['ours_fwd_ms']:6.3f} / {row['ours_fwdbwd_ms']:6.3f} ms")
+                f" {row['ours_fwd_ms']:6.3f} / {row['ours_fwdbwd_ms']:6.3f} ms (cpu "
+                f"{row['ours_fwd_cpu_ms']:6.3f} / {row['ours_fwdbwd_cpu_ms']:6.3f})")
         for a in anchors:
             line += f" | {a} {row[f'ratio_{a}_fwd']:5.0f}x"
             if BACKWARD[a]:
@@ -490,14 +506,16 @@ def main() -> None:
         print(line, flush=True)
     tgt = next(r for r in rows if (r["T"], r["N"], r["n"], r["m"], r["x0_scale"]) ==
                (20, 100, 8, 2, 2.0))
-    met = {"fwd_ms": tgt["ours_fwd_ms"] <= TARGETS["fwd_ms"],
-           "fwdbwd_ms": tgt["ours_fwdbwd_ms"] <= TARGETS["fwdbwd_ms"]}
+    met = {}
     t20 = [r for r in rows if r["T"] == 20 and r["N"] == 100 and r["x0_scale"] == 2.0]
-    for a in anchors:
-        if f"ratio_{a}" in TARGETS:
-            for mode in ("fwd", "fwdbwd") if BACKWARD[a] else ("fwd",):
-                met[f"ratio_{a}_{mode}"] = all(r[f"ratio_{a}_{mode}"] >= TARGETS[f"ratio_{a}"]
-                                               for r in t20)
+    for clock in ("", "_cpu"):  # wall-clock medians, then CPU-time medians
+        met[f"fwd_ms{clock}"] = tgt[f"ours_fwd{clock}_ms"] <= TARGETS["fwd_ms"]
+        met[f"fwdbwd_ms{clock}"] = tgt[f"ours_fwdbwd{clock}_ms"] <= TARGETS["fwdbwd_ms"]
+        for a in anchors:
+            if f"ratio_{a}" in TARGETS:
+                for mode in ("fwd", "fwdbwd") if BACKWARD[a] else ("fwd",):
+                    met[f"ratio_{a}_{mode}{clock}"] = all(
+                        r[f"ratio_{a}_{mode}{clock}"] >= TARGETS[f"ratio_{a}"] for r in t20)
     worst = {a: {k: max((r[f"{a}_u_error"] for r in rows if r["set"] == k), default=0.0)
                  for k in ("main", "saturated", "hard")} for a in anchors}
     for a in anchors:
@@ -522,8 +540,10 @@ def _markdown(payload: dict, mach: dict, anchors: list[str]) -> str:
           "float64. Anchors: " + (", ".join(f"{a} {v}" for a, v in payload["anchors"].items())
                                   or "none") + ". Medians (ms), minima in parentheses; our "
           "samples are taken before and after the anchors. The machine is shared and its speed "
-          "drifts, so the ratio of the per-side minima is given too.", "",
-          "## Times (ms): forward / forward+backward", ""]
+          "drifts, so the ratio of the per-side minima is given too, and every figure is also "
+          "measured in CPU time of the calling thread (which leaves out the time the process "
+          "was descheduled; all solvers here run on the calling thread).", "",
+          "## Wall-clock times (ms): forward / forward+backward", ""]
     head = ["set", "T", "N", "n", "m", "x0", "active", "ours"] + anchors
     md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -537,26 +557,31 @@ def _markdown(payload: dict, mach: dict, anchors: list[str]) -> str:
                 cell += f" / {r[f'{a}_fwdbwd_ms']:.2f} ({r[f'{a}_fwdbwd_min_ms']:.2f})"
             cells.append(cell)
         md.append("| " + " | ".join(str(c) for c in cells) + " |")
-    if anchors:
-        md += ["", "## Ratios (anchor time / ours, same run): forward / forward+backward "
-               "(ratio of minima in parentheses); largest |u − u_ours|", ""]
-        head = ["set", "T", "N", "n", "m", "x0"] + anchors
+    for clock, title in (("", "wall clock"), ("_cpu", "CPU time")):
+        if not anchors:
+            break
+        md += ["", f"## Ratios, {title} (anchor time / ours, same run): forward / "
+               "forward+backward (ratio of minima in parentheses)"
+               + ("; largest |u − u_ours|" if not clock else ""), ""]
+        head = ["set", "T", "N", "n", "m", "x0", "ours (ms)"] + anchors
         md += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in rows:
-            cells = [r["set"], r["T"], r["N"], r["n"], r["m"], f"{r['x0_scale']:g}"]
+            cells = [r["set"], r["T"], r["N"], r["n"], r["m"], f"{r['x0_scale']:g}",
+                     f"{r[f'ours_fwd{clock}_ms']:.3f} / {r[f'ours_fwdbwd{clock}_ms']:.3f}"]
             for a in anchors:
-                cell = f"{r[f'ratio_{a}_fwd']:.0f}x ({r[f'ratio_{a}_fwd_min']:.0f}x)"
+                cell = (f"{r[f'ratio_{a}_fwd{clock}']:.0f}x "
+                        f"({r[f'ratio_{a}_fwd{clock}_min']:.0f}x)")
                 if BACKWARD[a]:
-                    cell += (f" / {r[f'ratio_{a}_fwdbwd']:.0f}x "
-                             f"({r[f'ratio_{a}_fwdbwd_min']:.0f}x)")
-                cells.append(cell + f"; {r[f'{a}_u_error']:.0e}")
+                    cell += (f" / {r[f'ratio_{a}_fwdbwd{clock}']:.0f}x "
+                             f"({r[f'ratio_{a}_fwdbwd{clock}_min']:.0f}x)")
+                cells.append(cell + ("" if clock else f"; {r[f'{a}_u_error']:.0e}"))
             md.append("| " + " | ".join(str(c) for c in cells) + " |")
     t = payload["targets"]
     md += ["", f"Targets at T=20, N=100, one core: ours forward ≤ {t['fwd_ms']} ms and "
            f"forward+backward ≤ {t['fwdbwd_ms']} ms at (8, 2); at least {t['ratio_mpc']:.0f}× "
            f"mpc.pytorch both ways, {t['ratio_proxsuite']:.0f}× proxsuite both ways and "
            f"{t['ratio_crocoddyl']:.0f}× crocoddyl (forward) on the main (6, 1) and (8, 2) "
-           f"problems (medians): `{json.dumps(met)}`.", "",
+           f"problems (medians; `_cpu`: CPU-time medians): `{json.dumps(met)}`.", "",
            "Where the time goes at T=20, N=100, (n, m)=(8, 2) (median ms): "
            + ", ".join(f"{k} {v:.3f}" for k, v in profile.items())
            + ". `parse` is argument validation and canonicalisation; `factor` the compiled "

@@ -26,9 +26,6 @@ __all__ = [
     "common_horizon", "numpy_f64", "result_dtype", "time_matrix", "time_vector", "to_tensor",
 ]
 
-_FLOATS = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
-
-
 def to_tensor(name: str, value: Any, device: torch.device | None = None) -> Tensor:
     """Convert ``value`` (tensor, numpy array, number, nested sequence) to a real tensor.
 

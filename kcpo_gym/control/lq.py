@@ -18,10 +18,11 @@ Method
    on the active set through ``L``), a projected-Newton fallback.  Agreement with an
    independent QP solver is within 1e-6 (tests).
 3. *Differentiate implicitly* (one autograd node for the layer, :class:`_BoxLQFunction`,
-   compiled like the forward): for output cotangents ``(x̄, ū)`` the backward solves the
-   sensitivity LQ problem at the solution with the active set fixed (one free-set solve with
-   the saved ``L``), takes its costates and the forward costates, and returns the derivatives of
-   the Lagrangian in that direction as outer products: gradients w.r.t. ``x0, A, B, f, C, c,
+   compiled and batch-last like the forward): for output cotangents ``(x̄, ū)`` the backward
+   solves the sensitivity LQ problem at the solution with the active set fixed (one free-set
+   solve with the saved ``L`` and the columns of ``H⁻¹`` on the active set that the forward
+   computed), takes its costates and the forward costates, and returns the derivatives of the
+   Lagrangian in that direction as outer products: gradients w.r.t. ``x0, A, B, f, C, c,
    C_final, c_final`` and both bounds (an active control's sensitivity multiplier goes to the
    bound it sits on) equal the implicit-function-theorem derivative with the active set fixed.
 
