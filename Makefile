@@ -11,7 +11,7 @@ $(STAMP): setup.cfg pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: an unpinned torch requirement pulls a multi-GB CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[test,sb3,minari,mujoco,pymunk]'
+	$(BIN)/python -m pip install -q -e '.[test,sb3,minari,mujoco,pymunk,ray,video]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -26,7 +26,10 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_step.py
 	$(BIN)/python benchmarks/datasets.py --horizons 10 20
+	$(BIN)/python benchmarks/engines.py
 	$(BIN)/python benchmarks/control.py
+	$(BIN)/python benchmarks/policies.py
+	$(BIN)/python benchmarks/leaderboard.py
 
 clean:
 	rm -rf $(VENV) results

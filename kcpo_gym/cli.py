@@ -14,15 +14,17 @@ from kcpo_gym.core.cli import UserError, run
 def _cmd_envs(args: argparse.Namespace) -> int:
     from kcpo_gym.envs import env_ids, system
 
-    head = f"{'id':28s} {'n':>2s} {'m':>2s} {'dt':>5s} {'steps':>5s} {'in-dist box':>16s} " \
+    ids = env_ids()
+    w = max(len(e) for e in ids)
+    head = f"{'id':{w}s} {'n':>2s} {'m':>2s} {'dt':>5s} {'steps':>5s} {'in-dist box':>16s} " \
            f"{'OOD box':>16s}  state / control"
     print(head)
     print("-" * len(head))
-    for env_id in env_ids():
+    for env_id in ids:
         s = system(env_id)
         ind = "({:g}, {:g})".format(*s.bounds_in_dist_values)
         ood = "({:g}, {:g})".format(*s.bounds_ood_values)
-        print(f"{env_id:28s} {s.n_state:2d} {s.n_ctrl:2d} {s.dt:5.2f} {s.max_episode_steps:5d} "
+        print(f"{env_id:{w}s} {s.n_state:2d} {s.n_ctrl:2d} {s.dt:5.2f} {s.max_episode_steps:5d} "
               f"{ind:>16s} {ood:>16s}  ({', '.join(s.state_labels)}) / "
               f"({', '.join(s.ctrl_labels)})")
     return 0
@@ -34,7 +36,7 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
 
     from kcpo_gym.envs import system
     from kcpo_gym.envs.recording import FRAME_FORMATS, run_episode, save_frames
-    from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
+    from kcpo_gym.policies import resolve
 
     env_system = system(args.env_id)
     if os.path.splitext(args.out)[1].lower() not in FRAME_FORMATS:
@@ -44,10 +46,7 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     env = gym.make(env_system.env_id, render_mode="rgb_array",
                    **({"max_episode_steps": args.steps} if args.steps else {}))
     options = {"u_bounds": tuple(args.u_bounds)} if args.u_bounds else None
-    makers = {"controller": lambda: FeedbackController(env_system.env_id),
-              "random": lambda: RandomPolicy(env_system.env_id, args.seed),
-              "expert": lambda: ExpertPolicy(env_system.env_id)}
-    policy = makers[args.policy]()
+    policy = resolve(args.policy, env_system.env_id, seed=args.seed)
     steps = args.steps or env_system.max_episode_steps
     with tqdm(total=steps, desc=f"{env_system.short_name} {args.policy}", unit="step") as bar:
         ep = run_episode(env, policy, args.seed, options, record=True, on_step=bar.update)
@@ -63,12 +62,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.preset not in ("smoke", "quick", "paper", "none"):
+        raise UserError(f"--leaderboard must be smoke, quick, paper or none, got {args.preset!r}")
     rows = run_demo(args.out, episodes=args.episodes, seed=args.seed)
-    print("Closed-loop episodes (mean return over episodes; expert: Box-DDP MPC, T=10)")
+    print("1. Env tour: closed-loop episodes (mean return; expert: Box-DDP MPC, T=10)")
     print(format_table(rows))
-    print("\nExpert datasets (T=10): test split in-dist vs test_ood")
+    print("\n2. Expert datasets (T=10): test split in-dist vs test_ood")
     print(format_dataset_table(dataset_rows()))
     print(f"\nGIFs written under {args.out}/")
+    if args.preset != "none":
+        from kcpo_gym import leaderboard
+
+        out = os.path.join(args.out, "leaderboard")
+        print(f"\n3. The {args.preset} leaderboard (every policy on every analytic env)")
+        board = leaderboard.run(preset=args.preset, executor="process", out_dir=out,
+                                progress=True)
+        print(board.markdown)
+        print(f"Leaderboard files and figures written under {out}/")
     return 0
 
 
@@ -83,20 +93,26 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="list the environments")
     p.set_defaults(func=_cmd_envs)
 
-    p = sub.add_parser("rollout", help="render one episode of a policy to a GIF or PNG frames")
+    p = sub.add_parser("rollout", help="render one episode of any policy to a GIF, MP4 or PNGs")
     p.add_argument("env_id", help="env id, e.g. KCPO/Pendulum-v0 (or its short name)")
-    p.add_argument("--out", required=True, help="output FILE.gif, or FILE.png for PNG frames")
-    p.add_argument("--policy", choices=("controller", "random", "expert"), default="controller",
-                   help="the env's feedback controller (default), uniform random actions in the "
-                        "box, or the Box-DDP expert (T=10) in closed loop")
+    p.add_argument("--out", required=True,
+                   help="output FILE.gif, FILE.mp4 (the video extra) or FILE.png (PNG frames)")
+    p.add_argument("--policy", default="controller",
+                   help="controller (the env's feedback controller, default), random (uniform in "
+                        "the box), expert (Box-DDP, T=10, closed loop), a zoo name (kcpo, rnn, "
+                        "reflexnet, riccatinet: the pretrained policy), a zoo id "
+                        "(kcpo/pendulum-T10-v0) or a checkpoint file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="episode length (default: the env's)")
     p.add_argument("--u-bounds", type=float, nargs=2, metavar=("LO", "HI"), default=None,
                    help="the episode's control box (default: the in-dist box)")
     p.set_defaults(func=_cmd_rollout)
 
-    p = sub.add_parser("demo", help="the main job on embedded defaults")
+    p = sub.add_parser("demo", help="the main job on embedded defaults: env tour, datasets, "
+                                    "the quick leaderboard")
     p.add_argument("--out", default="results/demo", help="output folder (default results/demo)")
+    p.add_argument("--leaderboard", dest="preset", default="quick",
+                   help="leaderboard preset to run: quick (default), smoke, paper, or none")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo)

@@ -1,10 +1,16 @@
 """The main job on embedded defaults (``kcpo-gym demo``, ``make demo``).
 
-Runs every env under its feedback controller, under random actions inside the bounds and under the
-Box-DDP expert (closed loop, receding horizon), with the in-dist and the OOD box; prints a per-env
-table (return, violating steps, wall time), writes one GIF per env under ``results/demo/``, and
-summarises each shipped expert dataset (converged fraction, mean expert cost, share of controls
-at a bound in-dist vs OOD).
+1. The env tour: every env under its feedback controller and random actions inside the box (and,
+   for the analytic envs, the Box-DDP expert in closed loop), with the in-dist and the OOD box; a
+   per-env table (mean return, violating steps, wall time) and one GIF per env and policy.
+2. The shipped expert datasets: converged fraction, mean expert cost and the share of controls at
+   a bound, in-dist (test) vs OOD (test_ood).
+3. The ``quick`` leaderboard (every registered policy on the four analytic envs, 3 seeds, 30
+   epochs) on the shipped datasets: its table is printed, its files and figures written.
+
+Output, under ``--out`` (default ``results/demo``): ``<env>-controller.gif``,
+``<env>-expert.gif`` and ``leaderboard/`` (leaderboard.json/.csv/.md, runs/, checkpoints/,
+figures/*.png).
 """
 
 from __future__ import annotations
@@ -33,18 +39,24 @@ def _policy(name: str, env_id: str, seed: int):
 def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int = 0,
              record: bool = True, policies: tuple[str, ...] = POLICIES,
              expert_episodes: int = 1) -> list[dict]:
-    """Returns one row per (env, policy, bounds): mean return, violating steps, wall time."""
+    """The env tour. Returns one row per (env, policy, bounds): mean return, violating steps,
+    wall time. The expert runs on the analytic envs only (on a physics engine one closed-loop
+    expert episode takes tens of seconds)."""
     out_dir = Path(out_dir)
     rows = []
-    per_env = sum(expert_episodes if p == "expert" else episodes for p in policies)
-    with tqdm(total=len(env_ids()) * 2 * per_env, desc="demo episodes", unit="ep",
-              leave=False) as bar:
+
+    def tour(env_id: str) -> tuple[str, ...]:
+        return tuple(p for p in policies if p != "expert" or system(env_id).differentiable)
+
+    total = sum(2 * sum(expert_episodes if p == "expert" else episodes for p in tour(e))
+                for e in env_ids())
+    with tqdm(total=total, desc="demo episodes", unit="ep", leave=False) as bar:
         for env_id in env_ids():
             env_system = system(env_id)
             for bounds_name, box in (("in-dist", env_system.bounds_in_dist),
                                      ("ood", env_system.bounds_ood)):
                 options = {"u_bounds": box}
-                for policy_name in policies:
+                for policy_name in tour(env_id):
                     env = gym.make(env_id, render_mode="rgb_array")
                     policy = _policy(policy_name, env_id, seed)
                     eps = []
@@ -71,14 +83,18 @@ def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int 
 
 
 def dataset_rows(horizon: int = 10) -> list[dict]:
-    """Per env, from the shipped (or cached) default dataset: converged fraction, mean expert
-    plan cost and the share of controls at a bound, in-dist (test) vs OOD (test_ood)."""
-    from kcpo_gym.data import load
-    from kcpo_gym.experts import dataset_id_for
+    """Per env with a published default dataset: converged fraction, mean expert plan cost and
+    the share of controls at a bound, in-dist (test) vs OOD (test_ood)."""
+    from kcpo_gym.data import list_datasets, load
+    from kcpo_gym.data.schema import format_dataset_id
 
     rows = []
+    published = set(list_datasets())
     for env_id in env_ids():
-        with load(dataset_id_for(env_id, horizon)) as ds:
+        dataset_id = format_dataset_id(system(env_id).short_name, horizon)
+        if dataset_id not in published:
+            continue
+        with load(dataset_id) as ds:
             s = ds.summary()
             rows.append({
                 "dataset": ds.dataset_id, "source": ds.source,
@@ -91,20 +107,20 @@ def dataset_rows(horizon: int = 10) -> list[dict]:
 
 
 def format_dataset_table(rows: list[dict]) -> str:
-    head = f"{'dataset':34s} {'converged':>9s} {'cost in-dist':>12s} {'cost OOD':>9s} " \
+    head = f"{'dataset':40s} {'converged':>9s} {'cost in-dist':>12s} {'cost OOD':>9s} " \
            f"{'at bound in':>11s} {'at bound OOD':>12s}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['dataset']:34s} {r['converged']:9.3f} {r['cost_in']:12.3f} "
+        lines.append(f"{r['dataset']:40s} {r['converged']:9.3f} {r['cost_in']:12.3f} "
                      f"{r['cost_ood']:9.3f} {r['at_bound_in']:11.1%} {r['at_bound_ood']:12.1%}")
     return "\n".join(lines)
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'env':28s} {'policy':11s} {'bounds':8s} {'mean return':>12s} " \
+    head = f"{'env':30s} {'policy':11s} {'bounds':8s} {'mean return':>12s} " \
            f"{'viol. steps':>11s} {'wall s':>7s}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['env']:28s} {r['policy']:11s} {r['bounds']:8s} {r['return']:12.2f} "
+        lines.append(f"{r['env']:30s} {r['policy']:11s} {r['bounds']:8s} {r['return']:12.2f} "
                      f"{r['violating_steps']:11d} {r['wall_s']:7.2f}")
     return "\n".join(lines)

@@ -8,6 +8,7 @@ import pytest
 from PIL import Image
 
 from kcpo_gym.cli import main
+from kcpo_gym.envs import env_ids
 
 
 def run_cli(*args):
@@ -64,12 +65,32 @@ def test_argparse_errors_exit_2():
 
 
 def test_demo_small(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--episodes", "1"]) == 0
+    """The env tour and the dataset table (the leaderboard part is the smoke test's)."""
+    assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--leaderboard", "none"]) == 0
     out = capsys.readouterr().out
-    assert out.count("controller") == 8 and out.count("random") == 8
-    assert out.count(" expert ") == 8
+    n_envs = len(env_ids())
+    assert out.count(" controller ") == 2 * n_envs and out.count(" random ") == 2 * n_envs
+    assert out.count(" expert ") == 2 * 4  # the analytic envs
     for dataset_id in ("pendulum/boxddp-T10-v0", "cartpole-swingup/boxddp-T10-v0",
-                       "reacher/boxddp-T10-v0", "differential-drive/boxddp-T10-v0"):
+                       "reacher/boxddp-T10-v0", "differential-drive/boxddp-T10-v0",
+                       "reacher-mujoco/boxddp-T10-v0", "cartpole-swingup-pymunk/boxddp-T10-v0"):
         assert dataset_id in out
-    assert len(list(tmp_path.glob("*-controller.gif"))) == 4
+    assert len(list(tmp_path.glob("*-controller.gif"))) == n_envs
     assert len(list(tmp_path.glob("*-expert.gif"))) == 4
+
+
+def test_rollout_renders_any_policy(tmp_path):
+    """A zoo name, a checkpoint file and the expert all render; MP4 through the video extra."""
+    from kcpo_gym import policies
+
+    ckpt = policies.make("reflexnet", "pendulum").save(tmp_path / "rf.safetensors")
+    for policy, out in (("kcpo", "kcpo.mp4"), (str(ckpt), "ckpt.gif"), ("expert", "e.png")):
+        assert main(["rollout", "pendulum", "--policy", policy, "--steps", "4",
+                     "--out", str(tmp_path / out)]) == 0
+    assert (tmp_path / "kcpo.mp4").stat().st_size > 1000
+    assert Image.open(tmp_path / "ckpt.gif").n_frames == 5
+    assert len(list(tmp_path.glob("e_*.png"))) == 5
+    import imageio.v2 as imageio
+
+    with imageio.get_reader(tmp_path / "kcpo.mp4") as reader:
+        assert reader.get_data(0).shape == (500, 500, 3)

@@ -353,9 +353,10 @@ def make_entry(
 ) -> tuple[str, dict[str, Any]]:
     """Build ``(dataset_id, entry JSON)`` for a dataset file (opened and verified first).
 
-    ``bounds`` defaults to the boxes found in the file: the in-dist box must be shared by every
-    sample of the in-dist splits, the OOD box by every sample of the OOD splits (pass ``bounds``
-    explicitly for mixed-bound datasets). With ``published=False`` size and sha256 are null.
+    ``bounds`` defaults to the boxes found in the file: the box shared by every sample of the
+    in-dist splits and of the OOD splits; where the samples' boxes differ (a mixed-bound dataset,
+    such as an OOD-curve sweep), the smallest box containing all of them. With
+    ``published=False`` size and sha256 are null.
     """
     import numpy as np
 
@@ -372,11 +373,7 @@ def make_entry(
                     continue
                 lo = np.concatenate([ds[s]["u_lower"] for s in present])
                 hi = np.concatenate([ds[s]["u_upper"] for s in present])
-                if not ((lo == lo[0]).all() and (hi == hi[0]).all()):
-                    raise ValueError(
-                        f"{p}: the {key} splits mix bounds; pass bounds= to make_entry explicitly"
-                    )
-                found[key] = {"lower": lo[0].tolist(), "upper": hi[0].tolist()}
+                found[key] = {"lower": lo.min(axis=0).tolist(), "upper": hi.max(axis=0).tolist()}
             if set(found) != {"in_dist", "ood"}:
                 box = found.get("in_dist") or found.get("ood")
                 found.setdefault("in_dist", box)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from kcpo_gym.core.files import file_lock
 from kcpo_gym.leaderboard.metrics import (
     ClosedLoopResult,
     closed_loop,
@@ -137,13 +138,6 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     A run whose file exists and validates for the same protocol is not redone (a killed sweep
     resumes); every file is written atomically.
     """
-    from tqdm.auto import tqdm
-
-    from kcpo_gym.core.files import write_bytes, write_text
-    from kcpo_gym.leaderboard import report
-    from kcpo_gym.leaderboard.executors import execute
-    from kcpo_gym.leaderboard.schema import read_run, run_path, write_run
-
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     base = PRESETS[preset or "paper"]
@@ -158,6 +152,31 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
     out = Path(out_dir)
     _check_out_dir(out)
+    with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
+        _remove_stale_temporaries(out)
+        return _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
+                      address, progress, figures)
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """Temporary files a killed sweep left (``.<name>.<random>.tmp*``; never a result)."""
+    for sub in ("", "runs", "checkpoints", "figures"):
+        for tmp in (out / sub).glob(".*.tmp*"):
+            tmp.unlink(missing_ok=True)
+
+
+def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
+           progress, figures) -> Leaderboard:
+    import time
+
+    from tqdm.auto import tqdm
+
+    from kcpo_gym.core.files import write_bytes, write_json, write_text
+    from kcpo_gym.leaderboard import report
+    from kcpo_gym.leaderboard.executors import execute
+    from kcpo_gym.leaderboard.schema import read_run, run_path, write_run
+
+    start = time.perf_counter()
     runs: dict[str, dict[str, Any]] = {}
     todo = []
     for spec in specs:
@@ -177,10 +196,10 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     protocol = {"envs": list(dict.fromkeys(s.env_id for s in specs)),
                 "policies": list(policies), "seeds": seeds, "epochs": epochs,
                 "horizon": horizon, "tracks": list(tracks),
-                "dataset_ids": sorted({s.dataset_id for s in specs})}
+                "dataset_ids": sorted({s.dataset_id for s in specs}),
+                "runs": len(specs), "runs_reused": len(specs) - len(todo),
+                "wall_s": time.perf_counter() - start}
     board = report.aggregate(ordered, protocol)
-    from kcpo_gym.core.files import write_json
-
     write_json(out / "leaderboard.json", board)
     write_text(out / "leaderboard.csv", report.to_csv(board))
     markdown = report.markdown_table(board)
