@@ -342,7 +342,7 @@ def test_float16_storage_stays_close(tmp_path):
         assert (p.plan(x, lo, hi) - q.plan(x, lo, hi)).abs().max() < 1e-2
 
 
-def test_int16_encoding(tmp_path):
+def test_integer_encodings(tmp_path):
     from kcpo_gym.policies.checkpoint import decode, encode, stored_value
 
     w = torch.randn(7, 5) * torch.logspace(-3, 2, 7)[:, None]  # rows of very different scales
@@ -351,15 +351,23 @@ def test_int16_encoding(tmp_path):
     assert ((back - w).abs() / w.abs().amax(1, keepdim=True)).max() < \
         ((w.half().float() - w).abs() / w.abs().amax(1, keepdim=True)).max()
     assert torch.equal(stored_value(torch.zeros(3), "int16"), torch.zeros(3))
+    fine = stored_value(w, "int24")
+    assert ((fine - w).abs() / w.abs().amax(1, keepdim=True)).max() < 3e-7
+    parts = encode("w", w, "int24")
+    assert {k: t.dtype for k, t in parts.items()} == {
+        "w::int24hi": torch.int16, "w::int24lo": torch.uint8, "w::scale": torch.float32}
+    with pytest.raises(ValueError, match="low bytes"):
+        decode({"w::int24hi": parts["w::int24hi"], "w::scale": parts["w::scale"]})
     stored = encode("b", torch.randn(4), "int16")
     assert sorted(stored) == ["b::int16", "b::scale"] and stored["b::int16"].dtype == torch.int16
     with pytest.raises(ValueError, match="scale"):
         decode({"b::int16": stored["b::int16"]})
     p = small("kcpo", "pendulum")
-    q = policies.load(p.save(tmp_path / "q.safetensors", weights_dtype="int16"))
-    assert policies.read_metadata(tmp_path / "q.safetensors")["weights_dtype"] == "int16"
-    for k, v in p.state_dict().items():
-        assert torch.equal(q.state_dict()[k], stored_value(v, "int16")), k
+    for encoding in ("int16", "int24"):
+        q = policies.load(p.save(tmp_path / "q.safetensors", weights_dtype=encoding))
+        assert policies.read_metadata(tmp_path / "q.safetensors")["weights_dtype"] == encoding
+        for k, v in p.state_dict().items():
+            assert torch.equal(q.state_dict()[k], stored_value(v, encoding)), k
 
 
 def test_mixed_storage(tmp_path):

@@ -97,6 +97,11 @@ def test_resolution_order(places, tmp_path, monkeypatch):
     assert policies.load_pretrained("reflexnet", "KCPO/Pendulum-v0").name == "reflexnet"
 
 
+def test_unknown_policy_names_are_refused(places):
+    with pytest.raises(ValueError, match="unknown policy 'nope'"):
+        policies.load_pretrained("nope", "pendulum")
+
+
 def test_train_true_builds_locally(places, monkeypatch):
     with pytest.raises(zoo.ZooError, match="not in the zoo manifest.*train=True"):
         policies.load_pretrained("reflexnet", "pendulum")

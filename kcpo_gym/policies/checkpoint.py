@@ -8,14 +8,18 @@ weight with ``weights_dtype``; float32 by default):
 * ``int16`` — tensors ``<name>::int16`` (int16, the weight's shape) and ``<name>::scale``
   (float32, one per row of the first axis; one for a vector): ``w = q · scale`` with
   ``scale = max|row| / 32767`` — two bytes a weight like float16, with 15 bits of resolution
-  per row instead of float16's 11 (the zoo uses it where the plans allow);
+  per row instead of float16's 11;
+* ``int24`` — the same with ``q = 256·hi + lo`` in ``<name>::int24hi`` (int16) and
+  ``<name>::int24lo`` (uint8) and ``scale = max|row| / (2²³ − 1)``: three bytes a weight, 23
+  bits of resolution per row (the zoo uses ``int16`` or ``int24`` where the plans allow);
 
 and, in the safetensors header's metadata, one key ``"kcpo_gym"`` holding a JSON object::
 
     {"format": "kcpo-gym-policy", "format_version": 1, "policy": "kcpo",
      "class": "kcpo_gym.policies.kcpo:KCPOPolicy", "env_id": "KCPO/Pendulum-v0", "horizon": 10,
      "config": {...}, "dataset_id": "pendulum/boxddp-T10-v0" | null, "seed": 0 | null,
-     "weights_dtype": "float32" | "float16" | "int16" | "mixed", "weights_sha256": "<hex>",
+     "weights_dtype": "float32" | "float16" | "int16" | "int24" | "mixed",
+     "weights_sha256": "<hex>",
      "versions": {"kcpo_gym": "...", "torch": "..."}}
 
 ``weights_sha256`` is the sha256 of the stored tensors (names, dtypes, shapes and bytes, by
@@ -49,8 +53,9 @@ FORMAT = "kcpo-gym-policy"
 FORMAT_VERSION = 1
 _META_KEY = "kcpo_gym"
 #: The per-weight storage encodings (see the module docstring).
-ENCODINGS = ("float32", "float16", "int16")
-_INT16, _SCALE = "::int16", "::scale"
+ENCODINGS = ("float32", "float16", "int16", "int24")
+_INT16, _HI, _LO, _SCALE = "::int16", "::int24hi", "::int24lo", "::scale"
+_LEVELS = {"int16": 32767, "int24": 2**23 - 1}
 
 
 class CheckpointError(ValueError):
@@ -80,26 +85,40 @@ def encode(name: str, weight: torch.Tensor, encoding: str) -> dict[str, torch.Te
         return {name: weight.detach().cpu().contiguous().clone()}
     if encoding == "float16":
         return {name: w.to(torch.float16)}
+    levels = _LEVELS[encoding]
     rows = w.reshape(1 if w.ndim < 2 else w.shape[0], -1)
-    scale = rows.abs().amax(dim=1) / 32767.0
+    scale = rows.abs().amax(dim=1) / levels
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    q = torch.round(rows / scale[:, None]).clamp(-32767, 32767).to(torch.int16)
-    return {name + _INT16: q.reshape(w.shape).contiguous(), name + _SCALE: scale.contiguous()}
+    q = torch.round(rows.double() / scale.double()[:, None]).clamp(-levels, levels)
+    q = q.to(torch.int32).reshape(w.shape)
+    if encoding == "int16":
+        return {name + _INT16: q.to(torch.int16).contiguous(), name + _SCALE: scale.contiguous()}
+    hi = torch.div(q, 256, rounding_mode="floor")
+    return {name + _HI: hi.to(torch.int16).contiguous(),
+            name + _LO: (q - 256 * hi).to(torch.uint8).contiguous(),
+            name + _SCALE: scale.contiguous()}
 
 
 def decode(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The weights (float32 for the lossy encodings) from stored tensors; ``ValueError`` for an
-    int16 weight without its scale (or one of the wrong size)."""
+    """The weights (float32 for the lossy encodings) from stored tensors; ``ValueError`` for
+    integer values without their scale (or one of the wrong size)."""
     out: dict[str, torch.Tensor] = {}
     for key, t in tensors.items():
-        if key.endswith(_SCALE):
+        if key.endswith((_SCALE, _LO)):
             continue
-        if key.endswith(_INT16):
-            name = key[: -len(_INT16)]
+        if key.endswith((_INT16, _HI)):
+            suffix = _INT16 if key.endswith(_INT16) else _HI
+            name = key[: -len(suffix)]
+            q = t.to(torch.int32)
+            if suffix == _HI:
+                lo = tensors.get(name + _LO)
+                if lo is None or lo.shape != t.shape:
+                    raise ValueError(f"weight {name!r}: int24 values without their low bytes")
+                q = 256 * q + lo.to(torch.int32)
             scale = tensors.get(name + _SCALE)
-            rows = t.reshape(1 if t.ndim < 2 else t.shape[0], -1)
+            rows = q.reshape(1 if q.ndim < 2 else q.shape[0], -1)
             if scale is None or scale.shape != (rows.shape[0],):
-                raise ValueError(f"weight {name!r}: int16 values without a matching scale")
+                raise ValueError(f"weight {name!r}: integer values without a matching scale")
             out[name] = (rows.to(torch.float32) * scale[:, None]).reshape(t.shape)
         else:
             out[key] = t.to(torch.float32) if t.dtype == torch.float16 else t

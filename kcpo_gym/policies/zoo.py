@@ -30,9 +30,10 @@ with a warning). Ids the manifest does not list (other horizons, plug-ins) resol
 only. :func:`build` trains ids by the protocol (``kcpo-gym zoo build``, on one torch thread);
 with ``publish=DIR`` it writes the checkpoints and the manifest entries there. Rebuilding gives
 the same weights. To keep the shipped files small, a weight is stored in two bytes (the ``int16``
-encoding) where the plans on the test splits stay within :data:`PLAN_TOLERANCE` of the float32
-weights' plans (``compact_share``: the share of weights stored so; ``compact_plan_difference``:
-the largest difference); loading gives exactly the stored policy.
+encoding), else three (``int24``), where the plans on the test splits stay within
+:data:`PLAN_TOLERANCE` of the float32 weights' plans (``compact_share``: the share of weights
+stored so; ``compact_plan_difference``: the largest difference); loading gives exactly the
+stored policy.
 """
 
 from __future__ import annotations
@@ -61,8 +62,8 @@ FORMAT = "kcpo-gym-zoo"
 MANIFEST_VERSION = 1
 DEFAULT_EPOCHS = 250
 DEFAULT_SEED = 0
-#: A zoo checkpoint stores a weight in two bytes when the plans on the test splits stay this
-#: close (max absolute difference) to the float32 weights' plans; the others stay float32.
+#: A zoo checkpoint stores a weight in two (or three) bytes when the plans on the test splits
+#: stay this close (max absolute difference) to the float32 weights' plans; else float32.
 PLAN_TOLERANCE = 1e-3
 #: The envs of the shipped zoo (the paper's four analytic envs).
 ZOO_ENVS = ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
@@ -193,7 +194,9 @@ def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = Fal
     from kcpo_gym.data.download import fetch, remote_url
     from kcpo_gym.data.registry import default_remote
     from kcpo_gym.policies.checkpoint import load
+    from kcpo_gym.policies.registry import policy_class
 
+    policy_class(name)  # ValueError listing the known names
     entry_id = ZooEntry(name, canonical_env_id(env_id), int(horizon))
     entry = read_manifest().get(entry_id.id)
     tried = []
@@ -236,29 +239,32 @@ def _train(entry: ZooEntry, epochs: int, progress: bool) -> tuple[Policy, Any, l
 
 def _storage(policy: Policy, dataset: Any) -> tuple[dict[str, str], float]:
     """How to store each weight: greedily, largest first, in two bytes (the ``int16``
-    encoding of :mod:`~kcpo_gym.policies.checkpoint`) when that, with the weights already
-    chosen, keeps every plan on the test splits within :data:`PLAN_TOLERANCE` of the float32
-    weights' plans; float32 otherwise. Returns ``{weight: encoding}`` and the largest plan
-    difference of that choice."""
+    encoding of :mod:`~kcpo_gym.policies.checkpoint`), else three (``int24``), when that, with
+    the weights already chosen, keeps every plan on the test splits within
+    :data:`PLAN_TOLERANCE` of the float32 weights' plans; float32 otherwise. Returns
+    ``{weight: encoding}`` and the largest plan difference of that choice."""
     from kcpo_gym.leaderboard.metrics import plan_split
     from kcpo_gym.policies.checkpoint import stored_value
 
     splits = [dataset[s] for s in ("test", "test_ood")]
     reference = [plan_split(policy, s) for s in splits]
     state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-    compact = {k: stored_value(v, "int16") for k, v in state.items() if v.is_floating_point()}
     trial = copy.deepcopy(policy)
-    chosen: set[str] = set()
+    chosen: dict[str, torch.Tensor] = {}
+    encodings: dict[str, str] = {}
     worst = 0.0
-    for key in sorted(compact, key=lambda k: (-state[k].numel(), k)):
-        trial.load_state_dict({k: compact[k] if k in chosen or k == key else v
-                               for k, v in state.items()})
-        diff = max(float(np.max(np.abs(plan_split(trial, s) - r)))
-                   for s, r in zip(splits, reference))
-        if diff <= PLAN_TOLERANCE:
-            chosen.add(key)
-            worst = max(worst, diff)
-    return {k: "int16" if k in chosen else "float32" for k in state}, worst
+    floating = [k for k, v in state.items() if v.is_floating_point()]
+    for key in sorted(floating, key=lambda k: (-state[k].numel(), k)):
+        for encoding in ("int16", "int24"):
+            candidate = stored_value(state[key], encoding)
+            trial.load_state_dict({**state, **chosen, key: candidate})
+            diff = max(float(np.max(np.abs(plan_split(trial, s) - r)))
+                       for s, r in zip(splits, reference))
+            if diff <= PLAN_TOLERANCE:
+                chosen[key], encodings[key] = candidate, encoding
+                worst = max(worst, diff)
+                break
+    return {k: encodings.get(k, "float32") for k in state}, worst
 
 
 def build(ids: Iterable[str], epochs: int = DEFAULT_EPOCHS,
