@@ -7,6 +7,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import torch  # noqa: E402
+
+# One thread: the suite's tensors are tiny, where thread hand-offs cost more than the work (and
+# results then match the leaderboard's one-thread runs).
+torch.set_num_threads(1)
+
 DATA_ID = "pendulum/boxddp-T10-v0"
 
 

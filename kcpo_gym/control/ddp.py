@@ -52,6 +52,7 @@ from torch import Tensor
 
 from kcpo_gym.control import _inputs as inputs
 from kcpo_gym.control.boxqp import small_box_qp
+from kcpo_gym.core.validation import check_finite
 
 __all__ = ["box_ddp", "BoxDDPResult"]
 
@@ -350,10 +351,10 @@ def box_ddp(
     ts = {k: (inputs.to_tensor(k, v, dev) if v is not None else None) for k, v in raw.items()}
     arrays = [x0t] + [ts[k] for k, v in raw.items() if v is not None and hasattr(v, "dtype")]
     out_dtype = inputs.result_dtype(*arrays)
-    inputs.check_finite("x0", x0t)
+    check_finite("x0", x0t)
     for k, t in ts.items():
         if t is not None:
-            inputs.check_finite(k, t)
+            check_finite(k, t)
     if x0t.ndim not in (1, 2):
         raise ValueError(f"x0 must have shape [n] or [N,n], got {list(x0t.shape)}")
     n = x0t.shape[-1]
