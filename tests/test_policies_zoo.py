@@ -205,3 +205,34 @@ def test_a_plugin_that_is_not_a_policy_is_refused(tmp_path, monkeypatch):
             policies.make("notapolicy", "pendulum")
     finally:
         sys.modules.pop("bad_plugin", None)
+
+
+# -- the shipped zoo ------------------------------------------------------------------------------
+def test_the_shipped_zoo_is_complete_verified_and_honest():
+    """All 16 default ids ship; each file matches its manifest entry, loads, plans inside the
+    test boxes, and gives the recorded imitation MSE (up to the plan tolerance of its compact
+    storage); datasets/ + zoo/ stay under 30 MB."""
+    from pathlib import Path
+
+    from kcpo_gym.data import load as load_dataset
+    from kcpo_gym.leaderboard.metrics import imitation_metrics
+
+    entries = zoo.read_manifest()
+    assert sorted(entries) == sorted(zoo.default_ids())
+    for key, e in entries.items():
+        path = zoo.shipped_dir() / e["file"]
+        assert path.stat().st_size == e["size"] and sha256_file(path) == e["sha256"], key
+        p = policies.load(path)
+        assert (p.name, p.env_id, p.horizon) == tuple(zoo.parse_zoo_id(key))
+        dataset = load_dataset(e["dataset_id"])
+        assert sha256_file(dataset.path) == e["dataset_sha256"], f"{key}: dataset changed"
+        m = imitation_metrics(p, dataset)
+        assert m["max_violation"] == 0.0
+        tol = zoo.PLAN_TOLERANCE
+        for split in ("mse_test", "mse_test_ood"):
+            recorded = e["metrics"][split]
+            assert abs(m[split] - recorded) <= 2 * np.sqrt(recorded) * tol + tol**2, (key, split)
+    root = Path(__file__).resolve().parents[1]
+    total = sum(f.stat().st_size for d in ("datasets", "zoo") for f in (root / d).iterdir()
+                if f.is_file())
+    assert total < 30e6, f"datasets/ + zoo/ hold {total / 1e6:.1f} MB"
