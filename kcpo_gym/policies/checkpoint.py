@@ -89,8 +89,12 @@ def encode(name: str, weight: torch.Tensor, encoding: str) -> dict[str, torch.Te
     rows = w.reshape(1 if w.ndim < 2 else w.shape[0], -1)
     scale = rows.abs().amax(dim=1) / levels
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    q = torch.round(rows.double() / scale.double()[:, None]).clamp(-levels, levels)
-    q = q.to(torch.int32).reshape(w.shape)
+    # float32 resolves the int16 range; the int24 range needs float64
+    if encoding == "int16":
+        ratio = rows / scale[:, None]
+    else:
+        ratio = rows.double() / scale.double()[:, None]
+    q = torch.round(ratio).clamp(-levels, levels).to(torch.int32).reshape(w.shape)
     if encoding == "int16":
         return {name + _INT16: q.to(torch.int16).contiguous(), name + _SCALE: scale.contiguous()}
     hi = torch.div(q, 256, rounding_mode="floor")
