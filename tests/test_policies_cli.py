@@ -86,8 +86,8 @@ def test_zoo_build_and_list(home, capsys, monkeypatch):
 
 
 def test_evaluate_in_the_physics_engine_twin(home, capsys):
-    """A policy trained on the analytic cart-pole scored closed loop in the pymunk twin."""
-    pytest.importorskip("pymunk")
+    """A policy trained on the analytic cart-pole scored closed loop in the pymunk twin (the
+    test extras of `make test` install pymunk)."""
     out = home / "cp.safetensors"
     assert main(["train", "reflexnet", "cartpole-swingup", "--epochs", "1", "--out", str(out),
                  "--quiet"]) == 0

@@ -1,40 +1,101 @@
-"""The README's usage example runs as written and says what it claims."""
+"""The README's code runs as written and says what it claims (blocks found by their tag)."""
 
 import re
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
-def python_blocks() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+def block(tag: str) -> str:
+    for code in re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S):
+        if code.startswith(f"# readme: {tag}\n"):
+            return code
+    raise AssertionError(f"README has no python block tagged {tag!r}")
+
+
+def run(tag: str) -> dict:
+    ns: dict = {}
+    exec(compile(block(tag), f"README.md[{tag}]", "exec"), ns)
+    return ns
+
+
+def test_every_python_block_is_tagged_and_tested():
+    tags = re.findall(r"```python\n# readme: (\w+)\n", README.read_text())
+    assert len(tags) == len(re.findall(r"```python\n", README.read_text()))
+    assert set(tags) == {"usage", "solvers", "datasets", "policies", "leaderboard"}
 
 
 def test_usage_example_runs_and_matches_its_comments():
-    ns: dict = {}
-    exec(compile(python_blocks()[0], "README.md", "exec"), ns)
-    assert ns["info"]["constraint_violation"] == 1.0
-    assert ns["info"]["violating_steps"] == 1
+    ns = run("usage")
+    assert ns["info"]["constraint_violation"].shape == (4096,)
     assert ns["x"].shape == (1000, 5) and ns["cost"].shape == (1000,)
     assert ns["env"].action_space.low[0] == -5
+    assert ns["obs"]["u_lower"].shape == (4096, 1) and (ns["obs"]["u_lower"] == -1).all()
+
+
+def test_usage_example_constraint_report():
+    ns: dict = {}
+    code = block("usage").split("cartpole = ")[0]  # up to the env part
+    exec(compile(code, "README.md[usage]", "exec"), ns)
+    assert ns["info"]["constraint_violation"] == 1.0 and ns["info"]["violating_steps"] == 1
 
 
 def test_solvers_example_runs():
-    ns: dict = {}
-    exec(compile(python_blocks()[1], "README.md", "exec"), ns)
+    ns = run("solvers")
     sol = ns["sol"]
     assert sol.u.shape == (100, 20, 2) and sol.x.shape == (100, 21, 8)
     assert bool(sol.converged.all()) and sol.u.abs().max() <= 1.0
+    assert float(sol.kkt_residual.max()) <= 1e-9
     assert ns["x0"].grad is not None and ns["x0"].grad.shape == (100, 8)
 
 
 def test_datasets_example_runs_offline(monkeypatch, tmp_path):
     monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path))
     monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    block = python_blocks()[2].replace('kd.open_dataset("any/file.h5")', "ds.close()")
-    ns: dict = {}
-    exec(compile(block, "README.md", "exec"), ns)
+    ns = run("datasets")
     ds = ns["ds"]
     assert ds.source == "shipped"
-    assert ns["kd"].load("cartpole-swingup/boxddp-T10-v0")["train"]["u"].shape == (1000, 10, 1)
-    assert ns["kd"].load("cartpole-swingup/boxddp-T10-v0")["test_ood"]["x"].shape == (100, 11, 5)
+    assert ds["train"]["u"].shape == (1000, 10, 1) and ds["test_ood"]["x"].shape == (100, 11, 5)
+    assert ds.summary()["test_ood"]["converged_fraction"] == 1.0
+    assert not ds["train"]["u"].flags.writeable
+
+
+def test_policies_example_runs(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    ns = run("policies")
+    u, lo, hi = ns["u"], ns["lo"], ns["hi"]
+    assert tuple(u.shape) == (2, 10, 1)
+    assert bool(((u >= lo[:, None]) & (u <= hi[:, None])).all())
+    assert ns["info"]["constraint_violation"] == 0.0
+    assert sorted(ns["history"][-1]) == ["epoch", "seconds", "train_loss", "val_mse",
+                                         "val_ood_mse"]
+    assert (tmp_path / "kcpo_pendulum.safetensors").is_file()
+    torch = ns["torch"]
+    assert torch.equal(ns["q"].plan(ns["x"], lo, hi), ns["p"].plan(ns["x"], lo, hi))
+    assert ns["pretrained"].name == "kcpo" and ns["pretrained"].horizon == 10
+    assert {"kcpo", "reflexnet", "riccatinet", "rnn"} <= set(ns["policies"].list_policies())
+
+
+def test_leaderboard_example_shows_the_committed_results(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    ns = run("leaderboard")
+    table = ns["table"]
+    for env in ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+                "KCPO/DifferentialDrive-v0"):
+        assert env in table
+    assert (ROOT / "leaderboards" / "paper-T10" / "leaderboard.md").read_text().strip() \
+        == table.strip()
+
+
+@pytest.mark.parametrize("marker", ["zoo-table", "paper-table", "bench-table"])
+def test_generated_tables_are_filled(marker):
+    """The README's result tables are filled in (no placeholder left)."""
+    assert f"<!-- {marker} -->" not in README.read_text()
+
+
+def test_readme_cites_nothing_outside_the_repository():
+    text = README.read_text() + (ROOT / "ARCHITECTURE.md").read_text()
+    assert "SPEC" not in text and "../shared" not in text

@@ -289,6 +289,9 @@ SYSTEM = PymunkCartpoleSystem(**{
     "env_id": "KCPO/CartpoleSwingUpPymunk-v0", "short_name": "cartpole-swingup-pymunk",
     "step_fn": None, "engine": "pymunk", "engine_min_version": "7.4.0", "extra": "pymunk",
     "substeps": SUBSTEPS,
+    # No long-horizon MPC reference: at T=40 one closed-loop step through the engine's central
+    # differences takes over a minute for 100 episodes.
+    "mpc_horizon": None,
 })
 
 

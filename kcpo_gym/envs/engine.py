@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import threading
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -46,7 +47,7 @@ def _version_tuple(version: str) -> tuple[int, ...]:
 
 
 @dataclass(frozen=True, eq=False)
-class EngineSystem(ControlSystem):
+class EngineSystem(ControlSystem, ABC):
     """A :class:`ControlSystem` stepped by a physics engine (see the module docstring).
 
     Attributes:
@@ -172,10 +173,10 @@ class EngineSystem(ControlSystem):
                                    np.array([u], dtype=np.float64))[0].tolist())
 
     # -- engine-specific -----------------------------------------------------------------------
+    @abstractmethod
     def _step_batch(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One env step of K systems with finite x [K, n], u [K, m] (float64) -> [K, n]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _jacobians_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Finite-difference Jacobians at finite x [K, n], u [K, m] -> [K, n, n], [K, n, m]."""
-        raise NotImplementedError

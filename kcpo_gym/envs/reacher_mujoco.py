@@ -152,7 +152,8 @@ SYSTEM = MujocoReacherSystem(
     step_fn=None, goal_values=(0.0, 0.0, 0.0, 0.0), weight_values=(1.0, 1.0, 0.1, 0.1),
     ctrl_penalty=1e-3, bounds_in_dist_values=(-4.0, 4.0), bounds_ood_values=(-2.0, 2.0),
     sampler=sample_reacher_states, goal_conditioned=True, feedback_law=reacher_mujoco_feedback,
-    expert_tol=1e-3, expert_max_iter=500, mpc_horizon=40, success_cost=0.02,
+    expert_tol=1e-3, expert_max_iter=500, success_cost=0.02,
+    mpc_horizon=None,  # no long-horizon MPC reference through the engine (too slow)
     engine="mujoco", engine_min_version="3.1.6", extra="mujoco", substeps=SUBSTEPS,
 )
 

@@ -133,7 +133,8 @@ class ControlSystem:
         expert_tol, expert_max_iter: the Box-DDP expert's default stopping tolerance (its
             certificate, see :func:`kcpo_gym.control.box_ddp`) and iteration cap for this env.
         mpc_horizon: the horizon of the long-horizon Box-DDP MPC, one of the leaderboard's
-            closed-loop reference controllers.
+            closed-loop reference controllers (None: not run, e.g. on a physics engine, where
+            one closed-loop step of it takes a minute).
         success_cost: an episode succeeds when the state part of the cost at its final state,
             ½ Σ wᵢ (xᵢ − goalᵢ)², is at most this.
         differentiable: :meth:`dynamics` supports torch autograd (analytic systems); otherwise
@@ -160,7 +161,7 @@ class ControlSystem:
     feedback_law: FeedbackLaw = field(default=None, repr=False)  # type: ignore[assignment]
     expert_tol: float = 1e-3
     expert_max_iter: int = 500
-    mpc_horizon: int = 40
+    mpc_horizon: int | None = 40
     success_cost: float = 0.05
 
     differentiable = True

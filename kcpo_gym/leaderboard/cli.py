@@ -57,7 +57,8 @@ def _cmd_references(args: argparse.Namespace) -> int:
         if env_id in twins:
             targets.append((dataset_id, twins[env_id]))
     if args.publish:
-        path = publish_references(targets, args.publish, progress=not args.no_progress)
+        path = publish_references(targets, args.publish, progress=not args.no_progress,
+                                  force=args.force)
         print(f"wrote {path}")
         return 0
     for dataset_id, env_id in targets:
@@ -112,5 +113,6 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--envs", nargs="+", default=None, metavar="ENV")
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--publish", metavar="DIR", default=None)
+    p.add_argument("--force", action="store_true", help="recompute entries already published")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_references)

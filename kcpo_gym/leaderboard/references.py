@@ -8,7 +8,8 @@ steps, replanning every step):
 * ``random``: uniform random actions in the box (:class:`~kcpo_gym.policies.RandomPolicy`,
   seed 0) — the 0 mark, ``J_random``;
 * ``expert``: the dataset's Box-DDP expert, same T, receding horizon — ``J_expert``;
-* ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env);
+* ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env; not
+  run where it is None, as on the physics engines);
 * ``controller``: the env's feedback controller.
 
 ``J_ref`` is the lowest mean cost among ``expert``, ``mpc`` and ``controller`` (``ref`` names
@@ -86,7 +87,8 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
     out: dict[str, Any] = {"dataset_id": ds.dataset_id, "env_id": env_id, "horizon": horizon,
                            "mpc_horizon": system(env_id).mpc_horizon,
                            "episodes": ds.counts["test"], "boxes": {}}
-    jobs = [(box, name) for box in BOXES for name in REFERENCE_POLICIES]
+    names = [n for n in REFERENCE_POLICIES if n != "mpc" or system(env_id).mpc_horizon]
+    jobs = [(box, name) for box in BOXES for name in names]
     for box in BOXES:
         out["boxes"][box] = {"J": {}, "success": {}}
     with warnings.catch_warnings():  # a few unconverged MPC steps are fine for a reference
@@ -105,7 +107,8 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
         J = entry["J"]
         entry["J_random"] = J["random"]
         entry["J_expert"] = J["expert"]
-        entry["ref"] = min(("expert", "mpc", "controller"), key=lambda k: J[k])
+        entry["ref"] = min((k for k in ("expert", "mpc", "controller") if k in J),
+                           key=lambda k: J[k])
         entry["J_ref"] = J[entry["ref"]]
     return out
 
@@ -166,19 +169,27 @@ def references(dataset_id: str, env_id: str | None = None, progress: bool = Fals
 
 
 def publish_references(targets: list[tuple[str, str | None]], directory: str | Path,
-                       progress: bool = True) -> Path:
+                       progress: bool = True, force: bool = False) -> Path:
     """Compute the references of each ``(dataset_id, env_id or None)`` and add them to
     ``<directory>/references.json`` (maintainers: ``directory`` = the repository's
-    ``datasets/``)."""
+    ``datasets/``), one entry at a time (an interrupted run keeps what it finished; without
+    ``force`` entries already there are kept). Several processes may publish into one file."""
     from kcpo_gym.envs import system
 
     path = Path(directory) / "references.json"
-    with file_lock(path):
-        data = _read(path) if path.is_file() else {}
-        for dataset_id, env_id in targets:
-            env_id = None if env_id is None else system(env_id).env_id
-            data[reference_key(dataset_id, env_id)] = compute_references(
-                dataset_id, env_id, progress=progress)
-        write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
-                          "references": dict(sorted(data.items()))})
+
+    def stored() -> dict[str, Any]:
+        return _read(path) if path.is_file() else {}
+
+    for dataset_id, env_id in targets:
+        env_id = None if env_id is None else system(env_id).env_id
+        key = reference_key(dataset_id, env_id)
+        if key in stored() and not force:
+            continue
+        value = compute_references(dataset_id, env_id, progress=progress)
+        with file_lock(path):
+            data = stored()
+            data[key] = value
+            write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
+                              "references": dict(sorted(data.items()))})
     return path
