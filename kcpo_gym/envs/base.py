@@ -22,7 +22,7 @@ import math
 import os
 from abc import abstractmethod
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -68,6 +68,53 @@ def float32_slack(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return 4 * float(np.finfo(np.float32).eps) * scale
 
 
+class EnvConfig(NamedTuple):
+    """The validated construction arguments shared by the single and the vector env."""
+
+    lo: np.ndarray  #: [m] the action space's lower bound (float64)
+    hi: np.ndarray  #: [m] its upper bound
+    sampler: BoundsSampler | None  #: per-episode box sampler, or None
+    constraint_mode: str
+    dtype: np.dtype  #: observation dtype
+    flatten: bool
+    dict_space: spaces.Dict  #: the single observation as a Dict space
+    space: spaces.Space  #: the single observation space (flattened when ``flatten``)
+
+
+def env_config(system: ControlSystem, u_bounds: Any, u_bounds_sampler: Any, constraint_mode: str,
+               flatten: bool, obs_dtype: str) -> EnvConfig:
+    """Validate the env kwargs of ``system`` (``ValueError`` naming the env and the argument)
+    and build the observation spaces."""
+    where = system.env_id
+    m, n = system.n_ctrl, system.n_state
+    lo, hi = system.bounds_in_dist if u_bounds is None else \
+        system.check_box(*split_pair(u_bounds, "u_bounds", where))
+    if constraint_mode not in CONSTRAINT_MODES:
+        raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
+                         f"got {constraint_mode!r}")
+    if obs_dtype not in ("float32", "float64"):
+        raise ValueError(f"{where}: obs_dtype must be 'float32' or 'float64', got {obs_dtype!r}")
+    if isinstance(u_bounds_sampler, dict):
+        sampler: BoundsSampler | None = range_spec_sampler(u_bounds_sampler, m, where)
+    elif u_bounds_sampler is None or callable(u_bounds_sampler):
+        sampler = u_bounds_sampler
+    else:
+        raise ValueError(f"{where}: u_bounds_sampler must be a callable or a range spec dict, "
+                         f"got {u_bounds_sampler!r}")
+    dtype = np.dtype(obs_dtype)
+    box_lo, box_hi = lo.astype(dtype), hi.astype(dtype)
+    obs = {
+        "state": spaces.Box(-np.inf, np.inf, (n,), dtype=dtype),
+        "u_lower": spaces.Box(box_lo, box_hi, dtype=dtype),
+        "u_upper": spaces.Box(box_lo, box_hi, dtype=dtype),
+    }
+    if system.goal_conditioned:
+        obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=dtype)
+    dict_space = spaces.Dict(obs)
+    space = spaces.flatten_space(dict_space) if flatten else dict_space
+    return EnvConfig(lo, hi, sampler, constraint_mode, dtype, bool(flatten), dict_space, space)
+
+
 class BoxConstrainedEnv(gym.Env):
     """Base of every kcpo-gym env: subclasses set ``system`` and implement ``_draw``."""
 
@@ -79,54 +126,31 @@ class BoxConstrainedEnv(gym.Env):
                  constraint_mode: str = "clip", flatten: bool = False,
                  render_mode: str | None = None, obs_dtype: str = "float32"):
         system = self.system
-        where = system.env_id
-        m, n = system.n_ctrl, system.n_state
-        self._where = where
-        lo, hi = system.bounds_in_dist if u_bounds is None else \
-            system.check_box(*split_pair(u_bounds, "u_bounds", where))
-        if constraint_mode not in CONSTRAINT_MODES:
-            raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
-                             f"got {constraint_mode!r}")
+        self._where = system.env_id
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"{where}: render_mode must be one of "
+            raise ValueError(f"{self._where}: render_mode must be one of "
                              f"{self.metadata['render_modes']} or None, got {render_mode!r}")
-        if obs_dtype not in ("float32", "float64"):
-            raise ValueError(f"{where}: obs_dtype must be 'float32' or 'float64', "
-                             f"got {obs_dtype!r}")
-        if isinstance(u_bounds_sampler, dict):
-            self._bounds_sampler: BoundsSampler | None = range_spec_sampler(
-                u_bounds_sampler, m, where)
-        elif u_bounds_sampler is None or callable(u_bounds_sampler):
-            self._bounds_sampler = u_bounds_sampler
-        else:
-            raise ValueError(f"{where}: u_bounds_sampler must be a callable or a range spec "
-                             f"dict, got {u_bounds_sampler!r}")
+        config = env_config(system, u_bounds, u_bounds_sampler, constraint_mode, flatten,
+                            obs_dtype)
+        lo, hi, m = config.lo, config.hi, system.n_ctrl
+        self._bounds_sampler = config.sampler
         self.constraint_mode = constraint_mode
         self.render_mode = render_mode
-        self.flatten = bool(flatten)
-        self._dtype = np.dtype(obs_dtype)
+        self.flatten = config.flatten
+        self._dtype = config.dtype
         self._space_lo, self._space_hi = lo, hi
         self.action_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32),
                                        dtype=np.float32)
-        box_lo, box_hi = lo.astype(self._dtype), hi.astype(self._dtype)
-        obs = {
-            "state": spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype),
-            "u_lower": spaces.Box(box_lo, box_hi, dtype=self._dtype),
-            "u_upper": spaces.Box(box_lo, box_hi, dtype=self._dtype),
-        }
-        if system.goal_conditioned:
-            obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype)
-        self.dict_observation_space = spaces.Dict(obs)
-        self.observation_space = (spaces.flatten_space(self.dict_observation_space)
-                                  if self.flatten else self.dict_observation_space)
+        self.dict_observation_space = config.dict_space
+        self.observation_space = config.space
         # Per-episode state, as Python floats: step() works on tuples (see envs.system).
         self._x: tuple[float, ...] = tuple(system.goal_values)
         self._goal: tuple[float, ...] = tuple(system.goal_values)
         self._lo: tuple[float, ...] = tuple(lo.tolist())
         self._hi: tuple[float, ...] = tuple(hi.tolist())
         self._slack = tuple(float32_slack(lo, hi).tolist())
-        self._lo_obs = box_lo
-        self._hi_obs = box_hi
+        self._lo_obs = lo.astype(self._dtype)
+        self._hi_obs = hi.astype(self._dtype)
         self._violating_steps = 0
         self._elapsed = 0
         self._last_u: tuple[float, ...] = (0.0,) * m

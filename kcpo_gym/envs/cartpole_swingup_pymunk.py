@@ -334,6 +334,8 @@ class CartpoleSwingUpPymunkEnv(CartpoleSwingUpEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+    An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.05 at its end (the pole
+    within about 0.3 rad of upright, the cart near the centre).
 
     ## Bounds
     In-distribution (−10, 10), out-of-distribution (−5, 5), as the analytic twin.

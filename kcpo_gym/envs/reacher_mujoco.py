@@ -201,6 +201,8 @@ class ReacherMujocoEnv(ReacherEnv):
 
     ## Episode End
     Truncation after 100 steps; termination only on a non-finite state (``info["diverged"]``).
+    An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.02 at its end (both joints
+    within about 0.14 rad of the goal, slow).
 
     ## Bounds
     In-distribution (−4, 4) N·m, out-of-distribution (−2, 2) N·m, per joint: the Box-DDP expert

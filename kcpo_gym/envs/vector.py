@@ -29,7 +29,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kcpo_gym.core.validation import check_finite, check_int, split_pair
-from kcpo_gym.envs.base import CONSTRAINT_MODES, BoundsSampler, float32_slack, range_spec_sampler
+from kcpo_gym.envs.base import BoundsSampler, env_config, float32_slack
 from kcpo_gym.envs.system import NUMPY_MATH, ControlSystem, quadratic_stage_cost
 
 __all__ = ["BoxConstrainedVectorEnv"]
@@ -55,52 +55,28 @@ class BoxConstrainedVectorEnv(VectorEnv):
                  obs_dtype: str = "float32", max_episode_steps: int | None = None,
                  render_mode: str | None = None):
         system = self.system
-        where = system.env_id
-        self._where = where
+        self._where = system.env_id
         B = check_int("num_envs", num_envs, minimum=1)
-        m, n = system.n_ctrl, system.n_state
-        lo, hi = system.bounds_in_dist if u_bounds is None else \
-            system.check_box(*split_pair(u_bounds, "u_bounds", where))
-        if constraint_mode not in CONSTRAINT_MODES:
-            raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
-                             f"got {constraint_mode!r}")
-        if obs_dtype not in ("float32", "float64"):
-            raise ValueError(f"{where}: obs_dtype must be 'float32' or 'float64', "
-                             f"got {obs_dtype!r}")
         if render_mode is not None:
-            raise ValueError(f"{where}: the native vector env does not render "
+            raise ValueError(f"{self._where}: the native vector env does not render "
                              f"(render_mode must be None, got {render_mode!r})")
-        if isinstance(u_bounds_sampler, dict):
-            self._bounds_sampler: BoundsSampler | None = range_spec_sampler(
-                u_bounds_sampler, m, where)
-            self._spec_sampler = True
-        elif u_bounds_sampler is None or callable(u_bounds_sampler):
-            self._bounds_sampler = u_bounds_sampler
-            self._spec_sampler = False
-        else:
-            raise ValueError(f"{where}: u_bounds_sampler must be a callable or a range spec "
-                             f"dict, got {u_bounds_sampler!r}")
+        config = env_config(system, u_bounds, u_bounds_sampler, constraint_mode, flatten,
+                            obs_dtype)
+        lo, hi = config.lo, config.hi
+        self._bounds_sampler = config.sampler
+        self._spec_sampler = isinstance(u_bounds_sampler, dict)
         self.max_episode_steps = system.max_episode_steps if max_episode_steps is None else \
             check_int("max_episode_steps", max_episode_steps, minimum=1)
         self.num_envs = B
         self.constraint_mode = constraint_mode
         self.render_mode = None
-        self.flatten = bool(flatten)
-        self._dtype = np.dtype(obs_dtype)
+        self.flatten = config.flatten
+        self._dtype = config.dtype
         self._space_lo, self._space_hi = lo, hi
         self.single_action_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32),
                                               dtype=np.float32)
-        box_lo, box_hi = lo.astype(self._dtype), hi.astype(self._dtype)
-        obs = {
-            "state": spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype),
-            "u_lower": spaces.Box(box_lo, box_hi, dtype=self._dtype),
-            "u_upper": spaces.Box(box_lo, box_hi, dtype=self._dtype),
-        }
-        if system.goal_conditioned:
-            obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=self._dtype)
-        self.single_dict_observation_space = spaces.Dict(obs)
-        self.single_observation_space = (spaces.flatten_space(self.single_dict_observation_space)
-                                         if self.flatten else self.single_dict_observation_space)
+        self.single_dict_observation_space = config.dict_space
+        self.single_observation_space = config.space
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, B)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, B)
         self._x = np.tile(np.asarray(system.goal_values, np.float64), (B, 1))

@@ -143,6 +143,20 @@ class BasePolicy(ABC):
         [B, n]`` or None (float64 numpy) -> ``u [B, m]`` (clipped into the box by
         :meth:`act`)."""
 
+    def check_env(self, env_id: str) -> str:
+        """The canonical id of ``env_id`` if this policy can act in it (the same state and
+        control dimensions: its own env or a twin); ``ValueError`` otherwise."""
+        from kcpo_gym.envs import canonical_env_id, system
+
+        target = canonical_env_id(env_id)
+        mine, theirs = system(target), self.system
+        if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
+                (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
+            raise ValueError(f"a policy for {self.env_id} (n={theirs.n_state}, "
+                             f"m={theirs.n_ctrl}) cannot act in {target} (n={mine.n_state}, "
+                             f"m={mine.n_ctrl}): the state/control dimensions differ")
+        return target
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, env_id={self.env_id!r})"
 

@@ -79,19 +79,13 @@ def evaluate(checkpoint: str | os.PathLike[str], env_id: str | None = None,
     (default the policy's env; any env with the same state and control dimensions)."""
     from kcpo_gym.data import load
     from kcpo_gym.data.schema import format_dataset_id
-    from kcpo_gym.envs import canonical_env_id, system
     from kcpo_gym.leaderboard.metrics import closed_loop_metrics, imitation_metrics
     from kcpo_gym.policies.checkpoint import load as load_policy
 
     policy = load_policy(checkpoint)
-    target = policy.env_id if env_id is None else canonical_env_id(env_id)
-    mine, theirs = system(target), policy.system
-    if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
-            (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
-        raise UserError(f"--env {target}: its state/control dimensions (n={mine.n_state}, "
-                        f"m={mine.n_ctrl}) differ from the policy's {policy.env_id} "
-                        f"(n={theirs.n_state}, m={theirs.n_ctrl})")
-    dataset_id = policy.dataset_id or format_dataset_id(theirs.short_name, policy.horizon)
+    target = policy.env_id if env_id is None else policy.check_env(env_id)
+    dataset_id = policy.dataset_id or format_dataset_id(policy.system.short_name,
+                                                        policy.horizon)
     dataset = load(dataset_id)
     result = {"checkpoint": str(checkpoint), "policy": policy.name, "trained_env_id":
               policy.env_id, "env_id": target, "horizon": policy.horizon,

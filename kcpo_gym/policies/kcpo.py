@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import torch
 from torch import Tensor
 
 from kcpo_gym.control import box_lq
 from kcpo_gym.policies.base import Policy
-from kcpo_gym.policies.networks import KoopmanModel
+from kcpo_gym.policies.networks import AutoencoderLoss, KoopmanModel
 
 __all__ = ["KCPOPolicy", "LATENT_DIMS", "PlanDiagnostics"]
 
@@ -27,7 +26,7 @@ class PlanDiagnostics(NamedTuple):
     active: Tensor  #: [B, T, m] bool, controls on a bound
 
 
-class KCPOPolicy(Policy):
+class KCPOPolicy(AutoencoderLoss, Policy):
     """KCPO: a Koopman autoencoder whose latent linear-quadratic problem is solved exactly,
     inside the box, by the differentiable box-LQ layer.
 
@@ -98,10 +97,3 @@ class KCPOPolicy(Policy):
                                                 sol.active)
         return sol.u
 
-    def loss(self, batch):
-        goal = batch.get("goal")
-        u = self.plan(batch["x_init"], batch["u_lower"], batch["u_upper"], goal)
-        imitation = torch.mean((u - batch["u"].to(u.dtype)) ** 2)
-        states = self.network_input(batch["x"].to(self.dtype),
-                                    None if goal is None else goal.to(self.dtype))
-        return imitation + self.model.reconstruction_loss(states)

@@ -114,3 +114,16 @@ class KoopmanModel(nn.Module):
         """``MSE(dec(enc(f)), f)`` over features ``[..., input_dim]`` (e.g. an expert plan's
         states ``[N, T+1, input_dim]``)."""
         return torch.mean((self.decoder(self.encoder(features)) - features) ** 2)
+
+
+class AutoencoderLoss:
+    """Mixin for the policies built on :class:`KoopmanModel` (``self.model``): the training loss
+    is the imitation MSE of the plan (:meth:`kcpo_gym.policies.Policy.loss`) plus the
+    autoencoder's reconstruction MSE over the expert plan's states ``x [B, T+1, n]`` (with the
+    goal, for a goal-conditioned env)."""
+
+    def loss(self, batch):
+        goal = batch.get("goal")
+        states = self.network_input(batch["x"].to(self.dtype),
+                                    None if goal is None else goal.to(self.dtype))
+        return super().loss(batch) + self.model.reconstruction_loss(states)

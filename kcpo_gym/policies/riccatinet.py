@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.policies.base import Policy, squash_into_box
-from kcpo_gym.policies.networks import KoopmanModel
+from kcpo_gym.policies.networks import AutoencoderLoss, KoopmanModel
 
 __all__ = ["RiccatiNetPolicy", "finite_horizon_lqr"]
 
@@ -55,7 +55,7 @@ def finite_horizon_lqr(z0: Tensor, A: Tensor, B: Tensor, C: Tensor, c: Tensor, h
     return torch.stack(us, 1)
 
 
-class RiccatiNetPolicy(Policy):
+class RiccatiNetPolicy(AutoencoderLoss, Policy):
     """RiccatiNet: the same Koopman autoencoder and auxiliary nets as KCPO, but the latent
     problem is solved without the box by a differentiable finite-horizon Riccati recursion, and
     the result is squashed into the box by ``tanh`` (after Yin et al.'s Koopman LQR policy).
@@ -107,10 +107,3 @@ class RiccatiNetPolicy(Policy):
         v = finite_horizon_lqr(p.z0, p.A, p.B, p.C, p.c, self.horizon, *final)
         return squash_into_box(v, u_lower, u_upper)
 
-    def loss(self, batch):
-        goal = batch.get("goal")
-        u = self.plan(batch["x_init"], batch["u_lower"], batch["u_upper"], goal)
-        imitation = torch.mean((u - batch["u"].to(u.dtype)) ** 2)
-        states = self.network_input(batch["x"].to(self.dtype),
-                                    None if goal is None else goal.to(self.dtype))
-        return imitation + self.model.reconstruction_loss(states)

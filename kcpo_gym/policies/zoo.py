@@ -360,12 +360,10 @@ def resolve(spec: str, env_id: str, seed: int = 0) -> BasePolicy:
         return load_pretrained(e.policy, e.env_id, e.horizon)
     if Path(spec).is_file():
         policy = load(spec)
-        mine, theirs = system(env_id), policy.system
-        if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
-                (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
-            raise ValueError(f"{spec}: a policy for {policy.env_id} (n={theirs.n_state}, "
-                             f"m={theirs.n_ctrl}) cannot act in {env_id} (n={mine.n_state}, "
-                             f"m={mine.n_ctrl})")
+        try:
+            policy.check_env(env_id)
+        except ValueError as exc:
+            raise ValueError(f"{spec}: {exc}") from None
         return policy
     raise ValueError(f"policy {spec!r}: expected controller, random, expert, a zoo name "
                      f"({', '.join(list_policies())}), a zoo id or a checkpoint file")
