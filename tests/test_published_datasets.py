@@ -9,11 +9,14 @@ import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
 from kcpo_gym.envs import env_ids, system
 from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
+from kcpo_gym.experts.ood_curve import ood_curve_boxes, ood_curve_dataset_id
 
 IDS = default_dataset_ids()
 #: Published beside the default ids: the physics-engine variants' T=10 datasets (tested in
 #: tests/test_envs_engines.py).
 ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differentiable]
+#: The leaderboard's OOD-curve sweeps (kcpo_gym.experts.ood_curve) of the analytic envs.
+CURVE_IDS = [ood_curve_dataset_id(e, 10) for e in env_ids() if system(e).differentiable]
 
 
 @pytest.fixture(autouse=True)
@@ -23,7 +26,28 @@ def offline(monkeypatch, tmp_path):
 
 
 def test_manifest_lists_all_default_ids():
-    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS)
+    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS)
+
+
+@pytest.mark.parametrize("dataset_id", CURVE_IDS)
+def test_shipped_ood_curve_dataset(dataset_id):
+    """The test states of the default dataset, planned by the expert under each swept box."""
+    curve = kd.load(dataset_id)
+    assert curve.source == "shipped" and curve.splits == ("test",)
+    base = kd.load(dataset_id.replace("/oodcurve-", "/boxddp-"))["test"]
+    s = curve["test"]
+    boxes = ood_curve_boxes(curve.env_id)
+    N = base.n_samples
+    assert s.n_samples == N * len(boxes) and s["converged"].all()
+    for k, box in enumerate(boxes):
+        rows = slice(k * N, (k + 1) * N)
+        np.testing.assert_array_equal(s["x_init"][rows], base["x_init"])
+        assert (s["u_lower"][rows] == box["lower"]).all()
+        assert (s["u_upper"][rows] == box["upper"]).all()
+        u = s["u"][rows]
+        assert (u >= s["u_lower"][rows][:, None]).all() and (u <= s["u_upper"][rows][:, None]).all()
+    # the in-dist box's labels are the default dataset's test labels (same expert, same states)
+    np.testing.assert_allclose(s["u"][:N], base["u"], atol=1e-12)
 
 
 @pytest.mark.parametrize("dataset_id", IDS)
