@@ -52,7 +52,7 @@ from torch import Tensor
 
 from kcpo_gym.control import _inputs as inputs
 from kcpo_gym.control.boxqp import small_box_qp
-from kcpo_gym.core.validation import check_finite
+from kcpo_gym.core.validation import check_box, check_finite
 
 __all__ = ["box_ddp", "BoxDDPResult"]
 
@@ -403,11 +403,7 @@ def box_ddp(
     f64 = torch.float64
     lo64 = lo.to(f64).expand(N, T, m).contiguous()
     hi64 = hi.to(f64).expand(N, T, m).contiguous()
-    if not bool((lo64 < hi64).all()):
-        bad = torch.nonzero(~(lo64 < hi64))[0].tolist()
-        raise ValueError(
-            f"u_lower must be < u_upper elementwise; violated at {bad} (batch, time, ctrl)"
-        )
+    check_box(lo64, hi64, m, shape=(N, T), name="u_lower, u_upper")
     from kcpo_gym.control.lq import prepare_cost
 
     with torch.no_grad():

@@ -83,8 +83,7 @@ def parse_observation(system: ControlSystem, obs: Any) -> Observation:
         if a.ndim != 2 or a.shape != (B, w):
             raise ValueError(f"obs[{name!r}] must have shape [{w}] or [B, {w}] (B={B}), "
                              f"got {list(a.shape)}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"obs[{name!r}] must be finite")
+        check_finite(f"obs[{name!r}]", a)
     goal = arrays[3] if goal_conditioned else None
     return Observation(arrays[0], arrays[1], arrays[2], goal, single)
 
