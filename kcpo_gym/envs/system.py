@@ -73,8 +73,11 @@ def _numpy_unstack(x: np.ndarray, axis: int = -1) -> tuple[np.ndarray, ...]:
 def _numpy_stack(xs: Sequence[np.ndarray], axis: int = -1) -> np.ndarray:
     if axis not in (-1, np.ndim(xs[0])):
         return np.stack(xs, axis=axis)
-    out = np.empty(np.broadcast_shapes(*(np.shape(v) for v in xs)) + (len(xs),),
-                   dtype=np.result_type(*xs))
+    shape = np.broadcast_shapes(*(np.shape(v) for v in xs))
+    # Component-major memory (a Fortran-order [B, n]): each component is one contiguous row,
+    # so the next step's unstack reads, and this fill writes, contiguous memory.
+    out = np.empty((len(xs),) + shape, dtype=np.result_type(*xs)).T if len(shape) == 1 else \
+        np.empty(shape + (len(xs),), dtype=np.result_type(*xs))
     for i, v in enumerate(xs):
         out[..., i] = v
     return out
@@ -101,14 +104,16 @@ def quadratic_stage_cost(xp: Any, x: Any, u: Any, goal: Any, weights: Sequence[f
                          ctrl_penalty: float) -> Any:
     """c(x, u) = ½ Σᵢ wᵢ (xᵢ − goalᵢ)² + ½ ρ ‖u‖², for any namespace of :mod:`system`.
 
-    x: [..., n], u: [..., m], goal: [..., n] (broadcast against x) -> [...].
+    x: [..., n], u: [..., m], goal: [..., n] (broadcast against x) or a sequence of n numbers
+    -> [...]. Terms that are exact no-ops (a zero goal component, a unit weight) are skipped.
     """
-    xs, gs, us = xp.unstack(x, axis=-1), xp.unstack(goal, axis=-1), xp.unstack(u, axis=-1)
+    xs, us = xp.unstack(x, axis=-1), xp.unstack(u, axis=-1)
+    gs = goal if isinstance(goal, (tuple, list)) else xp.unstack(goal, axis=-1)
     state_part = 0.0
     for xi, gi, wi in zip(xs, gs, weights):
         if wi:
-            d = xi - gi
-            state_part = state_part + wi * (d * d)
+            d = xi if isinstance(gi, float) and gi == 0.0 else xi - gi
+            state_part = state_part + (d * d if wi == 1.0 else wi * (d * d))
     ctrl_part = 0.0
     for ui in us:
         ctrl_part = ctrl_part + ui * ui

@@ -216,7 +216,8 @@ class BoxConstrainedVectorEnv(VectorEnv):
         clipped = np.clip(a, lo, hi)
         excess = np.abs(a - clipped)
         outside = excess > self._slack  # within the slack: float32 round-off, snapped onto it
-        if outside.any():
+        any_outside = bool(outside.any())
+        if any_outside:
             violation = np.where(outside, excess, 0.0).max(axis=1)
             violation[resetting] = 0.0
         else:  # the common case: every action inside its box
@@ -229,11 +230,13 @@ class BoxConstrainedVectorEnv(VectorEnv):
                              f"{violation[i]:.6g}")
         u = clipped if self.constraint_mode == "clip" else np.where(outside, a, clipped)
         x = self._x
-        cost = quadratic_stage_cost(NUMPY_MATH, x, u, self._goal, system.weight_values,
+        goal = self._goal if system.goal_conditioned else system.goal_values
+        cost = quadratic_stage_cost(NUMPY_MATH, x, u, goal, system.weight_values,
                                     system.ctrl_penalty)
         with np.errstate(over="ignore", invalid="ignore"):
             x_next = system.dynamics(x, u)
-        self._violating += violating
+        if any_outside:
+            self._violating += violating
         self._elapsed += 1
         finite = np.isfinite(x_next)
         terminated = np.zeros(B, np.bool_) if finite.all() else ~finite.all(axis=1)
