@@ -165,11 +165,12 @@ def test_kcpo_plan_is_the_box_lq_optimum_and_reports_diagnostics():
     x, _ = states("cartpole-swingup", 4)
     lo, hi = torch.full((4, 1), -0.3), torch.full((4, 1), 0.2)
     u = p.plan(x, lo, hi)
-    q = p.model.problem(x.float())
+    q = p.model.problem(x.float(), cost_dtype=torch.float64)  # C = L Lᵀ + floor in float64
     z = p.model.latent_dim
+    assert q.C.dtype == torch.float64 and q.A.dtype == torch.float32
     ref = box_lq(q.z0, q.A, q.B, q.C, q.c, lo, hi, C_final=q.C[:, :z, :z], c_final=q.c[:, :z],
                  horizon=10).u
-    assert torch.equal(u, ref)
+    assert u.dtype == torch.float32 and torch.equal(u, ref.float())
     d = p.last_diagnostics
     assert d.converged.all() and d.active.shape == (4, 10, 1)
 

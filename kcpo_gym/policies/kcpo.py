@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import torch
 from torch import Tensor
 
 from kcpo_gym.control import box_lq
@@ -89,11 +90,16 @@ class KCPOPolicy(AutoencoderLoss, Policy):
 
     def _plan(self, x_init, u_lower, u_upper, goal):
         features = self.network_input(x_init, goal)
-        p = self.model.problem(features)
+        # C = L Lᵀ + floor in float64: a float32 product is positive semidefinite only to its
+        # round-off (~1e-7 |C|), which the condensed Hessian amplifies by |A^t B|² until it is
+        # no longer positive definite (seen on barely trained networks).
+        p = self.model.problem(features, cost_dtype=torch.float64)
         z = self.model.latent_dim
         final = {"C_final": p.C[:, :z, :z], "c_final": p.c[:, :z]} if self.terminal_cost else {}
         sol = box_lq(p.z0, p.A, p.B, p.C, p.c, u_lower, u_upper, horizon=self.horizon, **final)
         self.last_diagnostics = PlanDiagnostics(sol.converged, sol.kkt_residual.detach(),
                                                 sol.active)
-        return sol.u
+        # (C is float64, so the layer answers in float64; rounding to the networks' dtype
+        # stays inside the box, whose bounds are values of that dtype)
+        return sol.u.to(self.dtype)
 

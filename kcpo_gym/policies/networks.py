@@ -45,7 +45,8 @@ class KoopmanModel(nn.Module):
       ``(a_k, b_k)`` per 2x2 block of ``A = blockdiag(exp(a_k dt) [[cos b_k dt, −sin b_k dt],
       [sin b_k dt, cos b_k dt]])``; ``B`` (``z·m``); the diagonal and the strictly lower part of
       a lower-triangular ``L`` with ``C = L Lᵀ + cost_floor·I`` on the control block (positive
-      semidefinite, control block positive definite); and ``c`` (``z + m``).
+      semidefinite, control block positive definite, to the round-off of the dtype it is formed
+      in); and ``c`` (``z + m``).
 
     Args:
         input_dim: width of the network input (state, or state and goal).
@@ -89,9 +90,11 @@ class KoopmanModel(nn.Module):
         floor[z:, z:] = torch.eye(m) * self.cost_floor
         self.register_buffer("_floor", floor, persistent=False)
 
-    def problem(self, features: Tensor, aux_features: Tensor | None = None) -> LatentProblem:
+    def problem(self, features: Tensor, aux_features: Tensor | None = None,
+                cost_dtype: torch.dtype | None = None) -> LatentProblem:
         """The latent LQ problem for initial-state features ``[N, input_dim]`` (the auxiliary
-        nets read ``aux_features [N, aux_input_dim]``, default the same)."""
+        nets read ``aux_features [N, aux_input_dim]``, default the same); ``C`` is formed in
+        ``cost_dtype`` (default the networks' dtype)."""
         aux = features if aux_features is None else aux_features
         N, z, m = features.shape[0], self.latent_dim, self.n_ctrl
         d = z + m
@@ -106,6 +109,7 @@ class KoopmanModel(nn.Module):
         B = self.control_net(aux).view(N, z, m)
         entries = torch.cat([self.cost_diag_net(aux), self.cost_lower_net(aux)], -1)
         L = features.new_zeros(N, d * d).index_copy(1, self._tril_index, entries).view(N, d, d)
+        L = L.to(cost_dtype or L.dtype)
         C = torch.baddbmm(self._floor.to(L.dtype), L, L.transpose(-1, -2))
         c = self.cost_linear_net(aux)
         return LatentProblem(z0, A, B, C, c)
