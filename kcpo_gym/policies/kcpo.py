@@ -54,12 +54,16 @@ class KCPOPolicy(AutoencoderLoss, Policy):
     * ``hidden_dim`` (80): encoder/decoder width; ``aux_hidden_dim`` (170): auxiliary nets'.
     * ``cost_floor`` (1e-4): added to the control block of ``C``.
     * ``terminal_cost`` (True): charge ``x_T`` the state part of the stage cost.
+    * ``max_log_growth`` (0.5): bound κ on the latent blocks' log-growth per step,
+      ``r = exp(κ tanh(a dt / κ))`` (the paper's code: ``exp(a dt)``, unbounded; bounded, a
+      network queried far from its data cannot produce a problem beyond float64).
 
     Goal-conditioned envs (Reacher): every net reads (state, goal) and the autoencoder
     reconstructs both.
 
     ## Version History
-    * v0: initial release (architecture of the paper's code).
+    * v0: initial release (architecture of the paper's code; latent C formed in float64; the
+      block growth bounded by ``max_log_growth``).
 
     Example::
 
@@ -76,15 +80,17 @@ class KCPOPolicy(AutoencoderLoss, Policy):
 
     def __init__(self, env_id: str, horizon: int = 10, latent_dim: int | None = None,
                  hidden_dim: int = 80, aux_hidden_dim: int = 170, cost_floor: float = 1e-4,
-                 terminal_cost: bool = True):
+                 terminal_cost: bool = True, max_log_growth: float = 0.5):
         super().__init__(env_id, horizon)
         z = LATENT_DIMS.get(self.system.short_name, 4) if latent_dim is None else int(latent_dim)
         self.model = KoopmanModel(self.input_dim, self.n_ctrl, z, self.system.dt,
                                   hidden_dim=hidden_dim, aux_hidden_dim=aux_hidden_dim,
-                                  cost_floor=cost_floor)
+                                  cost_floor=cost_floor,
+                                  max_log_growth=max_log_growth)
         self.terminal_cost = bool(terminal_cost)
         self._config = {"latent_dim": z, "hidden_dim": int(hidden_dim),
                         "aux_hidden_dim": int(aux_hidden_dim), "cost_floor": float(cost_floor),
+                        "max_log_growth": float(max_log_growth),
                         "terminal_cost": self.terminal_cost}
         self.last_diagnostics: PlanDiagnostics | None = None
 

@@ -42,8 +42,12 @@ class KoopmanModel(nn.Module):
 
     * encoder ``input_dim -> h -> h -> z`` and decoder ``z -> h -> h -> h -> input_dim`` (GELU);
     * five auxiliary nets ``aux_input_dim -> a -> a -> out`` (GELU) read the initial state:
-      ``(a_k, b_k)`` per 2x2 block of ``A = blockdiag(exp(a_k dt) [[cos b_k dt, −sin b_k dt],
-      [sin b_k dt, cos b_k dt]])``; ``B`` (``z·m``); the diagonal and the strictly lower part of
+      ``(a_k, b_k)`` per 2x2 block of ``A = blockdiag(r_k [[cos b_k dt, −sin b_k dt],
+      [sin b_k dt, cos b_k dt]])`` with ``r_k = exp(κ tanh(a_k dt / κ))`` (``exp(a_k dt)`` for
+      small ``a_k dt``; the growth per step bounded by ``e^κ``, ``κ = max_log_growth``, so that a
+      state far from the data cannot give ``|A^T|`` beyond float64's reach: unbounded, a
+      cart-pole network drifted to ``|λ| = 880`` per step and a condensed Hessian of 1e57);
+      ``B`` (``z·m``); the diagonal and the strictly lower part of
       a lower-triangular ``L`` with ``C = L Lᵀ + cost_floor·I`` on the control block (positive
       semidefinite, control block positive definite, to the round-off of the dtype it is formed
       in); and ``c`` (``z + m``).
@@ -56,16 +60,21 @@ class KoopmanModel(nn.Module):
         hidden_dim: ``h``; aux_hidden_dim: ``a``.
         aux_input_dim: width of what the auxiliary nets read (default ``input_dim``).
         cost_floor: added to the diagonal of the control block of ``C``.
+        max_log_growth: ``κ``, the bound on each block's log-growth per step.
     """
 
     def __init__(self, input_dim: int, n_ctrl: int, latent_dim: int, dt: float,
                  hidden_dim: int = 80, aux_hidden_dim: int = 170,
-                 aux_input_dim: int | None = None, cost_floor: float = 1e-4):
+                 aux_input_dim: int | None = None, cost_floor: float = 1e-4,
+                 max_log_growth: float = 0.5):
         super().__init__()
         if latent_dim < 2 or latent_dim % 2:
             raise ValueError(f"latent_dim must be even and >= 2 (2x2 blocks), got {latent_dim}")
         if not cost_floor > 0:
             raise ValueError(f"cost_floor must be > 0, got {cost_floor}")
+        if not max_log_growth > 0:
+            raise ValueError(f"max_log_growth must be > 0, got {max_log_growth}")
+        self.max_log_growth = float(max_log_growth)
         z, m, h, a = latent_dim, n_ctrl, hidden_dim, aux_hidden_dim
         d = z + m
         aux_in = input_dim if aux_input_dim is None else aux_input_dim
@@ -100,7 +109,8 @@ class KoopmanModel(nn.Module):
         d = z + m
         z0 = self.encoder(features)
         ab = self.dynamics_net(aux).view(N, z // 2, 2)
-        radius = torch.exp(ab[..., 0] * self.dt)
+        kappa = self.max_log_growth
+        radius = torch.exp(kappa * torch.tanh(ab[..., 0] * (self.dt / kappa)))
         angle = ab[..., 1] * self.dt
         cos, sin = radius * torch.cos(angle), radius * torch.sin(angle)
         blocks = torch.stack([cos, -sin, sin, cos], -1).view(N, 2 * z)

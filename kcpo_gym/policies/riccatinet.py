@@ -73,7 +73,7 @@ class RiccatiNetPolicy(AutoencoderLoss, Policy):
     * ``latent_dim``: z (default per env: pendulum 2, cartpole-swingup 8, reacher 4,
       differential-drive 6).
     * ``hidden_dim`` (80), ``aux_hidden_dim`` (170), ``cost_floor`` (1e-4), ``terminal_cost``
-      (True): as :class:`~kcpo_gym.policies.kcpo.KCPOPolicy`.
+      (True), ``max_log_growth`` (0.5): as :class:`~kcpo_gym.policies.kcpo.KCPOPolicy`.
     * ``bounds_input`` (False): the auxiliary nets also read the box ``(u_lower, u_upper)``.
 
     ## Version History
@@ -85,17 +85,20 @@ class RiccatiNetPolicy(AutoencoderLoss, Policy):
 
     def __init__(self, env_id: str, horizon: int = 10, latent_dim: int | None = None,
                  hidden_dim: int = 80, aux_hidden_dim: int = 170, cost_floor: float = 1e-4,
-                 terminal_cost: bool = True, bounds_input: bool = False):
+                 terminal_cost: bool = True, max_log_growth: float = 0.5,
+                 bounds_input: bool = False):
         super().__init__(env_id, horizon)
         z = LATENT_DIMS.get(self.system.short_name, 4) if latent_dim is None else int(latent_dim)
         self.bounds_input = bool(bounds_input)
         aux_in = self.input_dim + (2 * self.n_ctrl if self.bounds_input else 0)
         self.model = KoopmanModel(self.input_dim, self.n_ctrl, z, self.system.dt,
                                   hidden_dim=hidden_dim, aux_hidden_dim=aux_hidden_dim,
-                                  aux_input_dim=aux_in, cost_floor=cost_floor)
+                                  aux_input_dim=aux_in, cost_floor=cost_floor,
+                                  max_log_growth=max_log_growth)
         self.terminal_cost = bool(terminal_cost)
         self._config = {"latent_dim": z, "hidden_dim": int(hidden_dim),
                         "aux_hidden_dim": int(aux_hidden_dim), "cost_floor": float(cost_floor),
+                        "max_log_growth": float(max_log_growth),
                         "terminal_cost": self.terminal_cost, "bounds_input": self.bounds_input}
 
     def _plan(self, x_init, u_lower, u_upper, goal):
