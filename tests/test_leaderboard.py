@@ -1,0 +1,267 @@
+"""The leaderboard: the smoke preset end to end through the CLI, metrics recomputed from the
+checkpoints, batched closed loops equal to env.step, resume after SIGKILL, executor agreement,
+a plug-in scored unchanged, and bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import kcpo_gym  # noqa: F401
+from kcpo_gym import leaderboard, policies
+from kcpo_gym.cli import main
+from kcpo_gym.data import load
+from kcpo_gym.leaderboard.references import references
+from kcpo_gym.leaderboard.report import bootstrap_ci95, summarise
+from kcpo_gym.leaderboard.schema import SCALAR_METRICS, read_run
+
+CLI = [sys.executable, "-m", "kcpo_gym.cli"]
+TIMINGS = ("train_s", "inference_ms")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """`kcpo-gym leaderboard run --preset smoke` (all envs and policies, 1 seed, 2 epochs)."""
+    out = tmp_path_factory.mktemp("smoke")
+    r = subprocess.run([*CLI, "leaderboard", "run", "--preset", "smoke", "--out", str(out),
+                        "--workers", "2", "--no-progress"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r.stdout
+
+
+def test_smoke_preset_writes_every_output(smoke):
+    out, stdout = smoke
+    board = json.loads((out / "leaderboard.json").read_text())
+    assert board["format"] == "kcpo-gym-leaderboard" and board["format_version"] == 1
+    envs = {r["env_id"] for r in board["rows"]}
+    assert envs == {"KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+                    "KCPO/DifferentialDrive-v0"}
+    assert {r["policy"] for r in board["rows"]} >= {"kcpo", "rnn", "reflexnet", "riccatinet"}
+    for row in board["rows"]:
+        assert row["n_seeds"] == 1
+        m = row["metrics"]
+        assert m["max_violation"]["mean"] == 0.0  # every plan inside its box, every box
+        for key in ("mse_test", "mse_test_ood", "closed_loop_cost_test", "success_ood",
+                    "inference_ms", "train_s"):
+            assert set(m[key]) == {"mean", "std", "median", "ci95", "n"}
+        assert len(row["ood_curve"]) == 8
+    cartpole = [r for r in board["rows"] if r["env_id"] == "KCPO/CartpoleSwingUp-v0"]
+    assert all("mismatch_closed_loop_cost_test" in r["metrics"] for r in cartpole)
+    assert len(list((out / "runs").glob("*.json"))) == len(board["rows"])
+    assert len(list((out / "checkpoints").glob("*.safetensors"))) == len(board["rows"])
+    csv_lines = (out / "leaderboard.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + len(board["rows"]) and "mse_test_mean" in csv_lines[0]
+    md = (out / "leaderboard.md").read_text()
+    assert md.strip() in stdout and "paper mse_test" in md and "**" in md
+    figures = {p.name for p in (out / "figures").glob("*.png")}
+    for short in ("pendulum", "cartpole-swingup", "reacher", "differential-drive"):
+        assert {f"{short}_mse.png", f"{short}_learning.png", f"{short}_ood_curve.png"} <= figures
+    assert "closed_loop_scores.png" in figures
+    assert not list(out.rglob(".*.tmp*"))
+    # show prints the same table
+    r = subprocess.run([*CLI, "leaderboard", "show", str(out)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == md.strip()
+
+
+@pytest.mark.parametrize("name", ["pendulum__reflexnet__T10__seed0",
+                                  "reacher__riccatinet__T10__seed0"])
+def test_metrics_recomputed_from_the_checkpoint(smoke, name):
+    """Anyone can recompute a run's numbers from its checkpoint: the imitation MSE by hand, the
+    closed-loop cost by stepping single Gymnasium envs, the score from the references."""
+    out, _ = smoke
+    run = read_run(out / "runs" / f"{name}.json")
+    assert run is not None
+    policy = policies.load(out / run["checkpoint"])
+    ds = load(run["dataset_id"])
+    for split, key in (("test", "mse_test"), ("test_ood", "mse_test_ood")):
+        s = ds[split]
+        goal = torch.from_numpy(np.array(s["goal"])) if "goal" in s else None
+        with torch.no_grad():
+            u = policy.plan(torch.from_numpy(np.array(s["x_init"])), s["u_lower"], s["u_upper"],
+                            goal).double().numpy()
+        assert run["metrics"][key] == pytest.approx(np.mean((u - s["u"]) ** 2), rel=1e-12)
+    s = ds["test_ood"]
+    costs = []
+    for i in range(s["x_init"].shape[0]):
+        env = gym.make(run["env_id"])
+        options = {"state": s["x_init"][i], "u_bounds": (s["u_lower"][i], s["u_upper"][i])}
+        if "goal" in s:
+            options["goal"] = s["goal"][i]
+        obs, _ = env.reset(options=options)
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, info = env.step(policy.act(obs))
+            assert info["constraint_violation"] == 0.0
+            total -= r
+            done = terminated or truncated
+        costs.append(total)
+    # single envs and the batched closed loop agree to float32 round-off of the networks
+    # (a batch of 1 and of 100 round a matmul differently)
+    J = run["metrics"]["closed_loop_cost_ood"]
+    assert J == pytest.approx(float(np.mean(costs)), rel=1e-8)
+    ref = references(run["dataset_id"])["boxes"]["test_ood"]
+    score = 100 * (ref["J_random"] - J) / (ref["J_random"] - ref["J_ref"])
+    assert run["metrics"]["closed_loop_score_ood"] == pytest.approx(score, rel=1e-12)
+    assert run["metrics"]["closed_loop_vs_expert_ood"] == pytest.approx(J / ref["J_expert"],
+                                                                        rel=1e-12)
+
+
+def test_references_are_published_and_ordered():
+    """The 0 and 100 marks ship with the datasets; J_ref is the best of the controllers."""
+    for dataset_id in ("pendulum/boxddp-T10-v0", "differential-drive/boxddp-T10-v0"):
+        refs = references(dataset_id)
+        for box in ("test", "test_ood"):
+            entry = refs["boxes"][box]
+            J = entry["J"]
+            assert entry["J_ref"] == min(J["expert"], J["mpc"], J["controller"])
+            assert entry["J_random"] > entry["J_ref"]
+            assert 0.0 <= entry["success"]["random"] <= entry["success"][entry["ref"]] <= 1.0
+
+
+def test_aggregation_statistics():
+    s = summarise([1.0, 2.0, 3.0, 4.0])
+    assert s["mean"] == 2.5 and s["median"] == 2.5 and s["n"] == 4
+    assert s["std"] == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
+    lo, hi = s["ci95"]
+    assert 1.0 <= lo < 2.5 < hi <= 4.0
+    assert bootstrap_ci95([1.0, 2.0, 3.0]) == bootstrap_ci95([1.0, 2.0, 3.0])  # seeded
+    assert summarise([5.0])["ci95"] == [5.0, 5.0] and summarise([5.0])["std"] == 0.0
+
+
+SWEEP = ["--envs", "pendulum", "reacher", "--policies", "reflexnet", "rnn", "--seeds", "0", "1",
+         "--epochs", "3", "--no-figures", "--no-progress"]
+
+
+def test_a_killed_sweep_resumes_without_redoing_runs(tmp_path):
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([*CLI, "leaderboard", "run", *SWEEP, "--executor", "process",
+                             "--workers", "2", "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    try:
+        while len(list((out / "runs").glob("*.json"))) < 2:
+            assert proc.poll() is None, "the sweep ended before it could be killed"
+            assert time.time() < deadline, "no run finished in time"
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole process group: driver and workers
+        proc.wait()
+    done = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / "runs").glob("*")}
+    assert 2 <= len(done) < 8
+    for name in done:  # nothing half-written under a final name
+        assert read_run(out / "runs" / name) is not None
+        assert (out / "checkpoints" / name.replace(".json", ".safetensors")).is_file()
+    assert main(["leaderboard", "run", *SWEEP, "--executor", "local", "--out", str(out)]) == 0
+    runs = {p.name: p for p in (out / "runs").glob("*")}
+    assert len(runs) == 8
+    for name, (data, mtime) in done.items():  # finished runs were not redone
+        assert runs[name].read_bytes() == data and runs[name].stat().st_mtime_ns == mtime
+    assert not list(out.rglob(".*.tmp*"))
+    board = json.loads((out / "leaderboard.json").read_text())
+    assert all(r["n_seeds"] == 2 for r in board["rows"])
+
+
+def _comparable(board):
+    return {(r["env_id"], r["policy"]): {k: v for k, v in r["metrics"].items()
+                                         if k not in TIMINGS} for r in board.rows}
+
+
+def test_local_process_and_ray_give_the_same_metrics(tmp_path):
+    kw = dict(envs=["pendulum"], policies=["reflexnet", "riccatinet"], seeds=[0], epochs=2,
+              tracks=("imitation", "ood_curve", "closed_loop"), figures=False, progress=False)
+    a = leaderboard.run(executor="local", out_dir=tmp_path / "local", **kw)
+    b = leaderboard.run(executor="process", workers=2, out_dir=tmp_path / "process", **kw)
+    c = leaderboard.run(executor="ray", workers=2, out_dir=tmp_path / "ray", **kw)
+    assert _comparable(a) == _comparable(b) == _comparable(c)
+    for x, y in zip(a.runs, c.runs):
+        assert x["curves"] == {k: v for k, v in y["curves"].items()}
+
+
+PLUGIN = '''
+import torch
+
+from kcpo_gym.policies import Policy
+from kcpo_gym.policies.base import squash_into_box
+
+
+class Affine(Policy):
+    """A tiny plug-in: one linear layer from the state to the whole plan."""
+
+    name = "affine"
+
+    def __init__(self, env_id, horizon=10):
+        super().__init__(env_id, horizon)
+        self.layer = torch.nn.Linear(self.input_dim, horizon * self.n_ctrl)
+
+    def _plan(self, x_init, u_lower, u_upper, goal):
+        y = self.layer(self.network_input(x_init, goal))
+        return squash_into_box(y.view(-1, self.horizon, self.n_ctrl), u_lower, u_upper)
+'''
+
+
+def test_a_plugin_policy_is_scored_with_no_change(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    (site / "affine_plugin").mkdir(parents=True)
+    (site / "affine_plugin" / "__init__.py").write_text(textwrap.dedent(PLUGIN))
+    info = site / "affine_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: affine-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
+    monkeypatch.syspath_prepend(str(site))
+    assert "affine" in policies.list_policies()
+    board = leaderboard.run(envs=["reacher"], policies=["affine"], seeds=[0], epochs=2,
+                            executor="local", out_dir=tmp_path / "lb", figures=False,
+                            progress=False, tracks=("imitation", "closed_loop"))
+    (row,) = board.rows
+    assert row["policy"] == "affine" and row["metrics"]["max_violation"]["mean"] == 0.0
+    assert set(row["metrics"]) >= {"mse_test", "closed_loop_score_test", "success_test"}
+    assert set(row["metrics"]) <= set(SCALAR_METRICS)
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--envs", "nope"], "unknown env_id 'nope'"),
+    (["--policies", "nope"], "unknown policy 'nope'"),
+    (["--seeds", "-1"], "--seeds must be non-negative"),
+    (["--epochs", "0"], "--epochs must be >= 1"),
+    (["--workers", "0"], "--workers must be >= 1"),
+    (["--address", "ray://x:1"], "--address is only for --executor ray"),
+    (["--out", "/proc/kcpo-gym-nope"], "out_dir '/proc/kcpo-gym-nope' cannot be created"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, match, capsys):
+    assert main(["leaderboard", "run", "--preset", "smoke", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err and match in err
+
+
+def test_show_of_a_missing_directory_is_a_user_error(tmp_path, capsys):
+    assert main(["leaderboard", "show", str(tmp_path)]) == 2
+    assert "no leaderboard here" in capsys.readouterr().err
+
+
+def test_unwritable_out_is_refused(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):  # root ignores permissions: use a path under a file instead
+            ro = Path(tmp_path / "file")
+            ro.write_text("x")
+            target = ro / "sub"
+        else:
+            target = ro
+        with pytest.raises(PermissionError, match="out_dir"):
+            leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0], epochs=1,
+                            out_dir=target, executor="local", progress=False)
+    finally:
+        (tmp_path / "ro").chmod(0o700)
