@@ -123,8 +123,7 @@ def main() -> None:
                 f"{d['splits']['test_ood']['at_bound_fraction']:.1%} |")
     met = all(r["step_ratio"] <= STEP_RATIO_TARGET for r in rows) and all(
         r["dataset"]["seconds"] <= DATASET_SECONDS_TARGET for r in rows if "dataset" in r)
-    lines += ["", f"All targets met: {'yes' if met else 'NO'}. Timings on a shared machine "
-              "are noisy.", ""]
+    lines += ["", f"All targets met: {'yes' if met else 'NO'}.", ""]
     text = "\n".join(lines)
     print(text)
     path = write_results("engines", {"targets": {"step_ratio_max": STEP_RATIO_TARGET,

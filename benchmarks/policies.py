@@ -95,7 +95,7 @@ def markdown(result: dict, mach: dict) -> str:
     lines = ["# policies benchmark", "",
              f"Machine: {mach['cpu']}, {mach['cores']} cores, torch {mach['torch']} (one torch "
              f"thread). Env: {result['env']} (its boxddp-T10/T20 datasets); paper "
-             "architectures; medians. Measured on a shared machine: noisy.", "",
+             "architectures; medians.", "",
              "| policy | T | inference, 100 samples (ms) | training epoch, 1000 samples (s) |",
              "|---|---|---|---|"]
     for r in result["rows"]:

@@ -33,7 +33,7 @@ Layout
         converged   [N]         bool     the expert's convergence flag
         iterations  [N]         int64    the expert's iteration count
 
-Horizon convention (SPEC section 3): x_{t+1} = f(x_t, u_t) for t = 0..T-1, so a plan has T+1 states
+Horizon convention (the solvers'): x_{t+1} = f(x_t, u_t) for t = 0..T-1, so a plan has T+1 states
 and T controls. Bounds are stored per sample, so datasets with mixed bounds need no new format.
 
 Storage
