@@ -21,8 +21,8 @@ import numpy as np
 
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 
-__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "markdown_table", "to_csv",
-           "summarise"]
+__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "comparison_table", "markdown_table",
+           "to_csv", "summarise"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -143,6 +143,37 @@ def markdown_table(board: dict[str, Any]) -> str:
                   "are its published test MSEs (other data and dynamics: a reference, not a "
                   "target).", ""]
     return "\n".join(lines)
+
+
+def comparison_table(board: dict[str, Any]) -> str:
+    """The imitation MSEs beside the paper's, one line per env and policy, with the closed-loop
+    score under the OOD box (the README shows this for the committed paper preset).
+
+    Cells read ``mean ± std [paper]``; bold marks the lowest mean OOD MSE per env.
+    """
+    paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
+    head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
+            "OOD closed-loop score", "OOD success"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in board["rows"]:
+        by_env[row["env_id"]].append(row)
+    for env_id, rows in by_env.items():
+        best = _best(rows, "mse_test_ood")
+        for row in rows:
+            ref = paper.get((env_id, row["policy"]), {})
+            cells = [env_id, row["policy"]]
+            for m in ("mse_test", "mse_test_ood"):
+                s = row["metrics"].get(m)
+                text = "–" if s is None else f"{_fmt(s['mean'])} ± {_fmt(s['std'])}"
+                if s is not None and m == "mse_test_ood" and s["mean"] == best:
+                    text = f"**{text}**"
+                cells.append(f"{text} [{_fmt(ref[m])}]" if m in ref else text)
+            for m in ("closed_loop_score_ood", "success_ood"):
+                s = row["metrics"].get(m)
+                cells.append("–" if s is None else f"{_fmt(s['mean'])} ± {_fmt(s['std'])}")
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def to_csv(board: dict[str, Any]) -> str:
