@@ -105,10 +105,15 @@ class _CartpoleRig:
         if K < self.size:
             rec[:] = 0.0
             self.forces[:] = 0.0
-        cr, pr = self.cart_rows[:K], self.pole_rows[:K]
+        th = e[:, 2]
+        self._write(self.cart_rows[:K], self.pole_rows[:K], e[:, 1], th, e[:, 3], np.sin(th),
+                    np.cos(th), force)
+
+    def _write(self, cr, pr, vel, th, thdot, s, c, force) -> None:
+        """Write cart rows ``cr`` and pole rows ``pr`` (arrays, or one int each) from ẋ, θ, θ̇,
+        sin θ, cos θ and the force (arrays of the rows' length, or floats)."""
+        rec = self.records
         p, a, v, w = self.cols
-        vel, th, thdot = e[:, 1], e[:, 2], e[:, 3]
-        s, c = np.sin(th), np.cos(th)
         rec[cr, v] = vel
         # pymunk angles are counter-clockwise, θ clockwise from upright: angle = −θ; the pole's
         # centre sits l along the pole from the pivot at the cart.
@@ -165,18 +170,9 @@ class _CartpoleRig:
                  ) -> tuple[float, float, float, float] | None:
         """:meth:`step` of one cart-pole on Python floats (row 0; the same arithmetic as
         :meth:`_set`, without numpy's per-call cost): -> (Δx, ẋ', θ', θ̇') or None."""
-        rec = self.records
         cr, pr = int(self.cart_rows[0]), int(self.pole_rows[0])
         p, a, v, w = self.cols
-        s, c = float(np.sin(th)), float(np.cos(th))
-        rec[cr, v] = vel
-        rec[pr, a] = -th
-        rec[pr, p] = LENGTH * s
-        rec[pr, p + 1] = LENGTH * c
-        rec[pr, v] = vel + LENGTH * c * thdot
-        rec[pr, v + 1] = -LENGTH * s * thdot
-        rec[pr, w] = -thdot
-        self.forces[cr, self.force_col] = force
+        self._write(cr, pr, vel, th, thdot, float(np.sin(th)), float(np.cos(th)), force)
         out = self._run()
         if out is None:
             return None
