@@ -149,8 +149,13 @@ def comparison_table(board: dict[str, Any]) -> str:
     """The imitation MSEs beside the paper's, one line per env and policy, with the closed-loop
     score under the OOD box (the README shows this for the committed paper preset).
 
-    Cells read ``mean ± std [paper]``; bold marks the lowest mean OOD MSE per env.
+    Cells read ``mean ± std [paper]`` (3 and 2 significant digits); bold marks the lowest mean
+    OOD MSE per env.
     """
+    def pm(s: dict[str, Any]) -> str:
+        std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0  # equal seeds: no round-off
+        return f"{s['mean']:.3g} ± {std:.2g}"
+
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
             "OOD closed-loop score", "OOD success"]
@@ -165,13 +170,13 @@ def comparison_table(board: dict[str, Any]) -> str:
             cells = [env_id, row["policy"]]
             for m in ("mse_test", "mse_test_ood"):
                 s = row["metrics"].get(m)
-                text = "–" if s is None else f"{_fmt(s['mean'])} ± {_fmt(s['std'])}"
+                text = "–" if s is None else pm(s)
                 if s is not None and m == "mse_test_ood" and s["mean"] == best:
                     text = f"**{text}**"
-                cells.append(f"{text} [{_fmt(ref[m])}]" if m in ref else text)
+                cells.append(f"{text} [{ref[m]:.3g}]" if m in ref else text)
             for m in ("closed_loop_score_ood", "success_ood"):
                 s = row["metrics"].get(m)
-                cells.append("–" if s is None else f"{_fmt(s['mean'])} ± {_fmt(s['std'])}")
+                cells.append("–" if s is None else pm(s))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
