@@ -90,6 +90,17 @@ def test_leaderboard_example_shows_the_committed_results(monkeypatch):
         == table.strip()
 
 
+def test_paper_table_is_the_committed_leaderboard():
+    """The README's paper-preset table is generated from leaderboards/paper-T10, not typed."""
+    import json
+
+    from kcpo_gym.leaderboard.report import comparison_table
+
+    board = json.loads((ROOT / "leaderboards" / "paper-T10" / "leaderboard.json").read_text())
+    assert board["protocol"]["epochs"] == 250 and len(board["protocol"]["seeds"]) == 10
+    assert comparison_table(board) in README.read_text()
+
+
 @pytest.mark.parametrize("marker", ["zoo-table", "paper-table", "bench-table"])
 def test_generated_tables_are_filled(marker):
     """The README's result tables are filled in (no placeholder left)."""

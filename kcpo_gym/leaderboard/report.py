@@ -154,7 +154,7 @@ def comparison_table(board: dict[str, Any]) -> str:
     """
     def pm(s: dict[str, Any]) -> str:
         std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0  # equal seeds: no round-off
-        return f"{s['mean']:.3g} ± {std:.2g}"
+        return f"{s['mean']:.3g} ± {std:.0f}" if std >= 10 else f"{s['mean']:.3g} ± {std:.2g}"
 
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
