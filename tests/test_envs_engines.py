@@ -375,7 +375,10 @@ def test_published_dataset_replays_through_the_engine(env_id):
             s = ds[split]
             x, u = s["x"], s["u"]
             for t in range(ds.horizon):
-                np.testing.assert_array_equal(x[:, t + 1], env_system.dynamics(x[:, t], u[:, t]))
+                # to round-off: the files were written on another CPU model, whose numpy sin/cos
+                # can differ from this one's in the last bit
+                np.testing.assert_allclose(x[:, t + 1], env_system.dynamics(x[:, t], u[:, t]),
+                                           rtol=1e-12, atol=1e-12)
         assert summary["test"]["at_bound_fraction"] > 0.1
         assert summary["test_ood"]["at_bound_fraction"] > summary["test"]["at_bound_fraction"]
 
