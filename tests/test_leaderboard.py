@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from plugin_support import install_plugin
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard, policies
@@ -212,12 +212,8 @@ class Affine(Policy):
 
 def test_a_plugin_policy_is_scored_with_no_change(tmp_path, monkeypatch):
     site = tmp_path / "site"
-    (site / "affine_plugin").mkdir(parents=True)
-    (site / "affine_plugin" / "__init__.py").write_text(textwrap.dedent(PLUGIN))
-    info = site / "affine_plugin-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: affine-plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
+    install_plugin(site, "affine_plugin", PLUGIN,
+                   "[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
     monkeypatch.syspath_prepend(str(site))
     assert "affine" in policies.list_policies()
     board = leaderboard.run(envs=["reacher"], policies=["affine"], seeds=[0], epochs=2,

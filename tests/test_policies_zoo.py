@@ -6,11 +6,11 @@ from __future__ import annotations
 import importlib
 import json
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 import torch
+from plugin_support import install_plugin
 
 import kcpo_gym  # noqa: F401 - registers the envs
 from kcpo_gym import policies
@@ -158,13 +158,8 @@ def plugin(tmp_path, monkeypatch):
     """A distribution ``tiny-plugin`` with an entry point in ``kcpo_gym.policies``, on a
     temporary ``sys.path`` entry (as ``pip install --target`` would leave it)."""
     site = tmp_path / "site"
-    (site / "tiny_plugin").mkdir(parents=True)
-    (site / "tiny_plugin" / "__init__.py").write_text(textwrap.dedent(PLUGIN))
-    info = site / "tiny_plugin-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tiny-plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(
-        "[kcpo_gym.policies]\ntinylinear = tiny_plugin:LinearPolicy\n")
+    install_plugin(site, "tiny_plugin", PLUGIN,
+                   "[kcpo_gym.policies]\ntinylinear = tiny_plugin:LinearPolicy\n")
     monkeypatch.syspath_prepend(str(site))
     importlib.invalidate_caches()
     yield "tinylinear"
