@@ -1,4 +1,4 @@
-"""``kcpo-gym leaderboard {run,show,references}``.
+"""``kcpo-gym leaderboard {run,show,references}`` and ``kcpo-gym evaluate``.
 
 Bad input (an unknown env or policy, a negative seed, zero epochs, an unwritable ``--out``)
 prints one line and exits 2 (:mod:`kcpo_gym.core.cli`).
@@ -7,6 +7,8 @@ prints one line and exits 2 (:mod:`kcpo_gym.core.cli`).
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from kcpo_gym.core.cli import UserError
 
@@ -41,6 +43,28 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if not Path(args.checkpoint).is_file():
+        raise UserError(f"{args.checkpoint}: no such checkpoint file")
+    from kcpo_gym.leaderboard.evaluate import evaluate, json_safe
+
+    result = evaluate(args.checkpoint, args.env, closed_loop=not args.no_closed_loop)
+    if args.json:
+        print(json.dumps(json_safe(result), indent=2))
+        return 0
+    m = result["metrics"]
+    print(f"{result['policy']} (trained on {result['trained_env_id']}, T={result['horizon']}, "
+          f"{result['dataset_id']})")
+    print(f"  imitation MSE   test {m['mse_test']:.4g}   test_ood {m['mse_test_ood']:.4g}")
+    print(f"  max violation   {m['max_violation']:.3g}")
+    if "closed_loop_cost_test" in m:
+        print(f"  closed loop in {result['env_id']}: return {-m['closed_loop_cost_test']:.4g} "
+              f"(in-dist box), {-m['closed_loop_cost_ood']:.4g} (OOD box); "
+              f"{m['closed_loop_diverged']} diverged, max violation "
+              f"{m['closed_loop_max_violation']:.3g}")
+    return 0
+
+
 def _cmd_references(args: argparse.Namespace) -> int:
     from kcpo_gym.data.schema import format_dataset_id
     from kcpo_gym.envs import canonical_env_id, system
@@ -71,7 +95,20 @@ def _cmd_references(args: argparse.Namespace) -> int:
 
 
 def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
-    """Register ``leaderboard {run,show,references}`` on the ``kcpo-gym`` command."""
+    """Register ``leaderboard {run,show,references}`` and ``evaluate`` on the ``kcpo-gym``
+    command."""
+    p = subparsers.add_parser("evaluate", help="metrics of a checkpoint (imitation, closed loop)",
+                              description="Imitation MSE on test and test_ood, the largest bound "
+                                          "violation, and the closed-loop cost in the env from "
+                                          "the test initial states with the in-dist and OOD "
+                                          "boxes.")
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint file")
+    p.add_argument("--env", default=None, help="evaluate the closed loop in this env (same state "
+                                               "and control dimensions; default the policy's)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--no-closed-loop", action="store_true", help="imitation metrics only")
+    p.set_defaults(func=_cmd_evaluate)
+
     from kcpo_gym.leaderboard import PRESETS
     from kcpo_gym.leaderboard.executors import EXECUTORS
 

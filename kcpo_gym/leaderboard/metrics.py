@@ -1,11 +1,7 @@
 """Metric definitions, fixed so that anyone can recompute them from a checkpoint.
 
-Imitation track (a dataset split: ``x_init``, ``u_lower``, ``u_upper``, ``goal``, ``u``):
-
-* ``mse_<split>`` = mean of ``(u_policy − u_expert)²`` over all ``N·T·m`` elements of the split,
-  ``u_policy = policy.plan(x_init, u_lower, u_upper, goal)`` (:func:`imitation_mse`);
-* ``max_violation`` = the largest amount by which any planned control leaves its box, over the
-  splits scored (:func:`max_violation`; 0.0 for every kcpo-gym policy).
+Imitation track: ``mse_<split>`` and ``max_violation``, defined in
+:mod:`kcpo_gym.data.imitation` (re-exported here).
 
 Closed-loop track, in the Gymnasium env (its native vector env, which steps exactly as B single
 envs; an env without one runs B single envs in lockstep): from each initial state (and goal), with
@@ -21,59 +17,17 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
-import torch
+
+from kcpo_gym.data.imitation import (
+    as_numpy,
+    imitation_metrics,
+    imitation_mse,
+    max_violation,
+    plan_split,
+)
 
 __all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "imitation_metrics",
            "imitation_mse", "max_violation", "plan_split"]
-
-
-def _numpy(a: Any) -> np.ndarray:
-    if isinstance(a, torch.Tensor):
-        return a.detach().cpu().double().numpy()
-    return np.asarray(a, dtype=np.float64)
-
-
-def plan_split(policy: Any, split: Mapping[str, Any]) -> np.ndarray:
-    """``policy.plan`` on a whole split (no gradient): ``u [N, T, m]`` float64 numpy."""
-    goal = split["goal"] if "goal" in split else None
-    args = [torch.from_numpy(np.array(split[k], dtype=np.float64))  # a copy: may be read-only
-            for k in ("x_init", "u_lower", "u_upper")]
-    with torch.no_grad():
-        u = policy.plan(*args, None if goal is None else
-                        torch.from_numpy(np.array(goal, dtype=np.float64)))
-    return _numpy(u)
-
-
-def imitation_mse(u_policy: Any, u_expert: Any) -> float:
-    """Mean of ``(u_policy − u_expert)²`` over all elements (``[N, T, m]`` each)."""
-    a, b = _numpy(u_policy), _numpy(u_expert)
-    if a.shape != b.shape:
-        raise ValueError(f"u_policy {list(a.shape)} and u_expert {list(b.shape)} differ in shape")
-    return float(np.mean((a - b) ** 2))
-
-
-def max_violation(u: Any, u_lower: Any, u_upper: Any) -> float:
-    """The largest ``max(lo − u, u − hi, 0)`` over all elements: ``u [N, T, m]``, bounds
-    ``[N, m]`` (or ``[N, T, m]``), compared in float64."""
-    u = _numpy(u)
-    lo, hi = _numpy(u_lower), _numpy(u_upper)
-    if lo.ndim == u.ndim - 1:
-        lo, hi = lo[:, None], hi[:, None]
-    return float(max(0.0, float(np.max(lo - u)), float(np.max(u - hi))))
-
-
-def imitation_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],
-                      splits: tuple[str, ...] = ("test", "test_ood")) -> dict[str, float]:
-    """``mse_<split>`` for each split and ``max_violation`` over them all."""
-    out: dict[str, float] = {}
-    worst = 0.0
-    for name in splits:
-        s = dataset[name]
-        u = plan_split(policy, s)
-        out[f"mse_{name}"] = imitation_mse(u, s["u"])
-        worst = max(worst, max_violation(u, s["u_lower"], s["u_upper"]))
-    out["max_violation"] = worst
-    return out
 
 
 class ClosedLoopResult(NamedTuple):
@@ -137,7 +91,7 @@ def closed_loop(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
     if env_system.goal_conditioned:
         if goal is None:
             raise ValueError(f"goal: {env_id} is goal-conditioned; pass goal [B, n]")
-        options["goal"] = _numpy(goal)
+        options["goal"] = as_numpy(goal)
     try:
         obs, _ = env.reset(options=options)
         if callable(getattr(policy, "reset", None)):
@@ -151,14 +105,14 @@ def closed_loop(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
             cost[alive] -= reward[alive]
             worst = max(worst, float(np.max(np.where(alive, info["constraint_violation"], 0.0))))
             alive &= ~np.asarray(terminated, np.bool_)
-            state = _numpy(obs["state"])
+            state = as_numpy(obs["state"])
             final[alive] = state[alive]
     finally:
         env.close()
     diverged = ~alive
     cost[diverged] = np.inf
     goals = np.broadcast_to(np.asarray(env_system.goal_values, np.float64), final.shape) \
-        if goal is None else _numpy(goal)
+        if goal is None else as_numpy(goal)
     return ClosedLoopResult(cost, worst, diverged, final, np.array(goals))
 
 

@@ -1,4 +1,4 @@
-"""``kcpo-gym train``, ``kcpo-gym evaluate`` and ``kcpo-gym zoo {list,build}``.
+"""``kcpo-gym train`` and ``kcpo-gym zoo {list,build}`` (``evaluate`` is the leaderboard's).
 
 Errors follow :mod:`kcpo_gym.core.cli`: bad input (unknown policy or env, bad value, unwritable
 path) prints one line and exits 2; a corrupt or foreign checkpoint exits 1.
@@ -7,8 +7,6 @@ path) prints one line and exits 2; a corrupt or foreign checkpoint exits 1.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 from pathlib import Path
 
@@ -71,58 +69,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- evaluate -----------------------------------------------------------------------------------
-def evaluate(checkpoint: str | os.PathLike[str], env_id: str | None = None,
-             closed_loop: bool = True) -> dict:
-    """The metrics of a checkpoint: imitation MSE on its dataset's ``test`` and ``test_ood``,
-    the largest bound violation, and (``closed_loop``) the closed-loop costs in ``env_id``
-    (default the policy's env; any env with the same state and control dimensions)."""
-    from kcpo_gym.data import load
-    from kcpo_gym.data.schema import format_dataset_id
-    from kcpo_gym.leaderboard.metrics import closed_loop_metrics, imitation_metrics
-    from kcpo_gym.policies.checkpoint import load as load_policy
-
-    policy = load_policy(checkpoint)
-    target = policy.env_id if env_id is None else policy.check_env(env_id)
-    dataset_id = policy.dataset_id or format_dataset_id(policy.system.short_name,
-                                                        policy.horizon)
-    dataset = load(dataset_id)
-    result = {"checkpoint": str(checkpoint), "policy": policy.name, "trained_env_id":
-              policy.env_id, "env_id": target, "horizon": policy.horizon,
-              "dataset_id": dataset_id, "metrics": imitation_metrics(policy, dataset)}
-    if closed_loop:
-        result["metrics"].update(closed_loop_metrics(policy, dataset, env_id=target))
-    return result
-
-
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    return value
-
-
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    if not Path(args.checkpoint).is_file():
-        raise UserError(f"{args.checkpoint}: no such checkpoint file")
-    result = evaluate(args.checkpoint, args.env, closed_loop=not args.no_closed_loop)
-    if args.json:
-        print(json.dumps(_json_safe(result), indent=2))
-        return 0
-    m = result["metrics"]
-    print(f"{result['policy']} (trained on {result['trained_env_id']}, T={result['horizon']}, "
-          f"{result['dataset_id']})")
-    print(f"  imitation MSE   test {m['mse_test']:.4g}   test_ood {m['mse_test_ood']:.4g}")
-    print(f"  max violation   {m['max_violation']:.3g}")
-    if "closed_loop_cost_test" in m:
-        print(f"  closed loop in {result['env_id']}: return {-m['closed_loop_cost_test']:.4g} "
-              f"(in-dist box), {-m['closed_loop_cost_ood']:.4g} (OOD box); "
-              f"{m['closed_loop_diverged']} diverged, max violation "
-              f"{m['closed_loop_max_violation']:.3g}")
-    return 0
-
-
 # -- zoo ----------------------------------------------------------------------------------------
 def _cmd_zoo_list(args: argparse.Namespace) -> int:
     from kcpo_gym.policies.zoo import cache_dir, read_manifest, shipped_dir
@@ -164,7 +110,7 @@ def _cmd_zoo_build(args: argparse.Namespace) -> int:
 
 
 def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
-    """Register ``train``, ``evaluate`` and ``zoo {list,build}`` on the ``kcpo-gym`` command."""
+    """Register ``train`` and ``zoo {list,build}`` on the ``kcpo-gym`` command."""
     p = subparsers.add_parser("train", help="train a policy on its expert dataset (a checkpoint)",
                               description="Train POLICY on ENV's expert dataset by imitation and "
                                           "write one checkpoint file.")
@@ -179,18 +125,6 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                                                "<policy>_<env>-T<T>-seed<K>.safetensors)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
-
-    p = subparsers.add_parser("evaluate", help="metrics of a checkpoint (imitation, closed loop)",
-                              description="Imitation MSE on test and test_ood, the largest bound "
-                                          "violation, and the closed-loop cost in the env from "
-                                          "the test initial states with the in-dist and OOD "
-                                          "boxes.")
-    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a checkpoint file")
-    p.add_argument("--env", default=None, help="evaluate the closed loop in this env (same state "
-                                               "and control dimensions; default the policy's)")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--no-closed-loop", action="store_true", help="imitation metrics only")
-    p.set_defaults(func=_cmd_evaluate)
 
     zoo = subparsers.add_parser("zoo", help="pretrained policies: list, build",
                                 description="The pretrained policies (zoo/manifest.json).")

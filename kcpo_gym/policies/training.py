@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from kcpo_gym.core.validation import check_int
-from kcpo_gym.leaderboard.metrics import imitation_mse, plan_split
+from kcpo_gym.data.imitation import imitation_mse, plan_split
 from kcpo_gym.policies.base import Policy
 
 __all__ = ["FIELDS", "fit", "resolve_dataset", "split_tensors"]

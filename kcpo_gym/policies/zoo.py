@@ -243,7 +243,7 @@ def _storage(policy: Policy, dataset: Any) -> tuple[dict[str, str], float]:
     the weights already chosen, keeps every plan on the test splits within
     :data:`PLAN_TOLERANCE` of the float32 weights' plans; float32 otherwise. Returns
     ``{weight: encoding}`` and the largest plan difference of that choice."""
-    from kcpo_gym.leaderboard.metrics import plan_split
+    from kcpo_gym.data.imitation import plan_split
     from kcpo_gym.policies.checkpoint import stored_value
 
     splits = [dataset[s] for s in ("test", "test_ood")]
@@ -298,7 +298,7 @@ def _build_one(e: ZooEntry, epochs: int, out_dir: Path, publish: bool,
                progress: bool) -> dict[str, Any]:
     """Train one id, write its checkpoint, return its manifest entry (merged into the manifest
     of ``out_dir`` when publishing)."""
-    from kcpo_gym.leaderboard.metrics import imitation_metrics
+    from kcpo_gym.data.imitation import imitation_metrics
 
     policy, dataset, history = _train(e, epochs, progress)
     metrics = imitation_metrics(policy, dataset)
