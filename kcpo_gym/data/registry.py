@@ -2,8 +2,8 @@
 
 Where files live
 ----------------
-* **Shipped directory**: ``kcpo_gym/_datasets/`` inside the package -- package data in a wheel, a
-  link to the repository's ``datasets/`` in a source checkout. Only the package's own folder is
+* **Shipped directory**: ``kcpo_gym/_datasets/`` inside the package -- real files, package data in
+  a wheel (the repository's top-level ``datasets`` links to it). Only the package's own folder is
   searched (never a ``datasets`` folder beside the package: in ``site-packages`` that is another
   distribution, Hugging Face's ``datasets``).
 * **Manifest**: ``manifest.json`` in the shipped directory.
@@ -148,7 +148,8 @@ def generated_dir() -> Path:
 
 
 def shipped_dirs() -> list[Path]:
-    """The package's own dataset folder ``kcpo_gym/_datasets`` when it exists (else ``[]``)."""
+    """The package's own dataset folder ``kcpo_gym/_datasets`` when it exists (else ``[]``; the
+    repository's ``datasets`` links to it)."""
     folder = _PACKAGE_DIR / "_datasets"
     return [folder] if folder.is_dir() else []
 

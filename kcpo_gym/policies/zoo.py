@@ -7,7 +7,7 @@ protocol — :func:`~kcpo_gym.policies.make` with seed 0, :func:`~kcpo_gym.polic
 for 250 epochs on the env's ``<env-short>/boxddp-T<T>-v0`` dataset. Its checkpoint file is
 ``<policy>_<env-short>-T<T>-v0.safetensors``.
 
-``zoo/manifest.json`` (shipped in the package as ``kcpo_gym/_zoo``)::
+``kcpo_gym/_zoo/manifest.json`` (the repository's ``zoo`` links to ``kcpo_gym/_zoo``)::
 
     {"format": "kcpo-gym-zoo", "manifest_version": 1,
      "policies": {"<id>": {"file", "size", "sha256", "policy", "env_id", "horizon", "seed",
@@ -130,7 +130,8 @@ def cache_dir() -> Path:
 
 
 def shipped_dir() -> Path:
-    """The package's zoo folder ``kcpo_gym/_zoo`` (a link to the repository's ``zoo/``)."""
+    """The package's zoo folder ``kcpo_gym/_zoo`` (real files; the repository's ``zoo`` links
+    to it)."""
     return _PACKAGE_DIR / "_zoo"
 
 
