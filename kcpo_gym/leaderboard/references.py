@@ -6,15 +6,20 @@ For a dataset (its env, horizon T and test split) and each box — ``test`` (the
 steps, replanning every step):
 
 * ``random``: uniform random actions in the box (:class:`~kcpo_gym.policies.RandomPolicy`,
-  seed 0) — the 0 mark, ``J_random``;
+  seed 0) — ``J_random``;
+* ``zero``: the zero action clipped into the box (:class:`~kcpo_gym.policies.ZeroPolicy`) —
+  ``J_zero``;
 * ``expert``: the dataset's Box-DDP expert, same T, receding horizon — ``J_expert``;
 * ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env; not
   run where it is None, as on the physics engines);
 * ``controller``: the env's feedback controller.
 
+``J_0 = min(J_random, J_zero)`` is the 0 mark (random actions alone are no zero: on the
+differential drive they cost 61,990 OOD against J_ref = 54, so doing nothing would score 96.5).
 ``J_ref`` is the lowest mean cost among ``expert``, ``mpc`` and ``controller`` (``ref`` names
 it): the 100 mark. The short-horizon expert alone can be no better than random in closed loop,
-so it cannot be the 100 mark by itself.
+so it cannot be the 100 mark by itself. :func:`closed_loop_score` is the one definition of the
+score on these marks.
 
 Resolution of :func:`references`: the published file ``references.json`` beside the shipped
 datasets (a fresh clone never recomputes the default ones), then the cache
@@ -32,12 +37,42 @@ import numpy as np
 
 from kcpo_gym.core.files import file_lock, write_json
 
-__all__ = ["REFERENCES_FORMAT", "REFERENCES_VERSION", "compute_references", "publish_references",
-           "references", "success"]
+__all__ = ["MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT", "REFERENCES_VERSION", "closed_loop_score",
+           "compute_references", "publish_references", "references", "success"]
 
 REFERENCES_FORMAT, REFERENCES_VERSION = "kcpo-gym-references", 1
 BOXES = ("test", "test_ood")
-REFERENCE_POLICIES = ("random", "expert", "mpc", "controller")
+REFERENCE_POLICIES = ("random", "zero", "expert", "mpc", "controller")
+#: The score is undefined (null) when the marks are closer than this share of |J_0|.
+MIN_REFERENCE_SPREAD = 0.05
+
+
+def closed_loop_score(J: float | None, entry: dict[str, Any]) -> tuple[float | None, str | None]:
+    """``100·(J_0 − J)/(J_0 − J_ref)`` on the marks of one box's references ``entry``, with
+    ``J_0 = min(J_random, J_zero)``: ``(score, None)``, or ``(None, reason)`` when an episode
+    diverged (``J`` inf or None) or the marks are closer than 5% of ``|J_0|``."""
+    J0, J_ref = entry["J_0"], entry["J_ref"]
+    if J is None or not np.isfinite(J):
+        return None, "an episode diverged"
+    spread = J0 - J_ref
+    if spread < MIN_REFERENCE_SPREAD * abs(J0):
+        return None, (f"J_0 − J_ref = {spread:.3g} is under {MIN_REFERENCE_SPREAD:.0%} of "
+                      f"|J_0| (J_0 = {J0:.4g}, the {entry['zero_mark']} reference)")
+    return 100.0 * (J0 - J) / spread, None
+
+
+def _marks(entry: dict[str, Any]) -> dict[str, Any]:
+    """Set the marks of one box's entry from its ``J`` (in place; returns it)."""
+    J = entry["J"]
+    entry["J_random"] = J["random"]
+    entry["J_zero"] = J["zero"]
+    entry["zero_mark"] = min(("random", "zero"), key=lambda k: J[k])
+    entry["J_0"] = J[entry["zero_mark"]]
+    entry["J_expert"] = J["expert"]
+    entry["ref"] = min((k for k in ("expert", "mpc", "controller") if k in J),
+                       key=lambda k: J[k])
+    entry["J_ref"] = J[entry["ref"]]
+    return entry
 
 
 def success(env_id: str, final_state: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -54,10 +89,12 @@ def success(env_id: str, final_state: np.ndarray, goal: np.ndarray) -> np.ndarra
 
 def _reference_policy(name: str, env_id: str, horizon: int):
     from kcpo_gym.envs import system
-    from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
+    from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy, ZeroPolicy
 
     if name == "random":
         return RandomPolicy(env_id, seed=0)
+    if name == "zero":
+        return ZeroPolicy(env_id)
     if name == "expert":
         return ExpertPolicy(env_id, horizon=horizon)
     if name == "mpc":
@@ -65,15 +102,20 @@ def _reference_policy(name: str, env_id: str, horizon: int):
     return FeedbackController(env_id)
 
 
-def compute_references(dataset: Any, env_id: str | None = None, progress: bool = False
-                       ) -> dict[str, Any]:
+def compute_references(dataset: Any, env_id: str | None = None, progress: bool = False,
+                       policies: tuple[str, ...] | None = None,
+                       known: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the reference controllers on ``dataset`` (an id or a loaded dataset), in ``env_id``
     (default the dataset's env; another env with the same state and control, e.g. a physics
     engine twin, for the mismatch track).
 
+    ``policies`` (default all of :data:`REFERENCE_POLICIES` that apply) are run; the costs and
+    successes of the others are taken from ``known`` (a stored entry of the same dataset and
+    env), so a new reference is added without recomputing the rest.
+
     Returns ``{"dataset_id", "env_id", "horizon", "mpc_horizon", "episodes", "boxes": {box:
-    {"J": {policy: mean cost}, "success": {policy: share}, "J_random", "J_expert", "J_ref",
-    "ref"}}}``.
+    {"J": {policy: mean cost}, "success": {policy: share}, "J_random", "J_zero", "J_0",
+    "zero_mark", "J_expert", "J_ref", "ref"}}}``.
     """
     from tqdm.auto import tqdm
 
@@ -88,9 +130,13 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
                            "mpc_horizon": system(env_id).mpc_horizon,
                            "episodes": ds.counts["test"], "boxes": {}}
     names = [n for n in REFERENCE_POLICIES if n != "mpc" or system(env_id).mpc_horizon]
-    jobs = [(box, name) for box in BOXES for name in names]
+    run_names = names if policies is None else [n for n in names if n in policies]
+    jobs = [(box, name) for box in BOXES for name in run_names]
     for box in BOXES:
-        out["boxes"][box] = {"J": {}, "success": {}}
+        old = (known or {}).get("boxes", {}).get(box, {})
+        out["boxes"][box] = {
+            "J": {k: v for k, v in old.get("J", {}).items() if k in names},
+            "success": {k: v for k, v in old.get("success", {}).items() if k in names}}
     with warnings.catch_warnings():  # a few unconverged MPC steps are fine for a reference
         warnings.simplefilter("ignore", RuntimeWarning)
         for box, name in tqdm(jobs, desc=f"references {ds.dataset_id}", disable=not progress,
@@ -103,13 +149,14 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
             entry["J"][name] = float(np.mean(result.cost))
             entry["success"][name] = float(np.mean(success(env_id, result.final_state,
                                                            result.goal)))
-    for entry in out["boxes"].values():
-        J = entry["J"]
-        entry["J_random"] = J["random"]
-        entry["J_expert"] = J["expert"]
-        entry["ref"] = min((k for k in ("expert", "mpc", "controller") if k in J),
-                           key=lambda k: J[k])
-        entry["J_ref"] = J[entry["ref"]]
+    for box, entry in out["boxes"].items():
+        missing = [n for n in names if n not in entry["J"]]
+        if missing:
+            raise ValueError(f"references of {ds.dataset_id} [{box}]: no cost for "
+                             f"{', '.join(missing)} (run them or pass a stored entry)")
+        entry["J"] = {n: entry["J"][n] for n in names}
+        entry["success"] = {n: entry["success"][n] for n in names}
+        _marks(entry)
     return out
 
 
@@ -142,6 +189,11 @@ def _read(path: Path) -> dict[str, Any]:
     return data.get("references", {})
 
 
+def _complete(value: dict[str, Any]) -> bool:
+    """Whether a stored entry has every mark (one written before ``zero`` existed has not)."""
+    return all("J_0" in entry for entry in value["boxes"].values())
+
+
 def references(dataset_id: str, env_id: str | None = None, progress: bool = False
                ) -> dict[str, Any]:
     """The references of ``dataset_id`` (run in ``env_id``, default the dataset's env):
@@ -152,28 +204,31 @@ def references(dataset_id: str, env_id: str | None = None, progress: bool = Fals
         env_id = system(env_id).env_id
     key = reference_key(dataset_id, env_id)
     published = _published()
-    if key in published:
+    if key in published and _complete(published[key]):
         return published[key]
     from kcpo_gym.data.registry import home_dir
 
     path = home_dir() / "references" / _file_name(key)
     with file_lock(path):  # two processes computing the same references do it once
-        if path.is_file():
-            cached = _read(path)
-            if key in cached:
-                return cached[key]
-        value = compute_references(dataset_id, env_id, progress=progress)
+        cached = _read(path) if path.is_file() else {}
+        if key in cached and _complete(cached[key]):
+            return cached[key]
+        known = published.get(key) or cached.get(key)
+        value = compute_references(dataset_id, env_id, progress=progress, known=known,
+                                   policies=None if known is None else ("zero",))
         write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
                           "references": {key: value}})
     return value
 
 
 def publish_references(targets: list[tuple[str, str | None]], directory: str | Path,
-                       progress: bool = True, force: bool = False) -> Path:
+                       progress: bool = True, force: bool = False,
+                       policies: tuple[str, ...] | None = None) -> Path:
     """Compute the references of each ``(dataset_id, env_id or None)`` and add them to
     ``<directory>/references.json`` (maintainers: ``directory`` = the repository's
     ``datasets/``), one entry at a time (an interrupted run keeps what it finished; without
-    ``force`` entries already there are kept). Several processes may publish into one file."""
+    ``force`` entries already there are kept, except that the reference controllers they lack
+are added; ``policies`` recomputes only those). Several processes may publish into one file."""
     from kcpo_gym.envs import system
 
     path = Path(directory) / "references.json"
@@ -184,9 +239,15 @@ def publish_references(targets: list[tuple[str, str | None]], directory: str | P
     for dataset_id, env_id in targets:
         env_id = None if env_id is None else system(env_id).env_id
         key = reference_key(dataset_id, env_id)
-        if key in stored() and not force:
-            continue
-        value = compute_references(dataset_id, env_id, progress=progress)
+        known = stored().get(key)
+        todo = policies
+        if known is not None and not force and todo is None:
+            have = set.intersection(*(set(b["J"]) for b in known["boxes"].values()))
+            todo = tuple(n for n in REFERENCE_POLICIES if n not in have)
+            if not todo:
+                continue
+        value = compute_references(dataset_id, env_id, progress=progress, policies=todo,
+                                   known=None if force and policies is None else known)
         with file_lock(path):
             data = stored()
             data[key] = value

@@ -11,8 +11,9 @@ policy. Tracks are registered in :data:`TRACKS` by name; a sweep names the track
   lower bound shrunk to 25%, then the upper), against Box-DDP expert labels stored as a dataset
   (``<env>/oodcurve-T<T>-v0``, :mod:`kcpo_gym.experts.ood_curve`).
 * ``closed_loop`` — :class:`ClosedLoopTrack`: ``closed_loop_cost_{test,ood}``, the D4RL-style
-  ``closed_loop_score_{test,ood}`` = 100·(J_random − J_policy)/(J_random − J_ref) (``null`` with
-  a reason when J_random − J_ref < 5% of |J_random|), ``closed_loop_vs_expert_{test,ood}`` =
+  ``closed_loop_score_{test,ood}`` = 100·(J_0 − J_policy)/(J_0 − J_ref), J_0 = min(J_random,
+  J_zero) (:func:`~.references.closed_loop_score`: ``null`` with a reason when an episode
+  diverged or J_0 − J_ref < 5% of |J_0|), ``closed_loop_vs_expert_{test,ood}`` =
   J_policy / J_expert, and ``success_{test,ood}`` (:func:`~.references.success`).
 * ``timing`` — :class:`TimingTrack`: ``inference_ms``, the median time of one ``plan`` on the
   100-sample test batch.
@@ -33,14 +34,10 @@ import numpy as np
 import torch
 
 from kcpo_gym.leaderboard import metrics
-from kcpo_gym.leaderboard.references import references, success
+from kcpo_gym.leaderboard.references import closed_loop_score, references, success
 
 __all__ = ["TRACKS", "ClosedLoopTrack", "EvalContext", "ImitationTrack", "MismatchTrack",
            "OODCurveTrack", "TimingTrack", "Track"]
-
-#: The score is undefined (null) when the references are closer than this share of |J_random|.
-MIN_REFERENCE_SPREAD = 0.05
-
 
 @dataclass
 class EvalContext:
@@ -114,17 +111,15 @@ def _closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
         r = metrics.closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"], goal)
         J = float(np.mean(r.cost))
         ref = refs["boxes"][box]
-        spread = ref["J_random"] - ref["J_ref"]
         key = f"{prefix}closed_loop_score_{tag}"
-        if not np.isfinite(J):
-            out[key], out[f"{key}_reason"] = None, "an episode diverged"
-        elif spread < MIN_REFERENCE_SPREAD * abs(ref["J_random"]):
-            out[key] = None
-            out[f"{key}_reason"] = (f"J_random − J_ref = {spread:.3g} is under "
-                                    f"{MIN_REFERENCE_SPREAD:.0%} of |J_random|")
-        else:
-            out[key] = 100.0 * (ref["J_random"] - J) / spread
+        out[key], reason = closed_loop_score(J, ref)
+        if reason is not None:
+            out[f"{key}_reason"] = reason
         out[f"{prefix}closed_loop_cost_{tag}"] = J if np.isfinite(J) else None
+        out[f"{prefix}closed_loop_diverged_{tag}"] = int(np.sum(r.diverged))
+        if not np.isfinite(J):
+            out[f"{prefix}closed_loop_cost_{tag}_reason"] = (
+                f"{int(np.sum(r.diverged))} of {r.diverged.size} episodes diverged (cost inf)")
         out[f"{prefix}closed_loop_vs_expert_{tag}"] = J / ref["J_expert"] if np.isfinite(J) \
             else None
         out[f"{prefix}success_{tag}"] = float(np.mean(success(env_id, r.final_state, r.goal)))

@@ -14,7 +14,8 @@ q = policies.load_pretrained("kcpo", "pendulum")  # the zoo
 
 Acting protocol:
 - :class:`BasePolicy` — ``act(obs)``, ``reset()``, ``name``, ``env_id``.
-- :class:`FeedbackController`, :class:`RandomPolicy`, :class:`ExpertPolicy` — reference policies.
+- :class:`FeedbackController`, :class:`RandomPolicy`, :class:`ZeroPolicy`, :class:`ExpertPolicy`
+  — reference policies.
 
 Learned policies:
 - :class:`Policy` — the base (``plan``, ``loss``, ``save``, ``config``, ``horizon``).
@@ -28,7 +29,12 @@ Learned policies:
 from kcpo_gym.policies.base import BasePolicy, Observation, Policy, parse_observation
 from kcpo_gym.policies.checkpoint import CheckpointError, load, read_metadata
 from kcpo_gym.policies.kcpo import KCPOPolicy
-from kcpo_gym.policies.reference import ExpertPolicy, FeedbackController, RandomPolicy
+from kcpo_gym.policies.reference import (
+    ExpertPolicy,
+    FeedbackController,
+    RandomPolicy,
+    ZeroPolicy,
+)
 from kcpo_gym.policies.reflexnet import ReflexNetPolicy
 from kcpo_gym.policies.registry import ENTRY_POINT_GROUP, list_policies, make, policy_class
 from kcpo_gym.policies.riccatinet import RiccatiNetPolicy
@@ -39,7 +45,7 @@ from kcpo_gym.policies.zoo import ZooError, list_pretrained, load_pretrained, re
 __all__ = [
     # acting protocol
     "BasePolicy", "Observation", "parse_observation",
-    "FeedbackController", "RandomPolicy", "ExpertPolicy",
+    "FeedbackController", "RandomPolicy", "ZeroPolicy", "ExpertPolicy",
     # learned policies
     "Policy", "KCPOPolicy", "RNNPolicy", "ReflexNetPolicy", "RiccatiNetPolicy",
     # registry, training, checkpoints

@@ -1,6 +1,6 @@
-"""The reference policies: the env's feedback controller, uniform random actions, and the Box-DDP
-expert in closed loop. They present the same :class:`~kcpo_gym.policies.base.BasePolicy`
-interface as the learned policies.
+"""The reference policies: the env's feedback controller, uniform random actions, the zero
+action clipped into the box, and the Box-DDP expert in closed loop. They present the same
+:class:`~kcpo_gym.policies.base.BasePolicy` interface as the learned policies.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 
 from kcpo_gym.policies.base import BasePolicy
 
-__all__ = ["ExpertPolicy", "FeedbackController", "RandomPolicy"]
+__all__ = ["ExpertPolicy", "FeedbackController", "RandomPolicy", "ZeroPolicy"]
 
 
 class FeedbackController(BasePolicy):
@@ -37,6 +37,16 @@ class RandomPolicy(BasePolicy):
 
     def _act(self, state, u_lower, u_upper, goal):
         return self._rng.uniform(u_lower, u_upper)
+
+
+class ZeroPolicy(BasePolicy):
+    """Doing nothing: the zero action clipped into each observation's box (``[B, m]``). With
+    :class:`RandomPolicy` it sets the closed-loop score's zero (the better of the two)."""
+
+    name = "zero"
+
+    def _act(self, state, u_lower, u_upper, goal):
+        return np.clip(np.zeros_like(u_lower), u_lower, u_upper)
 
 
 class ExpertPolicy(BasePolicy):
