@@ -1,6 +1,6 @@
 """Policy checkpoints: one safetensors file, weights plus JSON metadata.
 
-Layout: the policy's ``state_dict`` weights, each stored in one of three encodings (chosen per
+Layout: the policy's ``state_dict`` weights, each stored in one of four encodings (chosen per
 weight with ``weights_dtype``; float32 by default):
 
 * ``float32`` — tensor ``<name>`` as is;
@@ -15,25 +15,36 @@ weight with ``weights_dtype``; float32 by default):
 
 and, in the safetensors header's metadata, one key ``"kcpo_gym"`` holding a JSON object::
 
-    {"format": "kcpo-gym-policy", "format_version": 1, "policy": "kcpo",
+    {"format": "kcpo-gym-policy", "format_version": 2, "policy": "kcpo",
      "class": "kcpo_gym.policies.kcpo:KCPOPolicy", "env_id": "KCPO/Pendulum-v0", "horizon": 10,
      "config": {...}, "dataset_id": "pendulum/boxddp-T10-v0" | null, "seed": 0 | null,
      "weights_dtype": "float32" | "float16" | "int16" | "int24" | "mixed",
-     "weights_sha256": "<hex>",
-     "versions": {"kcpo_gym": "...", "torch": "..."}}
+     "versions": {"kcpo_gym": "...", "torch": "...", ...},
+     "sha256": "<hex>"}
 
-``weights_sha256`` is the sha256 of the stored tensors (names, dtypes, shapes and bytes, by
-sorted name), so flipped bytes are caught. Loading reads tensors only (safetensors never
-executes code from a file), rebuilds the policy with its registered class's constructor
-(``cls(env_id, horizon=horizon, **config)``), decodes the weights into the networks' dtype and
-loads them. A file that is not a safetensors file, a foreign safetensors file, a newer
-``format_version``, a checksum mismatch or weights that do not fit the class raise
-:class:`CheckpointError` (a ``ValueError``) naming the file. Files are written atomically
-(:func:`kcpo_gym.core.files.atomic_path`); the same weights and metadata give the same bytes.
+``sha256`` (:func:`checkpoint_sha256`) covers the metadata and the tensors: the sha256 of
+:func:`canonical_metadata` (every key but ``"sha256"``, as JSON with sorted keys, separators
+``","``/``":"``, ASCII only, no NaN), a newline, then each stored tensor by sorted name as
+``<name>|<dtype>|<shape>|`` and its bytes. An edited (metadata or tensors) or corrupt file is
+refused. Format 1 (whose ``weights_sha256`` covered the tensors only) is not read.
+
+Loading never executes code from the file (safetensors reads tensors only) and allocates
+nothing the file's size does not bound before the weights are known to fit: it reads the
+header, checks the metadata, reads the tensors (no larger than the file) and checks the hash,
+builds the policy with its registered class's constructor (``cls(env_id, horizon=horizon,
+**config)``) on torch's ``meta`` device, compares the set of weight names and every weight's
+shape with the file's, and only then builds the real policy, decodes the weights into the
+networks' dtype and loads them. (A policy's constructor must therefore run under
+``torch.device("meta")``: no reading tensor values.) A file that is not a safetensors file, a
+foreign safetensors file, another ``format_version``, a hash mismatch or weights that do not fit
+the class raise :class:`CheckpointError` (a ``ValueError``) naming the file and the reason.
+Files are written atomically (:func:`kcpo_gym.core.files.atomic_path`); the same weights and
+metadata give the same bytes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -44,14 +55,18 @@ from typing import Any
 import torch
 
 from kcpo_gym.core.files import atomic_path
+from kcpo_gym.core.platform import versions
 from kcpo_gym.policies.base import Policy
 
-__all__ = ["ENCODINGS", "FORMAT", "FORMAT_VERSION", "CheckpointError", "decode", "encode", "load",
-           "read_metadata", "save", "stored_value", "weights_sha256"]
+__all__ = ["ENCODINGS", "FORMAT", "FORMAT_VERSION", "CheckpointError", "canonical_metadata",
+           "checkpoint_sha256", "decode", "encode", "load", "read_metadata", "save",
+           "stored_value"]
 
 FORMAT = "kcpo-gym-policy"
-FORMAT_VERSION = 1
+#: 2: ``sha256`` covers metadata and tensors (1: ``weights_sha256``, the tensors only; not read).
+FORMAT_VERSION = 2
 _META_KEY = "kcpo_gym"
+_HASH_KEY = "sha256"
 #: The per-weight storage encodings (see the module docstring).
 ENCODINGS = ("float32", "float16", "int16", "int24")
 _INT16, _HI, _LO, _SCALE = "::int16", "::int24hi", "::int24lo", "::scale"
@@ -62,19 +77,24 @@ class CheckpointError(ValueError):
     """A file that is not a valid kcpo-gym policy checkpoint (the message names it)."""
 
 
-def _versions() -> dict[str, str]:
-    from kcpo_gym import __version__
+def canonical_metadata(meta: Mapping[str, Any]) -> bytes:
+    """The metadata bytes the hash covers: every key of ``meta`` but ``"sha256"``, as JSON with
+    sorted keys, separators ``","`` and ``":"``, ASCII only; ``ValueError``/``TypeError`` for
+    NaN, infinities or values JSON cannot hold."""
+    body = {k: v for k, v in meta.items() if k != _HASH_KEY}
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False).encode("ascii")
 
-    return {"kcpo_gym": str(__version__), "torch": torch.__version__}
 
-
-def weights_sha256(tensors: dict[str, torch.Tensor]) -> str:
-    """sha256 of named tensors: name, dtype, shape and bytes of each, by sorted name."""
-    h = hashlib.sha256()
+def checkpoint_sha256(meta: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> str:
+    """The checkpoint hash: sha256 of :func:`canonical_metadata`, a newline, then each tensor by
+    sorted name as ``<name>|<dtype>|<shape>|`` and its bytes."""
+    h = hashlib.sha256(canonical_metadata(meta))
+    h.update(b"\n")
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
         h.update(f"{name}|{str(t.dtype)}|{list(t.shape)}|".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 
@@ -103,16 +123,47 @@ def encode(name: str, weight: torch.Tensor, encoding: str) -> dict[str, torch.Te
             name + _SCALE: scale.contiguous()}
 
 
+_PART_DTYPES = {_INT16: torch.int16, _HI: torch.int16, _LO: torch.uint8, _SCALE: torch.float32}
+
+
+def _split(key: str) -> tuple[str, str]:
+    """``"w::int16"`` -> ``("w", "::int16")``; ``"w"`` -> ``("w", "")``."""
+    for suffix in _PART_DTYPES:
+        if key.endswith(suffix):
+            return key[: -len(suffix)], suffix
+    return key, ""
+
+
+def _check_parts(tensors: Mapping[str, torch.Tensor]) -> None:
+    """``ValueError`` for encoded parts of the wrong dtype, stray parts (a scale or low bytes
+    without their values) or a weight stored twice."""
+    values: dict[str, str] = {}
+    for key, t in tensors.items():
+        name, suffix = _split(key)
+        if suffix and t.dtype != _PART_DTYPES[suffix]:
+            raise ValueError(f"tensor {key!r} is {t.dtype}, expected {_PART_DTYPES[suffix]}")
+        if suffix in ("", _INT16, _HI):
+            if name in values:
+                raise ValueError(f"weight {name!r} is stored twice ({values[name]!r}, {key!r})")
+            values[name] = key
+    for key in tensors:
+        name, suffix = _split(key)
+        wanted = {_SCALE: (_INT16, _HI), _LO: (_HI,)}.get(suffix, ())
+        if wanted and values.get(name) not in {name + w for w in wanted}:
+            raise ValueError(f"tensor {key!r} without the values it belongs to")
+
+
 def decode(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The weights (float32 for the lossy encodings) from stored tensors; ``ValueError`` for
-    integer values without their scale (or one of the wrong size)."""
+    integer values without their scale (or one of the wrong size), parts of the wrong dtype,
+    stray parts or a weight stored twice."""
+    _check_parts(tensors)
     out: dict[str, torch.Tensor] = {}
     for key, t in tensors.items():
-        if key.endswith((_SCALE, _LO)):
+        name, suffix = _split(key)
+        if suffix in (_SCALE, _LO):
             continue
-        if key.endswith((_INT16, _HI)):
-            suffix = _INT16 if key.endswith(_INT16) else _HI
-            name = key[: -len(suffix)]
+        if suffix:
             q = t.to(torch.int32)
             if suffix == _HI:
                 lo = tensors.get(name + _LO)
@@ -141,8 +192,6 @@ def save(policy: Policy, path: str | os.PathLike[str],
     ``weights_dtype``: an encoding of :data:`ENCODINGS` for every weight, or a mapping from
     weight names to encodings (unnamed weights stay float32).
     """
-    from safetensors.torch import save_file
-
     if not isinstance(policy, Policy):
         raise TypeError(f"policy must be a kcpo_gym.policies.Policy, got {type(policy).__name__}")
     state = policy.state_dict()
@@ -165,98 +214,131 @@ def save(policy: Policy, path: str | os.PathLike[str],
         "class": f"{type(policy).__module__}:{type(policy).__qualname__}",
         "env_id": policy.env_id, "horizon": policy.horizon, "config": policy.config,
         "dataset_id": policy.dataset_id, "seed": policy.seed,
-        "weights_dtype": kinds[0] if len(kinds) == 1 else "mixed",
-        "weights_sha256": weights_sha256(tensors), "versions": _versions(),
+        "weights_dtype": kinds[0] if len(kinds) == 1 else "mixed", "versions": versions(),
     }
     try:
-        header = json.dumps(meta, sort_keys=True, allow_nan=False)
+        meta[_HASH_KEY] = checkpoint_sha256(meta, tensors)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{policy.name}: config must be JSON-serialisable ({exc})") from None
-    path = Path(os.fspath(path))
+    return _write(Path(os.fspath(path)), meta, tensors)
+
+
+def _write(path: Path, meta: Mapping[str, Any], tensors: dict[str, torch.Tensor]) -> Path:
+    """Write ``tensors`` with ``meta`` (hash included) to ``path`` atomically."""
+    from safetensors.torch import save_file
+
+    header = json.dumps(meta, sort_keys=True, allow_nan=False)
     with atomic_path(path, suffix=path.suffix) as tmp:
         save_file(tensors, str(tmp), metadata={_META_KEY: header})
     return path
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The checked metadata of a checkpoint (no weights read)."""
-    meta, _ = _open(Path(os.fspath(path)), read_tensors=False)
+    """The checked metadata of a checkpoint (the hash verified; no policy built)."""
+    meta, _ = _open(Path(os.fspath(path)))
     return meta
 
 
-def _open(path: Path, read_tensors: bool) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def _refuse(path: Path, reason: str) -> CheckpointError:
+    return CheckpointError(f"{path}: {reason}")
+
+
+def _open(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The checked metadata and the stored tensors (no larger than the file), hash verified."""
     from safetensors import safe_open
 
     if not path.exists():
         raise FileNotFoundError(f"{path}: checkpoint not found")
     if path.is_dir():
-        raise CheckpointError(f"{path}: is a directory, not a checkpoint file")
-    tensors: dict[str, torch.Tensor] = {}
+        raise _refuse(path, "is a directory, not a checkpoint file")
     try:
         with safe_open(str(path), framework="pt") as f:
             header = f.metadata() or {}
-            if read_tensors:
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in f.keys()} if _META_KEY in header else {}
     except Exception as exc:  # noqa: BLE001 - safetensors raises assorted errors on bad bytes
-        raise CheckpointError(f"{path}: not a kcpo-gym policy checkpoint (unreadable as "
-                              f"safetensors: {exc})") from None
+        raise _refuse(path, f"not a kcpo-gym policy checkpoint (unreadable as safetensors: "
+                            f"{exc})") from None
     if _META_KEY not in header:
-        raise CheckpointError(f"{path}: not a kcpo-gym policy checkpoint (a safetensors file "
-                              f"without kcpo-gym metadata)")
+        raise _refuse(path, "not a kcpo-gym policy checkpoint (a safetensors file without "
+                            "kcpo-gym metadata)")
     try:
         meta = json.loads(header[_META_KEY])
     except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: corrupt checkpoint metadata ({exc})") from None
+        raise _refuse(path, f"corrupt checkpoint metadata ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a kcpo-gym policy checkpoint (format "
-                              f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
+        raise _refuse(path, f"not a kcpo-gym policy checkpoint (format "
+                            f"{meta.get('format') if isinstance(meta, dict) else meta!r})")
     version = meta.get("format_version")
     if isinstance(version, bool) or not isinstance(version, int):
-        raise CheckpointError(f"{path}: format_version must be an integer, got {version!r}")
+        raise _refuse(path, f"format_version must be an integer, got {version!r}")
     if version > FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format_version {version} is newer than this kcpo-gym "
-                              f"reads ({FORMAT_VERSION}); upgrade kcpo-gym to load it")
+        raise _refuse(path, f"format_version {version} is newer than this kcpo-gym reads "
+                            f"({FORMAT_VERSION}); upgrade kcpo-gym to load it")
+    if version < FORMAT_VERSION:
+        raise _refuse(path, f"format_version {version} is no longer read (its hash does not "
+                            f"cover the metadata); this kcpo-gym reads format_version "
+                            f"{FORMAT_VERSION}: retrain or re-save it")
     for key, kind in (("policy", str), ("env_id", str), ("horizon", int), ("config", dict),
-                      ("weights_dtype", str), ("weights_sha256", str)):
-        if not isinstance(meta.get(key), kind):
-            raise CheckpointError(f"{path}: corrupt checkpoint metadata ({key!r} missing or "
-                                  f"not a {kind.__name__})")
-    if read_tensors and weights_sha256(tensors) != meta["weights_sha256"]:
-        raise CheckpointError(f"{path}: corrupt checkpoint (the weights do not match their "
-                              f"sha256)")
+                      ("weights_dtype", str), (_HASH_KEY, str)):
+        if not isinstance(meta.get(key), kind) or (kind is int and isinstance(meta[key], bool)):
+            raise _refuse(path, f"corrupt checkpoint metadata ({key!r} missing or not a "
+                                f"{kind.__name__})")
+    try:
+        digest = checkpoint_sha256(meta, tensors)
+    except (TypeError, ValueError) as exc:
+        raise _refuse(path, f"corrupt checkpoint metadata ({exc})") from None
+    if digest != meta[_HASH_KEY]:
+        raise _refuse(path, "edited or corrupt checkpoint (its metadata and tensors do not "
+                            "match its sha256)")
     return meta, tensors
 
 
+def _build(path: Path, cls: type[Policy], meta: Mapping[str, Any], device: str | None) -> Policy:
+    """``cls(env_id, horizon=horizon, **config)``, on ``device`` (``"meta"``: no storage)."""
+    where = "" if device is None else f" on the {device} device"
+    try:
+        with torch.device(device) if device is not None else contextlib.nullcontext():
+            return cls(meta["env_id"], horizon=meta["horizon"], **meta["config"])
+    except (ValueError, TypeError, RuntimeError, NotImplementedError) as exc:
+        raise _refuse(path, f"cannot rebuild {cls.__name__} from its metadata{where}: "
+                            f"{exc}") from None
+
+
 def load(path: str | os.PathLike[str]) -> Policy:
-    """Rebuild the policy saved at ``path`` (float32 networks, whatever the stored dtype)."""
+    """Rebuild the policy saved at ``path`` (float32 networks, whatever the stored dtype).
+
+    The policy is first built on the meta device and its weights' names and shapes compared
+    with the file's; only a file that fits gets real networks (see the module docstring)."""
     from kcpo_gym.policies.registry import policy_class
 
     path = Path(os.fspath(path))
-    meta, tensors = _open(path, read_tensors=True)
+    meta, stored = _open(path)
     try:
         cls = policy_class(meta["policy"])
     except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path}: cannot rebuild policy {meta['policy']!r}: {exc}") from None
+        raise _refuse(path, f"cannot rebuild policy {meta['policy']!r}: {exc}") from None
     try:
-        policy = cls(meta["env_id"], horizon=meta["horizon"], **meta["config"])
-    except (ValueError, TypeError) as exc:
-        raise CheckpointError(f"{path}: cannot rebuild {cls.__name__} from its metadata: "
-                              f"{exc}") from None
-    try:
-        tensors = decode(tensors)
+        tensors = decode(stored)
     except ValueError as exc:
-        raise CheckpointError(f"{path}: corrupt checkpoint ({exc})") from None
-    own = policy.state_dict()
-    if set(own) != set(tensors):
-        missing, extra = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
-        raise CheckpointError(f"{path}: the weights do not fit {cls.__name__} (missing "
-                              f"{missing[:4]}, unexpected {extra[:4]})")
-    for k, v in own.items():
+        raise _refuse(path, f"corrupt checkpoint ({exc})") from None
+    del stored
+    skeleton = _build(path, cls, meta, "meta").state_dict()
+    if set(skeleton) != set(tensors):
+        missing, extra = sorted(set(skeleton) - set(tensors)), sorted(set(tensors) - set(skeleton))
+        raise _refuse(path, f"the weights do not fit {cls.__name__} (missing {missing[:4]}, "
+                            f"unexpected {extra[:4]})")
+    for k, v in skeleton.items():
         if tuple(v.shape) != tuple(tensors[k].shape):
-            raise CheckpointError(f"{path}: weight {k!r} has shape {list(tensors[k].shape)}, "
-                                  f"{cls.__name__} expects {list(v.shape)}")
-        tensors[k] = tensors[k].to(v.dtype)
-    policy.load_state_dict(tensors)
+            raise _refuse(path, f"weight {k!r} has shape {list(tensors[k].shape)}, "
+                                f"{cls.__name__} built from its metadata expects "
+                                f"{list(v.shape)}")
+    del skeleton
+    policy = _build(path, cls, meta, None)
+    own = policy.state_dict()
+    try:
+        policy.load_state_dict({k: tensors[k].to(v.dtype) for k, v in own.items()})
+    except (KeyError, RuntimeError) as exc:  # a constructor that builds other weights for real
+        raise _refuse(path, f"the weights do not fit {cls.__name__} ({exc})") from None
     policy.dataset_id = meta.get("dataset_id")
     policy.seed = meta.get("seed")
     policy.eval()
