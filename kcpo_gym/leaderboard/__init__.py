@@ -64,6 +64,14 @@ class Leaderboard:
     def rows(self) -> list[dict[str, Any]]:
         return self.board["rows"]
 
+    @property
+    def failed(self) -> list[str]:
+        """The names of the runs that failed (``runs/<name>.json`` holds each error)."""
+        from kcpo_gym.leaderboard.schema import run_name
+
+        return [run_name(r["env_id"], r["policy"], r["horizon"], r["seed"])
+                for r in self.runs if r.get("status") == "failed"]
+
 
 def default_envs(horizon: int = 10) -> list[str]:
     """The analytic envs whose ``<env>/boxddp-T<horizon>-v0`` dataset is published."""
@@ -74,16 +82,6 @@ def default_envs(horizon: int = 10) -> list[str]:
     published = set(list_datasets())
     return [e for e in env_ids() if system(e).differentiable
             and format_dataset_id(system(e).short_name, horizon) in published]
-
-
-def _check_out_dir(out_dir: Path) -> None:
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PermissionError(f"out_dir {str(out_dir)!r} cannot be created ({exc.strerror})") \
-            from None
-    if not os.access(out_dir, os.W_OK | os.X_OK):
-        raise PermissionError(f"out_dir {str(out_dir)!r} is not writable")
 
 
 def _specs(envs, policies, seeds, epochs, horizon, tracks, config):
@@ -119,7 +117,8 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         executor: str = "process", workers: int | None = None, address: str | None = None,
         out_dir: str | os.PathLike[str] = "results/leaderboard", preset: str | None = None,
         progress: bool = True, tracks: Sequence[str] = DEFAULT_TRACKS,
-        config: dict[str, dict[str, Any]] | None = None, figures: bool = True) -> Leaderboard:
+        config: dict[str, dict[str, Any]] | None = None, figures: bool = True,
+        html: bool = True) -> Leaderboard:
     """Train and score every (env, policy, seed) of the sweep, then aggregate.
 
     Args:
@@ -133,10 +132,13 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         progress: show a progress bar over runs.
         tracks: the tracks to run (:data:`~.tracks.TRACKS`).
         config: per-policy constructor keywords, ``{policy: {key: value}}``.
-        figures: write the PNG figures.
+        figures: write the PNG figures; html: write ``leaderboard.html``.
 
-    A run whose file exists and validates for the same protocol is not redone (a killed sweep
-    resumes); every file is written atomically.
+    A run whose file exists with the same run identity (:data:`~.schema.IDENTITY_FIELDS`) is
+    not redone (a killed sweep resumes); a stored run with another identity is refused
+    (``ValueError`` naming the field), never reused; a failed run is retried. A run that fails
+    here is recorded as failed (``Leaderboard.failed``) and the sweep goes on. Every file is
+    written atomically; only the temporary names this sweep created are ever removed.
     """
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
@@ -151,82 +153,223 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         policies = list_policies()
     specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
     out = Path(out_dir)
-    _check_out_dir(out)
+    _probe_out_dir(out)
     with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
-        _remove_stale_temporaries(out)
-        return _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
-                      address, progress, figures)
+        journal = TemporaryNames(out / ".leaderboard-temporaries")
+        journal.remove_leftovers()
+        specs = [_resolved(spec) for spec in specs]
+        board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
+                       address, progress, figures, html, journal)
+        journal.close()
+        return board
 
 
-def _remove_stale_temporaries(out: Path) -> None:
-    """Temporary files a killed sweep left (``.<name>.<random>.tmp*``; never a result)."""
-    for sub in ("", "runs", "checkpoints", "figures"):
-        for tmp in (out / sub).glob(".*.tmp*"):
+def _probe_out_dir(out: Path) -> None:
+    """Create ``out`` and prove it writable (a file created and removed there) before work."""
+    from kcpo_gym.core import files
+
+    probe = getattr(files, "probe_writable", None)
+    if probe is not None:
+        probe(out, is_dir=True)
+        return
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with open(out / f".probe-{os.getpid()}", "x"):
+            pass
+        (out / f".probe-{os.getpid()}").unlink()
+    except OSError as exc:
+        raise PermissionError(f"out_dir {str(out)!r} cannot be written ({exc.strerror})") \
+            from None
+
+
+class TemporaryNames:
+    """The exact temporary files a sweep creates, journaled before each is created, so that a
+    sweep killed mid-write is cleaned up by the next one without matching any pattern (a
+    user's ``.draft.tmp.md`` is never touched)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def remove_leftovers(self) -> None:
+        """Remove the temporaries a killed sweep listed, then the list."""
+        if not self.path.is_file():
+            return
+        for line in self.path.read_text(encoding="utf-8").splitlines():
+            name = Path(line)
+            if line and name.name.endswith(".tmp") and name.parent.is_relative_to(
+                    self.path.parent):
+                name.unlink(missing_ok=True)
+        self.path.unlink()
+
+    def write(self, target: Path, data: bytes) -> Path:
+        """Write ``data`` to ``target`` atomically through a journaled temporary name."""
+        import secrets
+
+        from kcpo_gym.core.files import commit
+
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.parent / f".{target.name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(f"{tmp}\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            with open(tmp, "xb") as fh:
+                fh.write(data)
+            return commit(tmp, target)
+        except BaseException:
             tmp.unlink(missing_ok=True)
+            raise
+
+    def write_json(self, target: Path, value: Any) -> Path:
+        return self.write(target, (json.dumps(value, indent=2) + "\n").encode())
+
+    def close(self) -> None:
+        """Every temporary was renamed or removed: drop the list."""
+        self.path.unlink(missing_ok=True)
+
+
+def _dataset_sha256(dataset_id: str) -> str:
+    """The sha256 of the dataset file a run trains on (the manifest's when published)."""
+    from kcpo_gym.core.files import sha256_file
+    from kcpo_gym.data import get_entry, load
+
+    try:
+        entry = get_entry(dataset_id)
+    except ValueError:
+        entry = None
+    if entry is not None and entry.sha256 is not None:
+        return entry.sha256
+    return sha256_file(load(dataset_id, generate=True, progress=False).path)
+
+
+_RESOLVED: dict[str, Any] = {}
+
+
+def _resolved(spec: Any) -> Any:
+    """``spec`` with its identity completed: the dataset's sha256 and the policy's full config
+    (the constructor's defaults filled in, as the run file records them)."""
+    import dataclasses
+
+    from kcpo_gym import policies
+
+    key = json.dumps([spec.env_id, spec.policy, spec.horizon, spec.config], sort_keys=True)
+    if key not in _RESOLVED:
+        _RESOLVED[key] = policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=0,
+                                       **spec.config).config
+    sha_key = f"sha256:{spec.dataset_id}"
+    if sha_key not in _RESOLVED:
+        _RESOLVED[sha_key] = _dataset_sha256(spec.dataset_id)
+    return dataclasses.replace(spec, resolved_config=_RESOLVED[key],
+                               dataset_sha256=_RESOLVED[sha_key])
+
+
+def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
+    """The reusable stored run of ``spec``: None when missing, broken or failed (redo it);
+    ``ValueError`` naming the field when it is another run (another identity)."""
+    from kcpo_gym.leaderboard.schema import (
+        RUN_FORMAT,
+        RUN_VERSION,
+        identity_mismatch,
+        run_path,
+        validate_run,
+    )
+
+    path = run_path(out, spec.name)
+    try:
+        run = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
+        return None
+    where = f"{path}: another run is stored under this name"
+    if run.get("format_version") != RUN_VERSION:
+        raise ValueError(f"{where}: format_version: the run has {run.get('format_version')!r}, "
+                         f"the sweep writes {RUN_VERSION} (use another --out)")
+    try:
+        validate_run(run)
+    except ValueError:
+        return None
+    mismatch = identity_mismatch(run, spec.identity())
+    if mismatch is not None:
+        raise ValueError(f"{where}: {mismatch} (use another --out, or remove the run)")
+    if run["status"] != "ok" or not (out / run["checkpoint"]).is_file():
+        return None
+    return run
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
-           progress, figures) -> Leaderboard:
+           progress, figures, html, journal) -> Leaderboard:
     import time
 
     from tqdm.auto import tqdm
 
-    from kcpo_gym.core.files import write_bytes, write_json, write_text
-    from kcpo_gym.leaderboard import report
     from kcpo_gym.leaderboard.executors import execute
-    from kcpo_gym.leaderboard.schema import read_run, run_path, write_run
+    from kcpo_gym.leaderboard.schema import METRICS_VERSION, run_path, validate_run
 
     start = time.perf_counter()
     runs: dict[str, dict[str, Any]] = {}
     todo = []
     for spec in specs:
-        stored = read_run(run_path(out, spec.name), spec.identity())
-        if stored is not None and (out / stored["checkpoint"]).is_file():
+        stored = _stored(out, spec)
+        if stored is not None:
             runs[spec.name] = stored
         else:
             todo.append(spec)
     with tqdm(total=len(specs), initial=len(runs), desc="leaderboard runs", unit="run",
               disable=not progress) as bar:
         for spec, result, checkpoint in execute(todo, executor, workers, address):
-            write_bytes(out / result["checkpoint"], checkpoint)  # first: a run file implies it
-            write_run(run_path(out, spec.name), result)
+            validate_run(result)
+            if checkpoint is not None:  # first: a run file implies its checkpoint
+                journal.write(out / result["checkpoint"], checkpoint)
+            journal.write_json(run_path(out, spec.name), result)
             runs[spec.name] = result
             bar.update()
     ordered = [runs[s.name] for s in specs]
     protocol = {"envs": list(dict.fromkeys(s.env_id for s in specs)),
                 "policies": list(policies), "seeds": seeds, "epochs": epochs,
-                "horizon": horizon, "tracks": list(tracks),
+                "horizon": horizon, "tracks": list(tracks), "metrics_version": METRICS_VERSION,
                 "dataset_ids": sorted({s.dataset_id for s in specs}),
+                "dataset_sha256": {s.dataset_id: s.dataset_sha256 for s in specs},
                 "runs": len(specs), "runs_reused": len(specs) - len(todo),
+                "runs_failed": sum(r["status"] == "failed" for r in ordered),
                 "wall_s": time.perf_counter() - start}
-    board = report.aggregate(ordered, protocol)
-    write_json(out / "leaderboard.json", board)
-    write_text(out / "leaderboard.csv", report.to_csv(board))
+    return write_board(out, ordered, protocol, figures=figures, html=html, journal=journal)
+
+
+def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
+                figures: bool = True, html: bool = True,
+                journal: TemporaryNames | None = None) -> Leaderboard:
+    """Aggregate ``runs`` and write ``leaderboard.json``/``.csv``/``.md`` (and the figures and
+    ``leaderboard.html``) under ``out``."""
+    from kcpo_gym.core.files import write_json, write_text
+    from kcpo_gym.leaderboard import report
+
+    board = report.aggregate(runs, protocol)
     markdown = report.markdown_table(board)
-    write_text(out / "leaderboard.md", markdown)
+    if journal is None:
+        write_json(out / "leaderboard.json", board)
+        write_text(out / "leaderboard.csv", report.to_csv(board))
+        write_text(out / "leaderboard.md", markdown)
+    else:
+        journal.write_json(out / "leaderboard.json", board)
+        journal.write(out / "leaderboard.csv", report.to_csv(board).encode())
+        journal.write(out / "leaderboard.md", markdown.encode())
     if figures:
         from kcpo_gym.leaderboard.figures import write_figures
 
-        write_figures(board, ordered, out)
-    return Leaderboard(out, board, ordered, markdown)
+        write_figures(board, runs, out)
+    if html:
+        from kcpo_gym.leaderboard.html import write_html
+
+        write_html(out, board)
+    return Leaderboard(out, board, runs, markdown)
 
 
 def show(out_dir: str | os.PathLike[str]) -> str:
-    """The markdown table of the sweep in ``out_dir`` (from its ``leaderboard.json``)."""
+    """The markdown table of the sweep in ``out_dir`` (from its ``leaderboard.json``, validated
+    by :func:`~kcpo_gym.leaderboard.schema.validate_board`)."""
     from kcpo_gym.leaderboard import report
-    from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION
+    from kcpo_gym.leaderboard.schema import read_board
 
-    path = Path(out_dir) / "leaderboard.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no leaderboard here (run `kcpo-gym leaderboard run "
-                                f"--out {out_dir}` first)")
-    try:
-        board = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(board, dict) or board.get("format") != BOARD_FORMAT:
-        raise ValueError(f"{path}: not a kcpo-gym leaderboard")
-    if board.get("format_version", 0) > BOARD_VERSION:
-        raise ValueError(f"{path}: format_version {board['format_version']} is newer than this "
-                         f"reader ({BOARD_VERSION}); upgrade kcpo-gym")
-    return report.markdown_table(board)
+    return report.markdown_table(read_board(out_dir))

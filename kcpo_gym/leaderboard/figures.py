@@ -22,6 +22,11 @@ from kcpo_gym.envs import system
 __all__ = ["write_figures"]
 
 
+def _nan(value: float | None) -> float:
+    """None (no finite value over the seeds) as NaN, which matplotlib leaves out."""
+    return float("nan") if value is None else value
+
+
 def _save(fig: Any, path: Path) -> Path:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
@@ -43,7 +48,8 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
         by_env[row["env_id"]].append(row)
     runs_by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for run in runs:
-        runs_by[(run["env_id"], run["policy"])].append(run)
+        if run.get("status", "ok") == "ok":  # a failed run has no curves
+            runs_by[(run["env_id"], run["policy"])].append(run)
 
     for env_id, rows in by_env.items():
         short = system(env_id).short_name
@@ -53,8 +59,8 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
             for ax, metric, title in zip(axes, ("mse_test", "mse_test_ood"),
                                          ("in-distribution box", "OOD box")):
-                mean = [r["metrics"][metric]["mean"] for r in rows]
-                std = [r["metrics"][metric]["std"] for r in rows]
+                mean = [_nan(r["metrics"][metric]["mean"]) for r in rows]
+                std = [_nan(r["metrics"][metric]["std"]) for r in rows]
                 ax.bar(names, mean, yerr=std, capsize=4, color="C0")
                 ax.set_title(f"{env_id}: {title}", fontsize=9)
                 ax.set_ylabel("test imitation MSE")
@@ -114,14 +120,14 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             x = np.arange(len(rows))
             for k, (metric, label) in enumerate((("closed_loop_score_test", "in-dist"),
                                                  ("closed_loop_score_ood", "OOD"))):
-                mean = [r["metrics"].get(metric, {}).get("mean", np.nan) for r in rows]
-                std = [r["metrics"].get(metric, {}).get("std", 0.0) for r in rows]
+                mean = [_nan(r["metrics"].get(metric, {}).get("mean")) for r in rows]
+                std = [_nan(r["metrics"].get(metric, {}).get("std")) for r in rows]
                 ax.bar(x + 0.4 * k - 0.2, mean, width=0.4, yerr=std, capsize=3,
                        color=f"C{k}", label=label)
             ax.axhline(100, color="k", lw=0.8, ls="--")
             ax.set_xticks(x, [r["policy"] for r in rows], fontsize=7)
             ax.set_title(system(env_id).short_name, fontsize=9)
-            ax.set_ylabel("closed-loop score (0 random, 100 best ref.)", fontsize=7)
+            ax.set_ylabel("closed-loop score (0 random/zero, 100 best ref.)", fontsize=7)
             ax.legend(fontsize=7)
         written.append(_save(fig, fig_dir / "closed_loop_scores.png"))
         plt.close(fig)

@@ -8,23 +8,34 @@
    ``(run, checkpoint bytes)`` so that any executor (a process pool, a Ray cluster whose workers
    have their own disks) hands them to the driver, which writes both atomically.
 
+A run that raises (a plug-in's bug, a NaN in training) is a result too: :func:`execute_run`
+returns a run with ``"status": "failed"`` and the error (:func:`failed_run`), and no checkpoint.
+
 One torch thread per run: results do not depend on the executor or the machine's core count.
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from kcpo_gym.leaderboard.schema import RUN_FORMAT, RUN_VERSION, checkpoint_relpath, run_name
+from kcpo_gym.core.platform import platform_info, versions
+from kcpo_gym.leaderboard.schema import (
+    METRICS_VERSION,
+    RUN_FORMAT,
+    RUN_VERSION,
+    checkpoint_relpath,
+    run_name,
+)
 
-__all__ = ["RunSpec", "execute_run"]
+__all__ = ["RunSpec", "execute_run", "failed_run"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +50,10 @@ class RunSpec:
     dataset_id: str
     tracks: tuple[str, ...]
     config: dict[str, Any] = field(default_factory=dict)
+    #: the dataset file's sha256 and the policy's full config (constructor defaults resolved);
+    #: set by the driver (:func:`kcpo_gym.leaderboard.run`) and part of the identity
+    dataset_sha256: str | None = None
+    resolved_config: dict[str, Any] | None = None
 
     @property
     def name(self) -> str:
@@ -46,20 +61,52 @@ class RunSpec:
         return run_name(self.env_id, self.policy, self.horizon, self.seed)
 
     def identity(self) -> dict[str, Any]:
-        """The fields a stored run must match to be reused by a resumed sweep."""
-        return {"env_id": self.env_id, "policy": self.policy, "horizon": self.horizon,
-                "seed": self.seed, "epochs": self.epochs, "dataset_id": self.dataset_id,
-                "tracks": list(self.tracks)}
+        """The run identity (:data:`~kcpo_gym.leaderboard.schema.IDENTITY_FIELDS`): what a
+        stored run must match to be reused by a resumed sweep or a ``--baseline``."""
+        return {"env_id": self.env_id, "policy": self.policy,
+                "config": self.config if self.resolved_config is None else self.resolved_config,
+                "horizon": self.horizon, "epochs": self.epochs, "seed": self.seed,
+                "dataset_id": self.dataset_id, "dataset_sha256": self.dataset_sha256,
+                "tracks": list(self.tracks), "metrics_version": METRICS_VERSION}
 
 
-def _versions() -> dict[str, str]:
-    from kcpo_gym import __version__
+def _run_record(spec: RunSpec, status: str) -> dict[str, Any]:
+    return {"format": RUN_FORMAT, "format_version": RUN_VERSION, "status": status,
+            **spec.identity(), "versions": versions(), "platform": platform_info()}
 
-    return {"kcpo_gym": __version__, "torch": torch.__version__, "numpy": np.__version__}
+
+def failed_run(spec: RunSpec, error: BaseException | str,
+               curves: dict[str, list[Any]] | None = None) -> dict[str, Any]:
+    """The run file of a run that raised: ``status`` ``"failed"``, ``error`` (type and message,
+    and the last lines of the traceback), no metrics, no checkpoint."""
+    if isinstance(error, BaseException):
+        tail = "".join(traceback.format_exception(error)[-3:]).strip()
+        error = f"{type(error).__name__}: {error}\n{tail}"
+    empty = {k: [] for k in ("epoch", "train_loss", "val_mse", "val_ood_mse")}
+    return {**_run_record(spec, "failed"), "error": str(error), "metrics": {},
+            "curves": curves or empty, "checkpoint": None}
 
 
-def execute_run(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
-    """Train and score one run (see the module docstring); returns ``(run, checkpoint)``."""
+def execute_run(spec: RunSpec) -> tuple[dict[str, Any], bytes | None]:
+    """Train and score one run (see the module docstring); returns ``(run, checkpoint)``, or
+    ``(failed run, None)`` when it raises."""
+    try:
+        return _execute(spec)
+    except Exception as exc:  # noqa: BLE001 - a run's failure is its result
+        return failed_run(spec, exc), None
+
+
+def _finite(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Non-finite scalar metrics as null with a reason (a run file holds no NaN or inf)."""
+    out = dict(metrics)
+    for key, value in metrics.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            out[key] = None
+            out.setdefault(f"{key}_reason", f"not finite ({value})")
+    return out
+
+
+def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
     from kcpo_gym import policies
     from kcpo_gym.data import load
     from kcpo_gym.leaderboard.tracks import TRACKS, EvalContext
@@ -67,6 +114,7 @@ def execute_run(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        record = _run_record(spec, "ok")  # the platform as the run sees it (one torch thread)
         dataset = load(spec.dataset_id)
         policy = policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=spec.seed,
                                **spec.config)
@@ -90,11 +138,9 @@ def execute_run(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
     finally:
         torch.set_num_threads(threads)
     run = {
-        "format": RUN_FORMAT, "format_version": RUN_VERSION,
-        **spec.identity(),
+        **record,
         "config": policy.config,
-        "versions": _versions(),
-        "metrics": metrics,
+        "metrics": _finite(metrics),
         "curves": {key: [row[key] for row in history]
                    for key in ("epoch", "train_loss", "val_mse", "val_ood_mse")},
         "checkpoint": checkpoint_relpath(spec.name),

@@ -2,10 +2,13 @@
 
 Per (env, policy, horizon) and metric, over seeds: ``mean``, ``std`` (sample standard deviation,
 0 for one seed), ``median`` and ``ci95``, a percentile bootstrap over seeds (10 000 resamples,
-generator seed 0, so the interval is reproducible; one seed gives ``[x, x]``). The markdown table
-shows mean ± std, marks the best value of each column per env in bold (lowest for costs, MSEs,
-violations and times, highest for scores and success), and puts the paper's published numbers
-beside ours.
+generator seed 0, so the interval is reproducible; one seed gives ``[x, x]``), computed on the
+``n`` seeds with a finite value; ``n_null`` counts the others (a null score, a failed run). A row
+also counts its failed runs (``n_failed``). The markdown table shows mean ± std, with ``(n=k)``
+wherever a metric has fewer values than the row has seeds, marks the best value of each column
+per env in bold (lowest for costs, MSEs, violations and times, highest for scores and success;
+the comparison is on the seeds each row has, and the ``(n=k)`` says so), and puts the paper's
+published numbers beside ours.
 """
 
 from __future__ import annotations
@@ -61,11 +64,19 @@ def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[flo
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def summarise(values: Iterable[float]) -> dict[str, Any]:
-    """``{"mean", "std", "median", "ci95"}`` of the values (``n`` of them)."""
-    x = np.asarray(list(values), dtype=np.float64)
+def summarise(values: Iterable[float | None]) -> dict[str, Any]:
+    """``{"mean", "std", "median", "ci95", "n", "n_null"}`` of the finite values among
+    ``values`` (``n`` of them; ``n_null`` are None or not finite). With no finite value the
+    statistics are None."""
+    given = list(values)
+    x = np.asarray([v for v in given if v is not None and math.isfinite(v)], dtype=np.float64)
+    n_null = len(given) - int(x.size)
+    if x.size == 0:
+        return {"mean": None, "std": None, "median": None, "ci95": [None, None], "n": 0,
+                "n_null": n_null}
     return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
-            "median": float(np.median(x)), "ci95": bootstrap_ci95(x), "n": int(x.size)}
+            "median": float(np.median(x)), "ci95": bootstrap_ci95(x), "n": int(x.size),
+            "n_null": n_null}
 
 
 def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[str, Any]:
@@ -76,14 +87,16 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
     rows = []
     for (env_id, policy, horizon), members in sorted(groups.items()):
         members.sort(key=lambda r: r["seed"])
+        failed = [r["seed"] for r in members if r.get("status", "ok") == "failed"]
         row: dict[str, Any] = {"env_id": env_id, "policy": policy, "horizon": horizon,
                                "n_seeds": len(members), "seeds": [r["seed"] for r in members],
+                               "n_failed": len(failed), "failed_seeds": failed,
+                               "reused": sorted({bool(r.get("reused_from")) for r in members}
+                                                ) == [True],
                                "metrics": {}}
         for name in SCALAR_METRICS:
-            vals = [r["metrics"].get(name) for r in members]
-            vals = [v for v in vals if v is not None and math.isfinite(v)]
-            if vals:
-                row["metrics"][name] = summarise(vals)
+            if any(name in r["metrics"] for r in members):
+                row["metrics"][name] = summarise(r["metrics"].get(name) for r in members)
         curves = [r["metrics"].get("ood_curve") for r in members]
         if curves and all(curves):
             row["ood_curve"] = [
@@ -95,7 +108,9 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
             "rows": rows, "reference": PAPER_REFERENCE}
 
 
-def _fmt(x: float) -> str:
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return "–"
     if x == 0:
         return "0"
     if abs(x) >= 1e4 or abs(x) < 1e-3:
@@ -104,7 +119,8 @@ def _fmt(x: float) -> str:
 
 
 def _best(rows: list[dict[str, Any]], metric: str) -> float | None:
-    vals = [r["metrics"][metric]["mean"] for r in rows if metric in r["metrics"]]
+    vals = [r["metrics"][metric]["mean"] for r in rows
+            if r["metrics"].get(metric, {}).get("mean") is not None]
     if not vals:
         return None
     return max(vals) if metric in HIGHER_IS_BETTER else min(vals)
@@ -123,26 +139,37 @@ def markdown_table(board: dict[str, Any]) -> str:
     for env_id, rows in by_env.items():
         best = {m: _best(rows, m) for m in cols}
         for row in rows:
-            cells = [env_id, f"{row['policy']} (T={row['horizon']})", str(row["n_seeds"])]
+            seeds = str(row["n_seeds"])
+            if row.get("n_failed"):
+                seeds += f" ({row['n_failed']} failed)"
+            cells = [env_id, f"{row['policy']} (T={row['horizon']})", seeds]
             for m in cols:
                 s = row["metrics"].get(m)
-                if s is None:
-                    cells.append("–")
+                if s is None or s["mean"] is None:
+                    cells.append("–" if s is None else "– (n=0)")
                     continue
                 text = f"{_fmt(s['mean'])} ± {_fmt(s['std'])}"
-                cells.append(f"**{text}**" if best[m] is not None and s["mean"] == best[m]
-                             else text)
+                if best[m] is not None and s["mean"] == best[m]:
+                    text = f"**{text}**"
+                cells.append(text + _n_note(s, row))
             ref = paper.get((env_id, row["policy"]))
             cells += [_fmt(ref["mse_test"]), _fmt(ref["mse_test_ood"])] if ref else ["–", "–"]
             lines.append("| " + " | ".join(cells) + " |")
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
-                  "Mean ± std over seeds; bold: best per env and column. Closed-loop score: "
-                  "0 = random actions, 100 = the best reference controller. The paper's columns "
-                  "are its published test MSEs (other data and dynamics: a reference, not a "
-                  "target).", ""]
+                  "Mean ± std over seeds; (n=k): over the k seeds with a value (a null score or a "
+                  "failed run is not one); bold: best per env and column, comparing each row on "
+                  "the seeds it has. Closed-loop score: 0 = the better of random actions and the "
+                  "zero action, 100 = the best reference controller. The paper's columns are its "
+                  "published test MSEs (other data and dynamics: a reference, not a target).", ""]
     return "\n".join(lines)
+
+
+def _n_note(summary: dict[str, Any], row: dict[str, Any]) -> str:
+    """`` (n=k)`` when the metric has fewer values than the row has seeds."""
+    n = summary.get("n", row["n_seeds"])
+    return f" (n={n})" if n < row["n_seeds"] else ""
 
 
 def comparison_table(board: dict[str, Any]) -> str:
@@ -152,9 +179,12 @@ def comparison_table(board: dict[str, Any]) -> str:
     Cells read ``mean ± std [paper]`` (3 and 2 significant digits); bold marks the lowest mean
     OOD MSE per env.
     """
-    def pm(s: dict[str, Any]) -> str:
+    def pm(s: dict[str, Any], row: dict[str, Any]) -> str:
+        if s["mean"] is None:
+            return "– (n=0)"
         std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0  # equal seeds: no round-off
-        return f"{s['mean']:.3g} ± {std:.0f}" if std >= 10 else f"{s['mean']:.3g} ± {std:.2g}"
+        text = f"{s['mean']:.3g} ± {std:.0f}" if std >= 10 else f"{s['mean']:.3g} ± {std:.2g}"
+        return text + _n_note(s, row)
 
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
@@ -170,13 +200,13 @@ def comparison_table(board: dict[str, Any]) -> str:
             cells = [env_id, row["policy"]]
             for m in ("mse_test", "mse_test_ood"):
                 s = row["metrics"].get(m)
-                text = "–" if s is None else pm(s)
+                text = "–" if s is None else pm(s, row)
                 if s is not None and m == "mse_test_ood" and s["mean"] == best:
                     text = f"**{text}**"
                 cells.append(f"{text} [{ref[m]:.3g}]" if m in ref else text)
             for m in ("closed_loop_score_ood", "success_ood"):
                 s = row["metrics"].get(m)
-                cells.append("–" if s is None else pm(s))
+                cells.append("–" if s is None else pm(s, row))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -186,14 +216,18 @@ def to_csv(board: dict[str, Any]) -> str:
     metrics = [m for m in SCALAR_METRICS if any(m in r["metrics"] for r in board["rows"])]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    header = ["env_id", "policy", "horizon", "n_seeds"]
+    header = ["env_id", "policy", "horizon", "n_seeds", "n_failed"]
     for m in metrics:
-        header += [f"{m}_mean", f"{m}_std", f"{m}_median", f"{m}_ci95_lo", f"{m}_ci95_hi"]
+        header += [f"{m}_mean", f"{m}_std", f"{m}_median", f"{m}_ci95_lo", f"{m}_ci95_hi",
+                   f"{m}_n", f"{m}_n_null"]
     writer.writerow(header)
     for row in board["rows"]:
-        line = [row["env_id"], row["policy"], row["horizon"], row["n_seeds"]]
+        line = [row["env_id"], row["policy"], row["horizon"], row["n_seeds"],
+                row.get("n_failed", 0)]
         for m in metrics:
             s = row["metrics"].get(m)
-            line += ([s["mean"], s["std"], s["median"], *s["ci95"]] if s else [""] * 5)
+            line += ([("" if v is None else v) for v in (s["mean"], s["std"], s["median"],
+                                                          *s["ci95"])]
+                     + [s.get("n", ""), s.get("n_null", "")] if s else [""] * 7)
         writer.writerow(line)
     return buf.getvalue()

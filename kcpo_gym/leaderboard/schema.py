@@ -7,18 +7,29 @@ Under an output directory::
     leaderboard.json, leaderboard.csv, leaderboard.md    the aggregate (kcpo_gym.leaderboard.report)
     figures/*.png
 
-A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 1)::
+A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 2)::
 
-    {"format", "format_version", "env_id", "policy", "horizon", "seed", "epochs", "dataset_id",
-     "config", "versions": {"kcpo_gym", "torch", "numpy"}, "tracks": [track names],
-     "metrics": {name: number or null, ..., "ood_curve": [{"box", "label", "scale", "mse"}]},
+    {"format", "format_version", "status": "ok" | "failed", "error": str (failed runs),
+     "env_id", "policy", "config", "horizon", "epochs", "seed", "dataset_id", "dataset_sha256",
+     "tracks": [track names], "metrics_version",          <- the run identity (IDENTITY_FIELDS)
+     "versions": {package: version}, "platform": {cpu_model, cpu_count, torch_threads, blas, ...},
+     "metrics": {name: number or null, name + "_reason": str, ...,
+                 "ood_curve": [{"box", "label", "scale", "mse"}]},
      "curves": {"epoch": [...], "train_loss": [...], "val_mse": [...], "val_ood_mse": [...]},
-     "checkpoint": "checkpoints/<name>.safetensors"}   (relative to the output directory)
+     "checkpoint": "checkpoints/<name>.safetensors" (relative to the output directory; null for
+                   a failed run), "reused_from": the baseline board it was copied from (if any)}
+
+**The run identity** (:data:`IDENTITY_FIELDS`, :func:`identity_mismatch`) is the one definition
+of "the same run", used by resume and by ``--baseline``: env id, policy, its (resolved) config,
+horizon, epochs, seed, dataset id and sha256, the track set and :data:`METRICS_VERSION`, bumped
+whenever a metric's definition changes (2: the closed-loop score's zero became
+min(J_random, J_zero)).
 
 ``leaderboard.json`` (``format`` ``"kcpo-gym-leaderboard"``, ``format_version`` 1)::
 
     {"format", "format_version", "protocol": {...}, "rows": [{"env_id", "policy", "horizon",
-     "n_seeds", "metrics": {name: {"mean", "std", "median", "ci95": [lo, hi]}},
+     "n_seeds", "seeds", "n_failed", "failed_seeds", "reused",
+     "metrics": {name: {"mean", "std", "median", "ci95": [lo, hi], "n", "n_null"}},
      "ood_curve": [{"label", "scale", "box", "mse": {"mean", "std", "median", "ci95"}}]}],
      "reference": [the paper's published rows]}
 
@@ -37,12 +48,18 @@ from typing import Any
 from kcpo_gym.core.files import write_json
 from kcpo_gym.envs import system
 
-__all__ = ["BOARD_FORMAT", "BOARD_VERSION", "RUN_FORMAT", "RUN_VERSION", "SCALAR_METRICS",
-           "checkpoint_relpath", "read_run", "run_name", "run_path", "validate_run",
+__all__ = ["BOARD_FORMAT", "BOARD_VERSION", "IDENTITY_FIELDS", "METRICS_VERSION", "RUN_FORMAT",
+           "RUN_VERSION", "SCALAR_METRICS", "checkpoint_relpath", "identity_mismatch",
+           "read_board", "read_run", "run_name", "run_path", "validate_board", "validate_run",
            "write_run"]
 
-RUN_FORMAT, RUN_VERSION = "kcpo-gym-run", 1
+RUN_FORMAT, RUN_VERSION = "kcpo-gym-run", 2
 BOARD_FORMAT, BOARD_VERSION = "kcpo-gym-leaderboard", 1
+#: Bumped whenever a metric's definition changes (stored runs of another version are not reused).
+METRICS_VERSION = 2
+#: The fields that make two runs the same run (resume and ``--baseline`` compare these).
+IDENTITY_FIELDS: tuple[str, ...] = ("env_id", "policy", "config", "horizon", "epochs", "seed",
+                                    "dataset_id", "dataset_sha256", "tracks", "metrics_version")
 
 #: The per-run scalar metrics the leaderboard aggregates, in table order (a track may leave
 #: some out; ``null`` values, e.g. a score with no reference spread, are skipped).
@@ -57,8 +74,9 @@ SCALAR_METRICS: tuple[str, ...] = (
     "inference_ms", "train_s",
 )
 _CURVE_KEYS = ("epoch", "train_loss", "val_mse", "val_ood_mse")
-_REQUIRED = ("format", "format_version", "env_id", "policy", "horizon", "seed", "epochs",
-             "dataset_id", "config", "versions", "tracks", "metrics", "curves", "checkpoint")
+_REQUIRED = ("format", "format_version", "status", *IDENTITY_FIELDS, "versions", "platform",
+             "metrics", "curves", "checkpoint")
+STATUSES = ("ok", "failed")
 
 
 def run_name(env_id: str, policy: str, horizon: int, seed: int) -> str:
@@ -83,10 +101,23 @@ def _finite_or_null(value: Any, where: str) -> None:
         raise ValueError(f"{where}: not finite ({value!r}); store null with a reason instead")
 
 
+def identity_mismatch(run: dict[str, Any], identity: dict[str, Any],
+                      ignore: tuple[str, ...] = ()) -> str | None:
+    """The first field of :data:`IDENTITY_FIELDS` (not in ``ignore``) where ``run`` differs
+    from ``identity``, as ``"<field>: the run has X, the sweep wants Y"``; None if the same."""
+    for key in IDENTITY_FIELDS:
+        if key in ignore:
+            continue
+        have, want = run.get(key), identity.get(key)
+        if have != want:
+            return f"{key}: the run has {have!r}, the sweep wants {want!r}"
+    return None
+
+
 def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Check a run object against the layout above (and, when given, that ``env_id``,
-    ``policy``, ``horizon``, ``seed``, ``epochs``, ``dataset_id``, ``config`` and ``tracks``
-    equal ``expect``'s). Returns it; ``ValueError`` naming the field otherwise."""
+    """Check a run object against the layout above (and, when given, that its identity
+    equals ``expect``: :func:`identity_mismatch`). Returns it; ``ValueError`` naming the field
+    otherwise."""
     if not isinstance(run, dict):
         raise ValueError("run: expected a JSON object")
     missing = [k for k in _REQUIRED if k not in run]
@@ -94,9 +125,16 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
         raise ValueError(f"run: missing field(s) {', '.join(missing)}")
     if run["format"] != RUN_FORMAT:
         raise ValueError(f"format: expected {RUN_FORMAT!r}, got {run['format']!r}")
-    if not isinstance(run["format_version"], int) or run["format_version"] > RUN_VERSION:
+    if run["format_version"] != RUN_VERSION:
         raise ValueError(f"format_version {run['format_version']!r} is not supported "
                          f"(this reader reads {RUN_VERSION})")
+    if run["status"] not in STATUSES:
+        raise ValueError(f"status: expected one of {', '.join(STATUSES)}, got {run['status']!r}")
+    failed = run["status"] == "failed"
+    if failed and not isinstance(run.get("error"), str):
+        raise ValueError("error: a failed run states its error")
+    if not failed and not isinstance(run["checkpoint"], str):
+        raise ValueError("checkpoint: expected a path relative to the output directory")
     metrics = run["metrics"]
     if not isinstance(metrics, dict):
         raise ValueError("metrics: expected an object")
@@ -117,12 +155,12 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
     if not isinstance(curves, dict) or set(_CURVE_KEYS) - set(curves):
         raise ValueError(f"curves: expected the keys {', '.join(_CURVE_KEYS)}")
     lengths = {len(curves[k]) for k in _CURVE_KEYS}
-    if len(lengths) != 1 or lengths != {run["epochs"]}:
+    if len(lengths) != 1 or (not failed and lengths != {run["epochs"]}):
         raise ValueError(f"curves: expected {run['epochs']} entries per curve, got {lengths}")
     if expect is not None:
-        for key, value in expect.items():
-            if run.get(key) != value:
-                raise ValueError(f"{key}: the run has {run.get(key)!r}, the sweep wants {value!r}")
+        mismatch = identity_mismatch(run, expect)
+        if mismatch is not None:
+            raise ValueError(mismatch)
     return run
 
 
@@ -141,3 +179,62 @@ def read_run(path: str | os.PathLike[str], expect: dict[str, Any] | None = None
         return validate_run(run, expect)
     except (OSError, ValueError):
         return None
+
+
+def _summary(value: Any, where: str) -> None:
+    if not isinstance(value, dict) or {"mean", "std", "median", "ci95"} - set(value):
+        raise ValueError(f"{where}: expected mean, std, median and ci95")
+    for key in ("mean", "std", "median"):
+        _finite_or_null(value[key], f"{where}.{key}")
+    ci = value["ci95"]
+    if not isinstance(ci, list) or len(ci) != 2:
+        raise ValueError(f"{where}.ci95: expected [lo, hi]")
+
+
+def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any]:
+    """Check a ``leaderboard.json`` object (layout above) as :func:`validate_run` checks runs:
+    format, version, protocol, and every row's fields and summaries. Returns it; ``ValueError``
+    naming the file and field otherwise."""
+    def bad(field: str, msg: str) -> ValueError:
+        return ValueError(f"{where}: {field}: {msg}")
+
+    if not isinstance(board, dict) or board.get("format") != BOARD_FORMAT:
+        raise ValueError(f"{where}: not a kcpo-gym leaderboard")
+    version = board.get("format_version")
+    if not isinstance(version, int) or version > BOARD_VERSION:
+        raise bad("format_version", f"{version!r} is not supported (this reader reads "
+                                    f"{BOARD_VERSION}; upgrade kcpo-gym)")
+    if not isinstance(board.get("protocol"), dict):
+        raise bad("protocol", "expected an object")
+    rows = board.get("rows")
+    if not isinstance(rows, list):
+        raise bad("rows", "expected a list")
+    for i, row in enumerate(rows):
+        w = f"rows[{i}]"
+        if not isinstance(row, dict):
+            raise bad(w, "expected an object")
+        for key, kind in (("env_id", str), ("policy", str), ("horizon", int), ("n_seeds", int),
+                          ("metrics", dict)):
+            if not isinstance(row.get(key), kind) or isinstance(row.get(key), bool):
+                raise bad(f"{w}.{key}", f"expected {kind.__name__}, got {row.get(key)!r}")
+        for name, value in row["metrics"].items():
+            _summary(value, f"{where}: {w}.metrics.{name}")
+    if not isinstance(board.get("reference", []), list):
+        raise bad("reference", "expected a list")
+    return board
+
+
+def read_board(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The validated ``leaderboard.json`` of ``out_dir``: ``FileNotFoundError`` when there is
+    none, ``ValueError`` naming the problem when it is not a valid board."""
+    path = Path(out_dir) / "leaderboard.json"
+    if not Path(out_dir).is_dir():
+        raise FileNotFoundError(f"{out_dir}: no such directory")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no leaderboard here (run `kcpo-gym leaderboard run "
+                                f"--out {out_dir}` first)")
+    try:
+        board = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    return validate_board(board, str(path))
