@@ -36,10 +36,41 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out_file(path: Path) -> Path:
+    """``path`` can be written (its folder is created): else a one-line UserError."""
+    from kcpo_gym.core import cli as core_cli
+
+    check = getattr(core_cli, "check_out_path", None)
+    if check is not None:  # the shared helper, where this tree has it
+        check(path)
+        return path
+    import tempfile
+
+    if path.is_dir():
+        raise UserError(f"--out {str(path)!r} is a directory; name a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+            pass
+    except OSError as exc:
+        raise UserError(f"--out {str(path)!r} cannot be written "
+                        f"({exc.strerror or type(exc).__name__})") from None
+    return path
+
+
 def _cmd_show(args: argparse.Namespace) -> int:
     from kcpo_gym.leaderboard import show
 
-    print(show(args.dir))
+    if args.out is not None and not args.html:
+        raise UserError("--out is only for --html")
+    table = show(args.dir)  # validates the board: one line and exit 2 if it is not one
+    if not args.html:
+        print(table)
+        return 0
+    from kcpo_gym.leaderboard.html import HTML_NAME, write_html
+
+    out = _check_out_file(Path(args.out) if args.out is not None else Path(args.dir) / HTML_NAME)
+    print(write_html(args.dir, out=out))
     return 0
 
 
@@ -139,9 +170,16 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results/leaderboard", help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--no-html", action="store_true", help="skip leaderboard.html")
     p.set_defaults(func=_cmd_run)
-    p = sub.add_parser("show", help="print the markdown table of a finished sweep")
+    p = sub.add_parser("show", help="print the markdown table of a finished sweep (--html: "
+                                    "write its page)")
     p.add_argument("dir", metavar="DIR", help="the sweep's output directory")
+    p.add_argument("--html", action="store_true",
+                   help="write the board's self-contained HTML page (table, details, figures) "
+                        "and print its path")
+    p.add_argument("--out", metavar="FILE", default=None,
+                   help="where --html writes the page (default DIR/leaderboard.html)")
     p.set_defaults(func=_cmd_show)
     p = sub.add_parser("references", help="the closed-loop reference costs (0 and 100 marks)",
                        description="Compute (or show the published) closed-loop references of "
