@@ -36,6 +36,7 @@ from kcpo_gym.leaderboard.metrics import (
     max_violation,
     plan_split,
 )
+from kcpo_gym.leaderboard.schema import validate_run
 
 __all__ = ["PRESETS", "ClosedLoopResult", "Leaderboard", "closed_loop", "closed_loop_metrics",
            "default_envs", "imitation_metrics", "imitation_mse", "max_violation", "plan_split",
@@ -112,27 +113,53 @@ def _specs(envs, policies, seeds, epochs, horizon, tracks, config):
             for e in envs for p in policies for s in seeds]
 
 
+def _zoo_specs(envs, policies, horizon, tracks):
+    """One ``zoo`` run per (env, policy) the zoo ships: its seed, epochs and dataset."""
+    import dataclasses
+
+    from kcpo_gym.policies.zoo import read_manifest, zoo_id
+
+    manifest = read_manifest()
+    specs = []
+    for spec in _specs(envs, policies, [0], 1, horizon, tracks, None):
+        key = zoo_id(spec.policy, spec.env_id, horizon)
+        entry = manifest.get(key)
+        if entry is None:
+            raise ValueError(f"pretrained: the zoo has no {key}; see `kcpo-gym zoo list`")
+        specs.append(dataclasses.replace(spec, seed=entry["seed"], epochs=entry["epochs"],
+                                         dataset_id=entry["dataset_id"], source="zoo"))
+    return specs
+
+
 def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None,
-        seeds: Iterable[int] | None = None, epochs: int | None = None, horizon: int = 10,
-        executor: str = "process", workers: int | None = None, address: str | None = None,
-        out_dir: str | os.PathLike[str] = "results/leaderboard", preset: str | None = None,
-        progress: bool = True, tracks: Sequence[str] = DEFAULT_TRACKS,
-        config: dict[str, dict[str, Any]] | None = None, figures: bool = True,
-        html: bool = True) -> Leaderboard:
+        seeds: Iterable[int] | None = None, epochs: int | None = None,
+        horizon: int | None = None, executor: str = "process", workers: int | None = None,
+        address: str | None = None, out_dir: str | os.PathLike[str] = "results/leaderboard",
+        preset: str | None = None, progress: bool = True,
+        tracks: Sequence[str] | None = None, config: dict[str, dict[str, Any]] | None = None,
+        figures: bool = True, html: bool = True,
+        baseline: str | os.PathLike[str] | None = None, pretrained: bool = False
+        ) -> Leaderboard:
     """Train and score every (env, policy, seed) of the sweep, then aggregate.
 
     Args:
         envs: env ids or short names (default every env with a published dataset).
         policies: registered policy names (default all: built-ins and plug-ins).
         seeds, epochs: the sweep (default the preset's, else ``paper``'s).
-        horizon: T of the datasets and policies.
+        horizon: T of the datasets and policies (default 10).
         executor, workers, address: where the runs execute (:mod:`~.executors`).
         out_dir: the results directory (layout in :mod:`~.schema`).
         preset: ``smoke``, ``quick`` or ``paper`` (explicit arguments override it).
         progress: show a progress bar over runs.
-        tracks: the tracks to run (:data:`~.tracks.TRACKS`).
+        tracks: the tracks to run (default :data:`DEFAULT_TRACKS`).
         config: per-policy constructor keywords, ``{policy: {key: value}}``.
         figures: write the PNG figures; html: write ``leaderboard.html``.
+        baseline: a published board's directory: its protocol is the sweep's (an explicit
+            argument that contradicts it is a ``ValueError`` naming it), its runs join this
+            board (copied, marked ``reused_from``, each checked against the sweep's run
+            identity in every field but policy and config), and only what it lacks is run.
+        pretrained: score the shipped zoo checkpoints of (policy, env) as they are, with no
+            training (seed 0 and the zoo's epochs; ``kcpo-gym demo``).
 
     A run whose file exists with the same run identity (:data:`~.schema.IDENTITY_FIELDS`) is
     not redone (a killed sweep resumes); a stored run with another identity is refused
@@ -142,26 +169,115 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     """
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    base_board = None
+    if baseline is not None:
+        from kcpo_gym.leaderboard.schema import read_board
+
+        if preset is not None:
+            raise ValueError("preset: a --baseline board sets the protocol; drop --preset")
+        base_board = read_board(baseline)
+        envs, seeds, epochs, horizon, tracks = _baseline_protocol(
+            base_board["protocol"], baseline, envs=envs, seeds=seeds, epochs=epochs,
+            horizon=horizon, tracks=tracks)
     base = PRESETS[preset or "paper"]
     seeds = list(base["seeds"] if seeds is None else seeds)
     epochs = base["epochs"] if epochs is None else epochs
+    horizon = 10 if horizon is None else horizon
+    tracks = DEFAULT_TRACKS if tracks is None else tuple(tracks)
     if envs is None:
         envs = default_envs(horizon)
     if policies is None:
         from kcpo_gym.policies import list_policies
 
         policies = list_policies()
-    specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
+    if pretrained:
+        if baseline is not None or config:
+            raise ValueError("pretrained: the zoo's checkpoints are scored as shipped (no "
+                             "baseline, no config)")
+        specs = _zoo_specs(envs, policies, horizon, tracks)
+        seeds, epochs = [0], sorted({s.epochs for s in specs})[-1]
+    else:
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
     out = Path(out_dir)
     _probe_out_dir(out)
+    if base_board is not None:
+        if Path(baseline).resolve() == out.resolve():
+            raise ValueError(f"baseline: {baseline} is the output directory; name another --out")
+        policies = list(dict.fromkeys([*base_board["protocol"]["policies"], *policies]))
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
     with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
         journal = TemporaryNames(out / ".leaderboard-temporaries")
         journal.remove_leftovers()
         specs = [_resolved(spec) for spec in specs]
+        if base_board is not None:
+            _copy_baseline_runs(Path(baseline), base_board, specs, out, journal)
         board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
-                       address, progress, figures, html, journal)
+                       address, progress, figures, html, journal,
+                       None if baseline is None else str(baseline))
         journal.close()
         return board
+
+
+#: the protocol fields a baseline board fixes: (run's argument, the option that sets it)
+_BASELINE_FIELDS = (("envs", "--envs"), ("seeds", "--seeds"), ("epochs", "--epochs"),
+                    ("horizon", "--horizon"), ("tracks", "tracks"))
+
+
+def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tuple[Any, ...]:
+    """The sweep's envs, seeds, epochs, horizon and tracks from a baseline board's protocol;
+    an explicit value that contradicts it is a ``ValueError`` naming the option."""
+    from kcpo_gym.envs import canonical_env_id
+
+    out = []
+    for name, option in _BASELINE_FIELDS:
+        theirs = protocol.get(name)
+        if theirs is None:
+            raise ValueError(f"baseline {where}: its protocol has no {name}; not a board this "
+                             "version can extend")
+        mine = given[name]
+        if mine is not None:
+            if name == "envs":
+                mine = [canonical_env_id(e) for e in mine]
+            same = (list(mine) == list(theirs)) if isinstance(theirs, list) else mine == theirs
+            if not same:
+                shown = " ".join(map(str, mine)) if isinstance(mine, (list, tuple)) else mine
+                raise ValueError(f"{option} {shown} contradicts the baseline board {where} "
+                                 f"({name} {theirs}); leave it out to use the baseline's")
+        out.append(list(theirs) if isinstance(theirs, list) else theirs)
+    return tuple(out)
+
+
+def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any], out: Path,
+                        journal: TemporaryNames) -> None:
+    """Copy every run of the baseline board that the sweep contains into ``out`` (marked
+    ``reused_from``), after checking it against the sweep's run identity in every field but
+    policy and config (``ValueError`` naming the field otherwise)."""
+    from kcpo_gym.leaderboard.schema import identity_mismatch, run_path
+
+    theirs = set(board["protocol"]["policies"])
+    for spec in specs:
+        if spec.policy not in theirs:
+            continue
+        path = run_path(baseline, spec.name)
+        try:
+            run = json.loads(path.read_text(encoding="utf-8"))
+            validate_run(run)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"baseline {baseline}: {path.name}: not a valid run "
+                             f"({' '.join(str(exc).split())})") from None
+        mismatch = identity_mismatch(run, spec.identity(), ignore=("policy", "config"))
+        if mismatch is not None or run["policy"] != spec.policy:
+            raise ValueError(f"baseline {baseline}: {path.name}: "
+                             f"{mismatch or 'policy differs'}")
+        if run["status"] != "ok":
+            raise ValueError(f"baseline {baseline}: {path.name}: a failed run; a baseline "
+                             "holds finished runs only")
+        copied = {**run, "reused_from": run.get("reused_from") or str(baseline)}
+        if run.get("checkpoint") and (baseline / run["checkpoint"]).is_file():
+            journal.write(out / run["checkpoint"], (baseline / run["checkpoint"]).read_bytes())
+        else:
+            copied["checkpoint"] = None
+        journal.write_json(run_path(out, spec.name), copied)
 
 
 def _probe_out_dir(out: Path) -> None:
@@ -253,10 +369,14 @@ def _resolved(spec: Any) -> Any:
 
     from kcpo_gym import policies
 
-    key = json.dumps([spec.env_id, spec.policy, spec.horizon, spec.config], sort_keys=True)
+    key = json.dumps([spec.env_id, spec.policy, spec.horizon, spec.config, spec.source],
+                     sort_keys=True)
     if key not in _RESOLVED:
-        _RESOLVED[key] = policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=0,
-                                       **spec.config).config
+        policy = (policies.load_pretrained(spec.policy, spec.env_id, horizon=spec.horizon)
+                  if spec.source == "zoo" else
+                  policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=0,
+                                **spec.config))
+        _RESOLVED[key] = policy.config
     sha_key = f"sha256:{spec.dataset_id}"
     if sha_key not in _RESOLVED:
         _RESOLVED[sha_key] = _dataset_sha256(spec.dataset_id)
@@ -267,13 +387,7 @@ def _resolved(spec: Any) -> Any:
 def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
     """The reusable stored run of ``spec``: None when missing, broken or failed (redo it);
     ``ValueError`` naming the field when it is another run (another identity)."""
-    from kcpo_gym.leaderboard.schema import (
-        RUN_FORMAT,
-        RUN_VERSION,
-        identity_mismatch,
-        run_path,
-        validate_run,
-    )
+    from kcpo_gym.leaderboard.schema import RUN_FORMAT, RUN_VERSION, identity_mismatch, run_path
 
     path = run_path(out, spec.name)
     try:
@@ -293,19 +407,23 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
     mismatch = identity_mismatch(run, spec.identity())
     if mismatch is not None:
         raise ValueError(f"{where}: {mismatch} (use another --out, or remove the run)")
-    if run["status"] != "ok" or not (out / run["checkpoint"]).is_file():
+    if run["status"] != "ok":
+        return None
+    if run.get("reused_from"):
+        return run  # a baseline's run: its checkpoint, if any, came with it
+    if not (out / run["checkpoint"]).is_file():
         return None
     return run
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
-           progress, figures, html, journal) -> Leaderboard:
+           progress, figures, html, journal, baseline=None) -> Leaderboard:
     import time
 
     from tqdm.auto import tqdm
 
     from kcpo_gym.leaderboard.executors import execute
-    from kcpo_gym.leaderboard.schema import METRICS_VERSION, run_path, validate_run
+    from kcpo_gym.leaderboard.schema import METRICS_VERSION, run_path
 
     start = time.perf_counter()
     runs: dict[str, dict[str, Any]] = {}
@@ -333,7 +451,7 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
                 "dataset_sha256": {s.dataset_id: s.dataset_sha256 for s in specs},
                 "runs": len(specs), "runs_reused": len(specs) - len(todo),
                 "runs_failed": sum(r["status"] == "failed" for r in ordered),
-                "wall_s": time.perf_counter() - start}
+                "baseline": baseline, "wall_s": time.perf_counter() - start}
     return write_board(out, ordered, protocol, figures=figures, html=html, journal=journal)
 
 

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from kcpo_gym.core.cli import UserError
+from kcpo_gym.core.cli import EXIT_FAILED, UserError
 
 __all__ = ["add_subparsers"]
 
@@ -26,13 +27,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     if args.address is not None and args.executor != "ray":
         raise UserError("--address is only for --executor ray")
-    board = run(envs=args.envs, policies=args.policies, seeds=args.seeds, epochs=args.epochs,
-                horizon=args.horizon, executor=args.executor, workers=args.workers,
-                address=args.address, out_dir=args.out, preset=args.preset,
-                progress=not args.no_progress, figures=not args.no_figures)
+    try:
+        board = run(envs=args.envs, policies=args.policies, seeds=args.seeds,
+                    epochs=args.epochs, horizon=args.horizon, executor=args.executor,
+                    workers=args.workers, address=args.address, out_dir=args.out,
+                    preset=args.preset, progress=not args.no_progress,
+                    figures=not args.no_figures, html=not args.no_html,
+                    baseline=args.baseline)
+    except ConnectionError as exc:
+        raise UserError(str(exc)) from None
     print(board.markdown)
     print(f"results in {board.out_dir}/ (leaderboard.json, leaderboard.csv, leaderboard.md, "
-          f"runs/, checkpoints/{'' if args.no_figures else ', figures/'})")
+          f"runs/, checkpoints/{'' if args.no_figures else ', figures/'}"
+          f"{'' if args.no_html else ', leaderboard.html'})")
+    if board.failed:
+        print(f"kcpo-gym: {len(board.failed)} run(s) failed (their errors are in runs/): "
+              f"{', '.join(board.failed)}", file=sys.stderr)
+        return EXIT_FAILED
     return 0
 
 
@@ -161,13 +172,16 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="K",
                    help="seeds (default: the preset's)")
     p.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
-    p.add_argument("--horizon", type=int, default=10, help="horizon T (default 10)")
+    p.add_argument("--horizon", type=int, default=None, help="horizon T (default 10)")
     p.add_argument("--executor", choices=EXECUTORS, default="process",
                    help="local, process (default: a worker pool) or ray")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes / local Ray CPUs (default: all cores)")
     p.add_argument("--address", default=None, help="a Ray cluster's address (--executor ray)")
     p.add_argument("--out", default="results/leaderboard", help="output directory")
+    p.add_argument("--baseline", default=None, metavar="DIR",
+                   help="a published board (e.g. leaderboards/paper-T10): its protocol and "
+                        "runs are reused; only what it lacks (your policies) is run")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--no-html", action="store_true", help="skip leaderboard.html")

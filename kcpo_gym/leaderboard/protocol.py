@@ -2,7 +2,8 @@
 
 1. ``policies.make(policy, env, horizon, seed, **config)``;
 2. ``policies.fit`` on the ``train`` split of ``<env>/boxddp-T<T>-v0`` with the in-dist box for
-   ``epochs`` epochs (the val / val_ood curves are recorded; no model selection);
+   ``epochs`` epochs (the val / val_ood curves are recorded; no model selection) — or, for a
+   ``zoo`` run, the shipped checkpoint of (policy, env) as it is (seed 0, the zoo's epochs);
 3. the sweep's tracks (:mod:`~kcpo_gym.leaderboard.tracks`) on the final model;
 4. the run file (:mod:`~kcpo_gym.leaderboard.schema`) and the checkpoint, returned as
    ``(run, checkpoint bytes)`` so that any executor (a process pool, a Ray cluster whose workers
@@ -54,6 +55,8 @@ class RunSpec:
     #: set by the driver (:func:`kcpo_gym.leaderboard.run`) and part of the identity
     dataset_sha256: str | None = None
     resolved_config: dict[str, Any] | None = None
+    #: ``trained`` (make + fit) or ``zoo`` (the shipped checkpoint of (policy, env), no training)
+    source: str = "trained"
 
     @property
     def name(self) -> str:
@@ -67,7 +70,8 @@ class RunSpec:
                 "config": self.config if self.resolved_config is None else self.resolved_config,
                 "horizon": self.horizon, "epochs": self.epochs, "seed": self.seed,
                 "dataset_id": self.dataset_id, "dataset_sha256": self.dataset_sha256,
-                "tracks": list(self.tracks), "metrics_version": METRICS_VERSION}
+                "tracks": list(self.tracks), "metrics_version": METRICS_VERSION,
+                "source": self.source}
 
 
 def _run_record(spec: RunSpec, status: str) -> dict[str, Any]:
@@ -116,11 +120,15 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
     try:
         record = _run_record(spec, "ok")  # the platform as the run sees it (one torch thread)
         dataset = load(spec.dataset_id)
-        policy = policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=spec.seed,
-                               **spec.config)
         start = time.perf_counter()
-        history = policies.fit(policy, dataset, epochs=spec.epochs, seed=spec.seed,
-                               progress=False)
+        if spec.source == "zoo":
+            policy = policies.load_pretrained(spec.policy, spec.env_id, horizon=spec.horizon)
+            history: list[dict[str, Any]] = []
+        else:
+            policy = policies.make(spec.policy, spec.env_id, horizon=spec.horizon,
+                                   seed=spec.seed, **spec.config)
+            history = policies.fit(policy, dataset, epochs=spec.epochs, seed=spec.seed,
+                                   progress=False)
         train_s = time.perf_counter() - start
         context = EvalContext(spec.env_id, spec.horizon, dataset)
         metrics: dict[str, Any] = {}
@@ -128,7 +136,8 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
             track = TRACKS[name]
             if track.applies_to(spec.env_id):
                 metrics.update(track.evaluate(policy, context))
-        metrics["train_s"] = train_s
+        if spec.source == "trained":
+            metrics["train_s"] = train_s
         if "imitation" in spec.tracks and "ood_curve_max_violation" in metrics:
             metrics["max_violation"] = max(metrics["max_violation"],
                                            metrics.pop("ood_curve_max_violation"))

@@ -35,7 +35,7 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
 
     run = json.loads(json.dumps(run))
     if run.get("format_version") == 1:
-        run.update({"format_version": RUN_VERSION, "status": "ok",
+        run.update({"format_version": RUN_VERSION, "status": "ok", "source": "trained",
                     "dataset_sha256": dataset_sha256,
                     "platform": {"recorded": False, "note": platform_note or "not recorded"}})
     if run.get("status") == "failed":

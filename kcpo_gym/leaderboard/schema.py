@@ -11,7 +11,7 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 2)::
 
     {"format", "format_version", "status": "ok" | "failed", "error": str (failed runs),
      "env_id", "policy", "config", "horizon", "epochs", "seed", "dataset_id", "dataset_sha256",
-     "tracks": [track names], "metrics_version",          <- the run identity (IDENTITY_FIELDS)
+     "tracks": [track names], "metrics_version", "source"  <- the run identity (IDENTITY_FIELDS)
      "versions": {package: version}, "platform": {cpu_model, cpu_count, torch_threads, blas, ...},
      "metrics": {name: number or null, name + "_reason": str, ...,
                  "ood_curve": [{"box", "label", "scale", "mse"}]},
@@ -21,9 +21,9 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 2)::
 
 **The run identity** (:data:`IDENTITY_FIELDS`, :func:`identity_mismatch`) is the one definition
 of "the same run", used by resume and by ``--baseline``: env id, policy, its (resolved) config,
-horizon, epochs, seed, dataset id and sha256, the track set and :data:`METRICS_VERSION`, bumped
-whenever a metric's definition changes (2: the closed-loop score's zero became
-min(J_random, J_zero)).
+horizon, epochs, seed, dataset id and sha256, the track set, :data:`METRICS_VERSION` (bumped
+whenever a metric's definition changes; 2: the closed-loop score's zero became
+min(J_random, J_zero)) and the source (:data:`SOURCES`: trained here, or the zoo's checkpoint).
 
 ``leaderboard.json`` (``format`` ``"kcpo-gym-leaderboard"``, ``format_version`` 1)::
 
@@ -59,7 +59,10 @@ BOARD_FORMAT, BOARD_VERSION = "kcpo-gym-leaderboard", 1
 METRICS_VERSION = 2
 #: The fields that make two runs the same run (resume and ``--baseline`` compare these).
 IDENTITY_FIELDS: tuple[str, ...] = ("env_id", "policy", "config", "horizon", "epochs", "seed",
-                                    "dataset_id", "dataset_sha256", "tracks", "metrics_version")
+                                    "dataset_id", "dataset_sha256", "tracks", "metrics_version",
+                                    "source")
+#: ``trained``: trained by the sweep; ``zoo``: the shipped pretrained checkpoint, scored as is.
+SOURCES = ("trained", "zoo")
 
 #: The per-run scalar metrics the leaderboard aggregates, in table order (a track may leave
 #: some out; ``null`` values, e.g. a score with no reference spread, are skipped).
@@ -133,7 +136,7 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
     failed = run["status"] == "failed"
     if failed and not isinstance(run.get("error"), str):
         raise ValueError("error: a failed run states its error")
-    if not failed and not isinstance(run["checkpoint"], str):
+    if not failed and not isinstance(run["checkpoint"], str) and not run.get("reused_from"):
         raise ValueError("checkpoint: expected a path relative to the output directory")
     metrics = run["metrics"]
     if not isinstance(metrics, dict):
@@ -154,8 +157,11 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
     curves = run["curves"]
     if not isinstance(curves, dict) or set(_CURVE_KEYS) - set(curves):
         raise ValueError(f"curves: expected the keys {', '.join(_CURVE_KEYS)}")
+    if run["source"] not in SOURCES:
+        raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {run['source']!r}")
     lengths = {len(curves[k]) for k in _CURVE_KEYS}
-    if len(lengths) != 1 or (not failed and lengths != {run["epochs"]}):
+    partial = failed or run["source"] == "zoo"  # a zoo checkpoint ships without its curves
+    if len(lengths) != 1 or (not partial and lengths != {run["epochs"]}):
         raise ValueError(f"curves: expected {run['epochs']} entries per curve, got {lengths}")
     if expect is not None:
         mismatch = identity_mismatch(run, expect)
