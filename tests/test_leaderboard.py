@@ -3,8 +3,10 @@ checkpoints, batched closed loops equal to env.step, resume after SIGKILL, execu
 a plug-in scored unchanged, and bad input."""
 
 import json
+import math
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -20,8 +22,10 @@ import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard, policies
 from kcpo_gym.cli import main
 from kcpo_gym.data import load
+from kcpo_gym.leaderboard.metrics import closed_loop
 from kcpo_gym.leaderboard.references import references
-from kcpo_gym.leaderboard.report import bootstrap_ci95, summarise
+from kcpo_gym.leaderboard.references import success as reference_success
+from kcpo_gym.leaderboard.report import aggregate, bootstrap_ci95, summarise
 from kcpo_gym.leaderboard.schema import SCALAR_METRICS, read_run
 
 CLI = [sys.executable, "-m", "kcpo_gym.cli"]
@@ -117,26 +121,106 @@ def test_metrics_recomputed_from_the_checkpoint(smoke, name):
                                                                         rel=1e-12)
 
 
+class _ZeroAction(policies.BasePolicy):
+    """Written here, not taken from the package: the zero action clipped into each row's box."""
+
+    name = "zero"
+
+    def _act(self, state, u_lower, u_upper, goal):
+        return np.clip(np.zeros_like(u_lower), u_lower, u_upper)
+
+
 def test_references_are_published_and_ordered():
-    """The 0 and 100 marks ship with the datasets; J_ref is the best of the controllers."""
-    for dataset_id in ("pendulum/boxddp-T10-v0", "differential-drive/boxddp-T10-v0"):
-        refs = references(dataset_id)
+    """The 0 and 100 marks ship with the datasets and are what the closed-loop runner gives: the
+    cheap references (random, seed 0; the feedback controller; the zero action) recomputed from
+    the test initial states under the test and test_ood boxes equal the published costs and
+    successes; J_0 and J_ref are the min of their references as published."""
+    targets = [(f"{short}/boxddp-T10-v0", None) for short in
+               ("pendulum", "cartpole-swingup", "reacher", "differential-drive")]
+    targets.append(("cartpole-swingup/boxddp-T10-v0", "KCPO/CartpoleSwingUpPymunk-v0"))
+    for dataset_id, twin in targets:  # the twin: the mismatch track's physics engine
+        refs = references(dataset_id, twin)
+        ds = load(dataset_id)
+        env_id = twin or ds.env_id
+        assert refs["dataset_id"] == dataset_id and refs["env_id"] == env_id
+        assert refs["episodes"] == ds.counts["test"]
         for box in ("test", "test_ood"):
             entry = refs["boxes"][box]
-            J = entry["J"]
-            assert entry["J_ref"] == min(J["expert"], J["mpc"], J["controller"])
-            assert entry["J_random"] > entry["J_ref"]
-            assert 0.0 <= entry["success"]["random"] <= entry["success"][entry["ref"]] <= 1.0
+            J, share = entry["J"], entry["success"]
+            s = ds[box]
+            cheap = {"random": policies.RandomPolicy(env_id, seed=0),
+                     "controller": policies.FeedbackController(env_id),
+                     "zero": _ZeroAction(env_id)}
+            for name, policy in cheap.items():
+                r = closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"],
+                                s["goal"] if "goal" in s else None)
+                assert r.cost.shape == (ds.counts["test"],)
+                where = f"{dataset_id} in {env_id} [{box}] {name}"
+                assert float(np.mean(r.cost)) == pytest.approx(J[name], rel=1e-12, abs=0), where
+                assert float(np.mean(reference_success(env_id, r.final_state, r.goal))) == \
+                    share[name], where
+            # the marks, as published
+            assert {"expert", "controller"} <= set(J) and ("mpc" in J) == bool(refs["mpc_horizon"])
+            assert entry["J_random"] == J["random"] and entry["J_expert"] == J["expert"]
+            assert entry["J_ref"] == min(J[k] for k in ("expert", "mpc", "controller") if k in J)
+            assert J[entry["ref"]] == entry["J_ref"]
+            assert entry["J_zero"] == J["zero"]
+            assert entry["J_0"] == min(J["random"], J["zero"]) == J[entry["zero_mark"]]
+            assert entry["J_0"] > entry["J_ref"]
+            assert 0.0 <= share["random"] <= share[entry["ref"]] <= 1.0
+
+
+def _hand_bootstrap_ci95(values, resamples=10_000):
+    """The percentile bootstrap written out: the same generator (seed 0) draws the same
+    resample indices; means and the linear-interpolation percentiles are done by hand."""
+    n = len(values)
+    idx = np.random.default_rng(0).integers(0, n, size=(resamples, n))
+    means = sorted(sum(values[int(i)] for i in row) / n for row in idx)
+
+    def percentile(q):
+        pos = (len(means) - 1) * q / 100
+        k = int(pos)
+        frac = pos - k
+        return means[k] if frac == 0 else means[k] + (means[k + 1] - means[k]) * frac
+
+    return [percentile(2.5), percentile(97.5)]
 
 
 def test_aggregation_statistics():
-    s = summarise([1.0, 2.0, 3.0, 4.0])
+    values = [1.0, 2.0, 3.0, 4.0]
+    s = summarise(values)
     assert s["mean"] == 2.5 and s["median"] == 2.5 and s["n"] == 4
-    assert s["std"] == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
-    lo, hi = s["ci95"]
-    assert 1.0 <= lo < 2.5 < hi <= 4.0
-    assert bootstrap_ci95([1.0, 2.0, 3.0]) == bootstrap_ci95([1.0, 2.0, 3.0])  # seeded
+    assert s["std"] == pytest.approx(statistics.stdev(values), rel=1e-15)
+    assert s["std"] == pytest.approx(math.sqrt(5 / 3), rel=1e-15)  # sample std, ddof = 1
+    odd = [7.0, -1.0, 3.5, 10.0, 2.0]
+    s_odd = summarise(odd)
+    assert s_odd["median"] == 3.5 and s_odd["mean"] == pytest.approx(4.3, rel=1e-15)
+    assert s_odd["std"] == pytest.approx(statistics.stdev(odd), rel=1e-14)
+    # the percentile bootstrap of the mean: 10 000 resamples, generator seed 0 (ten irrational
+    # values: resample means nearly continuous, so the interval depends on the draws)
+    for x in (values, odd, [0.25, 0.5], [math.sqrt(k) for k in range(2, 12)]):
+        ci = bootstrap_ci95(x)
+        assert ci == pytest.approx(_hand_bootstrap_ci95(x), rel=1e-14, abs=1e-15), x
+    assert s["ci95"] == bootstrap_ci95(values)
+    # an answer that needs no generator: the means of resamples of (0, 1) are 0, 1/2, 1 with
+    # probabilities 1/4, 1/2, 1/4, so the 2.5 % and 97.5 % points are 0 and 1
+    assert bootstrap_ci95([0.0, 1.0]) == [0.0, 1.0]
     assert summarise([5.0])["ci95"] == [5.0, 5.0] and summarise([5.0])["std"] == 0.0
+    # aggregation over seeds: a null metric in one seed is left out and counted as null
+    def run(seed, mse):
+        return {"env_id": "KCPO/Pendulum-v0", "policy": "kcpo", "horizon": 10, "seed": seed,
+                "metrics": {"mse_test": mse, "max_violation": 0.0}}
+
+    board = aggregate([run(2, 3.0), run(0, 1.0), run(1, None)], {})
+    (row,) = board["rows"]
+    assert row["n_seeds"] == 3 and row["seeds"] == [0, 1, 2]
+    mse = row["metrics"]["mse_test"]
+    assert mse["n"] == 2 and mse.get("n_null") == 1, mse
+    assert mse["mean"] == 2.0 and mse["median"] == 2.0, mse
+    assert mse["std"] == pytest.approx(statistics.stdev([1.0, 3.0]), rel=1e-15)
+    assert mse["ci95"] == pytest.approx(_hand_bootstrap_ci95([1.0, 3.0]), rel=1e-14)
+    violation = row["metrics"]["max_violation"]
+    assert violation["n"] == 3 and violation.get("n_null") == 0 and violation["mean"] == 0.0
 
 
 SWEEP = ["--envs", "pendulum", "reacher", "--policies", "reflexnet", "rnn", "--seeds", "0", "1",
