@@ -4,6 +4,7 @@ envs, checkpoints, the registry."""
 from __future__ import annotations
 
 import json
+import math
 import struct
 
 import gymnasium as gym
@@ -452,22 +453,56 @@ def test_a_failed_save_leaves_nothing(tmp_path, monkeypatch):
 
 
 def test_koopman_operator_is_block_diagonal_scaled_rotations():
+    """Each 2x2 block of A is r_k R(b_k dt) with r_k = exp(κ tanh(a_k dt / κ)): the growth per
+    step stays in [e^-κ, e^κ] however far the unconstrained a_k is driven (κ = 0.5)."""
     p = small("kcpo", "cartpole-swingup")
     m = p.model
+    kappa, z = m.max_log_growth, m.latent_dim
+    assert kappa == 0.5 and z == 8
+    head = m.dynamics_net[-1]  # its output is (a_k, b_k) per block
     x = torch.randn(3, 5)
-    q = m.problem(x)
-    ab = m.dynamics_net(x).view(3, 4, 2).detach()
-    for i in range(4):
-        a, b = ab[:, i, 0] * m.dt, ab[:, i, 1] * m.dt
-        block = q.A[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2].detach()
-        expected = torch.exp(a)[:, None, None] * torch.stack(
-            [torch.stack([torch.cos(b), -torch.sin(b)], -1),
-             torch.stack([torch.sin(b), torch.cos(b)], -1)], -2)
-        assert torch.allclose(block, expected)
-    off = q.A.detach().clone()
-    for i in range(4):
-        off[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2] = 0
-    assert (off == 0).all()
-    C = q.C.detach().double()
+
+    def check(A, a, b):
+        """A [N, z, z] block-diagonal of r R(b dt), |λ| = r within [e^-κ, e^κ]."""
+        A = A.detach().double()
+        eig = torch.linalg.eigvals(A).abs()  # per step, one pair per block
+        assert eig.max() <= math.exp(kappa) * (1 + 1e-6), f"|λ| = {eig.max():.6g} > e^κ"
+        assert eig.min() >= math.exp(-kappa) * (1 - 1e-6), f"|λ| = {eig.min():.6g} < e^-κ"
+        off = A.clone()
+        for i in range(z // 2):
+            off[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2] = 0
+        assert (off == 0).all()
+        r = torch.exp(kappa * torch.tanh(a.double() * m.dt / kappa))
+        for i in range(z // 2):
+            block = A[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2]
+            assert (block[:, 0, 0] == block[:, 1, 1]).all()  # a rotation-scaling
+            assert (block[:, 0, 1] == -block[:, 1, 0]).all()
+            radius = torch.hypot(block[:, 0, 0], block[:, 1, 0])
+            torch.testing.assert_close(radius, r[:, i], rtol=1e-6, atol=0)
+            angle = (b[:, i] * m.dt).double()  # the angle as the model rounds it
+            torch.testing.assert_close(block[:, 1, 0], radius * torch.sin(angle), rtol=1e-5,
+                                       atol=1e-6)
+        return eig
+
+    with torch.no_grad():
+        at_init = m.problem(x).A, *m.dynamics_net(x).view(3, z // 2, 2).unbind(-1)
+        # a driven to ±1e3 (and small), b arbitrary: the head reads them out as its bias
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([1e3, 1e3, -1e3, -2.0, 1e-2, 0.5, -3.0, 0.0]))
+        ab = m.dynamics_net(x).view(3, z // 2, 2)
+        assert (ab[..., 0] == head.bias[0::2]).all()
+        eig = check(m.problem(x).A, *ab.unbind(-1))
+        # the bounds are reached at the extremes: |λ| = e^κ for a = 1e3, e^-κ for a = -1e3
+        assert eig.max() == pytest.approx(math.exp(kappa), rel=1e-6)
+        assert eig.min() == pytest.approx(math.exp(-kappa), rel=1e-6)
+        # every raw parameter of the dynamics net at ±1e3: |a| ~ 1e9, still within the bound
+        gen = torch.Generator().manual_seed(0)
+        for param in m.dynamics_net.parameters():
+            param.copy_(1e3 * (2 * torch.randint(0, 2, param.shape, generator=gen) - 1))
+        ab = m.dynamics_net(x).view(3, z // 2, 2)
+        assert ab[..., 0].abs().min() > 1e3 and torch.isfinite(ab).all()
+        check(m.problem(x).A, *ab.unbind(-1))
+    check(*at_init)  # and the blocks of the freshly initialised net
+    C = m.problem(x).C.detach().double()
     assert torch.linalg.eigvalsh(C).min() > -1e-5
     assert torch.linalg.eigvalsh(C[:, 8:, 8:]).min() >= 0.9 * m.cost_floor
