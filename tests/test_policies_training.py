@@ -118,14 +118,58 @@ def test_imitation_mse_and_max_violation():
         metrics.imitation_mse(u, u[:, :1])
 
 
+class _FixedPlans:
+    """A fake policy: plan returns stored controls (chosen per split by its upper bound), some
+    outside the box, whatever the box."""
+
+    def __init__(self, plans):
+        self.plans = plans
+
+    def plan(self, x_init, u_lower, u_upper, goal=None):
+        return torch.from_numpy(self.plans[float(u_upper[0, 0])])
+
+
 def test_imitation_metrics_of_a_policy():
-    p = policies.make("kcpo", "pendulum", **SMALL["kcpo"])
-    data = small_data()
+    # a learned policy (KCPO on the reacher: m = 2, goal-conditioned): the expected numbers from
+    # policy.plan on the split tensors and arithmetic written out here
+    p = policies.make("kcpo", "reacher", **SMALL["kcpo"])
+    data = small_data("reacher")
     m = metrics.imitation_metrics(p, data)
     assert set(m) == {"mse_test", "mse_test_ood", "max_violation"}
-    assert m["max_violation"] == 0.0
-    u = metrics.plan_split(p, data["test"])
-    assert m["mse_test"] == float(np.mean((u - data["test"]["u"]) ** 2))
+    worst = 0.0
+    for split in ("test", "test_ood"):
+        s = {k: torch.from_numpy(np.array(v, dtype=np.float64)) for k, v in data[split].items()}
+        with torch.no_grad():
+            u = p.plan(s["x_init"], s["u_lower"], s["u_upper"], s["goal"]).double().numpy()
+        expert = s["u"].numpy()
+        N, T, n_ctrl = expert.shape
+        assert u.shape == (N, T, n_ctrl) and n_ctrl == 2
+        diff = u - expert
+        assert m[f"mse_{split}"] == pytest.approx((diff * diff).sum() / (N * T * n_ctrl),
+                                                  rel=1e-12, abs=0), split
+        lo, hi = s["u_lower"].numpy()[:, None, :], s["u_upper"].numpy()[:, None, :]
+        worst = max(worst, (lo - u).max(), (u - hi).max(), 0.0)
+    assert worst == 0.0 and m["max_violation"] == 0.0  # plans stay in their boxes exactly
+    # a fake policy with controls outside the box: N = 2, T = 3, m = 2, answers by hand
+    def split(bound, u):
+        return {"x_init": np.zeros((2, 4)), "u_lower": np.full((2, 2), -bound),
+                "u_upper": np.full((2, 2), bound), "u": u}
+
+    zeros = np.zeros((2, 3, 2))
+    in_dist = zeros.copy()
+    in_dist[..., 0] = 2.0  # 6 of 12 elements 2.0 off the expert, 1.0 above the box (hi = 1)
+    ood = zeros.copy()
+    ood[1, 2, 1] = -3.5  # one element 3.5 off the expert, 1.5 below the box (lo = -2)
+    ood[0, 0, 0] = 1.0  # inside the box, 1.0 off the expert
+    fake = _FixedPlans({1.0: in_dist, 2.0: ood})
+    boxes = {"test": split(1.0, zeros), "test_ood": split(2.0, zeros + 0.5)}
+    got = metrics.imitation_metrics(fake, boxes)
+    assert got["mse_test"] == 6 * 2.0 ** 2 / 12 == 2.0
+    # OOD: the expert is 0.5 everywhere, so 10 elements are 0.5 off, one 4.0, one 0.5
+    assert got["mse_test_ood"] == pytest.approx((10 * 0.25 + 16.0 + 0.25) / 12, rel=1e-15)
+    assert got["max_violation"] == 1.5  # the worst over both splits
+    only_test = metrics.imitation_metrics(fake, boxes, splits=("test",))
+    assert only_test == {"mse_test": 2.0, "max_violation": 1.0}
 
 
 def test_closed_loop_cost_equals_single_env_episodes():
