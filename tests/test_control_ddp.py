@@ -278,15 +278,29 @@ def test_elements_do_not_hold_each_other_back():
 
 
 def test_warm_start_from_solution_stops_immediately():
+    """A solve warm-started at a certified plan certifies that plan at once: 0 iterations and
+    the plan, its rollout, cost and residual returned unchanged, bit for bit (the certificate
+    is a function of the plan alone; no step is taken). Per element: rows started from zeros
+    instead solve as a cold start does."""
     x0, C, c = cartpole_problem(16, seed=5)
     Cf, cf = C[:5, :5], c[:5]
-    first = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=10, C_final=Cf, c_final=cf,
-                    tol=1e-4)
-    again = box_ddp(cartpole, x0, C, c, -10.0, 10.0, horizon=10, C_final=Cf, c_final=cf,
-                    tol=1e-4, u_init=first.u)
-    assert int(again.iterations.max()) == 0  # already certified: no step taken
-    assert bool((again.cost <= first.cost + 1e-12).all())
-    torch.testing.assert_close(again.u, first.u, rtol=0, atol=1e-2 * 10.0)
+    kw = {"horizon": 10, "C_final": Cf, "c_final": cf, "tol": 1e-4}
+    first = box_ddp(cartpole, x0, C, c, -10.0, 10.0, **kw)
+    assert bool(first.converged.all()) and bool((first.kkt_residual <= 1e-4).all())
+    assert int(first.iterations.min()) >= 2  # from zeros every element needs steps
+    again = box_ddp(cartpole, x0, C, c, -10.0, 10.0, u_init=first.u, **kw)
+    assert again.iterations.tolist() == [0] * 16  # already certified: no step taken
+    assert bool(again.converged.all())
+    for field in ("u", "x", "cost", "kkt_residual", "active"):
+        assert torch.equal(getattr(again, field), getattr(first, field)), field
+    # half the rows warm at the solution, half from zeros (the cold start)
+    mixed = first.u.clone()
+    mixed[8:] = 0.0
+    half = box_ddp(cartpole, x0, C, c, -10.0, 10.0, u_init=mixed, **kw)
+    assert half.iterations[:8].tolist() == [0] * 8
+    assert half.iterations[8:].tolist() == first.iterations[8:].tolist()
+    assert torch.equal(half.u[:8], first.u[:8])
+    torch.testing.assert_close(half.u[8:], first.u[8:], rtol=0, atol=1e-12)
 
 
 def test_max_iter_cap_flags_unconverged():
