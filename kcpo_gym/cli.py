@@ -43,6 +43,9 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
         raise UserError(f"--out must end in one of {', '.join(FRAME_FORMATS)}, got {args.out!r}")
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
+    from kcpo_gym.core.cli import check_out_path
+
+    check_out_path("--out", args.out)  # before any env, policy or episode
     env = gym.make(env_system.env_id, render_mode="rgb_array",
                    **({"max_episode_steps": args.steps} if args.steps else {}))
     options = {"u_bounds": tuple(args.u_bounds)} if args.u_bounds else None

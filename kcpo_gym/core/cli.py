@@ -2,19 +2,24 @@
 
 Exit codes: :data:`EXIT_OK` (0) success, :data:`EXIT_FAILED` (1) a check or transfer that failed
 (bad checksum, corrupt file, network), :data:`EXIT_USAGE` (2) bad input from the user (unknown
-id, bad value, unwritable path). Errors print one line on stderr, never a traceback.
+id, bad value, unwritable path, a file handed in that is corrupt, edited or foreign, such as a
+policy checkpoint). Errors print one line on stderr, never a traceback.
 A subcommand raises :class:`UserError` (or a ``ValueError``/``TypeError``/``FileNotFoundError``/
 ``PermissionError``) for bad input and :class:`CheckFailed` for a failed check; :func:`run`
-turns them into the message and the exit code.
+turns them into the message and the exit code. :func:`check_out_path` is the one check of an
+output flag (``--out``, ``--publish``) before any work.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
-__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "CheckFailed", "UserError", "fail", "run"]
+__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "CheckFailed", "UserError", "check_out_path",
+           "fail", "run"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -25,6 +30,18 @@ class UserError(Exception):
 
 class CheckFailed(Exception):
     """A check, transfer or file that failed: one line on stderr, exit code 1."""
+
+
+def check_out_path(flag: str, path: str | os.PathLike[str], *, is_dir: bool = False) -> Path:
+    """``path`` given to ``flag``, probed by :func:`kcpo_gym.core.files.probe_writable` (its
+    folder created, a file created and removed there); :class:`UserError` naming the flag and
+    the path when it cannot be written."""
+    from kcpo_gym.core.files import probe_writable
+
+    try:
+        return probe_writable(path, is_dir=is_dir)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{flag} {exc}") from None
 
 
 def fail(prog: str, message: object, code: int) -> int:

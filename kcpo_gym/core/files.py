@@ -10,6 +10,9 @@
 * :func:`file_lock` — an exclusive advisory lock (``flock`` on ``.<name>.lock`` beside the path)
   around work that several processes may do on the same file.
 * :func:`sha256_file` — streamed hex sha256.
+* :func:`probe_writable` — the one output-path check: create the folder, then create and remove
+  a uniquely named file there (permission bits are not enough: ``/proc`` passes ``os.access``
+  for root and refuses every new file).
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "commit", "file_lock", "sha256_file", "write_bytes", "write_json",
-           "write_text"]
+__all__ = ["atomic_path", "commit", "file_lock", "probe_writable", "sha256_file", "write_bytes",
+           "write_json", "write_text"]
 
 
 def _umask() -> int:
@@ -126,3 +129,41 @@ def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def probe_writable(path: str | os.PathLike[str], *, is_dir: bool = False) -> Path:
+    """Check, before any work, that a file can be written at ``path`` (``is_dir=True``: inside
+    the folder ``path``); returns ``path`` as a Path.
+
+    Creates the folder (and its parents) if missing, then creates and removes a uniquely named
+    temporary file in it — the same operations :func:`atomic_path` will need. Raises
+    ``IsADirectoryError`` (a file path that is a folder), ``NotADirectoryError`` (a folder path
+    that is a file), ``PermissionError`` or another ``OSError``, each naming ``path``.
+    """
+    path = Path(os.fspath(path))
+    folder = path if is_dir else path.parent
+    if not is_dir and path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory, not a file")
+    if is_dir and path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"{path}: is not a directory")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _named(exc, f"{path}: cannot create the folder {folder}") from None
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".{path.name or 'probe'}.", suffix=".probe",
+                                    dir=folder)
+    except OSError as exc:
+        raise _named(exc, f"{path}: cannot write in {folder}") from None
+    os.close(fd)
+    try:
+        os.unlink(name)
+    except OSError as exc:
+        raise _named(exc, f"{path}: cannot remove a file in {folder}") from None
+    return path
+
+
+def _named(exc: OSError, message: str) -> OSError:
+    """``exc``'s type (PermissionError, FileNotFoundError, ...) with a one-line ``message``."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    return type(exc)(f"{message} ({reason})")

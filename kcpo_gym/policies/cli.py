@@ -1,35 +1,19 @@
 """``kcpo-gym train`` and ``kcpo-gym zoo {list,build}`` (``evaluate`` is the leaderboard's).
 
-Errors follow :mod:`kcpo_gym.core.cli`: bad input (unknown policy or env, bad value, unwritable
-path) prints one line and exits 2; a corrupt or foreign checkpoint exits 1.
+Errors follow :mod:`kcpo_gym.core.cli`: bad input (unknown policy or env, bad value, an output
+path that cannot be written, a corrupt, edited or foreign checkpoint — a
+:class:`~kcpo_gym.policies.checkpoint.CheckpointError`, a ``ValueError``) prints one line and
+exits 2. Output paths are probed (:func:`kcpo_gym.core.cli.check_out_path`) before any training.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
-from kcpo_gym.core.cli import UserError, add_check_errors
-from kcpo_gym.policies.checkpoint import CheckpointError
+from kcpo_gym.core.cli import UserError, check_out_path
 
 __all__ = ["add_subparsers"]
-
-add_check_errors(CheckpointError)
-
-
-def _writable(path: Path, flag: str) -> Path:
-    """Fail early (before training) when ``path`` cannot be written."""
-    if path.is_dir():
-        raise UserError(f"{flag} {path}: is a directory")
-    parent = path.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{flag} {path}: cannot create its folder ({exc.strerror})") from None
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"{flag} {path}: folder {parent} is not writable")
-    return path
 
 
 def _positive(flag: str, value: int, minimum: int = 1) -> int:
@@ -49,13 +33,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UserError(f"unknown policy {args.policy!r}; known: {', '.join(list_policies())}")
     env_id = canonical_env_id(args.env)
     short = system(env_id).short_name
-    epochs = _positive("--epochs", args.epochs, 0)
+    epochs = _positive("--epochs", args.epochs)  # 0 would write an untrained checkpoint
     horizon = _positive("--horizon", args.horizon)
     seed = _positive("--seed", args.seed, 0)
     dataset = args.dataset or format_dataset_id(short, horizon)
     out = Path(args.out or f"results/checkpoints/{args.policy}_{short}-T{horizon}-seed{seed}"
                            ".safetensors")
-    _writable(out, "--out")
+    check_out_path("--out", out)
     policy = make(args.policy, env_id, horizon=horizon, seed=seed)
     history = fit(policy, dataset, epochs=epochs, seed=seed, progress=not args.quiet)
     path = policy.save(out)
@@ -96,9 +80,9 @@ def _cmd_zoo_build(args: argparse.Namespace) -> int:
     ids = default_ids() if args.all else args.ids
     for i in ids:
         parse_zoo_id(i)
-    epochs = _positive("--epochs", args.epochs, 0)
+    epochs = _positive("--epochs", args.epochs)  # 0 would publish untrained checkpoints
     if args.publish is not None:
-        _writable(Path(args.publish) / "manifest.json", "--publish")
+        check_out_path("--publish", args.publish, is_dir=True)
     built = build(ids, epochs=epochs, publish=args.publish, progress=not args.quiet)
     for key, e in built.items():
         m = e["metrics"]
