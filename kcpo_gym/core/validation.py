@@ -1,19 +1,23 @@
-"""The one validator of control boxes, and the one finite-value check.
+"""The one validator of control boxes, the box helpers, and the one finite-value check.
 
 Every place that takes a box from a user (env kwargs and reset options, vector envs, the batched
 rollout, the solvers, the expert, policies, the dataset schema and manifest) calls
-:func:`check_box`; every place that takes arrays checks them with :func:`check_finite`.
+:func:`check_box`; every place that takes arrays checks them with :func:`check_finite`. A box
+rounded towards its inside in a lower precision (float32 observations and actions, a float32
+network) is :func:`round_box_inward`; a box that must lie inside another (an episode's box in the
+action space) is :func:`box_inside`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from numbers import Integral, Real
+from numbers import Integral
 from typing import Any
 
 import numpy as np
 
-__all__ = ["as_float_array", "check_box", "check_finite", "check_int", "split_pair"]
+__all__ = ["as_float_array", "box_inside", "check_box", "check_finite", "check_int",
+           "round_box_inward", "split_pair"]
 
 
 def as_float_array(name: str, value: Any) -> np.ndarray:
@@ -130,6 +134,47 @@ def _show(a: np.ndarray) -> str:
     return str(a.tolist()) if a.size <= 8 else f"an array of shape {list(a.shape)}"
 
 
-def is_real_number(value: Any) -> bool:
-    """A real, non-bool number (Python or numpy)."""
-    return isinstance(value, Real) and not isinstance(value, (bool, np.bool_))
+def round_box_inward(lo: Any, hi: Any, dtype: Any = np.float32, *, name: str = "u_bounds",
+                     where: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """The box ``[lo, hi]`` (float64, any matching shape) in ``dtype`` (a numpy float dtype),
+    each bound rounded towards the inside: every ``dtype`` value of the result lies in the
+    float64 box exactly, and ``lo < hi`` holds in the result.
+
+    Raises:
+        ValueError: naming ``name``, where the box holds no two ``dtype`` values (it is narrower
+            than the resolution of ``dtype`` there, e.g. ``[1, 1 + 1e-9]`` in float32).
+    """
+    lo64, hi64 = np.broadcast_arrays(np.asarray(lo, np.float64), np.asarray(hi, np.float64))
+    dt = np.dtype(dtype)
+    lo_r, hi_r = lo64.astype(dt), hi64.astype(dt)
+    lo_r = np.where(lo_r < lo64, np.nextafter(lo_r, dt.type(np.inf)), lo_r).astype(dt)
+    hi_r = np.where(hi_r > hi64, np.nextafter(hi_r, dt.type(-np.inf)), hi_r).astype(dt)
+    if not (lo_r < hi_r).all():
+        i = tuple(np.argwhere(~(lo_r < hi_r))[0].tolist())
+        at = f" at index {list(i)}" if lo64.ndim else ""
+        prefix = f"{where}: " if where else ""
+        raise ValueError(f"{prefix}{name}: the box{at} holds no two {dt.name} values (lo="
+                         f"{float(lo64[i])!r}, hi={float(hi64[i])!r} collapse once rounded to "
+                         f"{dt.name}); widen it")
+    return lo_r, hi_r
+
+
+def box_inside(lo: np.ndarray, hi: np.ndarray, outer_lo: np.ndarray, outer_hi: np.ndarray, *,
+               name: str = "u_bounds", where: str = "", outer: str = "the action space",
+               rtol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """A validated box ``lo, hi [..., m]`` checked to lie inside ``[outer_lo, outer_hi]``
+    (broadcast against it), returned clamped onto it (new arrays).
+
+    Round-off is tolerated: a bound may lie outside by ``rtol·max(1, |outer bound|)`` (a box read
+    back from a float32 observation). ``ValueError`` naming ``name`` and ``outer`` otherwise.
+    """
+    slack_lo = rtol * np.maximum(1.0, np.abs(outer_lo))
+    slack_hi = rtol * np.maximum(1.0, np.abs(outer_hi))
+    lo_c, hi_c = np.maximum(lo, outer_lo), np.minimum(hi, outer_hi)
+    if (lo < outer_lo - slack_lo).any() or (hi > outer_hi + slack_hi).any() \
+            or not (lo_c < hi_c).all():
+        prefix = f"{where}: " if where else ""
+        raise ValueError(f"{prefix}{name} lo={_show(np.asarray(lo))}, hi={_show(np.asarray(hi))} "
+                         f"must lie inside {outer} [{_show(np.asarray(outer_lo))}, "
+                         f"{_show(np.asarray(outer_hi))}]")
+    return lo_c, hi_c

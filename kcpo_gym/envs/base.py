@@ -1,7 +1,11 @@
 """The bounds contract, once: a Gymnasium env whose control box can change every episode.
 
-* ``u_bounds=(lo, hi)`` at construction: scalars or length-m sequences; this box is the
-  ``action_space`` and stays fixed for the env's life (vector envs need identical spaces).
+* ``u_bounds=(lo, hi)`` at construction: scalars or length-m sequences (a ``[B, m]`` box belongs
+  to the vector env); this box is the ``action_space`` and stays fixed for the env's life (vector
+  envs need identical spaces).
+* Every box (at construction, per episode) must hold two float32 values once rounded inwards
+  (:func:`~kcpo_gym.core.validation.round_box_inward`): the action space and the default
+  observations are float32, so a box they collapse (``[1, 1 + 1e-9]``) is a ``ValueError``.
 * Each episode has its own box inside the action space: ``reset(options={"u_bounds": ...})``, or
   drawn by ``u_bounds_sampler``, or (default) the whole action space. The box travels in the
   observation (``u_lower``, ``u_upper``) and the env enforces it.
@@ -28,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from kcpo_gym.core.validation import split_pair
+from kcpo_gym.core.validation import box_inside, round_box_inward, split_pair
 from kcpo_gym.envs.system import SCALAR_MATH, ControlSystem, quadratic_stage_cost
 
 CONSTRAINT_MODES = ("clip", "raise", "allow")
@@ -50,6 +54,9 @@ def range_spec_sampler(spec: dict, m: int, where: str) -> BoundsSampler:
     if ranges["lower"][1] >= ranges["upper"][0]:
         raise ValueError(f"{where}: u_bounds_sampler ranges must keep lower < upper, got "
                          f"{spec!r}")
+    # rounding inwards is monotone: every draw then holds two float32 values too
+    round_box_inward(ranges["lower"][1], ranges["upper"][0], name="u_bounds_sampler ranges "
+                     "(the largest lower and the smallest upper bound)", where=where)
 
     def sample(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         lo = rng.uniform(*ranges["lower"], size=m)
@@ -68,11 +75,35 @@ def float32_slack(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return 4 * float(np.finfo(np.float32).eps) * scale
 
 
+def check_env_box(system: ControlSystem, lo: Any, hi: Any, name: str, batch: int | None = None,
+                  space: tuple[np.ndarray, np.ndarray] | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a box handed to an env of ``system`` (``ValueError`` naming the env and ``name``).
+
+    A single env (``batch=None``) takes scalars or ``[m]`` only (-> ``[m]``); a vector env of
+    ``batch`` sub-envs also ``[batch, m]`` (-> ``[batch, m]``). With ``space`` (the action space)
+    the box must lie inside it (float32 round-off tolerated; clamped onto it). The box must hold
+    two float32 values once rounded inwards (the action and observation dtype).
+    """
+    where = system.env_id
+    lo, hi = system.check_box(lo, hi, shape=None if batch is None else (batch,), name=name)
+    if batch is None and lo.ndim != 1:
+        raise ValueError(f"{where}: {name} must be scalars or length-{system.n_ctrl} sequences "
+                         f"for a single env, got a box of shape {list(lo.shape)}; a [B, m] box "
+                         f"belongs to the vector env (gym.make_vec)")
+    if space is not None:
+        lo, hi = box_inside(lo, hi, *space, name=name, where=where)
+    round_box_inward(lo, hi, np.float32, name=name, where=where)
+    return lo, hi
+
+
 class EnvConfig(NamedTuple):
     """The validated construction arguments shared by the single and the vector env."""
 
     lo: np.ndarray  #: [m] the action space's lower bound (float64)
     hi: np.ndarray  #: [m] its upper bound
+    box_lo: np.ndarray  #: the default episode box's lower bound: [m], or [B, m] (vector env)
+    box_hi: np.ndarray  #: its upper bound
     sampler: BoundsSampler | None  #: per-episode box sampler, or None
     constraint_mode: str
     dtype: np.dtype  #: observation dtype
@@ -82,13 +113,20 @@ class EnvConfig(NamedTuple):
 
 
 def env_config(system: ControlSystem, u_bounds: Any, u_bounds_sampler: Any, constraint_mode: str,
-               flatten: bool, obs_dtype: str) -> EnvConfig:
+               flatten: bool, obs_dtype: str, batch: int | None = None) -> EnvConfig:
     """Validate the env kwargs of ``system`` (``ValueError`` naming the env and the argument)
-    and build the observation spaces."""
+    and build the observation spaces. ``batch``: the vector env's B, where ``u_bounds`` may be
+    ``[B, m]`` (the action space is then the smallest box holding every sub-env's box)."""
     where = system.env_id
     m, n = system.n_ctrl, system.n_state
-    lo, hi = system.bounds_in_dist if u_bounds is None else \
-        system.check_box(*split_pair(u_bounds, "u_bounds", where))
+    if u_bounds is None:
+        box_lo, box_hi = system.bounds_in_dist
+        if batch is not None:
+            box_lo, box_hi = np.tile(box_lo, (batch, 1)), np.tile(box_hi, (batch, 1))
+    else:
+        box_lo, box_hi = check_env_box(system, *split_pair(u_bounds, "u_bounds", where),
+                                       "u_bounds", batch)
+    lo, hi = (box_lo, box_hi) if batch is None else (box_lo.min(axis=0), box_hi.max(axis=0))
     if constraint_mode not in CONSTRAINT_MODES:
         raise ValueError(f"{where}: constraint_mode must be one of {CONSTRAINT_MODES}, "
                          f"got {constraint_mode!r}")
@@ -102,17 +140,18 @@ def env_config(system: ControlSystem, u_bounds: Any, u_bounds_sampler: Any, cons
         raise ValueError(f"{where}: u_bounds_sampler must be a callable or a range spec dict, "
                          f"got {u_bounds_sampler!r}")
     dtype = np.dtype(obs_dtype)
-    box_lo, box_hi = lo.astype(dtype), hi.astype(dtype)
+    space_lo, space_hi = lo.astype(dtype), hi.astype(dtype)
     obs = {
         "state": spaces.Box(-np.inf, np.inf, (n,), dtype=dtype),
-        "u_lower": spaces.Box(box_lo, box_hi, dtype=dtype),
-        "u_upper": spaces.Box(box_lo, box_hi, dtype=dtype),
+        "u_lower": spaces.Box(space_lo, space_hi, dtype=dtype),
+        "u_upper": spaces.Box(space_lo, space_hi, dtype=dtype),
     }
     if system.goal_conditioned:
         obs["goal"] = spaces.Box(-np.inf, np.inf, (n,), dtype=dtype)
     dict_space = spaces.Dict(obs)
     space = spaces.flatten_space(dict_space) if flatten else dict_space
-    return EnvConfig(lo, hi, sampler, constraint_mode, dtype, bool(flatten), dict_space, space)
+    return EnvConfig(lo, hi, box_lo, box_hi, sampler, constraint_mode, dtype, bool(flatten),
+                     dict_space, space)
 
 
 class BoxConstrainedEnv(gym.Env):
@@ -176,15 +215,8 @@ class BoxConstrainedEnv(gym.Env):
 
     # -- gymnasium API -------------------------------------------------------------------------
     def _episode_box(self, value: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.system.check_box(*split_pair(value, name, self._where), name=name)
-        # Tolerate float32 round-off, so a box read back from an observation is accepted.
-        slack_lo = 1e-6 * np.maximum(1.0, np.abs(self._space_lo))
-        slack_hi = 1e-6 * np.maximum(1.0, np.abs(self._space_hi))
-        if (lo < self._space_lo - slack_lo).any() or (hi > self._space_hi + slack_hi).any():
-            raise ValueError(f"{self._where}: {name} lo={lo.tolist()}, hi={hi.tolist()} must lie "
-                             f"inside the action space [{self._space_lo.tolist()}, "
-                             f"{self._space_hi.tolist()}]")
-        return np.maximum(lo, self._space_lo), np.minimum(hi, self._space_hi)
+        lo, hi = split_pair(value, name, self._where)
+        return check_env_box(self.system, lo, hi, name, space=(self._space_lo, self._space_hi))
 
     def _vector(self, value: Any, name: str) -> tuple[float, ...]:
         a = self.system.check_state(value, f"options[{name!r}]")

@@ -5,6 +5,8 @@
 ``u_bounds_sampler``, ``constraint_mode``, ``flatten``, ``obs_dtype``) and the bounds contract of
 :mod:`kcpo_gym.envs.base`, per sub-env:
 
+* ``u_bounds`` at construction: scalars, ``[m]`` or ``[B, m]`` (each sub-env's default box; the
+  action space is then the smallest box holding them all);
 * ``reset(seed=..., options={"u_bounds": (lo, hi), "state": x0, "goal": g, "reset_mask": mask})``
   with ``lo, hi`` of shape ``[m]`` or ``[B, m]`` (inside the action space), ``x0``/``g`` of shape
   ``[n]`` or ``[B, n]``, and an optional boolean ``reset_mask [B]`` to reset only some sub-envs;
@@ -29,7 +31,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kcpo_gym.core.validation import check_finite, check_int, split_pair
-from kcpo_gym.envs.base import BoundsSampler, env_config, float32_slack
+from kcpo_gym.envs.base import BoundsSampler, check_env_box, env_config, float32_slack
 from kcpo_gym.envs.system import NUMPY_MATH, ControlSystem, quadratic_stage_cost
 
 __all__ = ["BoxConstrainedVectorEnv"]
@@ -40,7 +42,9 @@ class BoxConstrainedVectorEnv(VectorEnv):
 
     Args:
         num_envs: B, the number of sub-envs.
-        u_bounds, u_bounds_sampler, constraint_mode, flatten, obs_dtype: as the single env
+        u_bounds: as the single env, or ``(lo [B, m], hi [B, m])``: each sub-env's default box
+            (the action space is the smallest box holding them all).
+        u_bounds_sampler, constraint_mode, flatten, obs_dtype: as the single env
             (:class:`~kcpo_gym.envs.base.BoxConstrainedEnv`).
         max_episode_steps: truncation length (default the system's).
         render_mode: not supported (``None`` only); render single envs instead.
@@ -61,8 +65,9 @@ class BoxConstrainedVectorEnv(VectorEnv):
             raise ValueError(f"{self._where}: the native vector env does not render "
                              f"(render_mode must be None, got {render_mode!r})")
         config = env_config(system, u_bounds, u_bounds_sampler, constraint_mode, flatten,
-                            obs_dtype)
+                            obs_dtype, batch=B)
         lo, hi = config.lo, config.hi
+        self._box_lo, self._box_hi = config.box_lo, config.box_hi  # the default boxes [B, m]
         self._bounds_sampler = config.sampler
         self._spec_sampler = isinstance(u_bounds_sampler, dict)
         self.max_episode_steps = system.max_episode_steps if max_episode_steps is None else \
@@ -81,8 +86,8 @@ class BoxConstrainedVectorEnv(VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, B)
         self._x = np.tile(np.asarray(system.goal_values, np.float64), (B, 1))
         self._goal = self._x.copy()
-        self._lo = np.tile(lo, (B, 1))
-        self._hi = np.tile(hi, (B, 1))
+        self._lo = self._box_lo.copy()
+        self._hi = self._box_hi.copy()
         self._set_box_views()
         self._violating = np.zeros(B, np.int64)
         self._elapsed = np.zeros(B, np.int64)
@@ -121,13 +126,8 @@ class BoxConstrainedVectorEnv(VectorEnv):
 
     def _inside_space(self, lo: Any, hi: Any, name: str, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Validate ``k`` boxes (scalars, ``[m]`` or ``[k, m]``) inside the action space."""
-        lo, hi = self.system.check_box(lo, hi, shape=(k,), name=name)
-        slack_lo = 1e-6 * np.maximum(1.0, np.abs(self._space_lo))
-        slack_hi = 1e-6 * np.maximum(1.0, np.abs(self._space_hi))
-        if (lo < self._space_lo - slack_lo).any() or (hi > self._space_hi + slack_hi).any():
-            raise ValueError(f"{self._where}: {name} must lie inside the action space "
-                             f"[{self._space_lo.tolist()}, {self._space_hi.tolist()}]")
-        return np.maximum(lo, self._space_lo), np.minimum(hi, self._space_hi)
+        return check_env_box(self.system, lo, hi, name, batch=k,
+                             space=(self._space_lo, self._space_hi))
 
     def _reset_rows(self, idx: np.ndarray, options: dict) -> None:
         system = self.system
@@ -154,8 +154,7 @@ class BoxConstrainedVectorEnv(VectorEnv):
         elif self._bounds_sampler is not None:
             lo, hi = self._draw_boxes(k)
         else:
-            lo = np.broadcast_to(self._space_lo, (k, system.n_ctrl))
-            hi = np.broadcast_to(self._space_hi, (k, system.n_ctrl))
+            lo, hi = self._box_lo[idx], self._box_hi[idx]
         self._x[idx] = x0
         self._goal[idx] = g0
         self._lo[idx] = lo
