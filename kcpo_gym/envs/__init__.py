@@ -1,7 +1,9 @@
 """The constrained-control environments, their systems, native vector envs and the rollout helper.
 
 ``import kcpo_gym`` registers the Gymnasium ids ``KCPO/Pendulum-v0``, ``KCPO/CartpoleSwingUp-v0``,
-``KCPO/Reacher-v0`` and ``KCPO/DifferentialDrive-v0``.
+``KCPO/Reacher-v0`` and ``KCPO/DifferentialDrive-v0``, and the engine variants
+``KCPO/ReacherMujoco-v0`` and ``KCPO/CartpoleSwingUpPymunk-v0``. :func:`twins` gives an env's
+declared engine twins (``ControlSystem.twin_of``).
 
 A fifth env plugs in by writing a module that defines its ``SYSTEM`` (a
 :class:`~kcpo_gym.envs.system.ControlSystem` with its dynamics, cost, sampler, bounds, feedback
@@ -69,6 +71,31 @@ def system(env_id: str) -> ControlSystem:
     return _load(canonical_env_id(env_id)).SYSTEM
 
 
+def twins(env_id: str) -> tuple[str, ...]:
+    """The declared twins of an env (id or short name), in both directions: the env its system
+    names in ``twin_of`` and every env whose system names it, in registration order. A policy
+    acts only in its own env or a twin (:meth:`kcpo_gym.policies.Policy.check_env`); equal
+    dimensions are not enough. ``ValueError`` for an unknown id or a declaration that names an
+    unknown env or one with other dimensions."""
+    target = canonical_env_id(env_id)
+    out = []
+    for eid in ENV_MODULES:
+        declared = system(eid).twin_of
+        if declared is None:
+            continue
+        other = canonical_env_id(declared)
+        if target in (eid, other) and eid != other:
+            out.append(other if eid == target else eid)
+    mine = system(target)
+    for eid in out:
+        theirs = system(eid)
+        if (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned) != \
+                (mine.n_state, mine.n_ctrl, mine.goal_conditioned):
+            raise ValueError(f"{eid} and {target} are declared twins (twin_of) but their state/"
+                             f"control dimensions differ")
+    return tuple(dict.fromkeys(sorted(out, key=list(ENV_MODULES).index)))
+
+
 def rollout(env_id: str, policy: Any, x0: Any, bounds: tuple[Any, Any] | None = None,
             steps: int | None = None, goal: Any = None) -> RolloutResult:
     """Closed-loop rollout of B systems at once; see :func:`kcpo_gym.envs.rollout.rollout`."""
@@ -85,4 +112,5 @@ def register_envs() -> None:
 
 
 __all__ = ["ENV_MODULES", "BoxConstrainedEnv", "BoxConstrainedVectorEnv", "ControlSystem",
-           "RolloutResult", "canonical_env_id", "env_ids", "register_envs", "rollout", "system"]
+           "RolloutResult", "canonical_env_id", "env_ids", "register_envs", "rollout", "system",
+           "twins"]

@@ -284,7 +284,7 @@ SYSTEM = PymunkCartpoleSystem(**{
     **{f.name: getattr(ANALYTIC, f.name) for f in fields(ANALYTIC)},
     "env_id": "KCPO/CartpoleSwingUpPymunk-v0", "short_name": "cartpole-swingup-pymunk",
     "step_fn": None, "engine": "pymunk", "engine_min_version": "7.4.0", "extra": "pymunk",
-    "substeps": SUBSTEPS,
+    "substeps": SUBSTEPS, "twin_of": ANALYTIC.env_id,
     # No long-horizon MPC reference: at T=40 one closed-loop step through the engine's central
     # differences takes over a minute for 100 episodes.
     "mpc_horizon": None,

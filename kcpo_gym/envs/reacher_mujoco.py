@@ -154,6 +154,7 @@ SYSTEM = MujocoReacherSystem(
     sampler=sample_reacher_states, goal_conditioned=True, feedback_law=reacher_mujoco_feedback,
     expert_tol=1e-3, expert_max_iter=500, success_cost=0.02,
     mpc_horizon=None,  # no long-horizon MPC reference through the engine (too slow)
+    twin_of=None,  # nobody's twin: torques, where Reacher-v0's controls are accelerations
     engine="mujoco", engine_min_version="3.1.6", extra="mujoco", substeps=SUBSTEPS,
 )
 

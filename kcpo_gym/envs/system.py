@@ -142,6 +142,10 @@ class ControlSystem:
             one closed-loop step of it takes a minute).
         success_cost: an episode succeeds when the state part of the cost at its final state,
             ½ Σ wᵢ (xᵢ − goalᵢ)², is at most this.
+        twin_of: the env id whose engine twin this system is (the same state, control,
+            parameters, cost and boxes in another simulator: a policy of either env may act in
+            the other, see :func:`kcpo_gym.envs.twins`), or None. Equal dimensions alone do not
+            make a twin.
         differentiable: :meth:`dynamics` supports torch autograd (analytic systems); otherwise
             :meth:`jacobians` gives the linearisation.
     """
@@ -168,6 +172,7 @@ class ControlSystem:
     expert_max_iter: int = 500
     mpc_horizon: int | None = 40
     success_cost: float = 0.05
+    twin_of: str | None = None
 
     differentiable = True
 

@@ -165,8 +165,15 @@ class MismatchTrack(Track):
     """The closed-loop track in a twin env (same state, control and parameters, another
     simulator): a policy trained on the analytic model, scored in a physics engine."""
 
-    twins: dict[str, str] = field(default_factory=lambda: {
-        "KCPO/CartpoleSwingUp-v0": "KCPO/CartpoleSwingUpPymunk-v0"})
+    @staticmethod
+    def _declared_twins() -> dict[str, str]:
+        """env -> the engine twin that declares it (``ControlSystem.twin_of``)."""
+        from kcpo_gym.envs import canonical_env_id, env_ids, system
+
+        return {canonical_env_id(system(e).twin_of): e for e in env_ids()
+                if system(e).twin_of is not None}
+
+    twins: dict[str, str] = field(default_factory=_declared_twins)
     name: str = "mismatch"
 
     def applies_to(self, env_id):

@@ -27,12 +27,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from kcpo_gym.core.validation import check_box, check_finite, check_int
+from kcpo_gym.core.validation import check_box, check_finite, check_int, round_box_inward
+from kcpo_gym.envs import canonical_env_id, twins
 from kcpo_gym.envs import system as get_system
 from kcpo_gym.envs.system import ControlSystem
 
-__all__ = ["BasePolicy", "Observation", "Policy", "parse_observation", "round_box_inward",
-           "squash_into_box"]
+__all__ = ["BasePolicy", "Observation", "Policy", "parse_observation", "squash_into_box"]
 
 
 class Observation(NamedTuple):
@@ -88,15 +88,6 @@ def parse_observation(system: ControlSystem, obs: Any) -> Observation:
     return Observation(arrays[0], arrays[1], arrays[2], goal, single)
 
 
-def _float32_inside(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """float64 bounds rounded inwards to float32 (where the box holds two float32 values)."""
-    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-    lo_in = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
-    hi_in = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
-    ok = lo_in <= hi_in
-    return np.where(ok, lo_in, lo32), np.where(ok, hi_in, hi32)
-
-
 class BasePolicy(ABC):
     """Anything that acts in a kcpo-gym env.
 
@@ -128,7 +119,7 @@ class BasePolicy(ABC):
             raise RuntimeError(f"{type(self).__name__}._act returned NaN or inf")
         # float32 rounding must not push an action outside the box the env enforces: clip into
         # the observed box rounded inwards to float32 (the box itself for a float32 observation)
-        lo, hi = _float32_inside(o.u_lower, o.u_upper)
+        lo, hi = round_box_inward(o.u_lower, o.u_upper, np.float32, name="obs u_lower, u_upper")
         a = np.minimum(np.maximum(u.astype(np.float32), lo), hi)
         return a[0] if o.single else a
 
@@ -143,17 +134,16 @@ class BasePolicy(ABC):
         :meth:`act`)."""
 
     def check_env(self, env_id: str) -> str:
-        """The canonical id of ``env_id`` if this policy can act in it (the same state and
-        control dimensions: its own env or a twin); ``ValueError`` otherwise."""
-        from kcpo_gym.envs import canonical_env_id, system
-
+        """The canonical id of ``env_id`` if this policy may act in it: its own env or a declared
+        twin (:func:`kcpo_gym.envs.twins`; equal dimensions are not enough). ``ValueError``
+        naming both envs otherwise."""
         target = canonical_env_id(env_id)
-        mine, theirs = system(target), self.system
-        if (mine.n_state, mine.n_ctrl, mine.goal_conditioned) != \
-                (theirs.n_state, theirs.n_ctrl, theirs.goal_conditioned):
-            raise ValueError(f"a policy for {self.env_id} (n={theirs.n_state}, "
-                             f"m={theirs.n_ctrl}) cannot act in {target} (n={mine.n_state}, "
-                             f"m={mine.n_ctrl}): the state/control dimensions differ")
+        declared = twins(self.env_id)
+        if target != self.env_id and target not in declared:
+            raise ValueError(f"a policy for {self.env_id} cannot act in {target}: a policy acts "
+                             f"only in its own env or a declared twin, equal state/control "
+                             f"dimensions are not enough (twins of {self.env_id}: "
+                             f"{', '.join(declared) or 'none'})")
         return target
 
     def __repr__(self) -> str:
@@ -162,23 +152,6 @@ class BasePolicy(ABC):
 
 # ------------------------------------------------------------------------------------------------
 # Learned policies
-
-
-def round_box_inward(u_lower: np.ndarray, u_upper: np.ndarray, dtype: torch.dtype,
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The box ``[u_lower, u_upper]`` (float64 numpy ``[B, m]``) in ``dtype``, each bound rounded
-    towards the inside, so that any ``dtype`` value in the result lies in the given box exactly.
-    ``ValueError`` if the box holds no two ``dtype`` values (narrower than its resolution)."""
-    lo64, hi64 = torch.from_numpy(u_lower), torch.from_numpy(u_upper)
-    lo, hi = lo64.to(dtype), hi64.to(dtype)
-    lo = torch.where(lo.double() < lo64, torch.nextafter(lo, torch.full_like(lo, np.inf)), lo)
-    hi = torch.where(hi.double() > hi64, torch.nextafter(hi, torch.full_like(hi, -np.inf)), hi)
-    if not bool((lo < hi).all()):
-        i = torch.nonzero(~(lo < hi))[0].tolist()
-        raise ValueError(f"u_lower, u_upper: the box at index {i} is narrower than the "
-                         f"resolution of the policy's {dtype} (lo={u_lower[tuple(i)]!r}, "
-                         f"hi={u_upper[tuple(i)]!r})")
-    return lo, hi
 
 
 def _as_tensor(value: Any, dtype: torch.dtype) -> torch.Tensor:
@@ -310,7 +283,10 @@ class Policy(BasePolicy, torch.nn.Module):
         check_finite("u_upper", u_upper)
         lo64, hi64 = check_box(u_lower, u_upper, m, shape=(B,), name="u_lower, u_upper",
                                where=f"{self.name}.plan")
-        lo, hi = round_box_inward(lo64, hi64, self.dtype)
+        # rounded inwards in the network's dtype: every value of it lies in the given box
+        lo_r, hi_r = round_box_inward(lo64, hi64, torch.empty(0, dtype=self.dtype).numpy().dtype,
+                                      name="u_lower, u_upper", where=f"{self.name}.plan")
+        lo, hi = torch.from_numpy(lo_r), torch.from_numpy(hi_r)
         x = _as_tensor(x_init, self.dtype)
         g = None
         if self.system.goal_conditioned:
