@@ -9,15 +9,10 @@ from torch import Tensor
 
 from kcpo_gym.control import box_lq
 from kcpo_gym.policies.base import Policy
+from kcpo_gym.policies.defaults import default_latent_dim
 from kcpo_gym.policies.networks import AutoencoderLoss, KoopmanModel
 
-__all__ = ["KCPOPolicy", "LATENT_DIMS", "PlanDiagnostics"]
-
-#: Default latent size z per env (the paper's code; the dataset-id prefix as key; the
-#: physics-engine twins as their analytic envs).
-LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 4,
-               "cartpole-swingup-pymunk": 8, "reacher-mujoco": 4}
-
+__all__ = ["KCPOPolicy", "PlanDiagnostics"]
 
 class PlanDiagnostics(NamedTuple):
     """The solver's report on the latest plan (detached)."""
@@ -82,7 +77,7 @@ class KCPOPolicy(AutoencoderLoss, Policy):
                  hidden_dim: int = 80, aux_hidden_dim: int = 170, cost_floor: float = 1e-4,
                  terminal_cost: bool = True, max_log_growth: float = 0.5):
         super().__init__(env_id, horizon)
-        z = LATENT_DIMS.get(self.system.short_name, 4) if latent_dim is None else int(latent_dim)
+        z = default_latent_dim("kcpo", self.system) if latent_dim is None else int(latent_dim)
         self.model = KoopmanModel(self.input_dim, self.n_ctrl, z, self.system.dt,
                                   hidden_dim=hidden_dim, aux_hidden_dim=aux_hidden_dim,
                                   cost_floor=cost_floor,

@@ -6,14 +6,10 @@ import torch
 from torch import Tensor
 
 from kcpo_gym.policies.base import Policy, squash_into_box
+from kcpo_gym.policies.defaults import default_latent_dim
 from kcpo_gym.policies.networks import AutoencoderLoss, KoopmanModel
 
 __all__ = ["RiccatiNetPolicy", "finite_horizon_lqr"]
-
-#: Default latent size z per env (the paper's code: differential-drive uses 6 here, 4 in KCPO).
-LATENT_DIMS = {"pendulum": 2, "cartpole-swingup": 8, "reacher": 4, "differential-drive": 6,
-               "cartpole-swingup-pymunk": 8, "reacher-mujoco": 4}
-
 
 def finite_horizon_lqr(z0: Tensor, A: Tensor, B: Tensor, C: Tensor, c: Tensor, horizon: int,
                        C_final: Tensor | None = None, c_final: Tensor | None = None) -> Tensor:
@@ -88,7 +84,7 @@ class RiccatiNetPolicy(AutoencoderLoss, Policy):
                  terminal_cost: bool = True, max_log_growth: float = 0.5,
                  bounds_input: bool = False):
         super().__init__(env_id, horizon)
-        z = LATENT_DIMS.get(self.system.short_name, 4) if latent_dim is None else int(latent_dim)
+        z = default_latent_dim("riccatinet", self.system) if latent_dim is None else int(latent_dim)
         self.bounds_input = bool(bounds_input)
         aux_in = self.input_dim + (2 * self.n_ctrl if self.bounds_input else 0)
         self.model = KoopmanModel(self.input_dim, self.n_ctrl, z, self.system.dt,
