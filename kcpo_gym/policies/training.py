@@ -105,7 +105,8 @@ def fit(policy: Policy, dataset: Any, epochs: int = 250, batch_size: int = 100,
     n_train = train["x_init"].shape[0]
 
     # 2. optimiser and seeding
-    # the fused kernel: the same update, a third of the time of the per-tensor loop on a CPU
+    # the fused kernel (on the CPU since torch 2.4, hence setup.cfg's torch>=2.4): the same
+    # update, a third of the time of the per-tensor loop
     fused = all(q.device.type == "cpu" for q in policy.parameters())
     optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=weight_decay,
                                   fused=fused or None)
