@@ -277,7 +277,7 @@ def _open(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     if version < FORMAT_VERSION:
         raise _refuse(path, f"format_version {version} is no longer read (its hash does not "
                             f"cover the metadata); this kcpo-gym reads format_version "
-                            f"{FORMAT_VERSION}: retrain or re-save it")
+                            f"{FORMAT_VERSION}; retrain it")
     for key, kind in (("policy", str), ("env_id", str), ("horizon", int), ("config", dict),
                       ("weights_dtype", str), (_HASH_KEY, str)):
         if not isinstance(meta.get(key), kind) or (kind is int and isinstance(meta[key], bool)):
