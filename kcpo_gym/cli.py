@@ -52,11 +52,13 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     policy = resolve(args.policy, env_system.env_id, seed=args.seed)
     steps = args.steps or env_system.max_episode_steps
     with tqdm(total=steps, desc=f"{env_system.short_name} {args.policy}", unit="step") as bar:
-        ep = run_episode(env, policy, args.seed, options, record=True, on_step=bar.update)
+        ep = run_episode(env, policy, args.seed, options, record=True, on_step=bar.update,
+                         steps=steps)  # the one closed-loop runner (envs.rollout)
     path = save_frames(ep.frames, args.out, fps=env.metadata["render_fps"])
     env.close()
     print(f"{env_system.env_id} {args.policy}: return {ep.episode_return:.3f}, "
-          f"{ep.violating_steps} violating steps, {ep.steps} steps -> {path}")
+          f"{ep.violating_steps} violating steps, {ep.steps} steps"
+          f"{' (diverged)' if ep.diverged else ''} -> {path}")
     return 0
 
 

@@ -339,7 +339,7 @@ def test_batched_rollout_matches_single_envs(env_id):
     assert (res.u >= lo[:, None]).all() and (res.u <= hi[:, None]).all()
     assert (res.violation > 0).any() and not res.diverged.any()
     for b in range(B):
-        env = make(env_id, obs_dtype="float64")
+        env = make(env_id)  # float32 observations, as rollout's (the one closed-loop runner)
         options = {"state": x0[b], "u_bounds": (lo[b], hi[b])}
         if goals is not None:
             options["goal"] = goals[b]
@@ -349,7 +349,8 @@ def test_batched_rollout_matches_single_envs(env_id):
             obs, r, _, _, info = env.step(policy.act(obs))
             total += r
             assert info["constraint_violation"] == pytest.approx(res.violation[b, t], abs=1e-9)
-            np.testing.assert_allclose(obs["state"], res.x[b, t + 1], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(env.unwrapped.state, res.x[b, t + 1], rtol=1e-9,
+                                       atol=1e-9)
         assert -total == pytest.approx(res.total_cost[b], rel=1e-9)
 
 

@@ -33,32 +33,38 @@ class Episode:
 
 
 def run_episode(env: gym.Env, policy: Any, seed: int, options: dict | None = None,
-                record: bool = False, on_step: Callable[[], None] | None = None) -> Episode:
-    """One episode from ``reset(seed=seed, options=options)`` to termination or truncation.
+                record: bool = False, on_step: Callable[[], None] | None = None,
+                steps: int | None = None) -> Episode:
+    """One episode from ``reset(seed=seed, options=options)`` to termination or truncation, by
+    the one closed-loop runner (:func:`kcpo_gym.envs.rollout.run_closed_loop`, on a one-env
+    ``SyncVectorEnv`` around ``env``, which stays open).
 
-    ``policy`` is a :class:`kcpo_gym.policies.BasePolicy` (anything with ``act(obs)``; its
-    ``reset()`` is called first, e.g. to drop a receding-horizon warm start)."""
+    ``policy`` is a :class:`kcpo_gym.policies.BasePolicy` (anything with ``act(obs)`` taking a
+    batch of one observation; its ``reset()`` is called first, e.g. to drop a receding-horizon
+    warm start). ``steps`` caps the episode (default the env's time limit). A diverged episode
+    (non-finite state) ends there with return ``-inf``. ``on_step`` is called after every
+    step."""
+    from kcpo_gym.envs.rollout import run_closed_loop
+
     start = time.perf_counter()
-    if callable(getattr(policy, "reset", None)):
-        policy.reset()
-    obs, _ = env.reset(seed=seed, options=options)
-    frames = [env.render()] if record else []
-    total, steps, diverged, info = 0.0, 0, False, {"violating_steps": 0}
-    while True:
-        obs, reward, terminated, truncated, info = env.step(policy.act(obs))
-        total += float(reward)
-        steps += 1
+    if steps is None:
+        steps = getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
+    if steps is None:
+        steps = env.unwrapped.system.max_episode_steps  # type: ignore[attr-defined]
+    frames: list[np.ndarray] = []
+
+    def after(t: int) -> None:
         if record:
             frames.append(env.render())
-        if on_step is not None:
+        if t and on_step is not None:
             on_step()
-        if terminated or truncated:
-            diverged = bool(info.get("diverged", False))
-            break
+
+    vec = gym.vector.SyncVectorEnv([lambda: env])
+    r = run_closed_loop(vec, policy, steps, seed=seed, options=options, on_step=after)
     return Episode(env.spec.id if env.spec else type(env).__name__,
-                   getattr(policy, "name", type(policy).__name__), seed, total,
-                   int(info["violating_steps"]), steps, diverged,
-                   time.perf_counter() - start, frames)
+                   getattr(policy, "name", type(policy).__name__), seed,
+                   -float(r.total_cost[0]), int((r.violation[0] > 0).sum()), int(r.steps[0]),
+                   bool(r.diverged[0]), time.perf_counter() - start, frames)
 
 
 def save_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: int = 20) -> Path:
