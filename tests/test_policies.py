@@ -323,9 +323,9 @@ def test_save_load_gives_bit_identical_plans(tmp_path, name):
     with torch.no_grad():
         assert torch.equal(p.plan(x, lo, hi, goal), q.plan(x, lo, hi, goal))
     meta = policies.read_metadata(path)
-    assert meta["format"] == "kcpo-gym-policy" and meta["format_version"] == 1
+    assert meta["format"] == "kcpo-gym-policy" and meta["format_version"] == 2
     assert meta["policy"] == name and meta["env_id"] == "KCPO/Reacher-v0"
-    assert set(meta["versions"]) == {"kcpo_gym", "torch"}
+    assert {"kcpo_gym", "torch", "numpy"} <= set(meta["versions"])
     # the same weights and metadata give the same bytes; nothing is left beside the file
     again = p.save(tmp_path / "again.safetensors")
     assert again.read_bytes() == path.read_bytes()
@@ -387,10 +387,10 @@ def test_mixed_storage(tmp_path):
 def _with_metadata(path, meta):
     from safetensors.torch import save_file
 
-    from kcpo_gym.policies.checkpoint import weights_sha256
+    from kcpo_gym.policies.checkpoint import checkpoint_sha256
 
     tensors = {"w": torch.zeros(2)}
-    meta = {**meta, "weights_sha256": weights_sha256(tensors)}
+    meta = {**meta, "sha256": checkpoint_sha256(meta, tensors)}
     save_file(tensors, str(path), metadata={"kcpo_gym": json.dumps(meta)})
     return path
 
@@ -409,7 +409,7 @@ def test_bad_checkpoints_are_refused_naming_the_file(tmp_path):
     save_file({"w": torch.zeros(2)}, str(foreign))
     with pytest.raises(CheckpointError, match="foreign.safetensors.*without kcpo-gym metadata"):
         policies.load(foreign)
-    future = _with_metadata(tmp_path / "future.safetensors", {**meta, "format_version": 2})
+    future = _with_metadata(tmp_path / "future.safetensors", {**meta, "format_version": 3})
     with pytest.raises(CheckpointError, match="future.safetensors.*newer"):
         policies.load(future)
     other = _with_metadata(tmp_path / "other.safetensors", {**meta, "format": "something"})
