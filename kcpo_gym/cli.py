@@ -63,27 +63,48 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from kcpo_gym.demo import dataset_rows, format_dataset_table, format_table, run_demo
+    import time
+
+    from kcpo_gym.demo import format_comparison, format_table, published_board, run_demo, zoo_board
 
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     if args.preset not in ("smoke", "quick", "paper", "none"):
         raise UserError(f"--leaderboard must be smoke, quick, paper or none, got {args.preset!r}")
+    from kcpo_gym.core.files import probe_writable
+
+    probe_writable(args.out, is_dir=True)
+    if hasattr(sys.stdout, "reconfigure"):  # each table on screen as soon as it is made
+        sys.stdout.reconfigure(line_buffering=True)
+    published = published_board(args.baseline)  # a bad --baseline fails before any work
+    start = time.perf_counter()
+    print("kcpo-gym demo: the env tour, the shipped zoo scored on every track, and the zoo "
+          "beside the published board\n")
+    _cmd_envs(args)
     rows = run_demo(args.out, episodes=args.episodes, seed=args.seed)
-    print("1. Env tour: closed-loop episodes (mean return; expert: Box-DDP MPC, T=10)")
+    print("\n1. Env tour: closed-loop episodes (mean return) under the in-dist and the OOD box")
     print(format_table(rows))
-    print("\n2. Expert datasets (T=10): test split in-dist vs test_ood")
-    print(format_dataset_table(dataset_rows()))
-    print(f"\nGIFs written under {args.out}/")
+    print(f"   controller GIFs under {args.out}/")
+    print("\n2. The shipped zoo (seed 0, 250 epochs each) on every track, no training")
+    board = zoo_board(args.out, workers=args.workers, progress=True)
+    print(f"   board files, figures and leaderboard.html under {args.out}/ "
+          f"(the full table: kcpo-gym leaderboard show {args.out})")
+    if published is None:
+        print("\n3. (no published board here: run from a checkout, or pass --baseline DIR)")
+    else:
+        print(f"\n3. The zoo beside the published board {published[1]}: zoo seed 0 / board "
+              "mean [ci95]")
+        print(format_comparison(board.board, published[0]))
     if args.preset != "none":
         from kcpo_gym import leaderboard
 
         out = os.path.join(args.out, "leaderboard")
-        print(f"\n3. The {args.preset} leaderboard (every policy on every analytic env)")
-        board = leaderboard.run(preset=args.preset, executor="process", out_dir=out,
-                                progress=True)
-        print(board.markdown)
-        print(f"Leaderboard files and figures written under {out}/")
+        print(f"\n4. The {args.preset} leaderboard (trains every policy on every analytic env)")
+        trained = leaderboard.run(preset=args.preset, executor="process", out_dir=out,
+                                  progress=True)
+        print(trained.markdown)
+    print(f"\ndemo done in {time.perf_counter() - start:.0f} s. To train and score every policy: "
+          "kcpo-gym leaderboard run --preset quick")
     return 0
 
 
@@ -113,12 +134,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the episode's control box (default: the in-dist box)")
     p.set_defaults(func=_cmd_rollout)
 
-    p = sub.add_parser("demo", help="the main job on embedded defaults: env tour, datasets, "
-                                    "the quick leaderboard")
+    p = sub.add_parser("demo", help="the main job on embedded defaults: env tour, the zoo on "
+                                    "every track, beside the published board (no training)")
     p.add_argument("--out", default="results/demo", help="output folder (default results/demo)")
-    p.add_argument("--leaderboard", dest="preset", default="quick",
-                   help="leaderboard preset to run: quick (default), smoke, paper, or none")
-    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--leaderboard", dest="preset", default="none",
+                   help="also train a leaderboard preset: quick, smoke, paper, or none "
+                        "(default)")
+    p.add_argument("--baseline", default=None, metavar="DIR",
+                   help="the published board to compare with (default leaderboards/paper-T10)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all "
+                                                             "cores)")
+    p.add_argument("--episodes", type=int, default=2, help="tour episodes per env, policy, box")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo)
 

@@ -1,22 +1,23 @@
-"""The main job on embedded defaults (``kcpo-gym demo``, ``make demo``).
+"""The main job on embedded defaults (``kcpo-gym demo``, ``make demo``), with no training.
 
-1. The env tour: every env under its feedback controller and random actions inside the box (and,
-   for the analytic envs, the Box-DDP expert in closed loop), with the in-dist and the OOD box; a
-   per-env table (mean return, violating steps, wall time) and one GIF per env and policy.
-2. The shipped expert datasets: converged fraction, mean expert cost and the share of controls at
-   a bound, in-dist (test) vs OOD (test_ood).
-3. The ``quick`` leaderboard (every registered policy on the four analytic envs, 3 seeds, 30
-   epochs) on the shipped datasets: its table is printed, its files and figures written.
+1. The env tour: every env under its feedback controller and random actions inside the box,
+   with the in-dist and the OOD box; a per-env table (mean return, violating steps, wall time)
+   and one GIF of the controller per env.
+2. The shipped zoo scored on every track of the leaderboard (imitation, OOD curve, closed loop,
+   timing, mismatch) on the four analytic envs: a board under ``--out`` (leaderboard.json/.csv/
+   .md, runs/, figures/, leaderboard.html), :func:`zoo_board`.
+3. That board beside the published paper board (``leaderboards/paper-T10``, shipped with the
+   references): the zoo's seed-0 numbers against the board's mean and ci95, in a table that
+   fits 120 columns (:func:`format_comparison`).
 
-Output, under ``--out`` (default ``results/demo``): ``<env>-controller.gif``,
-``<env>-expert.gif`` and ``leaderboard/`` (leaderboard.json/.csv/.md, runs/, checkpoints/,
-figures/*.png).
+Training is ``kcpo-gym leaderboard run --preset quick`` (or ``demo --leaderboard quick``).
 """
 
 from __future__ import annotations
 
 import statistics
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 from tqdm import tqdm
@@ -25,7 +26,13 @@ from kcpo_gym.envs import env_ids, system
 from kcpo_gym.envs.recording import run_episode, save_frames
 from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy
 
-POLICIES = ("controller", "random", "expert")
+POLICIES = ("controller", "random")
+#: The columns of the comparison with the published board: (metric, header, format).
+COMPARISON = (("mse_test_ood", "OOD MSE", "{:.3g}"),
+              ("closed_loop_score_test", "score in-dist", "{:.1f}"),
+              ("closed_loop_score_ood", "score OOD", "{:.1f}"),
+              ("success_ood", "success OOD", "{:.2f}"),
+              ("inference_ms", "ms/plan", "{:.2f}"))
 
 
 def _policy(name: str, env_id: str, seed: int):
@@ -36,7 +43,7 @@ def _policy(name: str, env_id: str, seed: int):
     return ExpertPolicy(env_id)
 
 
-def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int = 0,
+def run_demo(out_dir: str | Path = "results/demo", episodes: int = 2, seed: int = 0,
              record: bool = True, policies: tuple[str, ...] = POLICIES,
              expert_episodes: int = 1) -> list[dict]:
     """The env tour. Returns one row per (env, policy, bounds): mean return, violating steps,
@@ -50,7 +57,7 @@ def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int 
 
     total = sum(2 * sum(expert_episodes if p == "expert" else episodes for p in tour(e))
                 for e in env_ids())
-    with tqdm(total=total, desc="demo episodes", unit="ep", leave=False) as bar:
+    with tqdm(total=total, desc="env tour", unit="ep", leave=False) as bar:
         for env_id in env_ids():
             env_system = system(env_id)
             for bounds_name, box in (("in-dist", env_system.bounds_in_dist),
@@ -63,7 +70,7 @@ def run_demo(out_dir: str | Path = "results/demo", episodes: int = 5, seed: int 
                     n_eps = expert_episodes if policy_name == "expert" else episodes
                     for k in range(n_eps):
                         want_gif = record and k == 0 and bounds_name == "in-dist" \
-                            and policy_name in ("controller", "expert")
+                            and policy_name == "controller"
                         ep = run_episode(env, policy, seed + k, options, want_gif)
                         if want_gif:
                             save_frames(ep.frames,
@@ -124,3 +131,73 @@ def format_table(rows: list[dict]) -> str:
         lines.append(f"{r['env']:30s} {r['policy']:11s} {r['bounds']:8s} {r['return']:12.2f} "
                      f"{r['violating_steps']:11d} {r['wall_s']:7.2f}")
     return "\n".join(lines)
+
+
+def zoo_board(out_dir: str | Path = "results/demo", workers: int | None = None,
+              progress: bool = True) -> Any:
+    """The shipped zoo (every built-in policy on the four analytic envs, seed 0) scored on
+    every track, no training: a :class:`~kcpo_gym.leaderboard.Leaderboard` in ``out_dir``."""
+    from kcpo_gym import leaderboard
+    from kcpo_gym.policies.zoo import read_manifest
+
+    shipped = read_manifest().values()
+    envs = list(dict.fromkeys(e["env_id"] for e in shipped))
+    analytic = [e for e in leaderboard.default_envs() if e in envs]
+    names = list(dict.fromkeys(e["policy"] for e in shipped))
+    return leaderboard.run(envs=analytic, policies=names, pretrained=True, out_dir=out_dir,
+                           executor="process", workers=workers, progress=progress)
+
+
+def _cell(summary: dict | None, fmt: str, ci: bool) -> str:
+    if summary is None or summary.get("mean") is None:
+        return "–"
+    text = fmt.format(summary["mean"])
+    if ci and summary["ci95"][0] is not None and summary.get("n", 1) > 1:
+        lo, hi = (f"{v:.0f}" if abs(v) >= 10 else f"{v:.2g}" for v in summary["ci95"])
+        text += f" [{lo},{hi}]"
+    return text
+
+
+def format_comparison(board: dict, published: dict, width: int = 120) -> str:
+    """Per env, two lines per policy: the zoo's seed-0 value of each :data:`COMPARISON` metric,
+    and under it the published board's mean [ci95] over its seeds; at most ``width``
+    columns (``ValueError`` otherwise)."""
+    pub = {(r["env_id"], r["policy"]): r for r in published["rows"]}
+    head = ["policy", ""] + [h for _, h, _ in COMPARISON]
+    groups: dict[str, list[list[str]]] = {}
+    for row in board["rows"]:
+        other = pub.get((row["env_id"], row["policy"]))
+        lines = groups.setdefault(row["env_id"], [])
+        lines.append([row["policy"], "zoo"]
+                     + [_cell(row["metrics"].get(m), f, False) for m, _, f in COMPARISON])
+        if other is not None:
+            lines.append(["", "board"]
+                         + [_cell(other["metrics"].get(m), f, True) for m, _, f in COMPARISON])
+    cells = [head, *(x for g in groups.values() for x in g)]
+    widths = [max(len(x[i]) for x in cells) for i in range(len(head))]
+    fmt_line = "  " + "  ".join(f"{{:{'<' if i < 2 else '>'}{w}}}" for i, w in enumerate(widths))
+    out = [fmt_line.format(*head)]
+    for env_id, lines in groups.items():
+        out.append(env_id)
+        out += [fmt_line.format(*x) for x in lines]
+    seeds = len(published["protocol"].get("seeds", []))
+    out.append(f"  zoo: the shipped checkpoint (seed 0); board: mean [ci95] over its {seeds} "
+               "seeds.")
+    out.append("  Closed-loop scores: 0 = the better of random and zero actions, 100 = the best "
+               "reference controller.")
+    too_wide = [ln for ln in out if len(ln) > width]
+    if too_wide:
+        raise ValueError(f"comparison table is {max(map(len, too_wide))} columns wide (> {width})")
+    return "\n".join(out)
+
+
+def published_board(folder: str | Path | None = None) -> tuple[dict, Path] | None:
+    """The published paper board: ``folder``, else the checkout's ``leaderboards/paper-T10``
+    (a wheel install has no checkout: None)."""
+    from kcpo_gym.leaderboard.schema import read_board
+
+    path = Path(folder) if folder is not None else \
+        Path(__file__).resolve().parent.parent / "leaderboards" / "paper-T10"
+    if folder is None and not (path / "leaderboard.json").is_file():
+        return None
+    return read_board(path), path

@@ -1,5 +1,6 @@
 """`kcpo-gym envs`, `rollout` and `demo` through the real console entry point."""
 
+import json
 import subprocess
 import sys
 
@@ -64,19 +65,25 @@ def test_argparse_errors_exit_2():
     assert r.returncode == 0 and "rollout" in r.stdout
 
 
-def test_demo_small(tmp_path, capsys):
-    """The env tour and the dataset table (the leaderboard part is the smoke test's)."""
-    assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--leaderboard", "none"]) == 0
+def test_demo_scores_the_zoo_beside_the_published_board(tmp_path, capsys):
+    """The main job: the env tour, the shipped zoo on every track (no training) and the zoo
+    beside the published paper board, in a terminal's width."""
+    assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--workers", "2"]) == 0
     out = capsys.readouterr().out
     n_envs = len(env_ids())
     assert out.count(" controller ") == 2 * n_envs and out.count(" random ") == 2 * n_envs
-    assert out.count(" expert ") == 2 * 4  # the analytic envs
-    for dataset_id in ("pendulum/boxddp-T10-v0", "cartpole-swingup/boxddp-T10-v0",
-                       "reacher/boxddp-T10-v0", "differential-drive/boxddp-T10-v0",
-                       "reacher-mujoco/boxddp-T10-v0", "cartpole-swingup-pymunk/boxddp-T10-v0"):
-        assert dataset_id in out
     assert len(list(tmp_path.glob("*-controller.gif"))) == n_envs
-    assert len(list(tmp_path.glob("*-expert.gif"))) == 4
+    board = json.loads((tmp_path / "leaderboard.json").read_text())
+    assert len(board["rows"]) == 16 and board["protocol"]["runs"] == 16
+    runs = [json.loads(p.read_text()) for p in (tmp_path / "runs").glob("*.json")]
+    assert {r["source"] for r in runs} == {"zoo"} and {r["epochs"] for r in runs} == {250}
+    assert all("train_s" not in r["metrics"] and "closed_loop_score_ood" in r["metrics"]
+               for r in runs)
+    assert (tmp_path / "leaderboard.html").is_file() and (tmp_path / "figures").is_dir()
+    part3 = out[out.index("3. The zoo beside the published board"):]
+    assert part3.count(" zoo ") >= 16 and part3.count(" board ") >= 16
+    assert max(len(line) for line in out.splitlines()) <= 120
+    assert "kcpo-gym leaderboard run --preset quick" in out.splitlines()[-1]
 
 
 def test_rollout_renders_any_policy(tmp_path):

@@ -57,7 +57,7 @@ def test_smoke_preset_writes_every_output(smoke):
         assert m["max_violation"]["mean"] == 0.0  # every plan inside its box, every box
         for key in ("mse_test", "mse_test_ood", "closed_loop_cost_test", "success_ood",
                     "inference_ms", "train_s"):
-            assert set(m[key]) == {"mean", "std", "median", "ci95", "n"}
+            assert set(m[key]) == {"mean", "std", "median", "ci95", "n", "n_null"}
         assert len(row["ood_curve"]) == 8
     cartpole = [r for r in board["rows"] if r["env_id"] == "KCPO/CartpoleSwingUp-v0"]
     assert all("mismatch_closed_loop_cost_test" in r["metrics"] for r in cartpole)
@@ -115,7 +115,8 @@ def test_metrics_recomputed_from_the_checkpoint(smoke, name):
     J = run["metrics"]["closed_loop_cost_ood"]
     assert J == pytest.approx(float(np.mean(costs)), rel=1e-8)
     ref = references(run["dataset_id"])["boxes"]["test_ood"]
-    score = 100 * (ref["J_random"] - J) / (ref["J_random"] - ref["J_ref"])
+    J0 = min(ref["J"]["random"], ref["J"]["zero"])  # the score's zero: random or doing nothing
+    score = 100 * (J0 - J) / (J0 - ref["J_ref"])
     assert run["metrics"]["closed_loop_score_ood"] == pytest.approx(score, rel=1e-12)
     assert run["metrics"]["closed_loop_vs_expert_ood"] == pytest.approx(J / ref["J_expert"],
                                                                         rel=1e-12)
@@ -316,7 +317,7 @@ def test_a_plugin_policy_is_scored_with_no_change(tmp_path, monkeypatch):
     (["--epochs", "0"], "--epochs must be >= 1"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--address", "ray://x:1"], "--address is only for --executor ray"),
-    (["--out", "/proc/kcpo-gym-nope"], "out_dir '/proc/kcpo-gym-nope' cannot be created"),
+    (["--out", "/proc/kcpo-gym-nope"], "/proc/kcpo-gym-nope: cannot create the folder"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, match, capsys):
     assert main(["leaderboard", "run", "--preset", "smoke", *args]) == 2

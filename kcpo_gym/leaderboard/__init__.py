@@ -480,7 +480,7 @@ def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
     if html:
         from kcpo_gym.leaderboard.html import write_html
 
-        write_html(out, board)
+        write_html(out, board, runs)
     return Leaderboard(out, board, runs, markdown)
 
 
