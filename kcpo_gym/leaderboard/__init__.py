@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from kcpo_gym.core.files import file_lock
+from kcpo_gym.core.files import file_lock, probe_writable
 from kcpo_gym.leaderboard.metrics import (
     ClosedLoopResult,
     closed_loop,
@@ -199,7 +199,7 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     else:
         specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
     out = Path(out_dir)
-    _probe_out_dir(out)
+    probe_writable(out, is_dir=True)
     if base_board is not None:
         if Path(baseline).resolve() == out.resolve():
             raise ValueError(f"baseline: {baseline} is the output directory; name another --out")
@@ -278,24 +278,6 @@ def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any],
         else:
             copied["checkpoint"] = None
         journal.write_json(run_path(out, spec.name), copied)
-
-
-def _probe_out_dir(out: Path) -> None:
-    """Create ``out`` and prove it writable (a file created and removed there) before work."""
-    from kcpo_gym.core import files
-
-    probe = getattr(files, "probe_writable", None)
-    if probe is not None:
-        probe(out, is_dir=True)
-        return
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with open(out / f".probe-{os.getpid()}", "x"):
-            pass
-        (out / f".probe-{os.getpid()}").unlink()
-    except OSError as exc:
-        raise PermissionError(f"out_dir {str(out)!r} cannot be written ({exc.strerror})") \
-            from None
 
 
 class TemporaryNames:

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from kcpo_gym.core.cli import EXIT_FAILED, UserError
+from kcpo_gym.core.cli import EXIT_FAILED, UserError, check_out_path
 
 __all__ = ["add_subparsers"]
 
@@ -47,28 +47,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_out_file(path: Path) -> Path:
-    """``path`` can be written (its folder is created): else a one-line UserError."""
-    from kcpo_gym.core import cli as core_cli
-
-    check = getattr(core_cli, "check_out_path", None)
-    if check is not None:  # the shared helper, where this tree has it
-        check(path)
-        return path
-    import tempfile
-
-    if path.is_dir():
-        raise UserError(f"--out {str(path)!r} is a directory; name a file")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
-            pass
-    except OSError as exc:
-        raise UserError(f"--out {str(path)!r} cannot be written "
-                        f"({exc.strerror or type(exc).__name__})") from None
-    return path
-
-
 def _cmd_show(args: argparse.Namespace) -> int:
     from kcpo_gym.leaderboard import show
 
@@ -80,7 +58,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
         return 0
     from kcpo_gym.leaderboard.html import HTML_NAME, write_html
 
-    out = _check_out_file(Path(args.out) if args.out is not None else Path(args.dir) / HTML_NAME)
+    out = Path(args.out) if args.out is not None else Path(args.dir) / HTML_NAME
+    check_out_path("--out", out)
     print(write_html(args.dir, out=out))
     return 0
 
