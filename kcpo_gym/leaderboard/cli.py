@@ -86,6 +86,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_rescore(args: argparse.Namespace) -> int:
+    from kcpo_gym.leaderboard.rescore import rescore
+
+    board = rescore(args.dir, platform_note=args.platform_note, figures=not args.no_figures)
+    print(board.markdown)
+    print(f"re-scored {len(board.runs)} runs in {board.out_dir}/ from their stored costs")
+    return 0
+
+
 def _cmd_references(args: argparse.Namespace) -> int:
     from kcpo_gym.data.schema import format_dataset_id
     from kcpo_gym.envs import canonical_env_id, system
@@ -174,6 +183,16 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="FILE", default=None,
                    help="where --html writes the page (default DIR/leaderboard.html)")
     p.set_defaults(func=_cmd_show)
+    p = sub.add_parser("rescore", help="re-score a board from its stored costs (no retraining)",
+                       description="Recompute every run's closed-loop scores from its stored "
+                                   "costs under the current metric definitions, upgrade the run "
+                                   "files to the current format, and rewrite the board, its "
+                                   "figures and page (maintainers: after a definition change).")
+    p.add_argument("dir", metavar="DIR", help="the board's directory")
+    p.add_argument("--platform-note", default=None,
+                   help="what is known of the machine, for runs that did not record it")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=_cmd_rescore)
     p = sub.add_parser("references", help="the closed-loop reference costs (0 and 100 marks)",
                        description="Compute (or show the published) closed-loop references of "
                                    "each env's dataset; --publish writes DIR/references.json "
