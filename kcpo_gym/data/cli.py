@@ -30,7 +30,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from kcpo_gym.core.cli import EXIT_FAILED, EXIT_OK, UserError, add_check_errors, run
+from kcpo_gym.core.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    UserError,
+    add_check_errors,
+    check_out_path,
+    run,
+)
 
 from .errors import (
     ChecksumError,
@@ -337,6 +344,8 @@ def run_generate(args: argparse.Namespace) -> int:
         raise UserError("name at least one dataset id, or --all")
     ids = list(dict.fromkeys(_with_seed(i, args.seed) for i in ids))  # bad ids fail first
     out_dir = Path(args.publish) if args.publish else generated_dir()
+    if args.publish:
+        check_out_path("--publish", out_dir, is_dir=True)
     for dataset_id in ids:
         start = time.perf_counter()
         try:
