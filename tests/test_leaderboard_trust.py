@@ -240,3 +240,23 @@ def test_the_committed_paper_board_is_scored_by_the_current_definition():
                                                                                rel=1e-12)
             checked += 1
     assert checked >= 30
+
+
+@pytest.mark.parametrize("argv", [
+    ["leaderboard", "run", "--preset", "smoke", "--out", "/proc/kcpo-gym/x"],
+    ["demo", "--out", "/proc/kcpo-gym/x"],
+    ["datasets", "generate", "pendulum/boxddp-T10-v0", "--publish", "/proc/kcpo-gym/x"],
+])
+def test_every_out_path_is_probed_before_any_work(argv, monkeypatch, capsys):
+    import kcpo_gym.data.registry as registry
+    import kcpo_gym.demo as demo
+
+    def never(*_a, **_k):
+        raise AssertionError("work started before the output path was probed")
+
+    monkeypatch.setattr(registry, "generate", never)
+    monkeypatch.setattr(demo, "run_demo", never)
+    monkeypatch.setattr(protocol, "_execute", never)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "/proc/kcpo-gym/x" in err
