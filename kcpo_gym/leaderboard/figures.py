@@ -131,4 +131,32 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             ax.legend(fontsize=7)
         written.append(_save(fig, fig_dir / "closed_loop_scores.png"))
         plt.close(fig)
+
+    # 5. the closed-loop score against the per-step compute, the data's expert on the same axes
+    if envs and any("step_ms" in r["metrics"] for r in board["rows"]):
+        from kcpo_gym.leaderboard.references import closed_loop_score, references
+
+        datasets = {r["env_id"]: r.get("dataset_id") for r in runs}
+        fig, axes = plt.subplots(1, len(envs), figsize=(3.4 * len(envs), 3.4), squeeze=False)
+        for ax, env_id in zip(axes[0], envs):
+            for i, r in enumerate(by_env[env_id]):
+                x, y = r["metrics"].get("step_ms", {}), r["metrics"].get("closed_loop_score_test",
+                                                                            {})
+                if x.get("mean") is None or y.get("mean") is None:
+                    continue
+                ax.errorbar([x["mean"]], [y["mean"]], yerr=[_nan(y.get("std"))], fmt="o",
+                            color=f"C{i}", label=r["policy"], capsize=3)
+            dataset_id = datasets.get(env_id)
+            entry = references(dataset_id)["boxes"]["test"] if dataset_id else {}
+            if "expert_step_ms" in entry:
+                score, _ = closed_loop_score(entry["J_expert"], entry)
+                ax.scatter([entry["expert_step_ms"]], [score], marker="*", s=120, color="k",
+                           label="the data's expert")
+            ax.set_xscale("log")
+            ax.set_xlabel("ms per control step (batch 1, one thread)", fontsize=7)
+            ax.set_ylabel("closed-loop score, in-dist box", fontsize=7)
+            ax.set_title(system(env_id).short_name, fontsize=9)
+            ax.legend(fontsize=6)
+        written.append(_save(fig, fig_dir / "score_vs_step_ms.png"))
+        plt.close(fig)
     return written

@@ -27,7 +27,7 @@ from kcpo_gym.data.imitation import (
 )
 
 __all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "imitation_metrics",
-           "imitation_mse", "max_violation", "plan_split"]
+           "imitation_mse", "max_violation", "plan_split", "step_time_ms"]
 
 
 class ClosedLoopResult(NamedTuple):
@@ -86,3 +86,35 @@ def closed_loop_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],
     out["closed_loop_diverged"] = diverged
     out["closed_loop_max_violation"] = worst
     return out
+
+
+def step_time_ms(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
+                 goal: Any = None, steps: int = 30) -> float:
+    """``step_ms``: the median wall time (ms) of one closed-loop control step, ``policy.act`` on
+    one observation (batch 1), over the first ``steps`` steps of an episode in a single
+    ``env_id`` env from ``x0 [n]`` with the box ``u_lower``/``u_upper [m]`` (and ``goal [n]``),
+    on the calling thread's torch settings (the protocol runs with one thread)."""
+    import time
+
+    import gymnasium as gym
+
+    env = gym.make(env_id, u_bounds=(np.asarray(u_lower, np.float64),
+                                     np.asarray(u_upper, np.float64)))
+    options: dict[str, Any] = {"state": np.asarray(x0, np.float64)}
+    if goal is not None:
+        options["goal"] = np.asarray(goal, np.float64)
+    try:
+        obs, _ = env.reset(seed=0, options=options)
+        if callable(getattr(policy, "reset", None)):
+            policy.reset()
+        times = []
+        for _ in range(steps):
+            start = time.perf_counter()
+            action = policy.act(obs)
+            times.append(time.perf_counter() - start)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return 1e3 * float(np.median(times))

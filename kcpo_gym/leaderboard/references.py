@@ -9,7 +9,12 @@ steps, replanning every step):
   seed 0) — ``J_random``;
 * ``zero``: the zero action clipped into the box (:class:`~kcpo_gym.policies.ZeroPolicy`) —
   ``J_zero``;
-* ``expert``: the dataset's Box-DDP expert, same T, receding horizon — ``J_expert``;
+* ``expert``: the dataset's own expert in closed loop — ``J_expert``: for a Box-DDP dataset the
+  same-T Box-DDP expert, receding horizon; for a receding-horizon dataset (``mpc-H<H>``) the
+  H-step MPC that made the data (:meth:`~kcpo_gym.policies.ExpertPolicy.from_dataset_metadata`).
+  Entries computed since ``step_ms`` exists also carry ``expert_step_ms``, its median time per
+  control step at batch 1 (:func:`~kcpo_gym.leaderboard.metrics.step_time_ms`; a time of the
+  machine that published it);
 * ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env; not
   run where it is None, as on the physics engines);
 * ``controller``: the env's feedback controller.
@@ -87,10 +92,15 @@ def success(env_id: str, final_state: np.ndarray, goal: np.ndarray) -> np.ndarra
     return np.isfinite(cost) & (cost <= env_system.success_cost)
 
 
-def _reference_policy(name: str, env_id: str, horizon: int):
+def _reference_policy(name: str, env_id: str, horizon: int, metadata: dict[str, Any] | None = None):
     from kcpo_gym.envs import system
     from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy, ZeroPolicy
 
+    if name == "expert" and metadata is not None and metadata["expert"].get("name") == "mpc":
+        policy = ExpertPolicy.from_dataset_metadata(metadata)
+        if system(env_id).env_id != policy.env_id:  # the data's MPC, run in a twin
+            policy = ExpertPolicy(env_id, horizon=policy.horizon)
+        return policy
     if name == "random":
         return RandomPolicy(env_id, seed=0)
     if name == "zero":
@@ -136,15 +146,23 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
         old = (known or {}).get("boxes", {}).get(box, {})
         out["boxes"][box] = {
             "J": {k: v for k, v in old.get("J", {}).items() if k in names},
-            "success": {k: v for k, v in old.get("success", {}).items() if k in names}}
+            "success": {k: v for k, v in old.get("success", {}).items() if k in names},
+            **({"expert_step_ms": old["expert_step_ms"]} if "expert_step_ms" in old else {})}
     with warnings.catch_warnings():  # a few unconverged MPC steps are fine for a reference
         warnings.simplefilter("ignore", RuntimeWarning)
         for box, name in tqdm(jobs, desc=f"references {ds.dataset_id}", disable=not progress,
                               leave=False):
             s = ds[box]
             goal = s["goal"] if "goal" in s else None
-            result = closed_loop(_reference_policy(name, env_id, horizon), env_id, s["x_init"],
-                                 s["u_lower"], s["u_upper"], goal)
+            policy = _reference_policy(name, env_id, horizon, ds.metadata)
+            result = closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"], goal)
+            if name == "expert" and box == "test":
+                from kcpo_gym.leaderboard.metrics import step_time_ms
+
+                out["boxes"][box]["expert_step_ms"] = step_time_ms(
+                    _reference_policy(name, env_id, horizon, ds.metadata), env_id,
+                    s["x_init"][0], s["u_lower"][0], s["u_upper"][0],
+                    None if goal is None else goal[0])
             entry = out["boxes"][box]
             entry["J"][name] = float(np.mean(result.cost))
             entry["success"][name] = float(np.mean(success(env_id, result.final_state,

@@ -51,7 +51,7 @@ HIGHER_IS_BETTER = ("closed_loop_score_test", "closed_loop_score_ood", "success_
 #: The columns of the markdown table.
 TABLE_METRICS = ("mse_test", "mse_test_ood", "max_violation", "closed_loop_score_test",
                  "closed_loop_score_ood", "success_test", "success_ood", "inference_ms",
-                 "train_s")
+                 "step_ms", "train_s")
 
 
 def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[float]:

@@ -74,7 +74,7 @@ SCALAR_METRICS: tuple[str, ...] = (
     "success_test", "success_ood",
     "mismatch_closed_loop_cost_test", "mismatch_closed_loop_cost_ood",
     "mismatch_closed_loop_score_test", "mismatch_closed_loop_score_ood",
-    "inference_ms", "train_s",
+    "inference_ms", "step_ms", "train_s",
 )
 _CURVE_KEYS = ("epoch", "train_loss", "val_mse", "val_ood_mse")
 _REQUIRED = ("format", "format_version", "status", *IDENTITY_FIELDS, "versions", "platform",

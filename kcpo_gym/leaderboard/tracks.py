@@ -141,9 +141,12 @@ class ClosedLoopTrack(Track):
 
 @dataclass(frozen=True)
 class TimingTrack(Track):
-    """``inference_ms``: median wall time of one ``plan`` on the whole test split."""
+    """``inference_ms``: median wall time of one ``plan`` on the whole test split;
+    ``step_ms``: median wall time of one closed-loop control step at batch 1
+    (:func:`~.metrics.step_time_ms`, from the first test state with the in-dist box)."""
 
     repeats: int = 7
+    steps: int = 30
     name: str = "timing"
 
     def evaluate(self, policy, context):
@@ -157,7 +160,10 @@ class TimingTrack(Track):
                 start = time.perf_counter()
                 policy.plan(*args, goal)
                 times.append(time.perf_counter() - start)
-        return {"inference_ms": 1e3 * statistics.median(times)}
+        goal0 = s["goal"][0] if "goal" in s else None
+        step_ms = metrics.step_time_ms(policy, context.env_id, s["x_init"][0], s["u_lower"][0],
+                                       s["u_upper"][0], goal0, self.steps)
+        return {"inference_ms": 1e3 * statistics.median(times), "step_ms": step_ms}
 
 
 @dataclass(frozen=True)
