@@ -75,6 +75,8 @@ from .manifest import DatasetEntry, Manifest, load_manifest
 from .schema import dataset_file_name, format_dataset_id, parse_dataset_id
 
 __all__ = [
+    "DATA_FAMILIES",
+    "family_dataset_id",
     "ENV_HOME",
     "ENV_REMOTE",
     "GENERATOR_GROUP",
@@ -208,6 +210,33 @@ def default_dataset_ids(horizons: Sequence[int] = DEFAULT_HORIZONS) -> list[str]
 
     return [format_dataset_id(system(e).short_name, h, expert=DEFAULT_EXPERT)
             for h in horizons for e in env_ids() if system(e).differentiable]
+
+
+#: The data families a policy can learn from (``--data``): ``boxddp``, the paper's T-step
+#: Box-DDP plans of T-step problems at random states; ``mpc``, the H-step MPC's plans at the
+#: states its closed loop visits (``<env>/mpc-H<H>-T<T>-v0``, H per env as published).
+DATA_FAMILIES = ("boxddp", "mpc")
+
+
+def family_dataset_id(env_id: str, horizon: int = 10, family: str = "boxddp",
+                      manifest: Manifest | str | os.PathLike[str] | None = None) -> str:
+    """The dataset of ``family`` that trains policies for ``env_id`` at horizon T: for
+    ``boxddp`` ``<env>/boxddp-T<T>-v0``; for ``mpc`` the published ``<env>/mpc-H<H>-T<T>-v0``
+    (``ValueError`` when none, or several, is published)."""
+    from kcpo_gym.envs import system
+
+    if family not in DATA_FAMILIES:
+        raise ValueError(f"data family {family!r}: expected one of {', '.join(DATA_FAMILIES)}")
+    short = system(env_id).short_name
+    if family == "boxddp":
+        return format_dataset_id(short, horizon, expert=DEFAULT_EXPERT)
+    found = [i for i in list_datasets(manifest)
+             if i.startswith(f"{short}/mpc-H") and i.endswith(f"-T{horizon}-v0")]
+    if len(found) != 1:
+        raise ValueError(f"data family mpc: {len(found) or 'no'} published dataset(s) "
+                         f"{short}/mpc-H<H>-T{horizon}-v0 for {system(env_id).env_id}"
+                         + (f" ({', '.join(found)})" if found else ""))
+    return found[0]
 
 
 def dataset_file(

@@ -47,6 +47,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {"seeds": (0,), "epochs": 2},
     "quick": {"seeds": (0, 1, 2), "epochs": 30},
     "paper": {"seeds": tuple(range(10)), "epochs": 250},
+    # the receding-horizon family; epochs from the learning curves (README, "The mpc preset")
+    "mpc": {"seeds": tuple(range(5)), "epochs": 100, "data": "mpc"},
+}
+#: The envs each data family covers (``--data``): the paper's four for ``boxddp``; for ``mpc``
+#: the differential drive whose box binds (v1) in place of v0.
+FAMILY_ENVS: dict[str, tuple[str, ...]] = {
+    "boxddp": ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+               "KCPO/DifferentialDrive-v0"),
+    "mpc": ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+            "KCPO/DifferentialDrive-v1"),
 }
 DEFAULT_TRACKS = ("imitation", "ood_curve", "closed_loop", "timing", "mismatch")
 
@@ -74,21 +84,36 @@ class Leaderboard:
                 for r in self.runs if r.get("status") == "failed"]
 
 
-def default_envs(horizon: int = 10) -> list[str]:
-    """The analytic envs whose ``<env>/boxddp-T<horizon>-v0`` dataset is published."""
+def default_envs(horizon: int = 10, data: str = "boxddp") -> list[str]:
+    """The envs of the data family (:data:`FAMILY_ENVS`) whose dataset at ``horizon`` is
+    published (``<env>/boxddp-T<horizon>-v0``, or the ``mpc`` family's)."""
     from kcpo_gym.data import list_datasets
-    from kcpo_gym.data.schema import format_dataset_id
-    from kcpo_gym.envs import env_ids, system
+    from kcpo_gym.data.registry import family_dataset_id
 
     published = set(list_datasets())
-    return [e for e in env_ids() if system(e).differentiable
-            and format_dataset_id(system(e).short_name, horizon) in published]
+    out = []
+    for env_id in FAMILY_ENVS[_family(data)]:
+        try:
+            dataset_id = family_dataset_id(env_id, horizon, data)
+        except ValueError:
+            continue
+        if dataset_id in published:
+            out.append(env_id)
+    return out
 
 
-def _specs(envs, policies, seeds, epochs, horizon, tracks, config):
+def _family(data: str) -> str:
+    from kcpo_gym.data.registry import DATA_FAMILIES
+
+    if data not in DATA_FAMILIES:
+        raise ValueError(f"data: expected one of {', '.join(DATA_FAMILIES)}, got {data!r}")
+    return data
+
+
+def _specs(envs, policies, seeds, epochs, horizon, tracks, config, data="boxddp"):
     from kcpo_gym.core.validation import check_int
-    from kcpo_gym.data.schema import format_dataset_id
-    from kcpo_gym.envs import canonical_env_id, system
+    from kcpo_gym.data.registry import family_dataset_id
+    from kcpo_gym.envs import canonical_env_id
     from kcpo_gym.leaderboard.protocol import RunSpec
     from kcpo_gym.leaderboard.tracks import TRACKS
     from kcpo_gym.policies import list_policies, policy_class
@@ -108,7 +133,7 @@ def _specs(envs, policies, seeds, epochs, horizon, tracks, config):
         if t not in TRACKS:
             raise ValueError(f"unknown track {t!r}; known: {', '.join(TRACKS)}")
     return [RunSpec(env_id=e, policy=p, seed=s, epochs=epochs, horizon=horizon,
-                    dataset_id=format_dataset_id(system(e).short_name, horizon),
+                    dataset_id=family_dataset_id(e, horizon, data),
                     tracks=tuple(tracks), config=dict((config or {}).get(p, {})))
             for e in envs for p in policies for s in seeds]
 
@@ -138,8 +163,8 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         preset: str | None = None, progress: bool = True,
         tracks: Sequence[str] | None = None, config: dict[str, dict[str, Any]] | None = None,
         figures: bool = True, html: bool = True,
-        baseline: str | os.PathLike[str] | None = None, pretrained: bool = False
-        ) -> Leaderboard:
+        baseline: str | os.PathLike[str] | None = None, pretrained: bool = False,
+        data: str | None = None) -> Leaderboard:
     """Train and score every (env, policy, seed) of the sweep, then aggregate.
 
     Args:
@@ -149,7 +174,7 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         horizon: T of the datasets and policies (default 10).
         executor, workers, address: where the runs execute (:mod:`~.executors`).
         out_dir: the results directory (layout in :mod:`~.schema`).
-        preset: ``smoke``, ``quick`` or ``paper`` (explicit arguments override it).
+        preset: ``smoke``, ``quick``, ``paper`` or ``mpc`` (explicit arguments override it).
         progress: show a progress bar over runs.
         tracks: the tracks to run (default :data:`DEFAULT_TRACKS`).
         config: per-policy constructor keywords, ``{policy: {key: value}}``.
@@ -160,6 +185,9 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
             identity in every field but policy and config), and only what it lacks is run.
         pretrained: score the shipped zoo checkpoints of (policy, env) as they are, with no
             training (seed 0 and the zoo's epochs; ``kcpo-gym demo``).
+        data: the data family (:data:`~kcpo_gym.data.registry.DATA_FAMILIES`): ``boxddp``
+            (default, the paper's) or ``mpc`` (the receding-horizon datasets; the ``mpc``
+            preset's); it sets the default envs (:data:`FAMILY_ENVS`) and each run's dataset.
 
     A run whose file exists with the same run identity (:data:`~.schema.IDENTITY_FIELDS`) is
     not redone (a killed sweep resumes); a stored run with another identity is refused
@@ -176,35 +204,36 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         if preset is not None:
             raise ValueError("preset: a --baseline board sets the protocol; drop --preset")
         base_board = read_board(baseline)
-        envs, seeds, epochs, horizon, tracks = _baseline_protocol(
-            base_board["protocol"], baseline, envs=envs, seeds=seeds, epochs=epochs,
-            horizon=horizon, tracks=tracks)
+        envs, seeds, epochs, horizon, tracks, data = _baseline_protocol(
+            {"data": "boxddp", **base_board["protocol"]}, baseline, envs=envs, seeds=seeds,
+            epochs=epochs, horizon=horizon, tracks=tracks, data=data)
     base = PRESETS[preset or "paper"]
     seeds = list(base["seeds"] if seeds is None else seeds)
     epochs = base["epochs"] if epochs is None else epochs
     horizon = 10 if horizon is None else horizon
     tracks = DEFAULT_TRACKS if tracks is None else tuple(tracks)
+    data = _family(base.get("data", "boxddp") if data is None else data)
     if envs is None:
-        envs = default_envs(horizon)
+        envs = default_envs(horizon, data)
     if policies is None:
         from kcpo_gym.policies import list_policies
 
         policies = list_policies()
     if pretrained:
-        if baseline is not None or config:
+        if baseline is not None or config or data != "boxddp":
             raise ValueError("pretrained: the zoo's checkpoints are scored as shipped (no "
-                             "baseline, no config)")
+                             "baseline, no config, their boxddp data)")
         specs = _zoo_specs(envs, policies, horizon, tracks)
         seeds, epochs = [0], sorted({s.epochs for s in specs})[-1]
     else:
-        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data)
     out = Path(out_dir)
     probe_writable(out, is_dir=True)
     if base_board is not None:
         if Path(baseline).resolve() == out.resolve():
             raise ValueError(f"baseline: {baseline} is the output directory; name another --out")
         policies = list(dict.fromkeys([*base_board["protocol"]["policies"], *policies]))
-        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config)
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data)
     with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
         journal = TemporaryNames(out / ".leaderboard-temporaries")
         journal.remove_leftovers()
@@ -213,18 +242,19 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
             _copy_baseline_runs(Path(baseline), base_board, specs, out, journal)
         board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
                        address, progress, figures, html, journal,
-                       None if baseline is None else str(baseline))
+                       None if baseline is None else str(baseline), data)
         journal.close()
         return board
 
 
 #: the protocol fields a baseline board fixes: (run's argument, the option that sets it)
 _BASELINE_FIELDS = (("envs", "--envs"), ("seeds", "--seeds"), ("epochs", "--epochs"),
-                    ("horizon", "--horizon"), ("tracks", "tracks"))
+                    ("horizon", "--horizon"), ("tracks", "tracks"), ("data", "--data"))
 
 
 def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tuple[Any, ...]:
-    """The sweep's envs, seeds, epochs, horizon and tracks from a baseline board's protocol;
+    """The sweep's envs, seeds, epochs, horizon, tracks and data family from a baseline board's
+    protocol;
     an explicit value that contradicts it is a ``ValueError`` naming the option."""
     from kcpo_gym.envs import canonical_env_id
 
@@ -399,7 +429,7 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
-           progress, figures, html, journal, baseline=None) -> Leaderboard:
+           progress, figures, html, journal, baseline=None, data="boxddp") -> Leaderboard:
     import time
 
     from tqdm.auto import tqdm
@@ -428,7 +458,8 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
     ordered = [runs[s.name] for s in specs]
     protocol = {"envs": list(dict.fromkeys(s.env_id for s in specs)),
                 "policies": list(policies), "seeds": seeds, "epochs": epochs,
-                "horizon": horizon, "tracks": list(tracks), "metrics_version": METRICS_VERSION,
+                "horizon": horizon, "tracks": list(tracks), "data": data,
+                "metrics_version": METRICS_VERSION,
                 "dataset_ids": sorted({s.dataset_id for s in specs}),
                 "dataset_sha256": {s.dataset_id: s.dataset_sha256 for s in specs},
                 "runs": len(specs), "runs_reused": len(specs) - len(todo),

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from kcpo_gym.core.cli import EXIT_FAILED, UserError, check_out_path
+from kcpo_gym.data.registry import DATA_FAMILIES
 
 __all__ = ["add_subparsers"]
 
@@ -33,7 +34,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     workers=args.workers, address=args.address, out_dir=args.out,
                     preset=args.preset, progress=not args.no_progress,
                     figures=not args.no_figures, html=not args.no_html,
-                    baseline=args.baseline)
+                    baseline=args.baseline, data=args.data)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
     print(board.markdown)
@@ -69,7 +70,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise UserError(f"{args.checkpoint}: no such checkpoint file")
     from kcpo_gym.leaderboard.evaluate import evaluate, json_safe
 
-    result = evaluate(args.checkpoint, args.env, closed_loop=not args.no_closed_loop)
+    result = evaluate(args.checkpoint, args.env, closed_loop=not args.no_closed_loop,
+                      data=args.data)
     if args.json:
         print(json.dumps(json_safe(result), indent=2))
         return 0
@@ -78,11 +80,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
           f"{result['dataset_id']})")
     print(f"  imitation MSE   test {m['mse_test']:.4g}   test_ood {m['mse_test_ood']:.4g}")
     print(f"  max violation   {m['max_violation']:.3g}")
-    if "closed_loop_cost_test" in m:
-        print(f"  closed loop in {result['env_id']}: return {-m['closed_loop_cost_test']:.4g} "
-              f"(in-dist box), {-m['closed_loop_cost_ood']:.4g} (OOD box); "
-              f"{m['closed_loop_diverged']} diverged, max violation "
-              f"{m['closed_loop_max_violation']:.3g}")
+    if "closed_loop_max_violation" in m:
+        for tag, box in (("test", "in-dist box"), ("ood", "OOD box")):
+            cost, score = m[f"closed_loop_cost_{tag}"], m[f"closed_loop_score_{tag}"]
+            print(f"  closed loop in {result['env_id']}, {box}: "
+                  f"cost {'inf' if cost is None else f'{cost:.4g}'}, score "
+                  f"{m.get(f'closed_loop_score_{tag}_reason') if score is None else f'{score:.1f}'}"
+                  f", success {m[f'success_{tag}']:.2f}, "
+                  f"{m[f'closed_loop_diverged_{tag}']} diverged")
+        print(f"  max violation in closed loop {m['closed_loop_max_violation']:.3g}")
     return 0
 
 
@@ -137,6 +143,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                                                "and control dimensions; default the policy's)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--no-closed-loop", action="store_true", help="imitation metrics only")
+    p.add_argument("--data", choices=DATA_FAMILIES, default=None,
+                   help="score on this data family's dataset for the policy's env (default: "
+                        "the dataset it was trained on)")
     p.set_defaults(func=_cmd_evaluate)
 
     from kcpo_gym.leaderboard import PRESETS
@@ -151,8 +160,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                                    "write leaderboard.json/.csv/.md and figures. A killed sweep "
                                    "resumes: finished runs are not redone.")
     p.add_argument("--preset", choices=tuple(PRESETS), default=None,
-                   help="smoke (1 seed, 2 epochs), quick (3 seeds, 30 epochs) or paper (10 "
-                        "seeds, 250 epochs; the default); explicit options override it")
+                   help="smoke (1 seed, 2 epochs), quick (3 seeds, 30 epochs), paper (10 "
+                        "seeds, 250 epochs; the default) or mpc (the mpc data family, 5 seeds); "
+                        "explicit options override it")
     p.add_argument("--envs", nargs="+", default=None, metavar="ENV",
                    help="env ids or short names (default: every env with a published dataset)")
     p.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
@@ -167,6 +177,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                    help="worker processes / local Ray CPUs (default: all cores)")
     p.add_argument("--address", default=None, help="a Ray cluster's address (--executor ray)")
     p.add_argument("--out", default="results/leaderboard", help="output directory")
+    p.add_argument("--data", choices=DATA_FAMILIES, default=None,
+                   help="the data family: boxddp (the paper's T-step plans; default) or mpc "
+                        "(the receding-horizon MPC's plans at the states it visits)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a published board (e.g. leaderboards/paper-T10): its protocol and "
                         "runs are reused; only what it lacks (your policies) is run")

@@ -88,6 +88,7 @@ def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
                 write_json(path, run)
                 runs.append(run)
     protocol["metrics_version"] = METRICS_VERSION
+    protocol.setdefault("data", "boxddp")  # boards before data families were all boxddp
     protocol["dataset_sha256"] = {k: sha[k] for k in sorted(sha)}
     protocol["rescored"] = True
     return write_board(out, runs, protocol, figures=figures, html=html)

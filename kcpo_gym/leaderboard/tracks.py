@@ -37,7 +37,7 @@ from kcpo_gym.leaderboard import metrics
 from kcpo_gym.leaderboard.references import closed_loop_score, references, success
 
 __all__ = ["TRACKS", "ClosedLoopTrack", "EvalContext", "ImitationTrack", "MismatchTrack",
-           "OODCurveTrack", "TimingTrack", "Track"]
+           "OODCurveTrack", "TimingTrack", "Track", "closed_loop_scores"]
 
 @dataclass
 class EvalContext:
@@ -100,8 +100,12 @@ class OODCurveTrack(Track):
         return {"ood_curve": points, "ood_curve_max_violation": worst}
 
 
-def _closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
+def closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
                         ) -> dict[str, Any]:
+    """The closed-loop track of ``policy`` in ``env_id`` (its env or a twin) from the
+    dataset's test states, in-dist and OOD box: ``{prefix}closed_loop_cost_{test,ood}``,
+    ``..._score_...`` (with ``_reason`` when null), ``..._vs_expert_...``, ``success_...``,
+    ``..._diverged_...`` and ``..._max_violation``."""
     refs = references(dataset.dataset_id, None if env_id == dataset.env_id else env_id)
     out: dict[str, Any] = {}
     worst = 0.0
@@ -136,7 +140,7 @@ class ClosedLoopTrack(Track):
     name: str = "closed_loop"
 
     def evaluate(self, policy, context):
-        return _closed_loop_scores(policy, context.env_id, context.dataset)
+        return closed_loop_scores(policy, context.env_id, context.dataset)
 
 
 @dataclass(frozen=True)
@@ -186,7 +190,7 @@ class MismatchTrack(Track):
         return env_id in self.twins
 
     def evaluate(self, policy, context):
-        return _closed_loop_scores(policy, self.twins[context.env_id], context.dataset,
+        return closed_loop_scores(policy, self.twins[context.env_id], context.dataset,
                                    prefix="mismatch_")
 
 

@@ -24,7 +24,7 @@ def _positive(flag: str, value: int, minimum: int = 1) -> int:
 
 # -- train --------------------------------------------------------------------------------------
 def _cmd_train(args: argparse.Namespace) -> int:
-    from kcpo_gym.data.schema import format_dataset_id
+    from kcpo_gym.data.registry import family_dataset_id
     from kcpo_gym.envs import canonical_env_id, system
     from kcpo_gym.policies.registry import list_policies, make
     from kcpo_gym.policies.training import fit
@@ -36,7 +36,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     epochs = _positive("--epochs", args.epochs)  # 0 would write an untrained checkpoint
     horizon = _positive("--horizon", args.horizon)
     seed = _positive("--seed", args.seed, 0)
-    dataset = args.dataset or format_dataset_id(short, horizon)
+    if args.dataset is not None and args.data is not None:
+        raise UserError("give --dataset or --data, not both")
+    dataset = args.dataset or family_dataset_id(env_id, horizon, args.data or "boxddp")
     out = Path(args.out or f"results/checkpoints/{args.policy}_{short}-T{horizon}-seed{seed}"
                            ".safetensors")
     check_out_path("--out", out)
@@ -105,6 +107,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=10, help="planning horizon T (default 10)")
     p.add_argument("--dataset", default=None,
                    help="dataset id (default <env>/boxddp-T<horizon>-v0)")
+    p.add_argument("--data", choices=("boxddp", "mpc"), default=None,
+                   help="train on the data family's dataset for ENV: boxddp (default) or mpc "
+                        "(<env>/mpc-H<H>-T<horizon>-v0)")
     p.add_argument("--out", default=None, help="checkpoint file (default results/checkpoints/"
                                                "<policy>_<env>-T<T>-seed<K>.safetensors)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
