@@ -108,10 +108,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error convention: one line on stderr, exit code 2 (the
+    usage is one ``--help`` away); subcommand parsers inherit it."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from kcpo_gym import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="kcpo-gym", description="Constrained-control environments, solvers and datasets.")
     parser.add_argument("--version", action="version", version=f"kcpo-gym {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
