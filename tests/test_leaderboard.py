@@ -341,7 +341,7 @@ def test_unwritable_out_is_refused(tmp_path):
             target = ro / "sub"
         else:
             target = ro
-        with pytest.raises(PermissionError, match="out_dir"):
+        with pytest.raises(OSError, match=f"{target}: cannot"):  # probed before any work
             leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0], epochs=1,
                             out_dir=target, executor="local", progress=False)
     finally:
