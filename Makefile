@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/control.py
 	$(BIN)/python benchmarks/policies.py
 	$(BIN)/python benchmarks/leaderboard.py
+	SDL_VIDEODRIVER=dummy $(BIN)/python benchmarks/main_job.py
 
 clean:
 	rm -rf $(VENV) results

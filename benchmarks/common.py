@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -13,20 +11,15 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import numpy
-    import torch
+    """The machine description of a result (from :func:`kcpo_gym.core.platform.platform_info`,
+    the one record of it)."""
+    from kcpo_gym.core.platform import platform_info
 
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "torch": torch.__version__, "numpy": numpy.__version__,
-            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}
+    info = platform_info()
+    return {"cpu": info["cpu_model"], "cores": info["cpu_count"], "python": info["python"],
+            "torch": info["versions"].get("torch"), "numpy": info["versions"].get("numpy"),
+            "torch_threads": info["torch_threads"], "blas": info["blas"],
+            "platform": info["system"]}
 
 
 def median_time(fn: Callable[[], object], repeats: int = 7, number: int = 1,
