@@ -84,16 +84,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     rows = run_demo(args.out, episodes=args.episodes, seed=args.seed)
     print("\n1. Env tour: closed-loop episodes (mean return) under the in-dist and the OOD box")
     print(format_table(rows))
-    print(f"   controller GIFs under {args.out}/")
+    print(f"   GIFs of the feedback controller: {args.out}/<env>-controller.gif")
     print("\n2. The shipped zoo (seed 0, 250 epochs each) on every track, no training")
     board = zoo_board(args.out, workers=args.workers, progress=True)
-    print(f"   board files, figures and leaderboard.html under {args.out}/ "
-          f"(the full table: kcpo-gym leaderboard show {args.out})")
+    print(f"   board files, figures and leaderboard.html: {args.out}/")
+    print(f"   the full table: kcpo-gym leaderboard show {args.out}")
     if published is None:
         print("\n3. (no published board here: run from a checkout, or pass --baseline DIR)")
     else:
-        print(f"\n3. The zoo beside the published board {published[1]}: zoo seed 0 / board "
-              "mean [ci95]")
+        print(f"\n3. The zoo beside the published board {published[1]}")
         print(format_comparison(board.board, published[0]))
     if args.preset != "none":
         from kcpo_gym import leaderboard

@@ -32,7 +32,8 @@ COMPARISON = (("mse_test_ood", "OOD MSE", "{:.3g}"),
               ("closed_loop_score_test", "score in-dist", "{:.1f}"),
               ("closed_loop_score_ood", "score OOD", "{:.1f}"),
               ("success_ood", "success OOD", "{:.2f}"),
-              ("inference_ms", "ms/plan", "{:.2f}"))
+              ("inference_ms", "ms/plan", "{:.2f}"),
+              ("step_ms", "ms/step", "{:.2f}"))
 
 
 def _policy(name: str, env_id: str, seed: int):
@@ -148,19 +149,21 @@ def zoo_board(out_dir: str | Path = "results/demo", workers: int | None = None,
                            executor="process", workers=workers, progress=progress)
 
 
-def _cell(summary: dict | None, fmt: str, ci: bool) -> str:
+def _cell(summary: dict | None, fmt: str, part: str = "mean") -> str:
+    """One number of a summary: its ``mean`` in ``fmt``, or its ``ci95`` as ``[lo, hi]``."""
     if summary is None or summary.get("mean") is None:
         return "–"
-    text = fmt.format(summary["mean"])
-    if ci and summary["ci95"][0] is not None and summary.get("n", 1) > 1:
-        lo, hi = (f"{v:.0f}" if abs(v) >= 10 else f"{v:.2g}" for v in summary["ci95"])
-        text += f" [{lo},{hi}]"
-    return text
+    if part == "mean":
+        return fmt.format(summary["mean"])
+    if summary["ci95"][0] is None or summary.get("n", 1) < 2:
+        return ""
+    lo, hi = (f"{v:.0f}" if abs(v) >= 10 else f"{v:.2g}" for v in summary["ci95"])
+    return f"[{lo},{hi}]"
 
 
 def format_comparison(board: dict, published: dict, width: int = 120) -> str:
-    """Per env, two lines per policy: the zoo's seed-0 value of each :data:`COMPARISON` metric,
-    and under it the published board's mean [ci95] over its seeds; at most ``width``
+    """Per env, three lines per policy: the zoo's seed-0 value of each :data:`COMPARISON`
+    metric, the published board's mean over its seeds, and its ci95; at most ``width``
     columns (``ValueError`` otherwise)."""
     pub = {(r["env_id"], r["policy"]): r for r in published["rows"]}
     head = ["policy", ""] + [h for _, h, _ in COMPARISON]
@@ -168,21 +171,23 @@ def format_comparison(board: dict, published: dict, width: int = 120) -> str:
     for row in board["rows"]:
         other = pub.get((row["env_id"], row["policy"]))
         lines = groups.setdefault(row["env_id"], [])
-        lines.append([row["policy"], "zoo"]
-                     + [_cell(row["metrics"].get(m), f, False) for m, _, f in COMPARISON])
+        lines.append([row["policy"], "zoo seed 0"]
+                     + [_cell(row["metrics"].get(m), f) for m, _, f in COMPARISON])
         if other is not None:
-            lines.append(["", "board"]
-                         + [_cell(other["metrics"].get(m), f, True) for m, _, f in COMPARISON])
+            lines.append(["", "board mean"]
+                         + [_cell(other["metrics"].get(m), f) for m, _, f in COMPARISON])
+            lines.append(["", "board ci95"]
+                         + [_cell(other["metrics"].get(m), f, "ci95") for m, _, f in COMPARISON])
     cells = [head, *(x for g in groups.values() for x in g)]
     widths = [max(len(x[i]) for x in cells) for i in range(len(head))]
     fmt_line = "  " + "  ".join(f"{{:{'<' if i < 2 else '>'}{w}}}" for i, w in enumerate(widths))
     out = [fmt_line.format(*head)]
     for env_id, lines in groups.items():
         out.append(env_id)
-        out += [fmt_line.format(*x) for x in lines]
+        out += [fmt_line.format(*x).rstrip() for x in lines]
     seeds = len(published["protocol"].get("seeds", []))
-    out.append(f"  zoo: the shipped checkpoint (seed 0); board: mean [ci95] over its {seeds} "
-               "seeds.")
+    out.append(f"  zoo: the shipped checkpoint (seed 0); board: the published board's mean and "
+               f"bootstrap ci95 over {seeds} seeds.")
     out.append("  Closed-loop scores: 0 = the better of random and zero actions, 100 = the best "
                "reference controller.")
     too_wide = [ln for ln in out if len(ln) > width]

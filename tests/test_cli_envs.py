@@ -71,7 +71,8 @@ def test_demo_scores_the_zoo_beside_the_published_board(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--workers", "2"]) == 0
     out = capsys.readouterr().out
     n_envs = len(env_ids())
-    assert out.count(" controller ") == 2 * n_envs and out.count(" random ") == 2 * n_envs
+    tour = out[out.index("1. Env tour"):out.index("2. The shipped zoo")]
+    assert tour.count(" controller ") == 2 * n_envs and tour.count(" random ") == 2 * n_envs
     assert len(list(tmp_path.glob("*-controller.gif"))) == n_envs
     board = json.loads((tmp_path / "leaderboard.json").read_text())
     assert len(board["rows"]) == 16 and board["protocol"]["runs"] == 16
@@ -81,8 +82,8 @@ def test_demo_scores_the_zoo_beside_the_published_board(tmp_path, capsys):
                for r in runs)
     assert (tmp_path / "leaderboard.html").is_file() and (tmp_path / "figures").is_dir()
     part3 = out[out.index("3. The zoo beside the published board"):]
-    assert part3.count(" zoo ") >= 16 and part3.count(" board ") >= 16
-    assert max(len(line) for line in out.splitlines()) <= 120
+    assert part3.count(" zoo seed 0 ") == 16 and part3.count(" board mean ") == 16
+    assert max(len(line) for line in out.splitlines() if str(tmp_path) not in line) <= 120
     assert "kcpo-gym leaderboard run --preset quick" in out.splitlines()[-1]
 
 
