@@ -1,23 +1,39 @@
-"""Expert-dataset generation time (the four default datasets) and closed-loop expert latency.
+"""Expert-dataset generation time (the four default datasets) and closed-loop expert latency;
+with ``--mpc``, the receding-horizon (MPC) datasets.
 
     .venv/bin/python benchmarks/datasets.py [--horizons 10 20]
+    .venv/bin/python benchmarks/datasets.py --mpc [--envs pendulum ...] [--publish DIR]
 
 Target: the four default T=10 datasets in <= 60 s on 2 cores. The expert's latency is the median
 time of one receding-horizon step of ``ExpertPolicy.act`` (one system, warm-started) over
 closed-loop episodes.
+
+``--mpc`` (results in ``results/datasets_mpc.*``): per published ``<env>/mpc-H<H>-T10-v0``
+(:func:`kcpo_gym.experts.mpc.mpc_dataset_ids`) the generation time (target <= 10 min per env on
+2 cores), the file size, and the noiseless MPC of the file
+(``ExpertPolicy.from_dataset_metadata``) in closed loop (:func:`kcpo_gym.envs.rollout`, the env's
+float32 observations) on 100 episodes from the train split's starts, under the in-dist and
+under the OOD box: success (:func:`kcpo_gym.leaderboard.references.success` on the final state,
+100 steps), median steps to reach the goal (the first step whose state part of the cost is
+within ``system.success_cost``) and the share of controls at a bound over each episode's first
+20 steps. ``--publish DIR`` writes the files into DIR (with ``$SOURCE_DATE_EPOCH`` for the time
+stamp) and adds their entries to ``DIR/manifest.json``, the success table in the description.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
-from common import machine, write_results  # benchmarks/ is the script's dir
+from common import RESULTS, machine, write_results  # benchmarks/ is the script's dir
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym.data import open_dataset
@@ -52,10 +68,146 @@ def act_latency(env_id: str, episodes: int = 3, steps: int = 100) -> tuple[float
     return statistics.median(times), times[int(0.95 * (len(times) - 1))]
 
 
+MPC_TARGET_S = 600.0
+AT_BOUND_STEPS = 20
+
+
+def mpc_closed_loop(metadata: dict, x0: np.ndarray, goal: np.ndarray | None,
+                    box: tuple[np.ndarray, np.ndarray]) -> dict:
+    """The noiseless MPC of a dataset in closed loop from ``x0 [B, n]`` (goals ``[B, n]``)
+    under ``box``: success share, median steps to the goal, share of controls at a bound over
+    the first 20 steps, wall seconds."""
+    from kcpo_gym.envs import rollout
+    from kcpo_gym.leaderboard.references import success
+
+    env_id = metadata["env_id"]
+    env_system = system(env_id)
+    policy = ExpertPolicy.from_dataset_metadata(metadata)
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = rollout(env_id, policy, x0, box, None, goal)
+    took = time.perf_counter() - t
+    goals = np.broadcast_to(env_system.goal_values, x0.shape) if goal is None else goal
+    ok = success(env_id, r.final_state, goals)
+    B, S1, n = r.x.shape
+    state_cost = env_system.final_cost(r.x.reshape(B * S1, n),
+                                       np.repeat(goals, S1, axis=0)).reshape(B, S1)
+    reached = state_cost <= env_system.success_cost
+    first = np.where(reached.any(axis=1), reached.argmax(axis=1), np.inf)
+    lo, hi = (np.asarray(b, np.float64) for b in box)
+    u = r.u[:, :AT_BOUND_STEPS]
+    at_bound = (np.abs(u - lo) <= 1e-6 * (1 + np.abs(lo))) | \
+        (np.abs(u - hi) <= 1e-6 * (1 + np.abs(hi)))
+    return {"success": float(ok.mean()), "median_steps_to_goal": float(np.median(first)),
+            "at_bound_first20": float(at_bound.mean()), "episodes": B, "seconds": took}
+
+
+def mpc_description(dataset_id: str, H: int, runs: dict) -> str:
+    """The manifest description of a published mpc dataset, with its success table."""
+    inn, ood = runs["in_dist"], runs["ood"]
+    return (f"Receding-horizon Box-DDP MPC labels, {dataset_id}: closed-loop episodes of the "
+            f"H={H} MPC (DART noise 10% of the box width on the executed control, every 10th "
+            f"step kept), each label its certified H-step plan. The noiseless MPC (H={H}) on "
+            f"{inn['episodes']} episodes from the train starts, 100 steps: success in-dist "
+            f"{inn['success']:.0%}, OOD {ood['success']:.0%}; median steps to the goal "
+            f"{inn['median_steps_to_goal']:g} / {ood['median_steps_to_goal']:g}; controls at a "
+            f"bound over the first 20 steps {inn['at_bound_first20']:.0%} / "
+            f"{ood['at_bound_first20']:.0%}.")
+
+
+def run_mpc(envs: list[str] | None, publish: str | None) -> None:
+    """The ``--mpc`` mode (module docstring)."""
+    from kcpo_gym.core.files import file_lock
+    from kcpo_gym.data.manifest import (
+        MANIFEST_FORMAT,
+        MANIFEST_VERSION,
+        load_manifest,
+        make_entry,
+        write_manifest,
+    )
+    from kcpo_gym.experts import mpc
+
+    ids = [i for i in mpc.mpc_dataset_ids()
+           if envs is None or i.split("/")[0] in envs]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out_dir = Path(publish) if publish else Path(tmp)
+        for did in ids:
+            env_id, H, T, seed = mpc.resolve_mpc_dataset_id(did)
+            path = out_dir / dataset_file_name(did)
+            t = time.perf_counter()
+            mpc.generate_mpc_dataset(did, path, progress=True)
+            took = time.perf_counter() - t
+            env_system = system(env_id)
+            x0, goal = mpc.split_starts(env_id, seed)["train"]
+            with open_dataset(path) as ds:
+                meta, summary = ds.metadata, ds.summary()
+                counts = dict(ds.counts)
+            runs = {"in_dist": mpc_closed_loop(meta, x0, goal, env_system.bounds_in_dist),
+                    "ood": mpc_closed_loop(meta, x0, goal, env_system.bounds_ood)}
+            row = {"dataset": did, "H": H, "seconds": took, "size_bytes": path.stat().st_size,
+                   "samples": counts, "unconverged_plans": meta["unconverged_plans"],
+                   "retried_plans": meta["retried_plans"],
+                   "converged_fraction": min(v["converged_fraction"] for v in summary.values()),
+                   "mean_iterations": summary["train"]["mean_iterations"], "mpc": runs}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if publish:
+                stats = {**summary, "mpc_success": {k: v["success"] for k, v in runs.items()},
+                         "mpc_closed_loop": runs, "generation_s": took}
+                key, entry = make_entry(path, stats=stats,
+                                        description=mpc_description(did, H, runs))
+                manifest_file = out_dir / "manifest.json"
+                with file_lock(manifest_file):
+                    data = load_manifest(manifest_file).to_json() if manifest_file.exists() \
+                        else {"format": MANIFEST_FORMAT, "manifest_version": MANIFEST_VERSION,
+                              "datasets": {}}
+                    data["datasets"][key] = entry
+                    write_manifest(manifest_file, data)
+    # rows of envs not run this time are kept from the last recording
+    previous = RESULTS / "datasets_mpc.json"
+    if previous.is_file():
+        kept = {r["dataset"]: r for r in json.loads(previous.read_text())["rows"]}
+        kept.update({r["dataset"]: r for r in rows})
+        order = mpc.mpc_dataset_ids()
+        rows = sorted(kept.values(), key=lambda r: order.index(r["dataset"])
+                      if r["dataset"] in order else len(order))
+    info = machine()
+    lines = ["# mpc datasets benchmark", "",
+             f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
+             f"({torch.get_num_threads()} threads).", "",
+             "Generation of each `<env>/mpc-H<H>-T10-v0` (target "
+             f"{MPC_TARGET_S:.0f} s per env), and its noiseless MPC in closed loop on 100 "
+             "episodes (train starts, 100 steps) in-dist / OOD.", "",
+             "| dataset | generation s | size KiB | samples | success in / OOD | median steps "
+             "to goal in / OOD | at bound, first 20 steps, in / OOD | closed loop s in / OOD |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        a, b = r["mpc"]["in_dist"], r["mpc"]["ood"]
+        lines.append(
+            f"| {r['dataset']} | {r['seconds']:.0f} | {r['size_bytes'] / 1024:.0f} | "
+            f"{sum(r['samples'].values())} | {a['success']:.0%} / {b['success']:.0%} | "
+            f"{a['median_steps_to_goal']:g} / {b['median_steps_to_goal']:g} | "
+            f"{a['at_bound_first20']:.0%} / {b['at_bound_first20']:.0%} | "
+            f"{a['seconds']:.0f} / {b['seconds']:.0f} |")
+    lines.append("")
+    text = "\n".join(lines)
+    print(text)
+    print(f"recorded in {write_results('datasets_mpc', {'rows': rows}, text)}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--horizons", type=int, nargs="+", default=[10])
+    p.add_argument("--mpc", action="store_true", help="the receding-horizon (mpc) datasets")
+    p.add_argument("--envs", nargs="+", default=None, help="--mpc: these envs (short names)")
+    p.add_argument("--publish", default=None, metavar="DIR",
+                   help="--mpc: write the files into DIR and add them to DIR/manifest.json")
     args = p.parse_args()
+    if args.mpc:
+        run_mpc(args.envs, args.publish)
+        return
     rows, totals = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for T in args.horizons:

@@ -38,7 +38,9 @@ def test_dataset_ids():
         ("KCPO/DifferentialDrive-v0", 20, 0)
     assert resolve_dataset_id("reacher/boxddp-T7-seed3-v0") == ("KCPO/Reacher-v0", 7, 3)
     assert default_dataset_ids() == kd.registry.default_dataset_ids()
-    assert len(default_dataset_ids()) == 8 and "pendulum/boxddp-T10-v0" in default_dataset_ids()
+    # every analytic env (v0 and v1 of the differential drive are two envs) at T=10 and T=20
+    assert len(default_dataset_ids()) == 10 and "pendulum/boxddp-T10-v0" in default_dataset_ids()
+    assert "differential-drive-v1/boxddp-T20-v0" in default_dataset_ids()
     for bad in ("pendulum/boxddp-T0-v0", "pendulum/boxddp-T10-v1", "nope/boxddp-T10-v0",
                 "pendulum/other-T10-v0", "pendulum/boxddp-T10-seed0-v0", 3):
         with pytest.raises(ValueError, match="dataset_id"):

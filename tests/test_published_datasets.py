@@ -9,6 +9,7 @@ import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
 from kcpo_gym.envs import env_ids, system
 from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
+from kcpo_gym.experts.mpc import mpc_dataset_ids
 from kcpo_gym.experts.ood_curve import ood_curve_boxes, ood_curve_dataset_id
 
 IDS = default_dataset_ids()
@@ -17,6 +18,8 @@ IDS = default_dataset_ids()
 ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differentiable]
 #: The leaderboard's OOD-curve sweeps (kcpo_gym.experts.ood_curve) of the analytic envs.
 CURVE_IDS = [ood_curve_dataset_id(e, 10) for e in env_ids() if system(e).differentiable]
+#: The receding-horizon (mpc) datasets (tested in tests/test_mpc_datasets.py).
+MPC_IDS = mpc_dataset_ids()
 
 
 @pytest.fixture(autouse=True)
@@ -26,7 +29,7 @@ def offline(monkeypatch, tmp_path):
 
 
 def test_manifest_lists_all_default_ids():
-    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS)
+    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS)
 
 
 @pytest.mark.parametrize("dataset_id", CURVE_IDS)

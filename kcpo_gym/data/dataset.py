@@ -31,10 +31,11 @@ from kcpo_gym.core.files import atomic_path
 
 from .errors import DatasetFormatError
 from .schema import (
-    FIELDS,
+    ALL_FIELDS,
     FORMAT,
     FORMAT_VERSION,
     OPTIONAL_FIELDS,
+    PLAN_FIELDS,
     REQUIRED_FIELDS,
     ROOT_ATTRS,
     SPLITS,
@@ -101,7 +102,8 @@ def _complete_metadata(
     if isinstance(splits, Mapping) and splits:
         first = next((splits[s] for s in SPLITS if s in splits), None)
         if isinstance(first, Mapping):
-            inferred = {"n_state": ("x_init", 1), "n_ctrl": ("u_lower", 1), "horizon": ("u", 1)}
+            inferred = {"n_state": ("x_init", 1), "n_ctrl": ("u_lower", 1), "horizon": ("u", 1),
+                        "plan_horizon": ("u_plan", 1)}
             for key, (field, axis) in inferred.items():
                 if key not in meta and field in first:
                     shape = np.shape(first[field])
@@ -128,7 +130,7 @@ def _write_attrs(f: Any, meta: Mapping[str, Any]) -> None:
 
 def _write_split(f: Any, name: str, arrays: Mapping[str, np.ndarray]) -> None:
     group = f.create_group(name, track_order=False)
-    for field in FIELDS:
+    for field in ALL_FIELDS:
         if field not in arrays:
             continue
         arr = arrays[field]
@@ -176,7 +178,8 @@ def write_dataset(
         raise ValueError(f"splits: expected a non-empty dict of splits ({', '.join(SPLITS)})")
     meta = _complete_metadata(metadata, splits)
     arrays = validate_splits(
-        splits, horizon=meta["horizon"], n_state=meta["n_state"], n_ctrl=meta["n_ctrl"]
+        splits, horizon=meta["horizon"], n_state=meta["n_state"], n_ctrl=meta["n_ctrl"],
+        plan_horizon=meta.get("plan_horizon"),
     )
     target = Path(os.fspath(path))
     if target.is_dir():
@@ -271,10 +274,10 @@ def _check_header(path: Path, f: Any) -> tuple[dict[str, Any], dict[str, int]]:
             continue
         group = f[split]
         for key in group.keys():
-            if key not in FIELDS or not isinstance(group.get(key), h5py.Dataset):
+            if key not in ALL_FIELDS or not isinstance(group.get(key), h5py.Dataset):
                 raise DatasetFormatError(
                     f"{path}: split {split!r}: unexpected member {key!r} "
-                    f"(fields are {', '.join(FIELDS)})"
+                    f"(fields are {', '.join(ALL_FIELDS)})"
                 )
         missing = [fld for fld in REQUIRED_FIELDS if fld not in group]
         if missing:
@@ -285,11 +288,23 @@ def _check_header(path: Path, f: Any) -> tuple[dict[str, Any], dict[str, int]]:
         n_samples = shape0[0] if len(shape0) >= 1 else 0
         if n_samples < 1:
             raise DatasetFormatError(f"{path}: split {split!r}: no samples")
-        for fld in FIELDS:
+        present = [fld for fld in PLAN_FIELDS if fld in group]
+        if present and len(present) != len(PLAN_FIELDS):
+            raise DatasetFormatError(
+                f"{path}: split {split!r}: field(s) "
+                f"{', '.join(f for f in PLAN_FIELDS if f not in group)} missing beside "
+                f"{', '.join(present)} ({', '.join(PLAN_FIELDS)} come together)"
+            )
+        if present and meta.get("plan_horizon") is None:
+            raise DatasetFormatError(
+                f"{path}: split {split!r} has plans (u_plan) but the file has no root "
+                "attribute 'plan_horizon'"
+            )
+        for fld in ALL_FIELDS:
             if fld not in group:
                 continue
             dset = group[fld]
-            want = field_shape(fld, n_samples, horizon, n, m)
+            want = field_shape(fld, n_samples, horizon, n, m, meta.get("plan_horizon"))
             if tuple(dset.shape) != want:
                 raise DatasetFormatError(
                     f"{path}: split {split!r}, field {fld!r}: shape {list(dset.shape)} does not "
@@ -305,12 +320,13 @@ def _check_header(path: Path, f: Any) -> tuple[dict[str, Any], dict[str, int]]:
         counts[split] = n_samples
     if not counts:
         raise DatasetFormatError(f"{path}: no split groups (expected some of {', '.join(SPLITS)})")
-    with_goal = {s for s in counts if "goal" in f[s]}
-    if with_goal and with_goal != set(counts):
-        raise DatasetFormatError(
-            f"{path}: field 'goal' is in split(s) {sorted(with_goal)} but not in "
-            f"{sorted(set(counts) - with_goal)} (it must be in every split or in none)"
-        )
+    for fld in ("goal", "u_plan"):
+        having = {s for s in counts if fld in f[s]}
+        if having and having != set(counts):
+            raise DatasetFormatError(
+                f"{path}: field {fld!r} is in split(s) {sorted(having)} but not in "
+                f"{sorted(set(counts) - having)} (it must be in every split or in none)"
+            )
     return meta, counts
 
 
@@ -358,7 +374,11 @@ class Split(Mapping[str, np.ndarray]):
         try:
             return self._arrays[field]
         except KeyError:
-            hint = " (this dataset has no goals)" if field in OPTIONAL_FIELDS else ""
+            hint = ""
+            if field == "goal":
+                hint = " (this dataset has no goals)"
+            elif field in OPTIONAL_FIELDS:
+                hint = " (this dataset has no receding-horizon plans: u_plan, episode, t)"
             raise KeyError(
                 f"split {self.name!r} has no field {field!r}{hint}; "
                 f"fields: {', '.join(self._arrays)}"
@@ -431,6 +451,12 @@ class Dataset(Mapping[str, Split]):
         return int(self.metadata["n_ctrl"])
 
     @property
+    def plan_horizon(self) -> int | None:
+        """H, the length of the stored plans ``u_plan`` (None: the file has none)."""
+        value = self.metadata.get("plan_horizon")
+        return None if value is None else int(value)
+
+    @property
     def has_goal(self) -> bool:
         return "goal" in self[self.splits[0]]
 
@@ -464,7 +490,7 @@ class Dataset(Mapping[str, Split]):
             meta, counts = _check_header(self.path, f)
             if counts.get(split) != self.counts[split] or meta != self.metadata:
                 raise DatasetFormatError(f"{self.path}: the file changed since it was opened")
-            for field in FIELDS:
+            for field in ALL_FIELDS:
                 if field in f[split]:
                     try:
                         raw[field] = f[split][field][()]
@@ -481,6 +507,7 @@ class Dataset(Mapping[str, Split]):
                 horizon=self.horizon,
                 n_state=self.n_state,
                 n_ctrl=self.n_ctrl,
+                plan_horizon=self.plan_horizon,
             )[split]
         except ValueError as exc:
             raise DatasetFormatError(f"{self.path}: {exc}") from None

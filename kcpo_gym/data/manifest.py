@@ -16,6 +16,7 @@ Format (``manifest_version`` 1)::
           "seed": 0,
           "n_state": 3,                              # optional
           "n_ctrl": 1,                               # optional
+          "plan_horizon": 40,                        # optional: H of files with u_plan (mpc)
           "splits": {"train": 1000, "val": 100, "test": 100, "val_ood": 100, "test_ood": 100},
           "bounds": {"in_dist": {"lower": [-2.0], "upper": [2.0]},
                      "ood":     {"lower": [-1.0], "upper": [1.0]}},
@@ -47,7 +48,14 @@ from kcpo_gym.core.files import sha256_file, write_text
 from kcpo_gym.core.validation import check_box
 
 from .errors import ManifestError
-from .schema import IN_DIST_SPLITS, OOD_SPLITS, SPLITS, validate_dataset_id
+from .schema import (
+    EXPERT_ID_PATTERN,
+    IN_DIST_SPLITS,
+    OOD_SPLITS,
+    SPLITS,
+    parse_dataset_id,
+    validate_dataset_id,
+)
 
 __all__ = [
     "MANIFEST_FORMAT",
@@ -67,7 +75,7 @@ MANIFEST_VERSION = 1
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)$")
 _REQUIRED = ("file", "format_version", "env_id", "horizon", "seed", "splits", "bounds", "expert")
-_OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "description", "stats")
+_OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "plan_horizon", "description", "stats")
 
 
 @dataclass(frozen=True)
@@ -100,6 +108,7 @@ class DatasetEntry:
     n_ctrl: int | None = None
     description: str | None = None
     stats: dict[str, Any] = field(default_factory=dict)
+    plan_horizon: int | None = None
 
     @property
     def published(self) -> bool:
@@ -120,6 +129,8 @@ class DatasetEntry:
             out["n_state"] = self.n_state
         if self.n_ctrl is not None:
             out["n_ctrl"] = self.n_ctrl
+        if self.plan_horizon is not None:
+            out["plan_horizon"] = self.plan_horizon
         out["splits"] = dict(self.splits)
         out["bounds"] = {k: v.to_json() for k, v in self.bounds.items()}
         out["expert"] = self.expert
@@ -267,6 +278,18 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
     n_state = value.get("n_state")
     if n_state is not None:
         _int(n_state, f"{w}.n_state", 1)
+    horizon = _int(value["horizon"], f"{w}.horizon", 1)
+    plan_horizon = value.get("plan_horizon")
+    if plan_horizon is not None:
+        _int(plan_horizon, f"{w}.plan_horizon", horizon)
+    named = None
+    if EXPERT_ID_PATTERN.match(dataset_id):
+        try:
+            named = parse_dataset_id(dataset_id).plan_horizon
+        except ValueError as exc:  # an id of the grammar with too short an H
+            raise _fail(w, str(exc)) from None
+    if named is not None and plan_horizon != named:
+        raise _fail(f"{w}.plan_horizon", f"expected {named} (the id's H), got {plan_horizon!r}")
     return DatasetEntry(
         dataset_id=dataset_id,
         file=file,
@@ -274,7 +297,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
         sha256=sha,
         format_version=fv,
         env_id=_str(value["env_id"], f"{w}.env_id"),
-        horizon=_int(value["horizon"], f"{w}.horizon", 1),
+        horizon=horizon,
         seed=_int(value["seed"], f"{w}.seed", 0),
         splits=dict(splits),
         bounds=bounds,
@@ -283,6 +306,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
         n_ctrl=n_ctrl,
         description=description,
         stats=dict(stats),
+        plan_horizon=plan_horizon,
     )
 
 
@@ -389,6 +413,7 @@ def make_entry(
             "seed": meta["seed"],
             "n_state": meta["n_state"],
             "n_ctrl": meta["n_ctrl"],
+            **({} if ds.plan_horizon is None else {"plan_horizon": ds.plan_horizon}),
             "splits": dict(ds.counts),
             "bounds": dict(bounds),
             "expert": meta["expert"],

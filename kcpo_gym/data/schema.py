@@ -19,6 +19,8 @@ Layout
         seed              int   the protocol seed
         kcpo_gym_version  str   version of kcpo-gym that wrote the file
         created           str   UTC ISO 8601 time stamp, e.g. "2026-01-01T00:00:00Z"
+        plan_horizon      int   H, the length of the stored plans ``u_plan`` (only in files
+                                that have them, e.g. the receding-horizon ``mpc`` family)
         (further scalar attributes -- str, int, float, bool -- may follow; readers keep them)
 
     /<split>  for split in train, val, test, val_ood, test_ood (at least one present)
@@ -32,6 +34,15 @@ Layout
         cost        [N]         float64  expert plan cost
         converged   [N]         bool     the expert's convergence flag
         iterations  [N]         int64    the expert's iteration count
+        u_plan      [N, H, m]   float64  the expert's whole H-step plan, H = plan_horizon >= T;
+                                         u == u_plan[:, :T] and x holds the states its first T
+                                         controls predict (optional, with episode and t)
+        episode     [N]         int64    the closed-loop episode a sample was visited in (its
+                                         number within the split)
+        t           [N]         int64    the step of that episode (0: the episode's start)
+
+``u_plan``, ``episode`` and ``t`` come together (all three or none) and, like ``goal``, are present
+in every split or in none; a file with ``u_plan`` carries ``plan_horizon``.
 
 Horizon convention (the solvers'): x_{t+1} = f(x_t, u_t) for t = 0..T-1, so a plan has T+1 states
 and T controls. Bounds are stored per sample, so datasets with mixed bounds need no new format.
@@ -53,17 +64,24 @@ generator can (re)produce -- follow one grammar, written and read only by
 
     <env>/<expert>-T<horizon>-v<version>              seed 0, e.g. pendulum/boxddp-T10-v0
     <env>/<expert>-T<horizon>-seed<seed>-v<version>   seed > 0, e.g. pendulum/boxddp-T10-seed3-v0
+    <env>/<expert>-H<H>-T<horizon>[-seed<seed>]-v<version>
+                                                      a plan horizon H, e.g.
+                                                      cartpole-swingup/mpc-H40-T10-v0
 
-``<env>`` is the env's short name, ``<expert>`` names the generator that produces it (``boxddp``).
-The file of an id is :func:`dataset_file_name` (``pendulum_boxddp-T10-v0.h5``). A file whose id
-follows the grammar must carry the same ``horizon`` and ``seed`` as its id.
+``<env>`` is the env's short name (versions after v0 carry it: ``differential-drive-v1``),
+``<expert>`` names the generator that produces it (``boxddp``, ``oodcurve``, ``mpc``). ``H`` is the
+length of the labelling plans (``u_plan``), at least ``2T`` (:data:`MIN_PLAN_HORIZON_RATIO`; an id
+with a shorter H is a ``ValueError``). The file of an id is :func:`dataset_file_name`
+(``pendulum_boxddp-T10-v0.h5``). A file whose id follows the grammar must carry the same
+``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id names one.
 
 Validation
 ----------
 :func:`validate_split` and :func:`validate_metadata` check everything above -- field names, shapes
-consistent with n, m and T, dtypes, finiteness, ``u_lower < u_upper``, ``u`` inside its bounds
-(within :data:`BOUND_TOLERANCE`) and ``x[:, 0] == x_init`` -- and raise :class:`ValueError` naming
-the split and field. The same checks run when a file is written and when it is read.
+consistent with n, m, T (and H), dtypes, finiteness, ``u_lower < u_upper``, ``u`` and ``u_plan``
+inside their bounds (within :data:`BOUND_TOLERANCE`), ``u == u_plan[:, :T]`` and ``x[:, 0] ==
+x_init`` -- and raise :class:`ValueError` naming the split and field. The same checks run when a
+file is written and when it is read.
 """
 
 from __future__ import annotations
@@ -85,11 +103,15 @@ __all__ = [
     "IN_DIST_SPLITS",
     "OOD_SPLITS",
     "FIELDS",
+    "ALL_FIELDS",
     "REQUIRED_FIELDS",
     "OPTIONAL_FIELDS",
     "ROOT_ATTRS",
     "FLOAT_FIELDS",
+    "PLAN_FIELDS",
+    "INT_FIELDS",
     "BOUND_TOLERANCE",
+    "MIN_PLAN_HORIZON_RATIO",
     "DATASET_ID_PATTERN",
     "EXPERT_ID_PATTERN",
     "DatasetName",
@@ -118,7 +140,7 @@ IN_DIST_SPLITS: tuple[str, ...] = ("train", "val", "test")
 #: Splits planned with the out-of-distribution bounds (same initial states as their in-dist twin).
 OOD_SPLITS: tuple[str, ...] = ("val_ood", "test_ood")
 
-#: Field names, in file order.
+#: The fields of every expert dataset (``goal`` optional), in file order.
 FIELDS: tuple[str, ...] = (
     "x_init",
     "u_lower",
@@ -130,10 +152,20 @@ FIELDS: tuple[str, ...] = (
     "converged",
     "iterations",
 )
-OPTIONAL_FIELDS: tuple[str, ...] = ("goal",)
+#: The receding-horizon fields: the whole plan and where in its episode a sample was visited
+#: (all three or none; after :data:`FIELDS` in file order).
+PLAN_FIELDS: tuple[str, ...] = ("u_plan", "episode", "t")
+#: Every field a split may hold, in file order.
+ALL_FIELDS: tuple[str, ...] = FIELDS + PLAN_FIELDS
+OPTIONAL_FIELDS: tuple[str, ...] = ("goal", *PLAN_FIELDS)
 REQUIRED_FIELDS: tuple[str, ...] = tuple(f for f in FIELDS if f not in OPTIONAL_FIELDS)
-#: Fields stored as float64 (states, controls, bounds, goal, cost); all must be finite.
-FLOAT_FIELDS: tuple[str, ...] = ("x_init", "u_lower", "u_upper", "goal", "x", "u", "cost")
+#: Fields stored as float64 (states, controls, bounds, goal, cost, plans); all must be finite.
+FLOAT_FIELDS: tuple[str, ...] = ("x_init", "u_lower", "u_upper", "goal", "x", "u", "cost",
+                                 "u_plan")
+#: Fields stored as non-negative int64.
+INT_FIELDS: tuple[str, ...] = ("iterations", "episode", "t")
+#: An id's plan horizon H must be at least this many times its T.
+MIN_PLAN_HORIZON_RATIO = 2
 
 #: Root attributes every file carries (all of them required on read).
 ROOT_ATTRS: tuple[str, ...] = (
@@ -160,8 +192,8 @@ DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]
 #: The expert-dataset grammar (see the module docstring); seed 0 has no ``-seed`` part, so every
 #: dataset has exactly one id.
 EXPERT_ID_PATTERN = re.compile(
-    r"^(?P<env>[a-z0-9][a-z0-9-]*)/(?P<expert>[a-z][a-z0-9]*)-T(?P<horizon>[1-9][0-9]*)"
-    r"(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)$"
+    r"^(?P<env>[a-z0-9][a-z0-9-]*)/(?P<expert>[a-z][a-z0-9]*)(?:-H(?P<plan_horizon>[1-9][0-9]*))?"
+    r"-T(?P<horizon>[1-9][0-9]*)(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)$"
 )
 
 _ISO8601 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)$")
@@ -170,8 +202,14 @@ _ISO8601 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00
 CHUNK_BYTES = 64 * 1024
 
 
-def field_shape(field: str, n_samples: int, horizon: int, n_state: int, n_ctrl: int) -> tuple:
-    """The required shape of ``field`` for N samples, horizon T, n states and m controls."""
+def field_shape(field: str, n_samples: int, horizon: int, n_state: int, n_ctrl: int,
+                plan_horizon: int | None = None) -> tuple:
+    """The required shape of ``field`` for N samples, horizon T, n states and m controls (and
+    ``plan_horizon`` H for ``u_plan``; ``ValueError`` without it)."""
+    if field == "u_plan":
+        if plan_horizon is None:
+            raise ValueError("field 'u_plan': the file has no plan_horizon (H) attribute")
+        return (n_samples, plan_horizon, n_ctrl)
     shapes = {
         "x_init": (n_samples, n_state),
         "u_lower": (n_samples, n_ctrl),
@@ -182,11 +220,13 @@ def field_shape(field: str, n_samples: int, horizon: int, n_state: int, n_ctrl: 
         "cost": (n_samples,),
         "converged": (n_samples,),
         "iterations": (n_samples,),
+        "episode": (n_samples,),
+        "t": (n_samples,),
     }
     try:
         return shapes[field]
     except KeyError:
-        raise ValueError(f"unknown field {field!r}; fields are {', '.join(FIELDS)}") from None
+        raise ValueError(f"unknown field {field!r}; fields are {', '.join(ALL_FIELDS)}") from None
 
 
 def field_dtype(field: str) -> np.dtype:
@@ -195,9 +235,9 @@ def field_dtype(field: str) -> np.dtype:
         return np.dtype(np.float64)
     if field == "converged":
         return np.dtype(np.bool_)
-    if field == "iterations":
+    if field in INT_FIELDS:
         return np.dtype(np.int64)
-    raise ValueError(f"unknown field {field!r}; fields are {', '.join(FIELDS)}")
+    raise ValueError(f"unknown field {field!r}; fields are {', '.join(ALL_FIELDS)}")
 
 
 def chunk_shape(shape: tuple, itemsize: int) -> tuple:
@@ -225,20 +265,34 @@ class DatasetName(NamedTuple):
     horizon: int  #: T
     seed: int  #: the protocol seed
     version: int  #: the dataset version (the ``-v<k>`` suffix)
+    plan_horizon: int | None = None  #: H, the labelling plans' length (the ``-H<H>`` part)
+
+
+def _check_plan_horizon(dataset_id: str, plan_horizon: int | None, horizon: int) -> None:
+    if plan_horizon is not None and plan_horizon < MIN_PLAN_HORIZON_RATIO * horizon:
+        raise ValueError(
+            f"dataset_id {dataset_id!r}: the plan horizon H={plan_horizon} must be at least "
+            f"{MIN_PLAN_HORIZON_RATIO}T = {MIN_PLAN_HORIZON_RATIO * horizon} (T={horizon})"
+        )
 
 
 def format_dataset_id(env: str, horizon: int, seed: int = 0, *, expert: str = "boxddp",
-                      version: int = 0) -> str:
+                      version: int = 0, plan_horizon: int | None = None) -> str:
     """The id of an expert dataset: ``("pendulum", 10)`` -> ``"pendulum/boxddp-T10-v0"``,
-    ``("pendulum", 10, seed=3)`` -> ``"pendulum/boxddp-T10-seed3-v0"``."""
+    ``("pendulum", 10, seed=3)`` -> ``"pendulum/boxddp-T10-seed3-v0"``, ``("pendulum", 10,
+    expert="mpc", plan_horizon=40)`` -> ``"pendulum/mpc-H40-T10-v0"`` (H >= 2T)."""
     horizon = check_int("horizon", horizon, minimum=1)
     seed = check_int("seed", seed, minimum=0)
     version = check_int("version", version, minimum=0)
     seed_part = f"-seed{seed}" if seed else ""
-    dataset_id = f"{env}/{expert}-T{horizon}{seed_part}-v{version}"
+    plan_part = ""
+    if plan_horizon is not None:
+        plan_part = f"-H{check_int('plan_horizon', plan_horizon, minimum=1)}"
+    dataset_id = f"{env}/{expert}{plan_part}-T{horizon}{seed_part}-v{version}"
     if not EXPERT_ID_PATTERN.match(dataset_id):
         raise ValueError(f"env {env!r} / expert {expert!r}: not valid in a dataset id "
                          "(lowercase letters, digits and '-'; the expert name without '-')")
+    _check_plan_horizon(dataset_id, plan_horizon, horizon)
     return dataset_id
 
 
@@ -246,17 +300,21 @@ def parse_dataset_id(dataset_id: Any) -> DatasetName:
     """Split an expert-dataset id into its parts (inverse of :func:`format_dataset_id`).
 
     ``ValueError`` naming ``dataset_id`` for anything else (including ``-seed0``: seed 0 has no
-    seed part).
+    seed part, and a plan horizon ``-H<H>`` below ``2T``).
     """
     m = EXPERT_ID_PATTERN.match(dataset_id) if isinstance(dataset_id, str) else None
     if m is None:
         raise ValueError(
             f"dataset_id {dataset_id!r} is not an expert dataset id "
             "('<env>/<expert>-T<horizon>-v<version>' or "
-            "'<env>/<expert>-T<horizon>-seed<seed>-v<version>', e.g. 'pendulum/boxddp-T10-v0')"
+            "'<env>/<expert>-T<horizon>-seed<seed>-v<version>', optionally with a plan horizon "
+            "'<env>/<expert>-H<H>-T<horizon>...', e.g. 'pendulum/boxddp-T10-v0', "
+            "'pendulum/mpc-H40-T10-v0')"
         )
+    plan_horizon = int(m["plan_horizon"]) if m["plan_horizon"] else None
+    _check_plan_horizon(dataset_id, plan_horizon, int(m["horizon"]))
     return DatasetName(m["env"], m["expert"], int(m["horizon"]), int(m["seed"] or 0),
-                       int(m["version"]))
+                       int(m["version"]), plan_horizon)
 
 
 def dataset_file_name(dataset_id: str) -> str:
@@ -359,9 +417,11 @@ def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
             f"got {created!r}"
         )
     out["created"] = created
+    if meta.get("plan_horizon") is not None:
+        out["plan_horizon"] = _int_attr(meta, "plan_horizon", out["horizon"])
     _check_id_matches(out)
     for key, value in meta.items():
-        if key in out:
+        if key in out or (key == "plan_horizon" and value is None):
             continue
         if isinstance(value, bytes):
             value = value.decode("utf-8")
@@ -378,7 +438,8 @@ def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _check_id_matches(meta: Mapping[str, Any]) -> None:
-    """An id of the expert grammar names its horizon and seed: the attributes must agree."""
+    """An id of the expert grammar names its horizon and seed (and plan horizon): the
+    attributes must agree."""
     try:
         name = parse_dataset_id(meta["dataset_id"])
     except ValueError:
@@ -387,6 +448,9 @@ def _check_id_matches(meta: Mapping[str, Any]) -> None:
         if meta[key] != getattr(name, key):
             raise ValueError(f"{key}: {meta[key]} does not match dataset_id "
                              f"{meta['dataset_id']!r} ({key} {getattr(name, key)})")
+    if name.plan_horizon is not None and meta.get("plan_horizon") != name.plan_horizon:
+        raise ValueError(f"plan_horizon: {meta.get('plan_horizon')} does not match dataset_id "
+                         f"{meta['dataset_id']!r} (H {name.plan_horizon})")
 
 
 def _as_array(value: Any, where: str) -> np.ndarray:
@@ -408,31 +472,45 @@ def validate_split(
     horizon: int,
     n_state: int,
     n_ctrl: int,
+    plan_horizon: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Check one split's arrays against the schema and return them with their stored dtypes.
 
     Float fields may come in any real floating or integer dtype (they are converted to float64);
-    ``converged`` must be boolean and ``iterations`` integer. Raises ``ValueError`` naming the split
-    and field for a missing or unknown field, a wrong shape or dtype, a non-finite value, ``u_lower
-    >= u_upper``, a control outside its bounds, or ``x[:, 0] != x_init``.
+    ``converged`` must be boolean, ``iterations``, ``episode`` and ``t`` non-negative integers.
+    ``plan_horizon`` is H, the length of ``u_plan [N, H, m]`` (required when the split has it).
+    Raises ``ValueError`` naming the split and field for a missing or unknown field, a wrong shape
+    or dtype, a non-finite value, ``u_lower >= u_upper``, a control outside its bounds,
+    ``x[:, 0] != x_init``, some but not all of ``u_plan``/``episode``/``t``, or
+    ``u != u_plan[:, :T]``.
     """
     if name not in SPLITS:
         raise ValueError(f"split {name!r}: unknown split; splits are {', '.join(SPLITS)}")
     if not isinstance(fields, Mapping):
         raise ValueError(f"split {name!r}: expected a dict of arrays, got {type(fields).__name__}")
-    unknown = sorted(set(fields) - set(FIELDS))
+    unknown = sorted(set(fields) - set(ALL_FIELDS))
     if unknown:
         raise ValueError(
             f"split {name!r}: unknown field(s) {', '.join(map(repr, unknown))}; "
-            f"fields are {', '.join(FIELDS)}"
+            f"fields are {', '.join(ALL_FIELDS)}"
         )
     missing = [f for f in REQUIRED_FIELDS if f not in fields]
     if missing:
         raise ValueError(f"split {name!r}: missing field(s) {', '.join(missing)}")
+    plan = [f for f in PLAN_FIELDS if f in fields]
+    if plan and len(plan) != len(PLAN_FIELDS):
+        absent = [f for f in PLAN_FIELDS if f not in fields]
+        raise ValueError(f"split {name!r}: field(s) {', '.join(absent)} missing beside "
+                         f"{', '.join(plan)} ({', '.join(PLAN_FIELDS)} come together)")
+    if plan and plan_horizon is None:
+        raise ValueError(f"split {name!r}, field 'u_plan': no plan_horizon (H) given for it")
+    if plan and plan_horizon < horizon:
+        raise ValueError(f"split {name!r}, field 'u_plan': plan_horizon {plan_horizon} is "
+                         f"shorter than the horizon T={horizon}")
 
     arrays: dict[str, np.ndarray] = {}
     n_samples: int | None = None
-    for field in FIELDS:
+    for field in ALL_FIELDS:
         if field not in fields:
             continue
         where = f"split {name!r}, field {field!r}"
@@ -443,11 +521,12 @@ def validate_split(
             n_samples = arr.shape[0]
             if n_samples < 1:
                 raise ValueError(f"{where}: a split needs at least one sample, got 0")
-        want = field_shape(field, n_samples, horizon, n_state, n_ctrl)
+        want = field_shape(field, n_samples, horizon, n_state, n_ctrl, plan_horizon)
         if arr.shape != want:
+            plan_part = f", H={plan_horizon}" if field == "u_plan" else ""
             raise ValueError(
                 f"{where}: expected shape {list(want)} (N={n_samples}, T={horizon}, n={n_state}, "
-                f"m={n_ctrl}), got {list(arr.shape)}"
+                f"m={n_ctrl}{plan_part}), got {list(arr.shape)}"
             )
         dtype = field_dtype(field)
         kind = arr.dtype.kind
@@ -466,7 +545,8 @@ def validate_split(
             if kind not in "iu":
                 raise ValueError(f"{where}: expected an integer array, got dtype {arr.dtype}")
             if arr.size and (arr.min() < 0 or (kind == "u" and arr.max() > np.iinfo(np.int64).max)):
-                raise ValueError(f"{where}: expected non-negative iteration counts")
+                what = "iteration counts" if field == "iterations" else "integers"
+                raise ValueError(f"{where}: expected non-negative {what}")
             arr = np.ascontiguousarray(arr, dtype=np.int64)
         arrays[field] = arr
 
@@ -483,6 +563,19 @@ def validate_split(
             f"[u_lower, u_upper] (first: sample {i}, step {t}, component {j}: "
             f"{u[i, t, j]!r} not in [{lo[i, j]!r}, {hi[i, j]!r}])"
         )
+    if "u_plan" in arrays:
+        up = arrays["u_plan"]
+        outside = (up < lo[:, None, :] - tol_lo) | (up > hi[:, None, :] + tol_hi)
+        if outside.any():
+            i, t, j = (int(v) for v in np.argwhere(outside)[0])
+            raise ValueError(
+                f"split {name!r}, field 'u_plan': {int(outside.sum())} control(s) outside "
+                f"[u_lower, u_upper] (first: sample {i}, step {t}, component {j})"
+            )
+        if not np.array_equal(u, up[:, :horizon]):
+            i = int(np.argwhere((u != up[:, :horizon]).any(axis=(1, 2)))[0, 0])
+            raise ValueError(f"split {name!r}, field 'u': u must equal u_plan[:, :T] (T={horizon}; "
+                             f"first difference at sample {i})")
     x0, xi = arrays["x"][:, 0], arrays["x_init"]
     if not (np.abs(x0 - xi) <= BOUND_TOLERANCE * (1.0 + np.abs(xi))).all():
         raise ValueError(f"split {name!r}, field 'x': x[:, 0] must equal x_init")
@@ -495,8 +588,10 @@ def validate_splits(
     horizon: int,
     n_state: int,
     n_ctrl: int,
+    plan_horizon: int | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Validate every split (see :func:`validate_split`); ``goal`` must be in all splits or none."""
+    """Validate every split (see :func:`validate_split`); ``goal`` and the plan fields
+    (``u_plan``, ``episode``, ``t``) must each be in all splits or none."""
     if not isinstance(splits, Mapping) or not splits:
         raise ValueError(f"splits: expected a non-empty dict of splits ({', '.join(SPLITS)})")
     unknown = sorted(set(splits) - set(SPLITS))
@@ -506,15 +601,17 @@ def validate_splits(
             f"splits are {', '.join(SPLITS)}"
         )
     out = {
-        name: validate_split(name, splits[name], horizon=horizon, n_state=n_state, n_ctrl=n_ctrl)
+        name: validate_split(name, splits[name], horizon=horizon, n_state=n_state, n_ctrl=n_ctrl,
+                             plan_horizon=plan_horizon)
         for name in SPLITS
         if name in splits
     }
-    with_goal = {name for name, arrays in out.items() if "goal" in arrays}
-    if with_goal and with_goal != set(out):
-        without = sorted(set(out) - with_goal)
-        raise ValueError(
-            f"split {without[0]!r}, field 'goal': missing, but other splits have a goal "
-            "(goal must be present in every split or in none)"
-        )
+    for field, what in (("goal", "a goal"), ("u_plan", "plans (u_plan, episode, t)")):
+        having = {name for name, arrays in out.items() if field in arrays}
+        if having and having != set(out):
+            without = sorted(set(out) - having)
+            raise ValueError(
+                f"split {without[0]!r}, field {field!r}: missing, but other splits have {what} "
+                f"({field} must be present in every split or in none)"
+            )
     return out

@@ -9,11 +9,13 @@ file's own dataset id -- which names its horizon and seed, so a seed-3 file is r
 seed 3 -- into a temporary directory and compares the result with the file within these documented
 tolerances:
 
-* metadata: ``dataset_id``, ``env_id``, ``horizon``, ``n_state``, ``n_ctrl``, ``seed``, ``expert``
-  and the split names and sample counts must be equal;
+* metadata: ``dataset_id``, ``env_id``, ``horizon``, ``plan_horizon``, ``n_state``, ``n_ctrl``,
+  ``seed``, ``expert`` and the split names and sample counts must be equal;
 * inputs ``x_init``, ``u_lower``, ``u_upper``, ``goal``: ``|a - b| <= INPUT_ATOL`` (1e-12; they come
-  from the seeded sampler and should be bit-identical);
-* plans ``x`` and ``u``: ``|a - b| <= PLAN_ATOL`` (1e-6);
+  from the seeded sampler and should be bit-identical; for the receding-horizon ``mpc`` family
+  ``x_init`` are visited closed-loop states, compared the same way);
+* ``episode`` and ``t`` (where a sample was visited): equal;
+* plans ``x``, ``u`` and ``u_plan``: ``|a - b| <= PLAN_ATOL`` (1e-6);
 * ``cost``: ``|a - b| <= COST_ATOL + COST_RTOL * |b|`` (1e-6 each);
 * ``converged``: equal; ``iterations`` may differ (counted, not a failure: the solver's path to the
   same optimum can change with the floating-point library).
@@ -52,7 +54,9 @@ PLAN_ATOL = 1e-6
 COST_ATOL = 1e-6
 COST_RTOL = 1e-6
 
-_META_KEYS = ("dataset_id", "env_id", "horizon", "n_state", "n_ctrl", "seed", "expert")
+_META_KEYS = ("dataset_id", "env_id", "horizon", "plan_horizon", "n_state", "n_ctrl", "seed",
+              "expert")
+_EXACT_FIELDS = ("converged", "episode", "t")
 
 
 @dataclass
@@ -144,7 +148,7 @@ def compare_datasets(actual: Dataset, expected: Dataset) -> Comparison:
             if fld == "iterations":
                 out.iterations_differ += int((a != b).sum())
                 continue
-            if fld == "converged":
+            if fld in _EXACT_FIELDS:
                 n = int((a != b).sum())
                 if n:
                     out.problems.append(f"{name}: {n} sample(s) differ")
@@ -152,7 +156,7 @@ def compare_datasets(actual: Dataset, expected: Dataset) -> Comparison:
             diff = np.abs(a - b)
             worst = float(diff.max()) if diff.size else 0.0
             out.max_abs_diff[name] = worst
-            if fld in ("x", "u"):
+            if fld in ("x", "u", "u_plan"):
                 bad = diff > PLAN_ATOL
                 tol = f"atol {PLAN_ATOL:g}"
             elif fld == "cost":

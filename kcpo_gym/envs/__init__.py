@@ -1,9 +1,10 @@
 """The constrained-control environments, their systems, native vector envs and the rollout helper.
 
 ``import kcpo_gym`` registers the Gymnasium ids ``KCPO/Pendulum-v0``, ``KCPO/CartpoleSwingUp-v0``,
-``KCPO/Reacher-v0`` and ``KCPO/DifferentialDrive-v0``, and the engine variants
-``KCPO/ReacherMujoco-v0`` and ``KCPO/CartpoleSwingUpPymunk-v0``. :func:`twins` gives an env's
-declared engine twins (``ControlSystem.twin_of``).
+``KCPO/Reacher-v0``, ``KCPO/DifferentialDrive-v0`` and ``KCPO/DifferentialDrive-v1`` (v0's system
+with a wheel-speed box that binds), and the engine variants ``KCPO/ReacherMujoco-v0`` and
+``KCPO/CartpoleSwingUpPymunk-v0``. :func:`twins` gives an env's declared engine twins
+(``ControlSystem.twin_of``).
 
 A fifth env plugs in by writing a module that defines its ``SYSTEM`` (a
 :class:`~kcpo_gym.envs.system.ControlSystem` with its dynamics, cost, sampler, bounds, feedback
@@ -34,6 +35,8 @@ ENV_MODULES: dict[str, tuple[str, str, str | None]] = {
     "KCPO/Reacher-v0": ("kcpo_gym.envs.reacher", "ReacherEnv", "ReacherVectorEnv"),
     "KCPO/DifferentialDrive-v0": ("kcpo_gym.envs.differential_drive", "DifferentialDriveEnv",
                                   "DifferentialDriveVectorEnv"),
+    "KCPO/DifferentialDrive-v1": ("kcpo_gym.envs.differential_drive", "DifferentialDriveV1Env",
+                                  "DifferentialDriveV1VectorEnv"),
     "KCPO/ReacherMujoco-v0": ("kcpo_gym.envs.reacher_mujoco", "ReacherMujocoEnv",
                               "ReacherMujocoVectorEnv"),
     "KCPO/CartpoleSwingUpPymunk-v0": ("kcpo_gym.envs.cartpole_swingup_pymunk",
@@ -56,9 +59,9 @@ def canonical_env_id(env_id: str) -> str:
     if key in ENV_MODULES:
         return key
     for eid in ENV_MODULES:
-        if _load(eid).SYSTEM.short_name == key:
+        if _system_of(eid).short_name == key:
             return eid
-    names = ", ".join(f"{e} ({_load(e).SYSTEM.short_name})" for e in ENV_MODULES)
+    names = ", ".join(f"{e} ({_system_of(e).short_name})" for e in ENV_MODULES)
     raise ValueError(f"unknown env_id {env_id!r}; known: {names}")
 
 
@@ -66,9 +69,15 @@ def _load(env_id: str):
     return importlib.import_module(ENV_MODULES[env_id][0])
 
 
+def _system_of(env_id: str) -> ControlSystem:
+    """The system of a registered id: its env class's ``system`` (one module may hold several
+    versions of an env, e.g. DifferentialDrive-v0 and -v1)."""
+    return getattr(_load(env_id), ENV_MODULES[env_id][1]).system
+
+
 def system(env_id: str) -> ControlSystem:
     """The :class:`ControlSystem` of an env id (``"KCPO/Pendulum-v0"``) or short name."""
-    return _load(canonical_env_id(env_id)).SYSTEM
+    return _system_of(canonical_env_id(env_id))
 
 
 def twins(env_id: str) -> tuple[str, ...]:
@@ -108,7 +117,7 @@ def register_envs() -> None:
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=f"{module}:{cls}",
                          vector_entry_point=f"{module}:{vector_cls}" if vector_cls else None,
-                         max_episode_steps=importlib.import_module(module).SYSTEM.max_episode_steps)
+                         max_episode_steps=_system_of(env_id).max_episode_steps)
 
 
 __all__ = ["ENV_MODULES", "BoxConstrainedEnv", "BoxConstrainedVectorEnv", "ControlSystem",

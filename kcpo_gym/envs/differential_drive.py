@@ -1,7 +1,10 @@
-"""Differential-drive robot driving to a goal pose, ``KCPO/DifferentialDrive-v0``."""
+"""Differential-drive robot driving to a goal pose: ``KCPO/DifferentialDrive-v0`` (the paper's
+±100 rad/s wheel-speed box) and ``KCPO/DifferentialDrive-v1`` (the same system with a box that
+binds; see :class:`DifferentialDriveV1Env`)."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -125,3 +128,59 @@ class DifferentialDriveVectorEnv(BoxConstrainedVectorEnv):
     vectorization_mode="vector_entry_point")``; see :mod:`kcpo_gym.envs.vector`."""
 
     system = SYSTEM
+
+
+#: ``KCPO/DifferentialDrive-v1``: v0's system (its step function, cost, goal, sampler and feedback
+#: law, the same objects) with a wheel-speed box that binds and the expert settings that suit it.
+SYSTEM_V1 = dataclasses.replace(
+    SYSTEM, env_id="KCPO/DifferentialDrive-v1", short_name="differential-drive-v1",
+    bounds_in_dist_values=(-3.0, 3.0), bounds_ood_values=(-1.5, 1.5),
+    # v0's 1e-6 was set for ρ = 1e-4 on a ±100 box (the certificate scales by 1 + |bound|). On
+    # the ±3 box a T=10 plan at 1e-5 lies within 1.4e-3 of a 1e-10 re-solve (cost gap 9e-10;
+    # at 1e-4: 1.7e-2 and 2e-7), as close as the other envs' labels.
+    expert_tol=1e-5,
+)
+
+
+class DifferentialDriveV1Env(DifferentialDriveEnv):
+    """``KCPO/DifferentialDrive-v1``: :class:`DifferentialDriveEnv` with a wheel-speed box that
+    binds.
+
+    ## Description
+    Every equation, the cost, the goal, the initial-state sampler and the feedback controller are
+    v0's (one definition: the same step function and system fields). Only the boxes and the
+    expert tolerance change. With v0's ±100 rad/s (v ≤ 50 m/s, 12.5 m a step) the expert reaches
+    the goal in two steps and the box barely matters; at ±3 rad/s (v ≤ 1.5 m/s, 0.375 m a step)
+    the robot needs tens of steps and drives at its limits.
+
+    ## Action Space
+    ``Box(lo, hi, (2,), float32)``: wheel speeds (ω_l, ω_r); default box (−3, 3).
+
+    ## Bounds
+    In-distribution (−3, 3), out-of-distribution (−1.5, 1.5), per wheel.
+
+    ## Expert
+    Box-DDP tolerance 1e-5 (v0: 1e-6, set for a ±100 box); the MPC reference's horizon stays
+    v0's H = 20 (``differential-drive-v1/mpc-H20-T10-v0`` is labelled by it).
+
+    ## Version History
+    * v0: the paper's system and boxes, in-dist (−100, 100), OOD (−80, 80) rad/s.
+    * v1: the same system with in-dist (−3, 3) and OOD (−1.5, 1.5) rad/s, where the box binds.
+      Measured with the H = 20 Box-DDP MPC in closed loop on 100 episodes from the sampler's
+      starts (the train starts of ``differential-drive-v1/mpc-H20-T10-v0``), in-dist / OOD:
+      success 100% / 100%, a median of 25 / 50 steps to reach the goal, and 72% / 67% of the
+      controls at a bound over each episode's first 20 steps (``benchmarks/datasets.py
+      --mpc``; the criteria: a median of >= 20 steps and >= 40% at a bound).
+
+    See :class:`DifferentialDriveEnv` for the dynamics, observation, reward, start and end.
+    """
+
+    system = SYSTEM_V1
+
+
+class DifferentialDriveV1VectorEnv(BoxConstrainedVectorEnv):
+    """B DifferentialDrive-v1 systems in one numpy call: ``gym.make_vec(
+    "KCPO/DifferentialDrive-v1", num_envs=B, vectorization_mode="vector_entry_point")``; see
+    :mod:`kcpo_gym.envs.vector`."""
+
+    system = SYSTEM_V1

@@ -73,11 +73,16 @@ class ExpertPolicy(BasePolicy):
 
     @classmethod
     def from_dataset_metadata(cls, metadata: dict[str, Any]) -> ExpertPolicy:
-        """The closed-loop expert of a Box-DDP dataset: its env, horizon, tolerance and iteration
-        cap (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`). The ``BoxDDPExpert`` entry
-        point of the ``kcpo_gym.dataset_policies`` group (the Minari export uses it)."""
-        params = metadata["expert"]["parameters"]
-        return cls(metadata["env_id"], horizon=int(metadata["horizon"]), tol=params.get("tol"),
+        """The closed-loop expert of a dataset: its env, horizon, tolerance and iteration cap
+        (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`). For a Box-DDP dataset the
+        horizon is the dataset's T; for a receding-horizon dataset (expert ``"mpc"``, ids
+        ``<env>/mpc-H<H>-T<T>-v0``) it is the MPC's H (``parameters["horizon"]``), so this is
+        the H-step MPC that labelled it. The ``BoxDDPExpert`` entry point of the
+        ``kcpo_gym.dataset_policies`` group (the Minari export uses it)."""
+        expert = metadata["expert"]
+        params = expert["parameters"]
+        horizon = params["horizon"] if expert.get("name") == "mpc" else metadata["horizon"]
+        return cls(metadata["env_id"], horizon=int(horizon), tol=params.get("tol"),
                    max_iter=params.get("max_iter"))
 
     def reset(self) -> None:

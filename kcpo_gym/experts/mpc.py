@@ -1,0 +1,366 @@
+"""Receding-horizon (MPC) expert datasets: ``<env>/mpc-H<H>-T<T>[-seed<k>]-v0``.
+
+The default protocol (:mod:`kcpo_gym.experts.generation`) labels each initial state with the
+T-step plan of a T-step problem, a myopic planner. This family labels the states that a
+long-horizon controller visits with what that controller does: the H-step Box-DDP MPC
+(:class:`kcpo_gym.policies.ExpertPolicy` with ``horizon=H``; rebuilt from a file by
+``ExpertPolicy.from_dataset_metadata``). The id is the whole request: env, H, T and seed come from
+it (``H >= 2T``, checked by the id grammar of :mod:`kcpo_gym.data.schema`); every other number is
+a module constant recorded in the file's ``expert`` parameters.
+
+Protocol
+--------
+* **Episodes** (:data:`EPISODES`): train 100, val 20, test 20 under the env's in-dist box, val_ood
+  20, test_ood 20 under its OOD box; each split runs its own episodes.
+* **Starts**: split ``k`` (its index in :data:`kcpo_gym.data.schema.SPLITS`: train 0, val 1, test
+  2, val_ood 3, test_ood 4) draws its episodes' initial states (Reacher: and goals) from the env's
+  sampler with ``numpy.random.default_rng([seed, k, 0])``.
+* **Controller**: at every step the H-step Box-DDP expert (:class:`BoxDDPExpert`, tolerance and
+  iteration cap :func:`mpc_settings`) plans from the true float64 state, warm-started from the
+  previous plan shifted by one step (its last control repeated; step 0 starts from zeros). A
+  plan that is not certified is solved again from zeros with :data:`RETRY_MAX_ITER` iterations,
+  then, while still uncertified, continued from its best plan so far (up to
+  :data:`RETRY_CONTINUATIONS` times, each :data:`RETRY_MAX_ITER` iterations); the certified
+  (else the cheapest) plan is kept and ``iterations`` counts every attempt. The tolerance is
+  tight enough that no bounded descent from a label lowers its H-step cost by more than
+  1e-4·max(1, |J|) (``tests/test_mpc_datasets.py`` checks with L-BFGS-B inside the box).
+* **DART noise** on the executed control only: ``u_t = clip(u_plan[0] + σ ⊙ z_t, lo, hi)`` with
+  ``σ = NOISE · (hi − lo)`` (10% of the box width) and ``z_t = default_rng([seed, k, 1,
+  t]).standard_normal((B_k, m))`` for split ``k``'s ``B_k`` episodes at step ``t``; the next state
+  is ``system.dynamics(x_t, u_t)``. The label is always the clean plan.
+* **Kept steps**: ``t = 0, KEEP, 2·KEEP, … < steps`` (:data:`KEEP` = 10, ``steps`` the env's
+  episode length, 100): ten samples per episode, the start always among them. The episodes are
+  run up to their last kept step.
+* **Batch**: all episodes of all splits are stepped together as one batch (the solver's elements
+  are independent: each has its own box, scales and stopping test).
+
+Labels (the schema of :mod:`kcpo_gym.data.schema` with the plan fields): ``x_init`` the visited
+state, ``u_plan [N, H, m]`` the certified H-step plan, ``u = u_plan[:, :T]``, ``x [N, T+1, n]``
+the states its first T controls predict, ``cost`` the H-step plan's cost (Σ_{t<H} c(x_t, u_t) +
+the state part of c at x_H), ``converged``/``iterations`` of that H-step solve, ``episode`` the
+episode's number in its split and ``t`` its step. The root attributes add ``plan_horizon`` = H,
+``unconverged_plans`` and ``retried_plans`` (counted over every planned step, kept or not).
+
+Generation is deterministic for its id (``kcpo-gym datasets verify`` regenerates and compares)
+and resumable: the run checkpoints its batch state atomically under ``<path>.parts/<key>/``
+after every kept step (under :func:`kcpo_gym.core.files.file_lock`, as the default protocol), and
+a killed run started again continues from there bit for bit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import warnings
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from kcpo_gym.core.files import atomic_path, file_lock
+from kcpo_gym.data.schema import OOD_SPLITS, SPLITS, format_dataset_id, parse_dataset_id
+from kcpo_gym.envs import canonical_env_id, system
+from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
+
+__all__ = ["DATASET_VERSION", "EPISODES", "EXPERT_NAME", "KEEP", "MPC_HORIZONS", "NOISE",
+           "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "generate_mpc_dataset", "mpc_dataset_id",
+           "mpc_dataset_ids", "mpc_parameters", "mpc_settings", "noise_draw",
+           "resolve_mpc_dataset_id", "run_mpc_episodes", "split_starts"]
+
+EXPERT_NAME = "mpc"
+DATASET_VERSION = 0
+#: Episodes per split (each split its own).
+EPISODES: dict[str, int] = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
+#: Every KEEP-th step of an episode is kept (t = 0 always).
+KEEP = 10
+#: DART noise: σ as a fraction of the box width, per control.
+NOISE = 0.1
+#: Episode length (None: the env's ``max_episode_steps``).
+STEPS: int | None = None
+#: Iteration cap of the cold re-solve of a plan that the warm start left uncertified, and of
+#: each of the :data:`RETRY_CONTINUATIONS` warm-started continuations that follow it if needed.
+RETRY_MAX_ITER = 2000
+RETRY_CONTINUATIONS = 3
+#: The published H per env (short name), chosen so that the noiseless MPC succeeds in >= 95% of
+#: 100 in-dist episodes (measured success in the manifest entries and the env docstrings).
+MPC_HORIZONS: dict[str, int] = {"pendulum": 40, "cartpole-swingup": 40, "reacher": 60,
+                                "differential-drive-v1": 20}
+#: The MPC's certificate tolerance and iteration cap per env (short name); other envs get
+#: :data:`_DEFAULT_SETTINGS`. Tighter than the T=10 expert's: an H=40 plan at the T=10 defaults
+#: lies up to 8e-4·|J| above what a bounded descent reaches.
+_SETTINGS: dict[str, tuple[float, int]] = {}
+_DEFAULT_SETTINGS = (1e-5, 1000)
+
+
+def mpc_settings(env_id: str) -> tuple[float, int]:
+    """``(tol, max_iter)`` of the MPC that labels this family's datasets of ``env_id``."""
+    return _SETTINGS.get(system(env_id).short_name, _DEFAULT_SETTINGS)
+
+
+def mpc_dataset_id(env_id: str, plan_horizon: int, horizon: int = 10, seed: int = 0) -> str:
+    """``("KCPO/Pendulum-v0", 40)`` -> ``"pendulum/mpc-H40-T10-v0"``."""
+    return format_dataset_id(system(env_id).short_name, horizon, seed, expert=EXPERT_NAME,
+                             version=DATASET_VERSION, plan_horizon=plan_horizon)
+
+
+def mpc_dataset_ids(horizon: int = 10) -> list[str]:
+    """The published ids: each env of :data:`MPC_HORIZONS` at its H and ``horizon`` T."""
+    return [mpc_dataset_id(env, H, horizon) for env, H in MPC_HORIZONS.items()]
+
+
+def resolve_mpc_dataset_id(dataset_id: str) -> tuple[str, int, int, int]:
+    """``"pendulum/mpc-H40-T10-v0"`` -> ``("KCPO/Pendulum-v0", 40, 10, 0)`` (env id, H, T,
+    seed). ``ValueError`` naming the id for ids this generator does not write (an H below 2T
+    fails in the grammar)."""
+    name = parse_dataset_id(dataset_id)
+    if name.expert != EXPERT_NAME or name.version != DATASET_VERSION or name.plan_horizon is None:
+        raise ValueError(f"dataset_id {dataset_id!r}: this generator writes "
+                         f"'<env>/{EXPERT_NAME}-H<H>-T<T>[-seed<k>]-v{DATASET_VERSION}' ids "
+                         "(H >= 2T)")
+    try:
+        env_id = canonical_env_id(name.env)
+    except ValueError as exc:
+        raise ValueError(f"dataset_id {dataset_id!r}: {exc}") from None
+    return env_id, name.plan_horizon, name.horizon, name.seed
+
+
+def split_starts(env_id: str, seed: int, episodes: dict[str, int] | None = None
+                 ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+    """split -> (x0 [B_k, n], goal [B_k, n] or None): split ``k`` of :data:`SPLITS` draws its
+    episodes' starts with ``default_rng([seed, k, 0])``."""
+    env_system = system(env_id)
+    out = {}
+    for split, count in (EPISODES if episodes is None else episodes).items():
+        rng = np.random.default_rng([seed, SPLITS.index(split), 0])
+        drawn = env_system.sample_initial_states(count, rng)
+        out[split] = (drawn[0], drawn[1]) if env_system.goal_conditioned else (drawn, None)
+    return out
+
+
+def noise_draw(seed: int, split: str, t: int, count: int, n_ctrl: int) -> np.ndarray:
+    """The standard normals ``z_t [count, m]`` of split ``split`` at step ``t`` (the executed
+    control is ``clip(u_plan[0] + NOISE·(hi − lo)·z_t, lo, hi)``)."""
+    return np.random.default_rng([seed, SPLITS.index(split), 1, t]).standard_normal(
+        (count, n_ctrl))
+
+
+def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int) -> dict[str, Any]:
+    """The ``expert`` parameters recorded in a file of this family (JSON-serialisable)."""
+    tol, max_iter = mpc_settings(env_id)
+    expert = BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=max_iter)
+    steps = system(env_id).max_episode_steps if STEPS is None else STEPS
+    return {**expert.parameters, "horizon": plan_horizon, "label_horizon": horizon,
+            "seed": seed, "tol": tol, "max_iter": max_iter, "retry_max_iter": RETRY_MAX_ITER,
+            "episodes": dict(EPISODES), "steps": steps, "keep": KEEP,
+            "keep_rule": "steps t with t % keep == 0 (t = 0 always kept)",
+            "noise": NOISE,
+            "noise_model": "executed u = clip(u_plan[0] + noise*(hi - lo)*z, lo, hi), z ~ N(0, 1) "
+                           "from numpy default_rng([seed, split index, 1, t]); the label is the "
+                           "clean plan",
+            "starts": "env sampler, numpy default_rng([seed, split index, 0])",
+            "warm_start": "previous plan shifted by one step (last control repeated); a plan "
+                          "left uncertified is re-solved from zeros with retry_max_iter, then "
+                          "continued from its best plan up to retry_continuations times",
+            "retry_continuations": RETRY_CONTINUATIONS,
+            "boxes": "train, val, test: the in-dist box; val_ood, test_ood: the OOD box"}
+
+
+def _replan_cold(expert: BoxDDPExpert, retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, goal: np.ndarray | None, sol: dict[str, np.ndarray]
+                 ) -> int:
+    """Re-solve the uncertified rows of ``sol`` (in place): from zeros, then up to
+    :data:`RETRY_CONTINUATIONS` times warm-started from the row's best plan so far (a slowly
+    converging solve certifies when it goes on from where it stopped); returns the number of
+    rows retried."""
+    bad = np.flatnonzero(~sol["converged"])
+    if bad.size == 0:
+        return 0
+    for attempt in range(1 + RETRY_CONTINUATIONS):
+        rows_left = np.flatnonzero(~sol["converged"])
+        if rows_left.size == 0:
+            break
+        warm = None if attempt == 0 else sol["u"][rows_left]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            again = retry.plan(x[rows_left], lo[rows_left], hi[rows_left],
+                               None if goal is None else goal[rows_left], u_init=warm)
+        ok = again.converged.numpy() | (again.cost.numpy() < sol["cost"][rows_left])
+        rows = rows_left[ok]
+        spent = sol["iterations"][rows_left].copy()
+        for key, value in (("x", again.x), ("u", again.u), ("cost", again.cost),
+                           ("converged", again.converged), ("iterations", again.iterations)):
+            sol[key][rows] = value.detach().numpy()[ok]
+        sol["iterations"][rows_left] = spent + again.iterations.numpy()
+    return int(bad.size)
+
+
+def _plan(expert: BoxDDPExpert, x, lo, hi, goal, warm) -> dict[str, np.ndarray]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # counted and retried by the caller
+        sol = expert.plan(x, lo, hi, goal, u_init=warm)
+    return {"x": sol.x.detach().numpy().copy(), "u": sol.u.detach().numpy().copy(),
+            "cost": sol.cost.detach().numpy().copy(),
+            "converged": sol.converged.numpy().astype(bool).copy(),
+            "iterations": sol.iterations.numpy().astype(np.int64).copy()}
+
+
+def _load_checkpoint(path: Path, B: int, n: int, m: int, H: int) -> dict[str, Any] | None:
+    try:
+        with np.load(path) as z:
+            state = {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    want = {"x": (B, n), "warm": (B, H, m)}
+    if any(k not in state or state[k].shape != s for k, s in want.items()) or "t" not in state:
+        return None
+    return state
+
+
+def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0, *,
+                     episodes: dict[str, int] | None = None, steps: int | None = None,
+                     keep: int | None = None, noise: float | None = None,
+                     checkpoint: str | os.PathLike | None = None, progress: bool | None = True
+                     ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, int]]:
+    """Run the protocol's closed-loop episodes; returns ``({split: {field: array}}, counts)``.
+
+    ``episodes``, ``steps``, ``keep``, ``noise`` default to the module's protocol
+    (:data:`EPISODES`, the env's episode length, :data:`KEEP`, :data:`NOISE`). Split arrays
+    hold the schema's fields (``x_init [N, n]``, ``u_lower``/``u_upper [N, m]``, ``goal``,
+    ``x [N, T+1, n]``, ``u [N, T, m]``, ``u_plan [N, H, m]``, ``cost``, ``converged``,
+    ``iterations``, ``episode``, ``t [N]``), samples ordered by kept step, then episode.
+    ``counts``: ``unconverged_plans`` and ``retried_plans`` over every planned step.
+    ``checkpoint``: a file to resume from and save to after every kept step (None: none).
+    """
+    env_system = system(env_id)
+    n, m, H, T = env_system.n_state, env_system.n_ctrl, plan_horizon, horizon
+    if H < T:
+        raise ValueError(f"plan_horizon H={H} must be at least the horizon T={T}")
+    episodes = dict(EPISODES if episodes is None else episodes)
+    steps = (env_system.max_episode_steps if STEPS is None else STEPS) if steps is None else steps
+    keep = KEEP if keep is None else keep
+    noise = NOISE if noise is None else noise
+    tol, max_iter = mpc_settings(env_id)
+    expert = BoxDDPExpert(env_id, horizon=H, tol=tol, max_iter=max_iter)
+    retry = BoxDDPExpert(env_id, horizon=H, tol=tol, max_iter=RETRY_MAX_ITER)
+
+    starts = split_starts(env_id, seed, episodes)
+    names = list(starts)
+    sizes = [starts[s][0].shape[0] for s in names]
+    x = np.concatenate([starts[s][0] for s in names])
+    goal = None if not env_system.goal_conditioned else \
+        np.concatenate([starts[s][1] for s in names])
+    boxes = []
+    for s in names:
+        box = env_system.bounds_ood if s in OOD_SPLITS else env_system.bounds_in_dist
+        boxes.append(env_system.check_box(*box, shape=(starts[s][0].shape[0],)))
+    lo = np.concatenate([b[0] for b in boxes])
+    hi = np.concatenate([b[1] for b in boxes])
+    sigma = noise * (hi - lo)
+    B = x.shape[0]
+    kept_steps = list(range(0, steps, keep))
+    last = kept_steps[-1] if kept_steps else -1
+
+    records: dict[int, dict[str, np.ndarray]] = {}
+    warm: np.ndarray | None = None
+    counts = {"unconverged_plans": 0, "retried_plans": 0}
+    t0 = 0
+    ckpt = None if checkpoint is None else Path(checkpoint)
+    if ckpt is not None and ckpt.exists():
+        state = _load_checkpoint(ckpt, B, n, m, H)
+        if state is not None:
+            t0 = int(state["t"])
+            x, warm = state["x"], state["warm"]
+            counts = {k: int(state[k]) for k in counts}
+            for tk in kept_steps:
+                if tk < t0 and f"u_plan_{tk}" in state:
+                    records[tk] = {f: state[f"{f}_{tk}"] for f in
+                                   ("x_init", "x", "u_plan", "cost", "converged", "iterations")}
+            if set(records) != {tk for tk in kept_steps if tk < t0}:
+                t0, x, warm, records = 0, np.concatenate([starts[s][0] for s in names]), None, {}
+                counts = {"unconverged_plans": 0, "retried_plans": 0}
+
+    with tqdm(total=last + 1, initial=t0, desc=f"{env_system.short_name} mpc H={H}",
+              unit="step", disable=None if progress is None else not progress,
+              leave=False) as bar:
+        for t in range(t0, last + 1):
+            sol = _plan(expert, x, lo, hi, goal, warm)
+            counts["retried_plans"] += _replan_cold(expert, retry, x, lo, hi, goal, sol)
+            counts["unconverged_plans"] += int((~sol["converged"]).sum())
+            u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])  # remove float round-off
+            if t % keep == 0:
+                records[t] = {"x_init": x.copy(), "x": sol["x"][:, :T + 1], "u_plan": u_plan,
+                              "cost": sol["cost"], "converged": sol["converged"],
+                              "iterations": sol["iterations"]}
+            z = np.concatenate([noise_draw(seed, s, t, b, m) for s, b in zip(names, sizes)])
+            u_exec = np.clip(u_plan[:, 0] + sigma * z, lo, hi)
+            x = np.asarray(env_system.dynamics(x, u_exec), dtype=np.float64)
+            if not np.isfinite(x).all():
+                raise RuntimeError(f"{env_system.env_id}: an MPC episode diverged at step {t}")
+            warm = np.concatenate([u_plan[:, 1:], u_plan[:, -1:]], axis=1)
+            bar.update(1)
+            if ckpt is not None and t % keep == 0 and t < last:
+                arrays = {"t": np.int64(t + 1), "x": x, "warm": warm,
+                          **{k: np.int64(v) for k, v in counts.items()}}
+                for tk, rec in records.items():
+                    arrays.update({f"{f}_{tk}": a for f, a in rec.items()})
+                with atomic_path(ckpt, suffix=".npz") as tmp, open(tmp, "wb") as fh:
+                    np.savez(fh, **arrays)
+
+    out: dict[str, dict[str, np.ndarray]] = {}
+    offset = 0
+    for s, b in zip(names, sizes):
+        rows = slice(offset, offset + b)
+        offset += b
+        fields: dict[str, list[np.ndarray]] = {}
+        for tk in kept_steps:
+            rec = records[tk]
+            piece = {"x_init": rec["x_init"][rows], "u_lower": lo[rows], "u_upper": hi[rows],
+                     "x": rec["x"][rows], "u": rec["u_plan"][rows, :T],
+                     "cost": rec["cost"][rows], "converged": rec["converged"][rows],
+                     "iterations": rec["iterations"][rows], "u_plan": rec["u_plan"][rows],
+                     "episode": np.arange(b, dtype=np.int64),
+                     "t": np.full(b, tk, dtype=np.int64)}
+            if goal is not None:
+                piece["goal"] = goal[rows]
+            for f, a in piece.items():
+                fields.setdefault(f, []).append(a)
+        out[s] = {f: np.concatenate(parts) for f, parts in fields.items()}
+        out[s]["u"] = np.ascontiguousarray(out[s]["u_plan"][:, :T])
+    return out, counts
+
+
+def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
+                         progress: bool | None = True, created: str | None = None) -> Path:
+    """The registry's ``mpc`` generator: write ``dataset_id`` (``<env>/mpc-H<H>-T<T>[-seed<k>]
+    -v0``; env, H, T and seed from the id) at ``path``; returns ``path``.
+
+    Atomic, deterministic for the id, resumable and safe for concurrent calls on one path (see
+    the module docstring). ``created``: the time stamp to record (default now, or
+    ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal). ``ValueError`` for an id
+    of another family or an H below 2T.
+    """
+    from kcpo_gym.data import open_dataset, write_dataset
+
+    env_id, H, T, seed = resolve_mpc_dataset_id(dataset_id)
+    path = Path(path)
+    params = mpc_parameters(env_id, H, T, seed)
+    parts_dir = path.with_name(path.name + ".parts")
+    key = hashlib.sha256(json.dumps({"id": dataset_id, "expert": params}, sort_keys=True)
+                         .encode()).hexdigest()[:16]
+    with file_lock(parts_dir):
+        splits, counts = run_mpc_episodes(env_id, H, T, seed,
+                                          checkpoint=parts_dir / key / "state.npz",
+                                          progress=progress)
+        meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": system(env_id).env_id,
+                                "horizon": T, "plan_horizon": H, "seed": seed,
+                                "expert": {"name": EXPERT_NAME, "parameters": params}, **counts}
+        if created is not None:
+            meta["created"] = created
+        write_dataset(path, splits, meta)
+        open_dataset(path).load_all().close()  # verifies what was written
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    return path
