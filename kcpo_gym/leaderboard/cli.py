@@ -102,17 +102,21 @@ def _cmd_rescore(args: argparse.Namespace) -> int:
 
 
 def _cmd_references(args: argparse.Namespace) -> int:
-    from kcpo_gym.data.schema import format_dataset_id
-    from kcpo_gym.envs import canonical_env_id, system
+    from kcpo_gym.data.registry import family_dataset_id
+    from kcpo_gym.envs import canonical_env_id
     from kcpo_gym.leaderboard import default_envs
     from kcpo_gym.leaderboard.references import publish_references, references
     from kcpo_gym.leaderboard.tracks import TRACKS
 
-    envs = [canonical_env_id(e) for e in (args.envs or default_envs(args.horizon))]
+    data = args.data or "boxddp"
+    envs = [canonical_env_id(e) for e in (args.envs or default_envs(args.horizon, data))]
     targets: list[tuple[str, str | None]] = []
     twins = TRACKS["mismatch"].twins  # type: ignore[attr-defined]
     for env_id in envs:
-        dataset_id = format_dataset_id(system(env_id).short_name, args.horizon)
+        try:
+            dataset_id = family_dataset_id(env_id, args.horizon, data)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
         targets.append((dataset_id, None))
         if env_id in twins:
             targets.append((dataset_id, twins[env_id]))
@@ -212,6 +216,8 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                                    "(maintainers: DIR=datasets).")
     p.add_argument("--envs", nargs="+", default=None, metavar="ENV")
     p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--data", choices=DATA_FAMILIES, default=None,
+                   help="the data family's dataset of each env (default boxddp)")
     p.add_argument("--publish", metavar="DIR", default=None)
     p.add_argument("--force", action="store_true", help="recompute entries already published")
     p.add_argument("--no-progress", action="store_true")

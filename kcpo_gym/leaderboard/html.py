@@ -412,6 +412,24 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
             + "".join(f"<th>{_e(p)}</th>" for p in ref_pols)
             + f'</tr></thead><tbody>{"".join(lines)}</tbody></table>')
 
+    # -- the data's experts in the same closed loop -------------------------------------------
+    expert_html = ""
+    if board.get("experts"):
+        keys = ("closed_loop_score_test", "closed_loop_score_ood", "success_test", "success_ood",
+                "step_ms")
+        lines = [f'<tr><th class="text">{_e(x.get("env_id"))}</th>'
+                 f'<td class="text">{_e(x.get("expert"))} ({_e(x.get("dataset_id"))})</td>'
+                 + "".join(f"<td>{_e(_fmt(x.get(k)))}</td>" for k in keys) + "</tr>"
+                 for x in board["experts"]]
+        expert_html = (
+            "<h2>The data's expert in the same closed loop</h2>"
+            '<p class="note">The controller that made each env\'s data, scored like the '
+            "policies (100 where it is the best reference); ms per control step at batch 1, "
+            "one thread.</p>"
+            '<table><thead><tr><th class="text">env</th><th class="text">expert</th>'
+            + "".join(f"<th>{_e(k)}</th>" for k in keys)
+            + f'</tr></thead><tbody>{"".join(lines)}</tbody></table>')
+
     # -- figures -----------------------------------------------------------------------------
     def fig_html(names: list[str]) -> str:
         return '<div class="figs">' + "".join(
@@ -471,6 +489,7 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
         "reference controller. The paper columns are its published test MSEs. Click a header "
         "to sort (again to reverse), ▸ for a row's details.</p>",
         table,
+        expert_html,
         reference,
         figures_html,
         f"<script>{_JS}</script>",

@@ -6,6 +6,8 @@ Imitation track: ``mse_<split>`` and ``max_violation``, defined in
 Closed-loop track, in the Gymnasium env (its vector env, which steps exactly as B single envs,
 through the one runner :func:`kcpo_gym.envs.rollout.run_closed_loop`): from each initial state
 (and goal), with its box, ``max_episode_steps`` steps of ``policy.act``, replanning every step;
+the initial states are :func:`episode_starts` (for a receding-horizon ``mpc`` split, only its
+episodes' starts ``t == 0``, not the states the MPC visited later);
 ``closed_loop_cost`` = mean over episodes of ``Σ_t c(x_t, u_t)`` (the negated return;
 :func:`closed_loop`). A diverged episode (non-finite state) is masked and costs ``inf``, so the
 mean cost is ``inf`` too.
@@ -26,7 +28,8 @@ from kcpo_gym.data.imitation import (
     plan_split,
 )
 
-__all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "imitation_metrics",
+__all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "episode_starts",
+           "imitation_metrics",
            "imitation_mse", "max_violation", "plan_split", "step_time_ms"]
 
 
@@ -38,6 +41,18 @@ class ClosedLoopResult(NamedTuple):
     diverged: np.ndarray  #: [B] bool
     final_state: np.ndarray  #: [B, n] the observed state after the last step (NaN if diverged)
     goal: np.ndarray  #: [B, n] the episodes' goals
+
+
+def episode_starts(split: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray | None]:
+    """The closed-loop episodes' starts of a dataset split: ``(x0 [B, n], u_lower [B, m],
+    u_upper [B, m], goal [B, n] or None)``. Every sample of a Box-DDP split; of a
+    receding-horizon split (one with ``t``, the step in its MPC episode) only the episodes'
+    start states (``t == 0``): the others are states the MPC visited, partway to the goal."""
+    rows = slice(None) if "t" not in split else np.flatnonzero(np.asarray(split["t"]) == 0)
+    goal = np.asarray(split["goal"])[rows] if "goal" in split else None
+    return (np.asarray(split["x_init"])[rows], np.asarray(split["u_lower"])[rows],
+            np.asarray(split["u_upper"])[rows], goal)
 
 
 def closed_loop(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
@@ -70,16 +85,15 @@ def closed_loop_metrics(policy: Any, dataset: Mapping[str, Mapping[str, Any]],
                         env_id: str | None = None, steps: int | None = None,
                         ) -> dict[str, float | int]:
     """``closed_loop_cost_test`` / ``closed_loop_cost_ood`` (mean episode cost from the test
-    initial states with the ``test`` and the ``test_ood`` boxes; ``inf`` when an episode
-    diverged), ``closed_loop_diverged`` (the number of diverged episodes, both boxes) and
-    ``closed_loop_max_violation``, in ``env_id`` (default the policy's env)."""
+    episodes' starts (:func:`episode_starts`) with the ``test`` and the ``test_ood`` boxes;
+    ``inf`` when an episode diverged), ``closed_loop_diverged`` (the number of diverged
+    episodes, both boxes) and ``closed_loop_max_violation``, in ``env_id`` (default the
+    policy's env)."""
     env_id = policy.env_id if env_id is None else env_id
     out: dict[str, float | int] = {}
     diverged, worst = 0, 0.0
     for split, key in (("test", "closed_loop_cost_test"), ("test_ood", "closed_loop_cost_ood")):
-        s = dataset[split]
-        r = closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"],
-                        s["goal"] if "goal" in s else None, steps)
+        r = closed_loop(policy, env_id, *episode_starts(dataset[split]), steps)
         out[key] = float(np.mean(r.cost))
         diverged += int(r.diverged.sum())
         worst = max(worst, r.violation)

@@ -2,21 +2,24 @@
 
 For a dataset (its env, horizon T and test split) and each box — ``test`` (the in-dist box) and
 ``test_ood`` (the OOD box) — the reference controllers run the closed-loop protocol of
-:func:`kcpo_gym.leaderboard.metrics.closed_loop` (from each test initial state and goal, 100
-steps, replanning every step):
+:func:`kcpo_gym.leaderboard.metrics.closed_loop` (from each test episode's start and goal,
+:func:`~kcpo_gym.leaderboard.metrics.episode_starts`, 100 steps, replanning every step):
 
 * ``random``: uniform random actions in the box (:class:`~kcpo_gym.policies.RandomPolicy`,
   seed 0) — ``J_random``;
 * ``zero``: the zero action clipped into the box (:class:`~kcpo_gym.policies.ZeroPolicy`) —
   ``J_zero``;
 * ``expert``: the dataset's own expert in closed loop — ``J_expert``: for a Box-DDP dataset the
-  same-T Box-DDP expert, receding horizon; for a receding-horizon dataset (``mpc-H<H>``) the
-  H-step MPC that made the data (:meth:`~kcpo_gym.policies.ExpertPolicy.from_dataset_metadata`).
+  same-T Box-DDP expert, receding horizon (in a twin, planning on the twin's model); for a
+  receding-horizon dataset (``mpc-H<H>``) the H-step MPC that made the data
+  (:meth:`~kcpo_gym.policies.ExpertPolicy.from_dataset_metadata`; in a twin too it plans on the
+  data's model, as a policy trained on that data does, so the twin's score measures mismatch).
   Entries computed since ``step_ms`` exists also carry ``expert_step_ms``, its median time per
   control step at batch 1 (:func:`~kcpo_gym.leaderboard.metrics.step_time_ms`; a time of the
   machine that published it);
 * ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env; not
-  run where it is None, as on the physics engines);
+  run where it is None, as on the physics engines, nor for a receding-horizon dataset, whose
+  ``expert`` is that MPC; its ``mpc_horizon`` is then the data's H);
 * ``controller``: the env's feedback controller.
 
 ``J_0 = min(J_random, J_zero)`` is the 0 mark (random actions alone are no zero: on the
@@ -97,10 +100,9 @@ def _reference_policy(name: str, env_id: str, horizon: int, metadata: dict[str, 
     from kcpo_gym.policies import ExpertPolicy, FeedbackController, RandomPolicy, ZeroPolicy
 
     if name == "expert" and metadata is not None and metadata["expert"].get("name") == "mpc":
-        policy = ExpertPolicy.from_dataset_metadata(metadata)
-        if system(env_id).env_id != policy.env_id:  # the data's MPC, run in a twin
-            policy = ExpertPolicy(env_id, horizon=policy.horizon)
-        return policy
+        # the data's MPC as it is, also in a twin (where it plans on its own, analytic model,
+        # as a policy trained on its data does)
+        return ExpertPolicy.from_dataset_metadata(metadata)
     if name == "random":
         return RandomPolicy(env_id, seed=0)
     if name == "zero":
@@ -131,15 +133,21 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
 
     from kcpo_gym.data import load
     from kcpo_gym.envs import system
-    from kcpo_gym.leaderboard.metrics import closed_loop
+    from kcpo_gym.leaderboard.metrics import closed_loop, episode_starts, step_time_ms
 
     ds = load(dataset) if isinstance(dataset, str) else dataset
     env_id = ds.env_id if env_id is None else system(env_id).env_id
     horizon = ds.horizon
     out: dict[str, Any] = {"dataset_id": ds.dataset_id, "env_id": env_id, "horizon": horizon,
                            "mpc_horizon": system(env_id).mpc_horizon,
-                           "episodes": ds.counts["test"], "boxes": {}}
-    names = [n for n in REFERENCE_POLICIES if n != "mpc" or system(env_id).mpc_horizon]
+                           "episodes": int(episode_starts(ds["test"])[0].shape[0]),
+                           "boxes": {}}
+    # a receding-horizon dataset's expert is itself the long-horizon MPC: no second one
+    receding = ds.metadata["expert"].get("name") == "mpc"
+    if receding:
+        out["mpc_horizon"] = int(ds.metadata["expert"]["parameters"]["horizon"])
+    names = [n for n in REFERENCE_POLICIES
+             if n != "mpc" or (system(env_id).mpc_horizon and not receding)]
     run_names = names if policies is None else [n for n in names if n in policies]
     jobs = [(box, name) for box in BOXES for name in run_names]
     for box in BOXES:
@@ -152,17 +160,13 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
         warnings.simplefilter("ignore", RuntimeWarning)
         for box, name in tqdm(jobs, desc=f"references {ds.dataset_id}", disable=not progress,
                               leave=False):
-            s = ds[box]
-            goal = s["goal"] if "goal" in s else None
+            x0, lo, hi, goal = episode_starts(ds[box])
             policy = _reference_policy(name, env_id, horizon, ds.metadata)
-            result = closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"], goal)
+            result = closed_loop(policy, env_id, x0, lo, hi, goal)
             if name == "expert" and box == "test":
-                from kcpo_gym.leaderboard.metrics import step_time_ms
-
                 out["boxes"][box]["expert_step_ms"] = step_time_ms(
                     _reference_policy(name, env_id, horizon, ds.metadata), env_id,
-                    s["x_init"][0], s["u_lower"][0], s["u_upper"][0],
-                    None if goal is None else goal[0])
+                    x0[0], lo[0], hi[0], None if goal is None else goal[0])
             entry = out["boxes"][box]
             entry["J"][name] = float(np.mean(result.cost))
             entry["success"][name] = float(np.mean(success(env_id, result.final_state,

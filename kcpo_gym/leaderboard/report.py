@@ -8,7 +8,10 @@ also counts its failed runs (``n_failed``). The markdown table shows mean ± std
 wherever a metric has fewer values than the row has seeds, marks the best value of each column
 per env in bold (lowest for costs, MSEs, violations and times, highest for scores and success;
 the comparison is on the seeds each row has, and the ``(n=k)`` says so), and puts the paper's
-published numbers beside ours.
+published numbers beside ours. Where the board has a closed-loop track, ``experts`` lists per
+env the expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
+closed-loop score and success, in-dist and OOD, and its ms per control step (:func:`experts`),
+and the markdown prints them under the table.
 """
 
 from __future__ import annotations
@@ -24,8 +27,8 @@ import numpy as np
 
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 
-__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "comparison_table", "markdown_table",
-           "to_csv", "summarise"]
+__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "comparison_table", "experts",
+           "markdown_table", "to_csv", "summarise"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -104,8 +107,38 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
                  "mse": summarise(c[i]["mse"] for c in curves)}
                 for i, p in enumerate(curves[0])]
         rows.append(row)
-    return {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
-            "rows": rows, "reference": PAPER_REFERENCE}
+    runs = [r for g in groups.values() for r in g]
+    board = {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
+             "rows": rows, "reference": PAPER_REFERENCE}
+    if "closed_loop" in protocol.get("tracks", ()):
+        board["experts"] = experts(runs)
+    return board
+
+
+def experts(runs: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (env, dataset) of the runs: the closed-loop numbers of the expert that made the data
+    (:mod:`~kcpo_gym.leaderboard.references`' ``expert``), on the runs' scale: ``{"env_id",
+    "dataset_id", "expert", "closed_loop_score_test", "closed_loop_score_ood", "success_test",
+    "success_ood", "step_ms"}`` (``step_ms`` None where the references predate it)."""
+    from kcpo_gym.leaderboard.references import closed_loop_score, references
+
+    seen = sorted({(r["env_id"], r["dataset_id"]) for r in runs if r.get("dataset_id")})
+    out = []
+    for env_id, dataset_id in seen:
+        refs = references(dataset_id)
+        if refs["env_id"] != env_id:
+            continue
+        item: dict[str, Any] = {"env_id": env_id, "dataset_id": dataset_id}
+        mpc_h = refs.get("mpc_horizon")
+        receding = "/mpc-" in dataset_id
+        item["expert"] = f"MPC H={mpc_h}" if receding else f"Box-DDP T={refs['horizon']}"
+        for box, tag in (("test", "test"), ("test_ood", "ood")):
+            entry = refs["boxes"][box]
+            item[f"closed_loop_score_{tag}"] = closed_loop_score(entry["J_expert"], entry)[0]
+            item[f"success_{tag}"] = entry["success"]["expert"]
+        item["step_ms"] = refs["boxes"]["test"].get("expert_step_ms")
+        out.append(item)
+    return out
 
 
 def _fmt(x: float | None) -> str:
@@ -155,6 +188,16 @@ def markdown_table(board: dict[str, Any]) -> str:
             ref = paper.get((env_id, row["policy"]))
             cells += [_fmt(ref["mse_test"]), _fmt(ref["mse_test_ood"])] if ref else ["–", "–"]
             lines.append("| " + " | ".join(cells) + " |")
+    if board.get("experts"):
+        lines += ["", "The data's expert in the same closed loop (score 100 where it is the best "
+                  "reference):", "",
+                  "| env | expert | closed_loop_score_test | closed_loop_score_ood | "
+                  "success_test | success_ood | step_ms |", "|---|---|---|---|---|---|---|"]
+        for e in board["experts"]:
+            lines.append("| " + " | ".join(
+                [e["env_id"], f"{e['expert']} ({e['dataset_id']})"]
+                + [_fmt(e.get(k)) for k in ("closed_loop_score_test", "closed_loop_score_ood",
+                                            "success_test", "success_ood", "step_ms")]) + " |")
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "

@@ -31,7 +31,8 @@ min(J_random, J_zero)) and the source (:data:`SOURCES`: trained here, or the zoo
      "n_seeds", "seeds", "n_failed", "failed_seeds", "reused",
      "metrics": {name: {"mean", "std", "median", "ci95": [lo, hi], "n", "n_null"}},
      "ood_curve": [{"label", "scale", "box", "mse": {"mean", "std", "median", "ci95"}}]}],
-     "reference": [the paper's published rows]}
+     "reference": [the paper's published rows],
+     "experts": [per env, the data's expert in closed loop (with a closed-loop track)]}
 
 Every file is written atomically (:mod:`kcpo_gym.core.files`); :func:`read_run` returns a run
 only if it validates (so a resumed sweep redoes exactly the runs that are missing or broken).
@@ -227,6 +228,8 @@ def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any
             _summary(value, f"{where}: {w}.metrics.{name}")
     if not isinstance(board.get("reference", []), list):
         raise bad("reference", "expected a list")
+    if not isinstance(board.get("experts", []), list):
+        raise bad("experts", "expected a list")
     return board
 
 

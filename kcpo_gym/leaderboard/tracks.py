@@ -103,16 +103,14 @@ class OODCurveTrack(Track):
 def closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
                         ) -> dict[str, Any]:
     """The closed-loop track of ``policy`` in ``env_id`` (its env or a twin) from the
-    dataset's test states, in-dist and OOD box: ``{prefix}closed_loop_cost_{test,ood}``,
-    ``..._score_...`` (with ``_reason`` when null), ``..._vs_expert_...``, ``success_...``,
-    ``..._diverged_...`` and ``..._max_violation``."""
+    dataset's test episodes' starts (:func:`~.metrics.episode_starts`), in-dist and OOD box:
+    ``{prefix}closed_loop_cost_{test,ood}``, ``..._score_...`` (with ``_reason`` when null),
+    ``..._vs_expert_...``, ``success_...``, ``..._diverged_...`` and ``..._max_violation``."""
     refs = references(dataset.dataset_id, None if env_id == dataset.env_id else env_id)
     out: dict[str, Any] = {}
     worst = 0.0
     for box, tag in (("test", "test"), ("test_ood", "ood")):
-        s = dataset[box]
-        goal = s["goal"] if "goal" in s else None
-        r = metrics.closed_loop(policy, env_id, s["x_init"], s["u_lower"], s["u_upper"], goal)
+        r = metrics.closed_loop(policy, env_id, *metrics.episode_starts(dataset[box]))
         J = float(np.mean(r.cost))
         ref = refs["boxes"][box]
         key = f"{prefix}closed_loop_score_{tag}"
