@@ -103,6 +103,8 @@ def test_closed_loop_runs_from_the_episodes_starts():
     ["evaluate", "--data", "nope", "x.safetensors"],
 ])
 def test_unknown_data_family_is_one_line_and_exit_2(argv, capsys):
-    assert main(argv) == 2
+    with pytest.raises(SystemExit) as exited:  # argparse rejects the choice
+        main(argv)
+    assert exited.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "Traceback" not in err and "nope" in err and "--data" in err

@@ -110,3 +110,24 @@ def test_generated_tables_are_filled(marker):
 def test_readme_cites_nothing_outside_the_repository():
     text = README.read_text() + (ROOT / "ARCHITECTURE.md").read_text()
     assert "SPEC" not in text and "../shared" not in text
+
+
+def test_mpc_dataset_table_is_the_recorded_benchmark():
+    """The README's receding-horizon dataset table comes from benchmarks/results/datasets_mpc.json
+    (the measured MPC success, steps to goal, binding shares and generation times), and its ids
+    are the published ones."""
+    import json
+
+    from kcpo_gym.experts.mpc import mpc_dataset_ids
+
+    rows = json.loads((ROOT / "benchmarks" / "results" / "datasets_mpc.json").read_text())["rows"]
+    assert [r["dataset"] for r in rows] == mpc_dataset_ids()
+    text = README.read_text()
+    for r in rows:
+        a, b = r["mpc"]["in_dist"], r["mpc"]["ood"]
+        assert a["success"] >= 0.95, r["dataset"]
+        line = (f"| `{r['dataset']}` | {r['H']} | {a['success']:.0%} / {b['success']:.0%} | "
+                f"{a['median_steps_to_goal']:g} / {b['median_steps_to_goal']:g} | "
+                f"{a['at_bound_first20']:.0%} / {b['at_bound_first20']:.0%} | "
+                f"{r['seconds']:.0f} s |")
+        assert line in text, line

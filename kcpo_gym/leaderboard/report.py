@@ -27,7 +27,8 @@ import numpy as np
 
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 
-__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "comparison_table", "experts",
+__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "closed_loop_table",
+           "comparison_table", "experts",
            "markdown_table", "to_csv", "summarise"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
@@ -251,6 +252,47 @@ def comparison_table(board: dict[str, Any]) -> str:
                 s = row["metrics"].get(m)
                 cells.append("–" if s is None else pm(s, row))
             lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def closed_loop_table(board: dict[str, Any]) -> str:
+    """The closed-loop columns, one line per env and policy, then the data's expert (the
+    README shows this for the committed mpc preset): score and success in-dist and OOD, mean ±
+    std over seeds (``(n=k)`` where fewer), and ms per control step (batch 1, one thread).
+    Bold marks the best learned policy per env and column."""
+    metrics = ("closed_loop_score_test", "closed_loop_score_ood", "success_test", "success_ood",
+               "step_ms")
+
+    def pm(s: dict[str, Any] | None, row: dict[str, Any]) -> str:
+        if s is None:
+            return "–"
+        if s["mean"] is None:
+            return "– (n=0)"
+        std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0
+        return f"{_fmt(s['mean'])} ± {_fmt(std)}" + _n_note(s, row)
+
+    head = ["env", "policy", "score in-dist", "score OOD", "success in-dist", "success OOD",
+            "ms per step"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in board["rows"]:
+        by_env[row["env_id"]].append(row)
+    experts = {e["env_id"]: e for e in board.get("experts", [])}
+    for env_id, rows in by_env.items():
+        best = {m: _best(rows, m) for m in metrics}
+        for row in rows:
+            cells = [env_id, row["policy"]]
+            for m in metrics:
+                s = row["metrics"].get(m)
+                text = pm(s, row)
+                if s is not None and s["mean"] is not None and s["mean"] == best[m]:
+                    text = f"**{text}**"
+                cells.append(text)
+            lines.append("| " + " | ".join(cells) + " |")
+        e = experts.get(env_id)
+        if e is not None:
+            lines.append("| " + " | ".join([env_id, f"*the data's {e['expert']}*"]
+                                           + [_fmt(e.get(m)) for m in metrics]) + " |")
     return "\n".join(lines) + "\n"
 
 
