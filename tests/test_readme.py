@@ -131,3 +131,20 @@ def test_mpc_dataset_table_is_the_recorded_benchmark():
                 f"{a['at_bound_first20']:.0%} / {b['at_bound_first20']:.0%} | "
                 f"{r['seconds']:.0f} s |")
         assert line in text, line
+
+
+def test_mpc_table_is_the_committed_leaderboard():
+    """The README's mpc-preset table is generated from leaderboards/mpc-T10 (closed-loop columns
+    and the data's expert), not typed, and that board is the mpc family's full protocol."""
+    import json
+
+    from kcpo_gym.leaderboard import FAMILY_ENVS, PRESETS
+    from kcpo_gym.leaderboard.report import closed_loop_table
+
+    board = json.loads((ROOT / "leaderboards" / "mpc-T10" / "leaderboard.json").read_text())
+    protocol = board["protocol"]
+    assert protocol["data"] == "mpc" and protocol["epochs"] == PRESETS["mpc"]["epochs"]
+    assert list(protocol["seeds"]) == list(PRESETS["mpc"]["seeds"])
+    assert sorted({r["env_id"] for r in board["rows"]}) == sorted(FAMILY_ENVS["mpc"])
+    assert len(board["experts"]) == len(FAMILY_ENVS["mpc"])
+    assert closed_loop_table(board) in README.read_text()

@@ -11,7 +11,8 @@ print(leaderboard.show("results/leaderboard"))                 # the markdown ta
 - :func:`run` — train and score a sweep (resumable; local, process or Ray executor).
 - :func:`show` — the markdown table of a finished sweep.
 - :data:`PRESETS` — ``smoke`` (1 seed, 2 epochs), ``quick`` (3 seeds, 30 epochs), ``paper``
-  (10 seeds, 250 epochs); all envs with a default dataset and all registered policies.
+  (10 seeds, 250 epochs), ``mpc`` (the receding-horizon data, 5 seeds, 225 epochs); all envs of
+  the data family and all registered policies.
 - :mod:`~kcpo_gym.leaderboard.tracks` — what is measured; :mod:`~.metrics` — the metric
   definitions; :mod:`~.references` — the closed-loop 0 and 100 marks; :mod:`~.schema` — the
   results layout; :mod:`~.protocol`, :mod:`~.executors`, :mod:`~.report`, :mod:`~.figures`.
@@ -47,8 +48,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {"seeds": (0,), "epochs": 2},
     "quick": {"seeds": (0, 1, 2), "epochs": 30},
     "paper": {"seeds": tuple(range(10)), "epochs": 250},
-    # the receding-horizon family; epochs from the learning curves (README, "The mpc preset")
-    "mpc": {"seeds": tuple(range(5)), "epochs": 100, "data": "mpc"},
+    # the receding-horizon family; epochs: the largest val-MSE plateau over seed-0 runs, rounded
+    # up to 25 (benchmarks/learning_curves.py --data mpc --epochs 250)
+    "mpc": {"seeds": tuple(range(5)), "epochs": 225, "data": "mpc"},
 }
 #: The envs each data family covers (``--data``): the paper's four for ``boxddp``; for ``mpc``
 #: the differential drive whose box binds (v1) in place of v0.
