@@ -19,6 +19,7 @@ and ≤ 0.08 s at T=10. The paper's code on this machine: 0.75 s KCPO inference 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -29,6 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, median_time, write_results  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 POLICIES = ("kcpo", "rnn", "reflexnet", "riccatinet")
 HORIZONS = (10, 20)
 ENV = "cartpole-swingup"
@@ -65,7 +67,9 @@ def run(quick: bool) -> dict:
     torch.set_num_threads(1)
     rows = []
     for T in HORIZONS:
-        dataset = load(f"{ENV}/boxddp-T{T}-v0")
+        # the T=20 sets are published, not shipped: the repository's remote/ serves them
+        remote = os.environ.get("KCPO_GYM_REMOTE") or (ROOT / "remote").as_uri()
+        dataset = load(f"{ENV}/boxddp-T{T}-v0", remote=remote, progress=False)
         train, test = split_tensors(dataset["train"]), split_tensors(dataset["test"])
         for name in POLICIES:
             p = policies.make(name, ENV, horizon=T, seed=0)

@@ -28,7 +28,7 @@ import pytest
 import torch
 
 import kcpo_gym
-from kcpo_gym.data import list_datasets
+from kcpo_gym.data import list_datasets, shipped_datasets
 from kcpo_gym.policies import zoo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,10 +166,19 @@ CHECK = textwrap.dedent("""
         env.step(env.action_space.sample())
         env.close()
     datasets = {}
-    for dataset_id in kd.list_datasets():
+    for dataset_id in kd.shipped_datasets():
         ds = kd.load(dataset_id)
         datasets[dataset_id] = {"source": ds.source, "path": str(ds.path),
                                 "rows": int(sum(ds.counts.values()))}
+    # published, not shipped (the T=20 sets): not found offline, then from the checkout's remote/
+    remote_datasets = {}
+    for dataset_id in sorted(set(kd.list_datasets()) - set(kd.shipped_datasets())):
+        try:
+            kd.load(dataset_id)
+            remote_datasets[dataset_id] = "found offline"
+        except kd.DatasetNotFoundError:
+            ds = kd.load(dataset_id, remote=os.environ["REMOTE_FOR_TEST"], progress=False)
+            remote_datasets[dataset_id] = ds.source
     pretrained = {}
     for key in zoo.read_manifest():
         entry = zoo.parse_zoo_id(key)
@@ -183,7 +192,8 @@ CHECK = textwrap.dedent("""
     references("pendulum/boxddp-T10-v0")
     print(json.dumps({
         "kcpo_gym": kcpo_gym.__file__, "version": kcpo_gym.__version__, "torch": torch.__file__,
-        "ids": ids, "datasets": datasets, "pretrained": pretrained,
+        "ids": ids, "datasets": datasets, "remote_datasets": remote_datasets,
+        "pretrained": pretrained,
         "plan": [list(u.shape), inside],
         "references_computed": (home / "references").exists(),
         "zoo_dir": str(zoo.shipped_dir()),
@@ -206,6 +216,7 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(dists, t
     env = {k: v for k, v in os.environ.items()
            if k not in {"PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "KCPO_GYM_REMOTE"}}
     env.update(PYTHONNOUSERSITE="1", KCPO_GYM_HOME=str(tmp_path / "home"),
+               REMOTE_FOR_TEST=(ROOT / "remote").as_uri(),
                SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", PYGAME_HIDE_SUPPORT_PROMPT="1",
                PATH=f"{venv / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}")
     pip = _run([sys.executable, "-m", "pip", "--python", python, "install", "--no-input",
@@ -228,7 +239,9 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(dists, t
     assert result["ids"] == here  # the engine variants too: the wheel's extras bring them
     assert {"KCPO/Pendulum-v0", "KCPO/ReacherMujoco-v0", "KCPO/CartpoleSwingUpPymunk-v0"} <= set(
         here)
-    assert sorted(result["datasets"]) == sorted(list_datasets())
+    assert sorted(result["datasets"]) == sorted(shipped_datasets())
+    t20 = [i for i in list_datasets() if "-T20-" in i]
+    assert result["remote_datasets"] == {i: "remote" for i in t20} and t20
     for dataset_id, got in result["datasets"].items():
         assert got["source"] == "shipped" and got["rows"] > 0, dataset_id
         assert Path(got["path"]).parent == site / "_datasets", dataset_id

@@ -1,6 +1,8 @@
 """The shipped expert datasets: offline load, schema, bounds, true dynamics, OOD twins, quality
 (labels against a tight re-solve, and against the exact box-LQ optimum for the linear reacher)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -20,16 +22,33 @@ ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differen
 CURVE_IDS = [ood_curve_dataset_id(e, 10) for e in env_ids() if system(e).differentiable]
 #: The receding-horizon (mpc) datasets (tested in tests/test_mpc_datasets.py).
 MPC_IDS = mpc_dataset_ids()
+#: Published, not shipped: the T=20 sets, served from the repository's remote/ folder.
+REMOTE_IDS = [i for i in IDS if "-T20-" in i]
+REMOTE = Path(__file__).resolve().parents[1] / "remote"
 
 
 @pytest.fixture(autouse=True)
 def offline(monkeypatch, tmp_path):
+    """An empty cache; the only remote is the repository's remote/ folder."""
     monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "empty-cache"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    monkeypatch.setenv("KCPO_GYM_REMOTE", REMOTE.as_uri())
 
 
 def test_manifest_lists_all_default_ids():
     assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS)
+
+
+def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
+    """The package ships every published file but the T=20 sets (datasets/ + zoo/ stay under
+    30 MB); those are published (sha256 in the manifest), in remote/, and need a remote offline."""
+    assert REMOTE_IDS and sorted(kd.shipped_datasets()) == sorted(
+        set(kd.list_datasets()) - set(REMOTE_IDS))
+    for dataset_id in REMOTE_IDS:
+        entry = kd.get_entry(dataset_id)
+        assert entry.published and (REMOTE / entry.file).stat().st_size == entry.size
+    monkeypatch.delenv("KCPO_GYM_REMOTE")
+    with pytest.raises(kd.DatasetNotFoundError, match="KCPO_GYM_REMOTE"):
+        kd.load(REMOTE_IDS[0])
 
 
 @pytest.mark.parametrize("dataset_id", CURVE_IDS)
@@ -55,8 +74,8 @@ def test_shipped_ood_curve_dataset(dataset_id):
 
 @pytest.mark.parametrize("dataset_id", IDS)
 def test_shipped_dataset(dataset_id):
-    ds = kd.load(dataset_id)
-    assert ds.source == "shipped"
+    ds = kd.load(dataset_id, progress=False)
+    assert ds.source == ("remote" if dataset_id in REMOTE_IDS else "shipped")
     entry = kd.get_entry(dataset_id)
     assert ds.path.stat().st_size == entry.size
     env_system = system(ds.env_id)

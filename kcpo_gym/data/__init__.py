@@ -6,6 +6,7 @@ ds = kd.load("pendulum/boxddp-T10-v0")   # cache -> shipped datasets/ -> remote 
 ds.path, ds.metadata, ds["train"]["u"]   # pathlib.Path, dict, numpy array [N, T, m]
 kd.download("pendulum/boxddp-T10-v0", remote="https://...")  # -> Path in $KCPO_GYM_HOME/datasets
 kd.list_datasets()                       # ids in datasets/manifest.json
+kd.shipped_datasets()                    # those whose file ships in the package (not T=20)
 kd.open_dataset("any/file.h5")           # the same object, from any file; verifies the format
 kd.write_dataset(path, {"train": {...}}, {"dataset_id": ..., ...})   # atomic, validated
 ```
@@ -35,6 +36,7 @@ from .registry import (
     list_datasets,
     load,
     set_generator,
+    shipped_datasets,
 )
 from .schema import FORMAT, FORMAT_VERSION, SPLITS
 
@@ -42,6 +44,7 @@ __all__ = [
     "load",
     "download",
     "list_datasets",
+    "shipped_datasets",
     "open_dataset",
     "write_dataset",
     "Dataset",

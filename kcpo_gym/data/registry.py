@@ -6,7 +6,9 @@ Where files live
   a wheel (the repository's top-level ``datasets`` links to it). Only the package's own folder is
   searched (never a ``datasets`` folder beside the package: in ``site-packages`` that is another
   distribution, Hugging Face's ``datasets``).
-* **Manifest**: ``manifest.json`` in the shipped directory.
+* **Manifest**: ``manifest.json`` in the shipped directory. It lists every published id; the T=20
+  sets are published but not shipped (:func:`shipped_datasets`): the repository's ``remote/``
+  folder holds them, e.g. ``KCPO_GYM_REMOTE=file://$PWD/remote``.
 * **Cache**: ``$KCPO_GYM_HOME/datasets/`` (``$KCPO_GYM_HOME`` read at every call; default
   ``~/.cache/kcpo-gym``). Downloads land here; locally generated files in its ``generated/``
   subdirectory.
@@ -92,6 +94,7 @@ __all__ = [
     "get_manifest",
     "get_entry",
     "list_datasets",
+    "shipped_datasets",
     "default_dataset_ids",
     "dataset_file",
     "local_copies",
@@ -198,8 +201,17 @@ def get_entry(
 
 
 def list_datasets(manifest: Manifest | str | os.PathLike[str] | None = None) -> list[str]:
-    """The dataset ids in the manifest, sorted."""
+    """The dataset ids in the manifest, sorted (shipped or not: see :func:`shipped_datasets`)."""
     return get_manifest(manifest).ids()
+
+
+def shipped_datasets(manifest: Manifest | str | os.PathLike[str] | None = None) -> list[str]:
+    """The ids of the manifest whose file ships with the package (``kcpo_gym/_datasets``), sorted.
+    The rest are published (the manifest holds their sha256) but come from a remote or the
+    generator: the T=20 sets, kept out of the package so that it stays small (the repository's
+    ``remote/`` folder holds their published files)."""
+    m = get_manifest(manifest)
+    return [i for i in m.ids() if any((d / m.get(i).file).is_file() for d in shipped_dirs())]
 
 
 def default_dataset_ids(horizons: Sequence[int] = DEFAULT_HORIZONS) -> list[str]:
