@@ -46,10 +46,13 @@ def _run(cmd: list[str], timeout: float, **kwargs) -> subprocess.CompletedProces
 
 def _expected_data() -> dict[str, dict]:
     """Package-relative path -> {"size", "sha256"} (or ``{}`` when only presence is checked) of
-    every data file a distribution must carry, read from the checkout's manifests."""
+    every data file a distribution must carry, read from the checkout's manifests (every
+    dataset of the manifest that ships: all but the T=20 sets, which the remote serves)."""
     out: dict[str, dict] = {"py.typed": {}, "_datasets/manifest.json": {},
                             "_datasets/references.json": {}, "_zoo/manifest.json": {}}
     datasets = json.loads((PACKAGE / "_datasets" / "manifest.json").read_text())["datasets"]
+    datasets = {i: e for i, e in datasets.items() if i in shipped_datasets()}
+    assert len(datasets) == len(list_datasets()) - 5  # the five T=20 sets stay out
     zoo = json.loads((PACKAGE / "_zoo" / "manifest.json").read_text())["policies"]
     for folder, entries in (("_datasets", datasets), ("_zoo", zoo)):
         for entry in entries.values():
@@ -94,7 +97,10 @@ def test_wheel_carries_the_package_data_as_real_files(dists):
         links = [n for n, m in members.items() if stat.S_ISLNK(m.external_attr >> 16)]
         assert not links, f"symlink entries in the wheel: {links}"
         assert {n.split("/")[0] for n in members} == {"kcpo_gym", info}
-        for name, want in _expected_data().items():
+        expected = _expected_data()
+        assert {n for n in members if n.endswith(".h5")} == {
+            f"kcpo_gym/{n}" for n in expected if n.endswith(".h5")}  # no dataset beyond those
+        for name, want in expected.items():
             path = f"kcpo_gym/{name}"
             assert path in members, f"the wheel lacks {path}"
             if want:
