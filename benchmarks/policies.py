@@ -66,9 +66,9 @@ def run(quick: bool) -> dict:
 
     torch.set_num_threads(1)
     rows = []
+    # the T=20 sets are published, not shipped: the repository's remote/ serves them
+    remote = os.environ.get("KCPO_GYM_REMOTE") or (ROOT / "remote").as_uri()
     for T in HORIZONS:
-        # the T=20 sets are published, not shipped: the repository's remote/ serves them
-        remote = os.environ.get("KCPO_GYM_REMOTE") or (ROOT / "remote").as_uri()
         dataset = load(f"{ENV}/boxddp-T{T}-v0", remote=remote, progress=False)
         train, test = split_tensors(dataset["train"]), split_tensors(dataset["test"])
         for name in POLICIES:

@@ -152,6 +152,19 @@ def _fmt(x: float | None) -> str:
     return f"{x:.4g}"
 
 
+#: The columns of the data's expert (``board["experts"]``), in the tables' order.
+EXPERT_METRICS = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
+                  "success_ood", "step_ms")
+
+
+def _rows_by_env(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """env id -> the board's rows of that env, in board order."""
+    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in board["rows"]:
+        by_env[row["env_id"]].append(row)
+    return by_env
+
+
 def _best(rows: list[dict[str, Any]], metric: str) -> float | None:
     vals = [r["metrics"][metric]["mean"] for r in rows
             if r["metrics"].get(metric, {}).get("mean") is not None]
@@ -167,9 +180,7 @@ def markdown_table(board: dict[str, Any]) -> str:
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
     head = ["env", "policy", "seeds"] + cols + ["paper mse_test", "paper mse_test_ood"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for row in board["rows"]:
-        by_env[row["env_id"]].append(row)
+    by_env = _rows_by_env(board)
     for env_id, rows in by_env.items():
         best = {m: _best(rows, m) for m in cols}
         for row in rows:
@@ -192,13 +203,12 @@ def markdown_table(board: dict[str, Any]) -> str:
     if board.get("experts"):
         lines += ["", "The data's expert in the same closed loop (score 100 where it is the best "
                   "reference):", "",
-                  "| env | expert | closed_loop_score_test | closed_loop_score_ood | "
-                  "success_test | success_ood | step_ms |", "|---|---|---|---|---|---|---|"]
+                  "| env | expert | " + " | ".join(EXPERT_METRICS) + " |",
+                  "|---|---|" + "---|" * len(EXPERT_METRICS)]
         for e in board["experts"]:
             lines.append("| " + " | ".join(
                 [e["env_id"], f"{e['expert']} ({e['dataset_id']})"]
-                + [_fmt(e.get(k)) for k in ("closed_loop_score_test", "closed_loop_score_ood",
-                                            "success_test", "success_ood", "step_ms")]) + " |")
+                + [_fmt(e.get(k)) for k in EXPERT_METRICS]) + " |")
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
@@ -234,9 +244,7 @@ def comparison_table(board: dict[str, Any]) -> str:
     head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
             "OOD closed-loop score", "OOD success"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for row in board["rows"]:
-        by_env[row["env_id"]].append(row)
+    by_env = _rows_by_env(board)
     for env_id, rows in by_env.items():
         best = _best(rows, "mse_test_ood")
         for row in rows:
@@ -260,8 +268,7 @@ def closed_loop_table(board: dict[str, Any]) -> str:
     README shows this for the committed mpc preset): score and success in-dist and OOD, mean ±
     std over seeds (``(n=k)`` where fewer), and ms per control step (batch 1, one thread).
     Bold marks the best learned policy per env and column."""
-    metrics = ("closed_loop_score_test", "closed_loop_score_ood", "success_test", "success_ood",
-               "step_ms")
+    metrics = EXPERT_METRICS  # the policies' columns are the expert's
 
     def pm(s: dict[str, Any] | None, row: dict[str, Any]) -> str:
         if s is None:
@@ -274,9 +281,7 @@ def closed_loop_table(board: dict[str, Any]) -> str:
     head = ["env", "policy", "score in-dist", "score OOD", "success in-dist", "success OOD",
             "ms per step"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for row in board["rows"]:
-        by_env[row["env_id"]].append(row)
+    by_env = _rows_by_env(board)
     experts = {e["env_id"]: e for e in board.get("experts", [])}
     for env_id, rows in by_env.items():
         best = {m: _best(rows, m) for m in metrics}
