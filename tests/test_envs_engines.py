@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stored_numbers import CROSS_CPU_STEP_ATOL
 
 # The bounds contract is tested by the same functions as for the analytic envs.
 from test_envs_api import test_constraint_modes as constraint_modes_contract
@@ -375,10 +376,10 @@ def test_published_dataset_replays_through_the_engine(env_id):
             s = ds[split]
             x, u = s["x"], s["u"]
             for t in range(ds.horizon):
-                # to round-off: the files were written on another CPU model, whose numpy sin/cos
-                # can differ from this one's in the last bit
+                # the files were written on another CPU model, whose numpy sin/cos can differ
+                # from this one's in the last bit (tests/stored_numbers.py)
                 np.testing.assert_allclose(x[:, t + 1], env_system.dynamics(x[:, t], u[:, t]),
-                                           rtol=1e-12, atol=1e-12)
+                                           rtol=CROSS_CPU_STEP_ATOL, atol=CROSS_CPU_STEP_ATOL)
         assert summary["test"]["at_bound_fraction"] > 0.1
         assert summary["test_ood"]["at_bound_fraction"] > summary["test"]["at_bound_fraction"]
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from plugin_support import install_plugin
+from stored_numbers import CROSS_CPU_RTOL
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard, policies
@@ -157,7 +158,9 @@ def test_references_are_published_and_ordered():
                                 s["goal"] if "goal" in s else None)
                 assert r.cost.shape == (ds.counts["test"],)
                 where = f"{dataset_id} in {env_id} [{box}] {name}"
-                assert float(np.mean(r.cost)) == pytest.approx(J[name], rel=1e-12, abs=0), where
+                # published on another CPU: to the cross-CPU tolerance (tests/stored_numbers.py)
+                assert float(np.mean(r.cost)) == pytest.approx(J[name], rel=CROSS_CPU_RTOL,
+                                                               abs=0), where
                 assert float(np.mean(reference_success(env_id, r.final_state, r.goal))) == \
                     share[name], where
             # the marks, as published

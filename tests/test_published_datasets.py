@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from stored_numbers import CROSS_CPU_RTOL
 
 import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
@@ -122,7 +123,7 @@ def test_expert_cost_no_worse_than_zero_or_random_controls(dataset_id):
             return expert.plan_cost(torch.stack(xs, 1), u, goal).numpy()
 
         label_u = torch.as_tensor(np.array(s["u"]))
-        np.testing.assert_allclose(cost_of(label_u), s["cost"], rtol=1e-9)
+        np.testing.assert_allclose(cost_of(label_u), s["cost"], rtol=CROSS_CPU_RTOL)
         zero = np.clip(np.zeros_like(s["u"]), lo, hi)
         assert (s["cost"] <= cost_of(torch.as_tensor(zero)) + 1e-6).all()
         for _ in range(10):
