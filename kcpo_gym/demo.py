@@ -197,12 +197,12 @@ def format_comparison(board: dict, published: dict, width: int = 120) -> str:
 
 
 def published_board(folder: str | Path | None = None) -> tuple[dict, Path] | None:
-    """The published paper board: ``folder``, else the checkout's ``leaderboards/paper-T10``
-    (a wheel install has no checkout: None)."""
+    """The published paper board: ``folder``, else the shipped ``paper-T10`` (package data, in a
+    wheel too; None when missing)."""
+    from kcpo_gym.leaderboard.published import board_dir
     from kcpo_gym.leaderboard.schema import read_board
 
-    path = Path(folder) if folder is not None else \
-        Path(__file__).resolve().parent.parent / "leaderboards" / "paper-T10"
+    path = Path(folder) if folder is not None else board_dir("paper-T10")
     if folder is None and not (path / "leaderboard.json").is_file():
         return None
     return read_board(path), path

@@ -1,11 +1,10 @@
 """The shipped expert datasets: offline load, schema, bounds, true dynamics, OOD twins, quality
 (labels against a tight re-solve, and against the exact box-LQ optimum for the linear reacher)."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from hub_server import DATASET_REPO, DATASETS_FIXTURE, LoopbackHub, point_at
 from stored_numbers import CROSS_CPU_RTOL
 
 import kcpo_gym.data as kd
@@ -23,16 +22,20 @@ ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differen
 CURVE_IDS = [ood_curve_dataset_id(e, 10) for e in env_ids() if system(e).differentiable]
 #: The receding-horizon (mpc) datasets (tested in tests/test_mpc_datasets.py).
 MPC_IDS = mpc_dataset_ids()
-#: Published, not shipped: the T=20 sets, served from the repository's remote/ folder.
+#: Published, not shipped: the T=20 sets, served by the Hub on loopback (tests/hub_server.py).
 REMOTE_IDS = [i for i in IDS if "-T20-" in i]
-REMOTE = Path(__file__).resolve().parents[1] / "remote"
+REMOTE = DATASETS_FIXTURE
 
 
 @pytest.fixture(autouse=True)
 def offline(monkeypatch, tmp_path):
-    """An empty cache; the only remote is the repository's remote/ folder."""
+    """An empty cache; the only remote is the Hub on loopback, at its commit."""
     monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "empty-cache"))
-    monkeypatch.setenv("KCPO_GYM_REMOTE", REMOTE.as_uri())
+    with LoopbackHub({("dataset", DATASET_REPO): DATASETS_FIXTURE}) as hub:
+        point_at(monkeypatch, hub)
+        monkeypatch.setenv("KCPO_GYM_REMOTE",
+                           f"hf://{DATASET_REPO}@{hub.commit('dataset', DATASET_REPO)}")
+        yield
 
 
 def test_manifest_lists_all_default_ids():
@@ -46,7 +49,7 @@ def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
         set(kd.list_datasets()) - set(REMOTE_IDS))
     for dataset_id in REMOTE_IDS:
         entry = kd.get_entry(dataset_id)
-        assert entry.published and (REMOTE / entry.file).stat().st_size == entry.size
+        assert entry.published and (REMOTE / entry.hub.path).stat().st_size == entry.size
     monkeypatch.delenv("KCPO_GYM_REMOTE")
     with pytest.raises(kd.DatasetNotFoundError, match="KCPO_GYM_REMOTE"):
         kd.load(REMOTE_IDS[0])

@@ -59,6 +59,8 @@ __all__ = [
     "run_verify",
     "run_generate",
     "run_export_minari",
+    "run_stage",
+    "run_pin",
 ]
 
 add_check_errors(ChecksumError, DatasetFormatError, ManifestError, DownloadError)
@@ -155,7 +157,9 @@ def _configure_download(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--remote",
         default=None,
-        help="base URL (http://, https://, file://); default $KCPO_GYM_REMOTE",
+        help="hf://<org>/<repo>@<commit> (the Hugging Face Hub, pinned to a commit), or a base "
+             "URL (http://, https://, file://); default $KCPO_GYM_REMOTE, then the manifest's "
+             "pinned Hub commit",
     )
     p.add_argument(
         "--force", action="store_true", help="download again even if a verified copy is cached"
@@ -328,6 +332,10 @@ def _publish(out_dir: Path, path: Path, dataset_id: str, summary: dict) -> None:
     with file_lock(manifest_file):
         data = (load_manifest(manifest_file).to_json() if manifest_file.exists() else
                 {"format": MANIFEST_FORMAT, "manifest_version": MANIFEST_VERSION, "datasets": {}})
+        hub = data["datasets"].get(key, {}).get("hub")
+        if hub is not None:  # the same place on the Hub; pinned again only if the bytes are
+            same = data["datasets"][key].get("sha256") == entry["sha256"]
+            entry["hub"] = hub if same else {**hub, "commit": None}
         data["datasets"][key] = entry
         write_manifest(manifest_file, data)
 
@@ -409,6 +417,84 @@ def run_export_minari(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
+# datasets stage / pin
+
+
+def _configure_stage(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", metavar="DIR", help="the Hub repo folder to write (for "
+                                              "`huggingface-cli upload <repo> DIR --repo-type "
+                                              "dataset`)")
+    p.add_argument("--ids", nargs="+", metavar="ID", default=None,
+                   help="published ids to stage (default: every published id)")
+    p.add_argument("--remote", default=None,
+                   help="where to get files that are not here (as for download)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def run_stage(args: argparse.Namespace) -> int:
+    """Write the Hub dataset repo folder: the published files at their manifest paths (their
+    bytes checked against the manifest's sha256) and the dataset card ``README.md``."""
+    from .hub import stage_datasets
+    from .registry import get_entry, get_manifest, hub_location, load
+
+    manifest = get_manifest()
+    ids = args.ids or [i for i in manifest.ids() if manifest.entries[i].published]
+    entries = {i: get_entry(i) for i in ids}  # unknown ids fail before any work
+    unpublished = [i for i, e in entries.items() if not e.published]
+    if unpublished:
+        raise UserError(f"not published (no sha256 in the manifest): {', '.join(unpublished)}")
+    out = Path(args.out)
+    check_out_path("DIR", out, is_dir=True)
+    files = []
+    for dataset_id, entry in entries.items():
+        with load(dataset_id, remote=args.remote, progress=_progress(args)) as ds:
+            files.append((dataset_id, entry, Path(ds.path), hub_location(dataset_id, entry)))
+    written = stage_datasets(out, files)
+    print(f"{len(files)} dataset(s) and README.md -> {out} ({len(written)} files); upload with "
+          f"`huggingface-cli upload {files[0][3].repo} {out} --repo-type dataset`, then run "
+          "`kcpo-gym datasets pin <commit>`")
+    return EXIT_OK
+
+
+def _configure_pin(p: argparse.ArgumentParser) -> None:
+    p.add_argument("commit", metavar="COMMIT", help="the 40-hex commit of the upload")
+    p.add_argument("--repo", default=None, help="the Hub repo (default: the one the manifest "
+                                                "names)")
+    p.add_argument("--manifest", default=None,
+                   help="the manifest to edit (default the package's datasets/manifest.json)")
+    p.add_argument("--no-check", action="store_true",
+                   help="do not check the files at COMMIT through the Hub's revision API")
+
+
+def run_pin(args: argparse.Namespace) -> int:
+    """Write COMMIT into the ``hub`` block of every manifest entry of the repo, after checking
+    (unless ``--no-check``) that the repo at COMMIT holds each file with its sha256."""
+    from kcpo_gym.core.files import file_lock
+
+    from .hub import check_commit, check_pinned_files, pin_entries
+    from .manifest import load_manifest, write_manifest
+    from .registry import manifest_path
+
+    try:
+        check_commit(args.commit, "COMMIT")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    path = Path(args.manifest) if args.manifest else manifest_path()
+    if path is None or not path.is_file():
+        raise UserError(f"no manifest to pin ({path or 'the package has none'})")
+    with file_lock(path):
+        data = load_manifest(path).to_json()
+        entries, repo, pinned = pin_entries(data["datasets"], args.commit, args.repo)
+        if not args.no_check:
+            check_pinned_files(repo, args.commit, {
+                entries[i]["hub"]["path"]: (entries[i]["sha256"], entries[i]["size"])
+                for i in pinned}, repo_type="dataset")
+        write_manifest(path, {**data, "datasets": entries})
+    print(f"pinned {len(pinned)} dataset(s) of {repo} to {args.commit} in {path}")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------------
 # registration
 
 
@@ -434,6 +520,10 @@ COMMANDS: dict[str, Command] = {
                 _configure_generate, run_generate),
         Command("export-minari", "export closed-loop expert episodes as a Minari dataset",
                 _configure_export_minari, run_export_minari),
+        Command("stage", "write the Hugging Face Hub repo folder (files + dataset card)",
+                _configure_stage, run_stage),
+        Command("pin", "record the Hub commit of an upload in the manifest",
+                _configure_pin, run_pin),
     )
 }
 

@@ -22,7 +22,10 @@ Format (``manifest_version`` 1)::
                      "ood":     {"lower": [-1.0], "upper": [1.0]}},
           "expert": {"name": "BoxDDPExpert", "parameters": {"tol": 0.001, "max_iter": 500}},
           "description": "...",                 # optional
-          "stats": {...}                        # optional, free-form JSON (converged fraction...)
+          "stats": {...},                       # optional, free-form JSON (converged fraction...)
+          "hub": {"repo": "kcpo-gym/kcpo-gym-datasets",   # optional: where the file is on the
+                  "path": "boxddp/pendulum_boxddp-T10-v0.h5",  # Hugging Face Hub, pinned to
+                  "commit": "<40 hex digits>"}          # a commit (null until pinned)
         }
       }
     }
@@ -48,6 +51,7 @@ from kcpo_gym.core.files import sha256_file, write_text
 from kcpo_gym.core.validation import check_box
 
 from .errors import ManifestError
+from .hub import HubLocation
 from .schema import (
     EXPERT_ID_PATTERN,
     IN_DIST_SPLITS,
@@ -75,7 +79,8 @@ MANIFEST_VERSION = 1
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)$")
 _REQUIRED = ("file", "format_version", "env_id", "horizon", "seed", "splits", "bounds", "expert")
-_OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "plan_horizon", "description", "stats")
+_OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "plan_horizon", "description", "stats",
+             "hub")
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,7 @@ class DatasetEntry:
     description: str | None = None
     stats: dict[str, Any] = field(default_factory=dict)
     plan_horizon: int | None = None
+    hub: HubLocation | None = None
 
     @property
     def published(self) -> bool:
@@ -138,6 +144,8 @@ class DatasetEntry:
             out["description"] = self.description
         if self.stats:
             out["stats"] = self.stats
+        if self.hub is not None:
+            out["hub"] = self.hub.to_json()
         return out
 
 
@@ -290,6 +298,15 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
             raise _fail(w, str(exc)) from None
     if named is not None and plan_horizon != named:
         raise _fail(f"{w}.plan_horizon", f"expected {named} (the id's H), got {plan_horizon!r}")
+    hub = None
+    if value.get("hub") is not None:
+        if sha is None:
+            raise _fail(f"{w}.hub", "a Hub location without sha256 (only published files are "
+                                    "on the Hub)")
+        try:
+            hub = HubLocation.from_json(value["hub"], f"{w}.hub")
+        except ValueError as exc:
+            raise ManifestError(str(exc)) from None
     return DatasetEntry(
         dataset_id=dataset_id,
         file=file,
@@ -307,6 +324,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
         description=description,
         stats=dict(stats),
         plan_horizon=plan_horizon,
+        hub=hub,
     )
 
 

@@ -7,8 +7,9 @@ Where files live
   searched (never a ``datasets`` folder beside the package: in ``site-packages`` that is another
   distribution, Hugging Face's ``datasets``).
 * **Manifest**: ``manifest.json`` in the shipped directory. It lists every published id; the T=20
-  sets are published but not shipped (:func:`shipped_datasets`): the repository's ``remote/``
-  folder holds them, e.g. ``KCPO_GYM_REMOTE=file://$PWD/remote``.
+  sets are published but not shipped (:func:`shipped_datasets`): they come from the Hugging Face
+  Hub (each entry's ``hub`` block: repo, path, pinned commit; :mod:`kcpo_gym.data.hub`), another
+  remote, or the generator.
 * **Cache**: ``$KCPO_GYM_HOME/datasets/`` (``$KCPO_GYM_HOME`` read at every call; default
   ``~/.cache/kcpo-gym``). Downloads land here; locally generated files in its ``generated/``
   subdirectory.
@@ -24,9 +25,13 @@ Resolution of ``load(dataset_id, remote=None, generate=False)``
 --------------------------------------------------------------
 1. the cache: ``<cache>/<file>``;
 2. the shipped directory: ``<dir>/<file>``;
-3. a remote, when ``remote=`` or ``$KCPO_GYM_REMOTE`` (read at call time) names one and the
-   manifest publishes the id: downloaded into the cache from ``<remote>/<file>`` (``http(s)://``,
-   ``file://`` or a directory path), sha256-checked;
+3. a remote, when the manifest publishes the id: ``remote=`` or ``$KCPO_GYM_REMOTE`` (read at
+   call time), else the Hub location of the entry when its commit is pinned. ``http(s)://``,
+   ``file://`` or a directory path: ``<remote>/<file>``; ``hf://<org>/<repo>@<commit>``: the
+   entry's Hub path in that repo at that 40-hex commit (without ``@<commit>``, the pinned one;
+   a branch or tag is refused). Downloaded into the cache, sha256-checked; offline
+   (``HF_HUB_OFFLINE=1``) or without network, one line naming the id and the three ways to get
+   it (:func:`three_ways`);
 4. a locally generated copy ``<cache>/generated/<file>``, and, if there is none and
    ``generate=True``, the generator writes one (the expert runs locally).
 
@@ -64,6 +69,7 @@ from typing import Any
 
 from kcpo_gym.core.files import file_lock, sha256_file
 
+from . import hub
 from .dataset import Dataset, open_dataset
 from .download import fetch, remote_url
 from .errors import (
@@ -106,6 +112,8 @@ __all__ = [
     "get_generator",
     "expert_policy",
     "default_remote",
+    "hub_location",
+    "three_ways",
 ]
 
 ENV_HOME = "KCPO_GYM_HOME"
@@ -208,8 +216,8 @@ def list_datasets(manifest: Manifest | str | os.PathLike[str] | None = None) -> 
 def shipped_datasets(manifest: Manifest | str | os.PathLike[str] | None = None) -> list[str]:
     """The ids of the manifest whose file ships with the package (``kcpo_gym/_datasets``), sorted.
     The rest are published (the manifest holds their sha256) but come from a remote or the
-    generator: the T=20 sets, kept out of the package so that it stays small (the repository's
-    ``remote/`` folder holds their published files)."""
+    generator: the T=20 sets, kept out of the package so that it stays small (the Hugging Face
+    Hub holds their published files: :func:`hub_location`)."""
     m = get_manifest(manifest)
     return [i for i in m.ids() if any((d / m.get(i).file).is_file() for d in shipped_dirs())]
 
@@ -421,6 +429,53 @@ def _run_generator(dataset_id: str, target: Path, *, progress: bool | None,
 # download and load
 
 
+def hub_location(dataset_id: str, entry: DatasetEntry) -> hub.HubLocation:
+    """Where the published file of ``entry`` lives on the Hub: its manifest ``hub`` block, else
+    :data:`kcpo_gym.data.hub.DATASET_REPO` at ``<family>/<file>`` (e.g.
+    ``boxddp/pendulum_boxddp-T20-v0.h5``), unpinned."""
+    if entry.hub is not None:
+        return entry.hub
+    family = dataset_id.split("/", 1)[1].split("-", 1)[0]
+    return hub.HubLocation(hub.DATASET_REPO, f"{family}/{entry.file}", None)
+
+
+def three_ways(dataset_id: str) -> str:
+    """The three ways to get a dataset that is not here, in one line."""
+    return (f"get {dataset_id!r} from the Hub (kcpo-gym datasets download {dataset_id}, once the "
+            "manifest pins its commit), from a remote (--remote or $KCPO_GYM_REMOTE: "
+            "hf://<org>/<repo>@<commit>, https://, file://), or generate it "
+            f"(load({dataset_id!r}, generate=True), kcpo-gym datasets generate {dataset_id})")
+
+
+def _remote_for(entry: DatasetEntry, remote: str | None) -> str | None:
+    """The remote to use for ``entry``: ``remote``, ``$KCPO_GYM_REMOTE``, else the Hub when the
+    entry's commit is pinned (``hf://``: its location), else ``None``."""
+    remote = remote if remote is not None else default_remote()
+    if remote:
+        return remote
+    if entry.hub is not None and entry.hub.commit is not None:
+        return f"{hub.SCHEME}datasets/{entry.hub.repo}@{entry.hub.commit}"
+    return None
+
+
+def _hub_download(dataset_id: str, entry: DatasetEntry, remote: str, force: bool) -> Path:
+    where = hub.parse_remote(remote)
+    loc = hub_location(dataset_id, entry)
+    if not where.applies_to("dataset"):
+        raise ValueError(f"remote {remote!r}: a {where.repo_type} repo; datasets come from a "
+                         "dataset repo (hf://datasets/<org>/<repo>@<commit>)")
+    commit = where.revision
+    if commit is None:
+        if loc.commit is None or where.repo != loc.repo:
+            raise ValueError(f"remote {remote!r}: no commit for {dataset_id!r} (the manifest "
+                             f"pins none in {where.repo}); name one: "
+                             f"hf://{where.repo}@<40-hex commit>")
+        commit = loc.commit
+    return hub.hub_fetch(where.repo, loc.path, commit, cache_dir() / entry.file,
+                         sha256=entry.sha256 or "", size=entry.size, repo_type="dataset",
+                         force=force, label=dataset_id)
+
+
 def download(
     dataset_id: str,
     remote: str | None = None,
@@ -433,24 +488,29 @@ def download(
 ) -> Path:
     """Download ``dataset_id`` into the cache (verified by sha256) and return its path.
 
-    ``remote`` defaults to ``$KCPO_GYM_REMOTE``; the file is fetched from ``<remote>/<file>``. A
-    cached copy with the right checksum is reused unless ``force``. Raises ``ValueError`` for an
-    unknown id, a missing remote or an unpublished dataset (no sha256 in the manifest),
-    :class:`ChecksumError` on a mismatch (nothing left under the final name), :class:`DownloadError`
-    when the transfer fails.
+    ``remote`` defaults to ``$KCPO_GYM_REMOTE``, then to the entry's pinned Hub location. An
+    ``http(s)://`` or ``file://`` remote serves ``<remote>/<file>``; an ``hf://`` remote the
+    entry's Hub path at the remote's (or the pinned) commit. A cached copy with the right
+    checksum is reused unless ``force``. Raises ``ValueError`` for an unknown id, a missing
+    remote, a branch or tag as a Hub revision or an unpublished dataset (no sha256 in the
+    manifest), :class:`ChecksumError` on a mismatch (nothing left under the final name),
+    :class:`DownloadError` when the transfer fails (:class:`~kcpo_gym.data.hub.HubUnavailableError`
+    offline or without network).
     """
     entry = get_entry(dataset_id, manifest)
-    remote = remote if remote is not None else default_remote()
-    if not remote:
-        raise ValueError(
-            f"no remote to download {dataset_id!r} from: pass remote= (or --remote) or set "
-            f"${ENV_REMOTE}"
-        )
     if entry.sha256 is None:
         raise ValueError(
             f"dataset {dataset_id!r} is not published (the manifest has no sha256 for it), so it "
             "cannot be downloaded and verified; generate it instead (generate=True)"
         )
+    remote = _remote_for(entry, remote)
+    if not remote:
+        raise ValueError(
+            f"no remote to download {dataset_id!r} from (the manifest pins no Hub commit for it): "
+            f"pass remote= (or --remote) or set ${ENV_REMOTE}, e.g. hf://<org>/<repo>@<commit>"
+        )
+    if hub.is_hub_remote(remote):
+        return _hub_download(dataset_id, entry, remote, force)
     url = remote_url(remote, entry.file)
     return fetch(
         url,
@@ -495,7 +555,8 @@ def load(
         tried.append(f"{source} {path}: {problem}")
         warnings.warn(f"skipping {source} copy of {dataset_id!r}: {path}: {problem}", stacklevel=2)
 
-    url_base = remote if remote is not None else default_remote()
+    url_base = None if entry is None else _remote_for(entry, remote)
+    offline_problem = None
     if entry is None:
         tried.append("remote: not in the manifest (only published ids download)")
     elif url_base and entry.sha256 is None:
@@ -504,13 +565,17 @@ def load(
         try:
             path = download(dataset_id, url_base, progress=progress, manifest=manifest)
             return open_dataset(path, source="remote")
+        except hub.HubUnavailableError as exc:
+            offline_problem = str(exc)
+            tried.append(f"remote {url_base}: {exc}")
         except (ChecksumError, DownloadError, DatasetFormatError) as exc:
             if not generate:
                 raise
             tried.append(f"remote {url_base}: {exc}")
             warnings.warn(f"download of {dataset_id!r} failed, generating it: {exc}", stacklevel=2)
     else:
-        tried.append(f"remote: none (pass remote= or set ${ENV_REMOTE})")
+        tried.append(f"remote: none (pass remote= or set ${ENV_REMOTE}; the manifest pins no Hub "
+                     "commit)")
 
     gen_path = generated_dir() / file
     if gen_path.is_file():
@@ -522,7 +587,12 @@ def load(
     if generate:
         written = _run_generator(dataset_id, gen_path, progress=progress, reuse=True)
         return open_dataset(written, source="generated")
+    if offline_problem is not None:
+        why = offline_problem.split(": ", 1)[-1]
+        raise DatasetNotFoundError(f"dataset {dataset_id!r} is not in the cache and {why}: "
+                                   f"{three_ways(dataset_id)}")
     tried.append("generate: not requested (pass generate=True to run the expert locally)")
     raise DatasetNotFoundError(
         f"dataset {dataset_id!r} ({file}) is not available: " + "; ".join(tried)
+        + (f"; {three_ways(dataset_id)}" if entry is not None and entry.published else "")
     )

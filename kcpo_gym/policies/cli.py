@@ -1,4 +1,4 @@
-"""``kcpo-gym train`` and ``kcpo-gym zoo {list,build}`` (``evaluate`` is the leaderboard's).
+"""``kcpo-gym train`` and ``kcpo-gym zoo {list,build,stage,pin}`` (``evaluate``: leaderboard).
 
 Errors follow :mod:`kcpo_gym.core.cli`: bad input (unknown policy or env, bad value, an output
 path that cannot be written, a corrupt, edited or foreign checkpoint — a
@@ -95,6 +95,34 @@ def _cmd_zoo_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_zoo_stage(args: argparse.Namespace) -> int:
+    from kcpo_gym.policies.zoo import stage
+
+    out = check_out_path("DIR", args.out, is_dir=True)
+    board = args.board
+    if board is None:  # the published paper board, shipped with the package
+        from kcpo_gym.leaderboard.published import board_dir
+
+        board = board_dir("paper-T10") / "leaderboard.json"
+    written = stage(out, args.ids or None, board=board)
+    print(f"{len(written)} file(s) -> {out}; upload with `huggingface-cli upload "
+          f"<org>/<repo> {out}`, then run `kcpo-gym zoo pin <commit>`")
+    return 0
+
+
+def _cmd_zoo_pin(args: argparse.Namespace) -> int:
+    from kcpo_gym.data.hub import check_commit
+    from kcpo_gym.policies.zoo import pin
+
+    try:
+        check_commit(args.commit, "COMMIT")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    repo, pinned = pin(args.commit, args.repo, args.manifest, check=not args.no_check)
+    print(f"pinned {len(pinned)} checkpoint(s) of {repo} to {args.commit}")
+    return 0
+
+
 def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     """Register ``train`` and ``zoo {list,build}`` on the ``kcpo-gym`` command."""
     p = subparsers.add_parser("train", help="train a policy on its expert dataset (a checkpoint)",
@@ -130,3 +158,18 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=250, help="training epochs (default 250)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_zoo_build)
+    p = sub.add_parser("stage", help="write the Hugging Face Hub repo folder (checkpoints + "
+                                     "model cards)")
+    p.add_argument("out", metavar="DIR", help="the folder for `huggingface-cli upload`")
+    p.add_argument("--ids", nargs="+", default=None, metavar="ID", help="zoo ids (default all)")
+    p.add_argument("--board", default=None, metavar="JSON",
+                   help="the leaderboard.json whose rows the cards quote (default the published "
+                        "paper-T10 board)")
+    p.set_defaults(func=_cmd_zoo_stage)
+    p = sub.add_parser("pin", help="record the Hub commit of an upload in the zoo manifest")
+    p.add_argument("commit", metavar="COMMIT", help="the 40-hex commit of the upload")
+    p.add_argument("--repo", default=None, help="the Hub repo (default the one the manifest names)")
+    p.add_argument("--manifest", default=None, help="the zoo manifest (default the package's)")
+    p.add_argument("--no-check", action="store_true",
+                   help="do not check the files at COMMIT through the Hub's revision API")
+    p.set_defaults(func=_cmd_zoo_pin)

@@ -20,8 +20,11 @@ Resolution of ``load_pretrained(name, env_id, horizon=10, train=False, remote=No
 1. the cache ``$KCPO_GYM_HOME/zoo/<file>`` (``$KCPO_GYM_HOME`` read at call time, default
    ``~/.cache/kcpo-gym``);
 2. the shipped ``kcpo_gym/_zoo/<file>``;
-3. a remote (``remote=`` or ``$KCPO_GYM_REMOTE``): ``<remote>/<file>`` downloaded into the cache,
-   resumable and sha256-verified (the data layer's :func:`kcpo_gym.data.download.fetch`);
+3. a remote (``remote=`` or ``$KCPO_GYM_REMOTE``, else the entry's Hub location when its commit
+   is pinned): ``<remote>/<file>`` for ``http(s)://``/``file://`` (the data layer's
+   :func:`kcpo_gym.data.download.fetch`), or for ``hf://<org>/<repo>@<commit>`` the entry's
+   ``hub`` path in that model repo at that 40-hex commit (:func:`kcpo_gym.data.hub.hub_fetch`;
+   a branch or tag is refused); downloaded into the cache, sha256-verified;
 4. a locally trained copy ``$KCPO_GYM_HOME/zoo/trained/<file>``, and, if there is none and
    ``train=True``, training one there now.
 
@@ -55,8 +58,8 @@ from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.policies.base import BasePolicy, Policy
 
 __all__ = ["DEFAULT_EPOCHS", "PLAN_TOLERANCE", "ZOO_ENVS", "ZooEntry", "ZooError", "build",
-           "default_ids", "list_pretrained", "load_pretrained", "parse_zoo_id", "resolve",
-           "zoo_id"]
+           "default_ids", "list_pretrained", "load_pretrained", "parse_zoo_id", "pin", "resolve",
+           "stage", "zoo_id"]
 
 FORMAT = "kcpo-gym-zoo"
 MANIFEST_VERSION = 1
@@ -192,6 +195,7 @@ def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = Fal
                     remote: str | None = None, progress: bool | None = None) -> Policy:
     """The policy ``name`` trained on ``env_id`` by the default protocol, resolved as the module
     docstring says. ``ZooError`` listing the sources tried when none has it."""
+    from kcpo_gym.data import hub
     from kcpo_gym.data.download import fetch, remote_url
     from kcpo_gym.data.registry import default_remote
     from kcpo_gym.policies.checkpoint import load
@@ -208,12 +212,28 @@ def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = Fal
                 return policy
             tried.append(f"{source} {folder / entry['file']}")
         remote = remote or default_remote()
+        loc = _hub_location(entry_id, entry)
+        if hub.is_hub_remote(remote) and not hub.parse_remote(remote).applies_to("model"):
+            remote = None  # a dataset repo: the zoo's own Hub location, if pinned
+        if not remote and loc.commit is not None:
+            remote = f"{hub.SCHEME}models/{loc.repo}@{loc.commit}"
         if remote:
             target = cache_dir() / entry["file"]
-            fetch(remote_url(remote, entry["file"]), target, sha256=entry["sha256"],
-                  size=entry["size"], progress=progress, desc=entry_id.id)
+            if hub.is_hub_remote(remote):
+                where = hub.parse_remote(remote)
+                commit = where.revision or (loc.commit if where.repo == loc.repo else None)
+                if commit is None:
+                    raise ZooError(f"remote {remote!r}: no commit for {entry_id.id!r} (the zoo "
+                                   f"manifest pins none in {where.repo}); name one: "
+                                   f"hf://{where.repo}@<40-hex commit>")
+                hub.hub_fetch(where.repo, loc.path, commit, target, sha256=entry["sha256"],
+                              size=entry["size"], repo_type="model", label=entry_id.id)
+            else:
+                fetch(remote_url(remote, entry["file"]), target, sha256=entry["sha256"],
+                      size=entry["size"], progress=progress, desc=entry_id.id)
             return load(target)
-        tried.append("remote (none: pass remote= or set $KCPO_GYM_REMOTE)")
+        tried.append("remote (none: pass remote= or set $KCPO_GYM_REMOTE, e.g. "
+                     "hf://<org>/<repo>@<commit>; the zoo manifest pins no Hub commit)")
     trained = cache_dir() / "trained" / entry_id.file
     if trained.is_file():
         return load(trained)
@@ -224,6 +244,183 @@ def load_pretrained(name: str, env_id: str, horizon: int = 10, train: bool = Fal
     listed = "" if entry is not None else " (not in the zoo manifest)"
     raise ZooError(f"pretrained policy {entry_id.id!r}{listed} not found; tried: "
                    f"{'; '.join(tried)}; pass train=True to train it locally")
+
+
+def _hub_location(entry_id: ZooEntry, entry: dict[str, Any]) -> Any:
+    """The entry's Hub location: its ``hub`` block, else :data:`kcpo_gym.data.hub.ZOO_REPO` at
+    ``<policy>/<env>-T<T>-v0/<file>``, unpinned."""
+    from kcpo_gym.data import hub
+
+    if entry.get("hub"):
+        return hub.HubLocation.from_json(entry["hub"], f"zoo manifest: {entry_id.id}.hub")
+    return hub.HubLocation(hub.ZOO_REPO, f"{entry_id.id}/{entry['file']}", None)
+
+
+# -- the Hub: staging and pinning -------------------------------------------------------------
+def stage(out_dir: str | os.PathLike[str], ids: Iterable[str] | None = None,
+          board: str | os.PathLike[str] | None = None) -> list[Path]:
+    """Write the Hub model repo folder ``out_dir``: each checkpoint (its bytes checked against
+    the manifest) at its ``hub`` path with a model card ``README.md`` beside it, and the repo's
+    card ``README.md``. The cards carry the zoo entry's imitation metrics and, when ``board``
+    (a ``leaderboard.json``) has the (env, policy) row, its board metrics (mean and 95% CI over
+    the board's seeds). Returns the paths written."""
+    from kcpo_gym.core.files import atomic_path, write_text
+
+    entries = read_manifest()
+    ids = sorted(entries) if ids is None else list(ids)
+    unknown = [i for i in ids if i not in entries]
+    if unknown:
+        raise ZooError(f"not in the zoo manifest: {', '.join(unknown)}")
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    if board is not None:
+        doc = json.loads(Path(os.fspath(board)).read_text())
+        rows = {(r["env_id"], r["policy"]): r for r in doc.get("rows", [])}
+    out = Path(os.fspath(out_dir))
+    written, cards = [], []
+    for key in ids:
+        entry, e = entries[key], parse_zoo_id(key)
+        loc = _hub_location(e, entry)
+        src = cache_dir() / entry["file"]
+        src = src if src.is_file() and _good_copy(src, entry) is None else shipped_dir() / entry[
+            "file"]
+        why = _good_copy(src, entry) if src.is_file() else f"{src}: missing"
+        if why is not None:
+            raise ZooError(f"{key}: no verified copy to stage ({why})")
+        with atomic_path(out / loc.path) as tmp:
+            tmp.write_bytes(src.read_bytes())
+        written.append(out / loc.path)
+        row = rows.get((entry["env_id"], entry["policy"]))
+        text = _model_card(key, entry, loc, row, board)
+        written.append(write_text(out / Path(loc.path).parent / "README.md", text))
+        cards.append((key, entry, loc, row))
+    written.append(write_text(out / "README.md", _zoo_card(cards)))
+    return written
+
+
+_BOARD_METRICS = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
+                  "success_ood", "mse_test", "mse_test_ood")
+
+
+def _eval_results(key: str, entry: dict[str, Any], row: dict[str, Any] | None) -> list[Any]:
+    from huggingface_hub import EvalResult
+
+    out = []
+    for name in ("mse_test", "mse_test_ood", "max_violation"):
+        value = entry.get("metrics", {}).get(name)
+        if isinstance(value, (int, float)):
+            out.append(EvalResult(task_type="robotics", task_name="imitation of the Box-DDP expert",
+                                  dataset_type="kcpo-gym", dataset_name=entry["dataset_id"],
+                                  metric_type=name, metric_value=float(value),
+                                  metric_name=f"{name} (this checkpoint)"))
+    for name in _BOARD_METRICS:
+        m = (row or {}).get("metrics", {}).get(name) or {}
+        if isinstance(m.get("mean"), (int, float)):
+            out.append(EvalResult(task_type="robotics", task_name="kcpo-gym leaderboard",
+                                  dataset_type="kcpo-gym", dataset_name=entry["dataset_id"],
+                                  metric_type=name, metric_value=float(m["mean"]),
+                                  metric_name=f"{name} (board mean over {m.get('n')} seeds)"))
+    return out
+
+
+def _model_card(key: str, entry: dict[str, Any], loc: Any, row: dict[str, Any] | None,
+                board: Any) -> str:
+    from huggingface_hub import ModelCardData
+
+    from kcpo_gym.data.hub import LICENSE, yaml_card
+
+    data = ModelCardData(license=LICENSE, library_name="kcpo-gym", model_name=key,
+                         tags=["kcpo-gym", "robotics", "imitation-learning", "box-constraints",
+                               entry["policy"]],
+                         datasets=[entry["dataset_id"]],
+                         eval_results=_eval_results(key, entry, row))
+    meta = {**data.to_dict(), "kcpo_gym": {k: v for k, v in entry.items() if k != "hub"}}
+    lines = [f"| {k} | {v:.6g} |" for k, v in entry.get("metrics", {}).items()
+             if isinstance(v, (int, float))]
+    board_lines = []
+    for name in _BOARD_METRICS:
+        m = (row or {}).get("metrics", {}).get(name) or {}
+        if isinstance(m.get("mean"), (int, float)):
+            lo, hi = (m.get("ci95") or [float("nan")] * 2)[:2]
+            board_lines.append(f"| {name} | {m['mean']:.4g} | [{lo:.4g}, {hi:.4g}] | "
+                               f"{m.get('n')} |")
+    board_part = ""
+    if board_lines:
+        board_part = "\n".join([
+            "", "## Board metrics", "",
+            "The published board's row for this (env, policy), over its seeds (this checkpoint "
+            "is seed 0 of the same protocol):", "",
+            "| metric | mean | 95% CI | n |", "|---|---|---|---|", *board_lines])
+    body = f"""
+# {key}
+
+The `{entry['policy']}` policy of [kcpo-gym](https://pypi.org/project/kcpo-gym/) trained on
+`{entry['dataset_id']}` (env `{entry['env_id']}`, horizon {entry['horizon']}, seed
+{entry['seed']}, {entry['epochs']} epochs): one safetensors checkpoint (`{Path(loc.path).name}`,
+sha256 `{entry['sha256']}`). Its plans stay inside any box given at call time.
+
+## Metrics of this checkpoint
+
+| metric | value |
+|---|---|
+{chr(10).join(lines)}
+{board_part}
+
+## How to load
+
+```python
+from kcpo_gym import policies
+p = policies.load_pretrained("{entry['policy']}", "{entry['env_id']}", horizon={entry['horizon']},
+                             remote="hf://{loc.repo}@<commit>")
+```
+
+`<commit>` is the 40-hex commit that kcpo-gym's zoo manifest pins; kcpo-gym checks the sha256.
+"""
+    return yaml_card(meta, body)
+
+
+def _zoo_card(cards: list[tuple[str, dict[str, Any], Any, dict[str, Any] | None]]) -> str:
+    from huggingface_hub import ModelCardData
+
+    from kcpo_gym.data.hub import LICENSE, yaml_card
+
+    results = [r for key, entry, _, row in cards for r in _eval_results(key, entry, row)]
+    data = ModelCardData(license=LICENSE, library_name="kcpo-gym", model_name="kcpo-gym zoo",
+                         tags=["kcpo-gym", "robotics", "imitation-learning", "box-constraints"],
+                         datasets=sorted({e["dataset_id"] for _, e, _, _ in cards}),
+                         eval_results=results or None)
+    table = ["| id | checkpoint | bytes | sha256 |", "|---|---|---|---|"]
+    table += [f"| `{k}` | `{loc.path}` | {e['size']} | `{e['sha256']}` |" for k, e, loc, _ in cards]
+    body = f"""
+# kcpo-gym zoo
+
+Pretrained policies of [kcpo-gym](https://pypi.org/project/kcpo-gym/), one folder per
+checkpoint with its own model card.
+
+{chr(10).join(table)}
+
+Load one with `kcpo_gym.policies.load_pretrained(name, env, remote="hf://<org>/<repo>@<commit>")`.
+"""
+    return yaml_card(data.to_dict(), body)
+
+
+def pin(commit: str, repo: str | None = None, manifest: str | os.PathLike[str] | None = None,
+        check: bool = True) -> tuple[str, list[str]]:
+    """Write ``commit`` into the ``hub`` block of the zoo manifest's entries of ``repo`` (after
+    checking, unless ``check`` is false, the files at that commit through the Hub's revision
+    API). Returns the repo and the ids pinned."""
+    from kcpo_gym.data.hub import check_pinned_files, pin_entries
+
+    path = shipped_dir() / "manifest.json" if manifest is None else Path(os.fspath(manifest))
+    with file_lock(path):
+        entries = read_manifest(path)
+        new, repo, pinned = pin_entries(entries, commit, repo)
+        if check:
+            check_pinned_files(repo, commit, {new[i]["hub"]["path"]: (new[i]["sha256"],
+                                                                       new[i]["size"])
+                                              for i in pinned}, repo_type="model")
+        write_json(path, {"format": FORMAT, "manifest_version": MANIFEST_VERSION,
+                          "policies": dict(sorted(new.items()))})
+    return repo, pinned
 
 
 # -- building ---------------------------------------------------------------------------------
