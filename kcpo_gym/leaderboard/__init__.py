@@ -205,6 +205,9 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
 
         if preset is not None:
             raise ValueError("preset: a --baseline board sets the protocol; drop --preset")
+        from kcpo_gym.leaderboard.published import resolve_board
+
+        baseline = resolve_board(baseline)  # a published board's name -> its shipped directory
         base_board = read_board(baseline)
         envs, seeds, epochs, horizon, tracks, data = _baseline_protocol(
             {"data": "boxddp", **base_board["protocol"]}, baseline, envs=envs, seeds=seeds,
