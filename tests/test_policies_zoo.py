@@ -231,3 +231,51 @@ def test_the_shipped_zoo_is_complete_verified_and_honest():
     total = sum(f.stat().st_size for d in ("datasets", "zoo") for f in (root / d).iterdir()
                 if f.is_file())
     assert total < 30e6, f"datasets/ + zoo/ hold {total / 1e6:.1f} MB"
+
+
+# -- the hf:// remote ---------------------------------------------------------------------------
+def test_a_checkpoint_by_name_through_the_hub_remote(tmp_path, monkeypatch):
+    """``zoo stage`` writes the model repo (checkpoint + cards that parse); the Hub on loopback
+    serves it; ``load_pretrained`` by name fetches the checkpoint at the pinned commit into the
+    cache, sha256-checked; a branch is refused, a tampered copy leaves nothing."""
+    from hub_server import LoopbackHub, point_at
+    from huggingface_hub import ModelCard
+
+    from kcpo_gym.data import ChecksumError
+    from kcpo_gym.data.hub import ZOO_REPO
+
+    key = "kcpo/pendulum-T10-v0"
+    entry = zoo.read_manifest()[key]
+    staged = tmp_path / "staged"
+    board = zoo._PACKAGE_DIR / "_leaderboards" / "paper-T10" / "leaderboard.json"
+    zoo.stage(staged, [key], board=board)
+    card = ModelCard.load(staged / "kcpo" / "pendulum-T10-v0" / "README.md")
+    assert card.data.license == "mit" and card.data.library_name == "kcpo-gym"
+    names = {r.metric_name for r in card.data.eval_results}
+    assert "mse_test (this checkpoint)" in names
+    assert "closed_loop_score_test (board mean over 10 seeds)" in names
+    assert ModelCard.load(staged / "README.md").data.model_name == "kcpo-gym zoo"
+    # no shipped checkpoint: only the manifest
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    (shipped / "manifest.json").write_text((zoo.shipped_dir() / "manifest.json").read_text())
+    monkeypatch.setattr(zoo, "shipped_dir", lambda: shipped)
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    with LoopbackHub({("model", ZOO_REPO): staged}, lifetime=120) as hub:
+        refused = point_at(monkeypatch, hub)
+        commit = hub.commit("model", ZOO_REPO)
+        with pytest.raises(ValueError, match="'main' is not a 40-hex commit"):
+            policies.load_pretrained("kcpo", "pendulum", remote=f"hf://{ZOO_REPO}@main")
+        hub.faults.tamper.add(entry["hub"]["path"])
+        with pytest.raises(ChecksumError, match="nothing was written"):
+            policies.load_pretrained("kcpo", "pendulum", remote=f"hf://{ZOO_REPO}@{commit}")
+        assert not (zoo.cache_dir() / entry["file"]).exists()
+        hub.faults.tamper.clear()
+        monkeypatch.setenv("KCPO_GYM_REMOTE", f"hf://{ZOO_REPO}@{commit}")
+        p = policies.load_pretrained("kcpo", "pendulum")
+        assert sha256_file(zoo.cache_dir() / entry["file"]) == entry["sha256"]
+        assert (f"/{ZOO_REPO}/resolve/{commit}/{entry['hub']['path']}"
+                in {r[1] for r in hub.requests})
+    assert refused == []
+    assert p.name == "kcpo" and p.env_id == "KCPO/Pendulum-v0"
