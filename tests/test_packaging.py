@@ -26,6 +26,7 @@ from pathlib import Path
 import gymnasium as gym
 import pytest
 import torch
+from hub_server import DATASET_REPO, DATASETS_FIXTURE, LoopbackHub
 
 import kcpo_gym
 from kcpo_gym.data import list_datasets, shipped_datasets
@@ -108,6 +109,15 @@ def test_wheel_carries_the_package_data_as_real_files(dists):
                 assert len(data) == want["size"], path
                 assert hashlib.sha256(data).hexdigest() == want["sha256"], path
         assert f"{info}/licenses/LICENSE" in members
+        # the published boards: run files, JSON, CSV, markdown and page as in the checkout; no PNG
+        for board in ("paper-T10", "mpc-T10"):
+            local = ROOT / "leaderboards" / board
+            want = {f"kcpo_gym/_leaderboards/{board}/{p.relative_to(local).as_posix()}"
+                    for p in [*local.glob("leaderboard.*"), *local.glob("runs/*.json")]}
+            got = {n for n in members if n.startswith(f"kcpo_gym/_leaderboards/{board}/")}
+            assert got == want and want, board
+            assert whl.read(f"kcpo_gym/_leaderboards/{board}/leaderboard.json") == (
+                local / "leaderboard.json").read_bytes()
         metadata = whl.read(f"{info}/METADATA").decode()
     assert f"\nVersion: {version}\n" in metadata
     assert "\nLicense-Expression: MIT\n" in metadata
@@ -176,7 +186,8 @@ CHECK = textwrap.dedent("""
         ds = kd.load(dataset_id)
         datasets[dataset_id] = {"source": ds.source, "path": str(ds.path),
                                 "rows": int(sum(ds.counts.values()))}
-    # published, not shipped (the T=20 sets): not found offline, then from the checkout's remote/
+    # published, not shipped (the T=20 sets): not found offline, then from the Hub on loopback at
+    # its commit; a tampered cached copy is refused (skipped) and fetched again
     remote_datasets = {}
     for dataset_id in sorted(set(kd.list_datasets()) - set(kd.shipped_datasets())):
         try:
@@ -185,6 +196,18 @@ CHECK = textwrap.dedent("""
         except kd.DatasetNotFoundError:
             ds = kd.load(dataset_id, remote=os.environ["REMOTE_FOR_TEST"], progress=False)
             remote_datasets[dataset_id] = ds.source
+    import warnings
+    t20 = sorted(remote_datasets)[0]
+    cached = kd.registry.cache_dir() / kd.get_entry(t20).file
+    data = bytearray(cached.read_bytes()); data[-1] ^= 0xFF; cached.write_bytes(bytes(data))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = kd.load(t20, remote=os.environ["REMOTE_FOR_TEST"], progress=False)
+    tampered = [ds.source, any("skipping cache copy" in str(w.message) for w in caught)]
+    from kcpo_gym.leaderboard.published import resolve_board
+    from kcpo_gym.leaderboard.schema import read_board
+    board = Path(resolve_board("paper-T10"))
+    board_runs = [str(board), len(read_board(board)["rows"]), len(list(board.glob("runs/*.json")))]
     pretrained = {}
     for key in zoo.read_manifest():
         entry = zoo.parse_zoo_id(key)
@@ -202,12 +225,18 @@ CHECK = textwrap.dedent("""
         "pretrained": pretrained,
         "plan": [list(u.shape), inside],
         "references_computed": (home / "references").exists(),
+        "tampered": tampered, "board": board_runs,
         "zoo_dir": str(zoo.shipped_dir()),
     }))
 """)
 
 
 def test_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(dists, tmp_path):
+    with LoopbackHub({("dataset", DATASET_REPO): DATASETS_FIXTURE}, lifetime=1800) as hub:
+        _check_wheel(dists, tmp_path, hub)
+
+
+def _check_wheel(dists, tmp_path, hub):
     assert not tmp_path.resolve().is_relative_to(ROOT)
     t0 = time.perf_counter()
     venv = tmp_path / "venv"
@@ -222,7 +251,8 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(dists, t
     env = {k: v for k, v in os.environ.items()
            if k not in {"PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "KCPO_GYM_REMOTE"}}
     env.update(PYTHONNOUSERSITE="1", KCPO_GYM_HOME=str(tmp_path / "home"),
-               REMOTE_FOR_TEST=(ROOT / "remote").as_uri(),
+               REMOTE_FOR_TEST=f"hf://{DATASET_REPO}@{hub.commit('dataset', DATASET_REPO)}",
+               HF_ENDPOINT=hub.url, HF_HUB_DISABLE_TELEMETRY="1", HF_HOME=str(tmp_path / "hf"),
                SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", PYGAME_HIDE_SUPPORT_PROMPT="1",
                PATH=f"{venv / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}")
     pip = _run([sys.executable, "-m", "pip", "--python", python, "install", "--no-input",
@@ -255,6 +285,15 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(dists, t
     assert Path(result["zoo_dir"]) == site / "_zoo"
     assert result["plan"] == [[2, 10, 1], True]
     assert result["references_computed"] is False  # read from the wheel's references.json
+    assert result["tampered"] == ["remote", True]
+    assert Path(result["board"][0]) == site / "_leaderboards" / "paper-T10"
+    assert result["board"][1:] == [16, 160]
+    assert any(r[1].startswith(f"/datasets/{DATASET_REPO}/resolve/") for r in hub.requests)
+
+    copied = tmp_path / "baseline-board"
+    _run([venv / "bin" / "kcpo-gym", "leaderboard", "run", "--baseline", "paper-T10", "--out",
+          copied, "--no-progress", "--no-html"], timeout=900, cwd=work, env=env)
+    assert json.loads((copied / "leaderboard.json").read_text())["protocol"]["runs_reused"] == 160
 
     out = tmp_path / "board"
     _run([venv / "bin" / "kcpo-gym", "leaderboard", "run", "--preset", "smoke", "--envs",
