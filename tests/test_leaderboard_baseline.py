@@ -116,3 +116,19 @@ def test_a_baseline_that_is_not_a_board_is_one_line_and_exit_2(tmp_path, capsys,
                  "--no-progress", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err
+
+
+def test_a_baseline_of_another_platform_is_one_warning_line(baseline, plugin, tmp_path, capsys):
+    old = tmp_path / "old"  # a run file written before the platform named the CPU's kernels
+    shutil.copytree(baseline, old)
+    path = old / "runs" / "pendulum__reflexnet__T10__seed1.json"
+    run = json.loads(path.read_text())
+    run["platform"] = {k: run["platform"][k] for k in ("cpu_model", "cpu_count",
+                                                       "torch_threads", "system", "versions")}
+    path.write_text(json.dumps(run))
+    assert main(["leaderboard", "run", "--policies", "affine", "--baseline", str(old),
+                 "--executor", "local", "--no-figures", "--no-html", "--no-progress",
+                 "--out", str(tmp_path / "x")]) == 0
+    warned = [line for line in capsys.readouterr().err.splitlines() if "platform" in line]
+    assert len(warned) == 1 and warned[0].startswith("kcpo-gym: warning: baseline")
+    assert "1 of 2 stored run(s)" in warned[0] and "seed1: cpu_vendor: not recorded" in warned[0]

@@ -260,3 +260,80 @@ def test_every_out_path_is_probed_before_any_work(argv, monkeypatch, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "/proc/kcpo-gym/x" in err
+
+
+# -- platform -----------------------------------------------------------------------------------
+_EPYC = """processor	: 0
+vendor_id	: AuthenticAMD
+cpu family	: 23
+model		: 49
+model name	: AMD EPYC 7B12
+stepping	: 0
+flags		: fpu sse sse2 sse4_1 sse4_2 smep fma avx avx2 avx512f avx512bw amx_tile bmi2
+
+processor	: 1
+vendor_id	: GenuineIntel
+"""
+_ARM = """processor	: 0
+Features	: fp asimd evtstrm aes asimdhp sve sve2 cpuid
+CPU implementer	: 0x41
+CPU architecture: 8
+CPU variant	: 0x1
+CPU part	: 0xd0c
+"""
+
+
+def test_the_platform_record_names_the_cpu_kernels_and_blas():
+    import torch
+
+    from kcpo_gym.core.platform import _parse_cpuinfo, platform_info
+
+    epyc = _parse_cpuinfo(_EPYC)
+    assert (epyc["cpu_vendor"], epyc["cpu_family"], epyc["cpu_model_number"],
+            epyc["cpu_stepping"], epyc["cpu_model"]) == ("AuthenticAMD", "23", "49", "0",
+                                                         "AMD EPYC 7B12")
+    assert epyc["cpu_flags"] == ["amx_tile", "avx", "avx2", "avx512bw", "avx512f", "fma",
+                                 "sse4_1", "sse4_2"]  # not smep, sse2 or the second CPU's
+    arm = _parse_cpuinfo(_ARM)
+    assert (arm["cpu_vendor"], arm["cpu_model_number"], arm["cpu_flags"]) == (
+        "0x41", "0xd0c", ["asimd", "asimdhp", "sve", "sve2"])
+    info = platform_info()
+    for key in ("cpu_vendor", "cpu_family", "cpu_model_number", "cpu_stepping", "cpu_flags"):
+        assert key in info
+    assert info["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    torch_blas = next(b for b in info["blas"] if b["user"] == "torch")
+    assert f"BLAS_INFO={torch_blas['name']}," in torch.__config__.show()  # never []
+    assert any(b["user"] == "numpy" and b["name"] for b in info["blas"])
+
+
+def test_platform_difference_names_the_field_that_decides_floating_point():
+    from kcpo_gym.core.platform import platform_difference, platform_info
+
+    here = platform_info()
+    assert platform_difference(here, here) is None
+    assert platform_difference({**here, "torch_threads": 7, "cpu_count": 64}, here) is None
+    assert platform_difference({**here, "cpu_family": "23"}, here).startswith("cpu_family:")
+    numba = {**here["versions"], "numba": "0.1"}
+    assert "versions" in platform_difference({**here, "versions": numba}, here)
+    old = {"cpu_model": here["cpu_model"], "cpu_count": 2, "torch_threads": 1, "blas": []}
+    assert platform_difference(old, here) == "cpu_vendor: not recorded"
+    assert platform_difference({"recorded": False}, here) == "cpu_vendor: not recorded"
+
+
+def test_resume_warns_once_when_a_stored_run_was_computed_on_another_platform(tmp_path):
+    from kcpo_gym.core.platform import PlatformWarning
+
+    out = tmp_path / "lb"
+    leaderboard.run(out_dir=out, **{**QUICK, "seeds": [0, 1]})
+    for seed in (0, 1):
+        path = out / "runs" / f"pendulum__reflexnet__T10__seed{seed}.json"
+        run = json.loads(path.read_text())
+        run["platform"]["cpu_family"] = "23"
+        path.write_text(json.dumps(run))
+    with pytest.warns(PlatformWarning) as seen:
+        again = leaderboard.run(out_dir=out, **{**QUICK, "seeds": [0, 1]})
+    assert again.board["protocol"]["runs_reused"] == 2  # reused, with the warning
+    mine = [w for w in seen if issubclass(w.category, PlatformWarning)]
+    assert len(mine) == 1
+    text = str(mine[0].message)
+    assert "2 of 2 stored run(s)" in text and "cpu_family" in text and "\n" not in text

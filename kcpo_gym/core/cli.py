@@ -7,7 +7,8 @@ policy checkpoint). Errors print one line on stderr, never a traceback.
 A subcommand raises :class:`UserError` (or a ``ValueError``/``TypeError``/``FileNotFoundError``/
 ``PermissionError``) for bad input and :class:`CheckFailed` for a failed check; :func:`run`
 turns them into the message and the exit code. :func:`check_out_path` is the one check of an
-output flag (``--out``, ``--publish``) before any work.
+output flag (``--out``, ``--publish``) before any work; :func:`out_file` reads a trailing ``/``
+as a directory. Warnings print one line each too.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 __all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "CheckFailed", "UserError", "check_out_path",
-           "fail", "run"]
+           "fail", "out_file", "run"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -44,6 +45,16 @@ def check_out_path(flag: str, path: str | os.PathLike[str], *, is_dir: bool = Fa
         raise UserError(f"{flag} {exc}") from None
 
 
+def out_file(path: str | os.PathLike[str], default_name: str) -> Path:
+    """The file an ``--out`` flag names: ``path`` itself, or ``path/default_name`` when
+    ``path`` ends with a ``/`` or is an existing directory (a trailing ``/`` means a
+    directory, created when missing)."""
+    text = os.fspath(path)
+    if text.endswith(("/", os.sep)) or Path(text).is_dir():
+        return Path(text) / default_name
+    return Path(text)
+
+
 def fail(prog: str, message: object, code: int) -> int:
     """Print ``<prog>: error: <message>`` on one line to stderr; return ``code``."""
     text = " ".join(str(message).split()) or type(message).__name__
@@ -65,9 +76,18 @@ def add_check_errors(*types: type[BaseException]) -> None:
 
 def run(fn: Callable[[argparse.Namespace], int | None], args: argparse.Namespace,
         prog: str = "kcpo-gym") -> int:
-    """Run a subcommand with the convention above; returns the exit code."""
+    """Run a subcommand with the convention above; returns the exit code. A warning it
+    raises is printed as one line, ``<prog>: warning: <message>``, on stderr."""
+    import warnings
+
+    def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        text = " ".join(str(message).split())
+        print(f"{prog}: warning: {text}", file=sys.stderr)
+
     try:
-        return int(fn(args) or EXIT_OK)
+        with warnings.catch_warnings():
+            warnings.showwarning = one_line
+            return int(fn(args) or EXIT_OK)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130

@@ -37,7 +37,7 @@ from kcpo_gym.leaderboard.metrics import (
     max_violation,
     plan_split,
 )
-from kcpo_gym.leaderboard.schema import validate_run
+from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, validate_run
 
 __all__ = ["PRESETS", "ClosedLoopResult", "Leaderboard", "closed_loop", "closed_loop_metrics",
            "default_envs", "imitation_metrics", "imitation_mse", "max_violation", "plan_split",
@@ -102,6 +102,20 @@ def default_envs(horizon: int = 10, data: str = "boxddp") -> list[str]:
         if dataset_id in published:
             out.append(env_id)
     return out
+
+
+def _family_horizons(data: str) -> list[int]:
+    """The horizons T at which the data family publishes a dataset for one of its envs."""
+    from kcpo_gym.data import list_datasets
+    from kcpo_gym.data.schema import parse_dataset_id
+
+    horizons = set()
+    for dataset_id in list_datasets():
+        try:
+            horizons.add(parse_dataset_id(dataset_id).horizon)
+        except (ValueError, AttributeError):
+            continue
+    return [h for h in sorted(horizons) if default_envs(h, data)]
 
 
 def _family(data: str) -> str:
@@ -220,6 +234,13 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     data = _family(base.get("data", "boxddp") if data is None else data)
     if envs is None:
         envs = default_envs(horizon, data)
+        if not envs:
+            raise ValueError(f"horizon {horizon}: the {data} data family publishes no dataset "
+                             f"at T={horizon} (it does at T="
+                             f"{', '.join(map(str, _family_horizons(data))) or 'none'}; see "
+                             "`kcpo-gym datasets list`)")
+    if not list(envs):
+        raise ValueError("envs: name at least one env")
     if policies is None:
         from kcpo_gym.policies import list_policies
 
@@ -242,12 +263,16 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
         journal = TemporaryNames(out / ".leaderboard-temporaries")
         journal.remove_leftovers()
+        from kcpo_gym.leaderboard.rescore import recover
+
+        recover(out)  # a re-scoring that a kill interrupted: finished or undone first
         specs = [_resolved(spec) for spec in specs]
+        copied: set[str] = set()
         if base_board is not None:
-            _copy_baseline_runs(Path(baseline), base_board, specs, out, journal)
+            copied = _copy_baseline_runs(Path(baseline), base_board, specs, out, journal)
         board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
                        address, progress, figures, html, journal,
-                       None if baseline is None else str(baseline), data)
+                       None if baseline is None else str(baseline), data, copied)
         journal.close()
         return board
 
@@ -283,13 +308,18 @@ def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tu
 
 
 def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any], out: Path,
-                        journal: TemporaryNames) -> None:
+                        journal: TemporaryNames) -> set[str]:
     """Copy every run of the baseline board that the sweep contains into ``out`` (marked
     ``reused_from``), after checking it against the sweep's run identity in every field but
-    policy and config (``ValueError`` naming the field otherwise)."""
+    policy and config (``ValueError`` naming the field otherwise). A run already in ``out`` of
+    another identity is never replaced (``ValueError`` naming the run and the field); one of
+    the same identity that finished here is kept as it is. Every check comes first: on an
+    error nothing is written. Warns once (:func:`_warn_platform`) when the copied runs were
+    computed on another platform. Returns the names of the runs copied."""
     from kcpo_gym.leaderboard.schema import identity_mismatch, run_path
 
     theirs = set(board["protocol"]["policies"])
+    copies: list[tuple[Any, dict[str, Any], bytes | None]] = []
     for spec in specs:
         if spec.policy not in theirs:
             continue
@@ -307,12 +337,64 @@ def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any],
         if run["status"] != "ok":
             raise ValueError(f"baseline {baseline}: {path.name}: a failed run; a baseline "
                              "holds finished runs only")
+        present = _occupant(run_path(out, spec.name))
+        if present is not None:
+            field = next((k for k in IDENTITY_FIELDS if present.get(k) != run.get(k)), None)
+            if field is not None:
+                raise ValueError(f"{run_path(out, spec.name)}: another run than the baseline's "
+                                 f"({field}: {present.get(field)!r} here, {run.get(field)!r} "
+                                 f"in {baseline}); it is never replaced: use another --out, "
+                                 "or remove the run")
+            if present.get("status") == "ok" and not present.get("reused_from"):
+                continue  # the same run, finished here: keep it
         copied = {**run, "reused_from": run.get("reused_from") or str(baseline)}
+        checkpoint = None
         if run.get("checkpoint") and (baseline / run["checkpoint"]).is_file():
-            journal.write(out / run["checkpoint"], (baseline / run["checkpoint"]).read_bytes())
+            checkpoint = (baseline / run["checkpoint"]).read_bytes()
         else:
             copied["checkpoint"] = None
+        copies.append((spec, copied, checkpoint))
+    _warn_platform([(spec.name, copied) for spec, copied, _ in copies],
+                   f"baseline {baseline}")
+    for spec, copied, checkpoint in copies:
+        if checkpoint is not None:
+            journal.write(out / copied["checkpoint"], checkpoint)
         journal.write_json(run_path(out, spec.name), copied)
+    return {spec.name for spec, _, _ in copies}
+
+
+def _occupant(path: Path) -> dict[str, Any] | None:
+    """The run file at ``path`` as a JSON object carrying a run identity, or None when there is
+    none (missing, not JSON, not a run: a sweep redoes such a file)."""
+    from kcpo_gym.leaderboard.schema import RUN_FORMAT
+
+    try:
+        run = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return run if isinstance(run, dict) and run.get("format") == RUN_FORMAT else None
+
+
+def _warn_platform(runs: list[tuple[str, dict[str, Any]]], what: str) -> None:
+    """One warning (:class:`~kcpo_gym.core.platform.PlatformWarning`, one line) when any of
+    ``runs`` (name, run) was computed on a platform that differs from this one in a field
+    that decides floating point (:func:`~kcpo_gym.core.platform.platform_difference`): a
+    re-run here can differ far beyond round-off, so compare seed distributions."""
+    import warnings
+
+    from kcpo_gym.core.platform import PlatformWarning, platform_difference, platform_info
+
+    if not runs:
+        return
+    here = platform_info()
+    differ = [(name, diff) for name, run in runs
+              if (diff := platform_difference(run.get("platform"), here)) is not None]
+    if differ:
+        name, diff = differ[0]
+        warnings.warn(f"{what}: {len(differ)} of {len(runs)} stored run(s) were computed on "
+                      f"another platform (e.g. {name}: {diff}); a re-run here can differ "
+                      "beyond round-off: compare seed distributions, not single seeds",
+                      PlatformWarning, stacklevel=3)
 
 
 class TemporaryNames:
@@ -421,7 +503,8 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
         validate_run(run)
     except ValueError:
         return None
-    mismatch = identity_mismatch(run, spec.identity())
+    mismatch = identity_mismatch(run, spec.identity(),
+                                 ignore=("config",) if run.get("reused_from") else ())
     if mismatch is not None:
         raise ValueError(f"{where}: {mismatch} (use another --out, or remove the run)")
     if run["status"] != "ok":
@@ -434,7 +517,11 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
-           progress, figures, html, journal, baseline=None, data="boxddp") -> Leaderboard:
+           progress, figures, html, journal, baseline=None, data="boxddp",
+           copied: Iterable[str] = ()) -> Leaderboard:
+    """Run what ``out`` lacks of ``specs`` (stored runs of the same identity are reused, with
+    one warning when any was computed on another platform; ``copied``: the runs just copied
+    from the baseline, warned about there), write every run file, then the board."""
     import time
 
     from tqdm.auto import tqdm
@@ -451,6 +538,8 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
             runs[spec.name] = stored
         else:
             todo.append(spec)
+    _warn_platform([(name, run) for name, run in runs.items() if name not in copied],
+                   f"resuming {out}")
     with tqdm(total=len(specs), initial=len(runs), desc="leaderboard runs", unit="run",
               disable=not progress) as bar:
         for spec, result, checkpoint in execute(todo, executor, workers, address):
@@ -473,32 +562,54 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
     return write_board(out, ordered, protocol, figures=figures, html=html, journal=journal)
 
 
-def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
-                figures: bool = True, html: bool = True,
-                journal: TemporaryNames | None = None) -> Leaderboard:
-    """Aggregate ``runs`` and write ``leaderboard.json``/``.csv``/``.md`` (and the figures and
-    ``leaderboard.html``) under ``out``."""
-    from kcpo_gym.core.files import write_json, write_text
+def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
+                figures: bool = True, html: bool = True
+                ) -> tuple[dict[str, Any], str, dict[str, bytes]]:
+    """The board of ``runs`` (:func:`~.report.aggregate`), its markdown, and every file of it
+    in memory, ``{path relative to out: bytes}``: ``leaderboard.json``/``.csv``/``.md``, the
+    figures (``figures/*.png``, rendered in a scratch folder outside ``out``) and
+    ``leaderboard.html`` (with the new figures, else those already in ``out``). Nothing under
+    ``out`` is written."""
+    import tempfile
+
     from kcpo_gym.leaderboard import report
 
     board = report.aggregate(runs, protocol)
     markdown = report.markdown_table(board)
-    if journal is None:
-        write_json(out / "leaderboard.json", board)
-        write_text(out / "leaderboard.csv", report.to_csv(board))
-        write_text(out / "leaderboard.md", markdown)
-    else:
-        journal.write_json(out / "leaderboard.json", board)
-        journal.write(out / "leaderboard.csv", report.to_csv(board).encode())
-        journal.write(out / "leaderboard.md", markdown.encode())
+    files = {"leaderboard.json": (json.dumps(board, indent=2, allow_nan=False) + "\n").encode(),
+             "leaderboard.csv": report.to_csv(board).encode(),
+             "leaderboard.md": markdown.encode()}
+    pictures: dict[str, bytes] = {}
     if figures:
         from kcpo_gym.leaderboard.figures import write_figures
 
-        write_figures(board, runs, out)
+        with tempfile.TemporaryDirectory(prefix="kcpo-gym-figures-") as scratch:
+            for path in write_figures(board, runs, scratch):
+                pictures[path.name] = path.read_bytes()
+        files.update({f"figures/{name}": data for name, data in pictures.items()})
+    elif html:
+        pictures = {p.name: p.read_bytes() for p in sorted((out / "figures").glob("*.png"))}
     if html:
-        from kcpo_gym.leaderboard.html import write_html
+        from kcpo_gym.leaderboard.html import HTML_NAME, render_html
 
-        write_html(out, board, runs)
+        files[HTML_NAME] = render_html(board, runs, dict(sorted(pictures.items()))).encode()
+    return board, markdown, files
+
+
+def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
+                figures: bool = True, html: bool = True,
+                journal: TemporaryNames | None = None) -> Leaderboard:
+    """Aggregate ``runs`` and write ``leaderboard.json``/``.csv``/``.md`` (and the figures and
+    ``leaderboard.html``) under ``out`` (:func:`board_files`; each file atomically, through
+    ``journal``'s temporary names when given)."""
+    from kcpo_gym.core.files import write_bytes
+
+    board, markdown, files = board_files(out, runs, protocol, figures=figures, html=html)
+    for name, data in files.items():
+        if journal is None:
+            write_bytes(out / name, data)
+        else:
+            journal.write(out / name, data)
     return Leaderboard(out, board, runs, markdown)
 
 

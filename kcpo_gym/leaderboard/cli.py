@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from kcpo_gym.core.cli import EXIT_FAILED, UserError, check_out_path
+from kcpo_gym.core.cli import EXIT_FAILED, UserError, check_out_path, out_file
 from kcpo_gym.data.registry import DATA_FAMILIES
 
 __all__ = ["add_subparsers"]
@@ -59,10 +59,23 @@ def _cmd_show(args: argparse.Namespace) -> int:
         return 0
     from kcpo_gym.leaderboard.html import HTML_NAME, write_html
 
-    out = Path(args.out) if args.out is not None else Path(args.dir) / HTML_NAME
+    out = Path(args.dir) / HTML_NAME if args.out is None else out_file(args.out, HTML_NAME)
+    _refuse_board_file(Path(args.dir), out)
     check_out_path("--out", out)
     print(write_html(args.dir, out=out))
     return 0
+
+
+def _refuse_board_file(board_dir: Path, out: Path) -> None:
+    """:class:`UserError` when the page ``out`` would overwrite a file of the board in
+    ``board_dir``: anything inside its tree (``leaderboard.json``, ``runs/``,
+    ``checkpoints/``, ``figures/``, ...) but its own page."""
+    from kcpo_gym.leaderboard.html import HTML_NAME
+
+    board, target = board_dir.resolve(), out.resolve()
+    if target != board / HTML_NAME and target.is_relative_to(board):
+        raise UserError(f"--out {out}: a file of the board {board_dir} (the page would "
+                        f"overwrite it); name a path outside it, or {board_dir / HTML_NAME}")
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -198,7 +211,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                    help="write the board's self-contained HTML page (table, details, figures) "
                         "and print its path")
     p.add_argument("--out", metavar="FILE", default=None,
-                   help="where --html writes the page (default DIR/leaderboard.html)")
+                   help="where --html writes the page (default DIR/leaderboard.html; a "
+                        "directory, or a path ending in /: leaderboard.html inside it; never "
+                        "another file of the board)")
     p.set_defaults(func=_cmd_show)
     p = sub.add_parser("rescore", help="re-score a board from its stored costs (no retraining)",
                        description="Recompute every run's closed-loop scores from its stored "

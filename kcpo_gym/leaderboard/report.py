@@ -123,7 +123,9 @@ def experts(runs: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     "success_ood", "step_ms"}`` (``step_ms`` None where the references predate it)."""
     from kcpo_gym.leaderboard.references import closed_loop_score, references
 
-    seen = sorted({(r["env_id"], r["dataset_id"]) for r in runs if r.get("dataset_id")})
+    # the finished runs' data only: a run whose data (or references) could not be had failed
+    seen = sorted({(r["env_id"], r["dataset_id"]) for r in runs
+                   if r.get("dataset_id") and r.get("status", "ok") == "ok"})
     out = []
     for env_id, dataset_id in seen:
         refs = references(dataset_id)

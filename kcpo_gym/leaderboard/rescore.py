@@ -1,44 +1,73 @@
 """Re-score a finished board from its stored costs, without retraining.
 
-When a metric's definition changes (:data:`~kcpo_gym.leaderboard.schema.METRICS_VERSION`), the
-closed-loop scores follow from the costs each run file stores and the published references
-(:func:`~kcpo_gym.leaderboard.references.closed_loop_score`); :func:`rescore` rewrites the run
-files at the current format and metrics version and regenerates the board, its tables, figures
-and page. Runs of format 1 (before the run identity) are upgraded: ``status`` ``ok``, the
-dataset's sha256 from the manifest (``expected_sha256`` guards that the file is the one the runs
-trained on), and ``platform`` marked as not recorded.
+When a metric's definition changes (:data:`~kcpo_gym.leaderboard.schema.METRICS_VERSION`), every
+metric derived from the costs a run file stores and the published references follows again:
+the closed-loop scores (:func:`~kcpo_gym.leaderboard.references.closed_loop_score`) and the
+costs relative to the data's expert (:func:`vs_expert`), in the env and in its twin, then the
+aggregates over seeds (``n``, ``n_null``, mean, std, median, ci95) and the tables, figures and
+page. :func:`rescore`:
+
+1. reads and validates every run file of the board's protocol first, and re-scores it in memory
+   (a malformed file is one ``ValueError`` naming the file and the field; nothing is written);
+2. builds the new board, its tables, figures and page in memory;
+3. replaces the whole board at once or not at all (:func:`_replace_all`: every file is staged
+   under a journaled temporary name, the journal is marked committed, and only then are the
+   files renamed into place; a crash before the mark leaves the old board, one after it is
+   rolled forward by the next ``rescore`` or ``leaderboard run`` in that directory).
+
+Runs of format 1 (before the run identity) are upgraded: ``status`` ``ok``, ``source``
+``trained``, the dataset's sha256 from the manifest (taken on trust: the files themselves are
+not re-hashed), and ``platform`` marked as not recorded.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import secrets
 from pathlib import Path
 from typing import Any
 
-from kcpo_gym.core.files import write_json
+from kcpo_gym.core.files import commit, file_lock
 from kcpo_gym.leaderboard.references import closed_loop_score, references
 from kcpo_gym.leaderboard.schema import METRICS_VERSION, RUN_VERSION, validate_run
 
-__all__ = ["rescore", "rescore_run"]
+__all__ = ["JOURNAL_NAME", "recover", "rescore", "rescore_run", "vs_expert"]
 
 #: (metric prefix, the env the references were run in: None = the run's own env)
 _SCORED = (("", None), ("mismatch_", "twin"))
+#: The journal of a board being replaced (:func:`_replace_all`), under the board's directory.
+JOURNAL_NAME = ".rescore-journal"
+_COMMITTED = "commit"
+
+
+def vs_expert(J: float | None, entry: dict[str, Any]) -> float | None:
+    """``closed_loop_vs_expert``: the mean closed-loop cost ``J`` over the data's expert's
+    ``J_expert`` in one box's references ``entry`` (None when an episode diverged)."""
+    return None if J is None else J / entry["J_expert"]
 
 
 def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
                 platform_note: str | None = None) -> dict[str, Any]:
-    """``run`` with its closed-loop scores recomputed from its stored costs under the current
-    definitions, at the current format (a copy; ``dataset_sha256`` and ``platform_note`` fill
-    the fields a format-1 run lacks)."""
-    from kcpo_gym.envs import twins
+    """``run`` with every metric derived from its stored costs recomputed under the current
+    definitions (scores and ``vs_expert``, in the env and its twin), at the current format (a
+    copy; ``dataset_sha256`` and ``platform_note`` fill the fields a format-1 run lacks).
+    ``ValueError`` naming the field when the run is malformed."""
+    from kcpo_gym.envs import system, twins
 
+    if not isinstance(run, dict):
+        raise ValueError("run: expected a JSON object")
     run = json.loads(json.dumps(run))
     if run.get("format_version") == 1:
         run.update({"format_version": RUN_VERSION, "status": "ok", "source": "trained",
                     "dataset_sha256": dataset_sha256,
                     "platform": {"recorded": False, "note": platform_note or "not recorded"}})
-    if run.get("status") == "failed":
+    validate_run(run)  # before any field is used
+    for key in ("env_id", "dataset_id"):
+        if not isinstance(run[key], str):
+            raise ValueError(f"{key}: expected a string, got {run[key]!r}")
+    system(run["env_id"])  # a registered env, or ValueError naming it
+    if run["status"] == "failed":
         run["metrics_version"] = METRICS_VERSION
         return validate_run(run)
     metrics = run["metrics"]
@@ -54,41 +83,158 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
             env_id = declared[0]
         refs = references(run["dataset_id"], env_id)
         for box, tag in (("test", "test"), ("test_ood", "ood")):
+            J = metrics.get(f"{prefix}closed_loop_cost_{tag}")
             key = f"{prefix}closed_loop_score_{tag}"
             metrics.pop(f"{key}_reason", None)
-            metrics[key], reason = closed_loop_score(metrics.get(f"{prefix}closed_loop_cost_{tag}"),
-                                                     refs["boxes"][box])
+            metrics[key], reason = closed_loop_score(J, refs["boxes"][box])
             if reason is not None:
                 metrics[f"{key}_reason"] = reason
+            metrics[f"{prefix}closed_loop_vs_expert_{tag}"] = vs_expert(J, refs["boxes"][box])
     run["metrics_version"] = METRICS_VERSION
     return validate_run(run)
 
 
-def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
-            figures: bool = True, html: bool = True) -> Any:
-    """Re-score every run of the board in ``out_dir`` and rewrite the board
-    (:func:`kcpo_gym.leaderboard.write_board`); returns the :class:`~kcpo_gym.leaderboard.
-    Leaderboard`."""
-    from kcpo_gym.leaderboard import _dataset_sha256, write_board
-    from kcpo_gym.leaderboard.schema import read_board, run_name, run_path
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{path}: missing (the board's protocol lists this run)") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
 
-    out = Path(out_dir)
-    board = read_board(out)
-    protocol = dict(board["protocol"])
-    runs = []
+
+def _rescored_runs(out: Path, protocol: dict[str, Any], platform_note: str | None
+                   ) -> list[tuple[str, dict[str, Any]]]:
+    """Every run of the board's protocol, read, validated and re-scored in memory, as (name,
+    run); ``ValueError`` naming the first malformed file and its field."""
+    from kcpo_gym.leaderboard import _dataset_sha256
+    from kcpo_gym.leaderboard.schema import run_name, run_path
+
+    out_runs = []
     sha: dict[str, str] = {}
     for env_id in protocol["envs"]:
         for policy in protocol["policies"]:
             for seed in protocol["seeds"]:
-                path = run_path(out, run_name(env_id, policy, protocol["horizon"], seed))
-                run = json.loads(path.read_text(encoding="utf-8"))
-                ds = run["dataset_id"]
-                sha.setdefault(ds, _dataset_sha256(ds))
-                run = rescore_run(run, sha[ds], platform_note)
-                write_json(path, run)
-                runs.append(run)
-    protocol["metrics_version"] = METRICS_VERSION
-    protocol.setdefault("data", "boxddp")  # boards before data families were all boxddp
-    protocol["dataset_sha256"] = {k: sha[k] for k in sorted(sha)}
-    protocol["rescored"] = True
-    return write_board(out, runs, protocol, figures=figures, html=html)
+                name = run_name(env_id, policy, protocol["horizon"], seed)
+                path = run_path(out, name)
+                stored = _read_json(path)
+                try:
+                    known = None
+                    if isinstance(stored, dict) and stored.get("format_version") == 1:
+                        ds = stored.get("dataset_id")
+                        if isinstance(ds, str):
+                            known = sha[ds] = sha.get(ds) or _dataset_sha256(ds)
+                    run = rescore_run(stored, known, platform_note)
+                    held = run_name(run["env_id"], run["policy"], run["horizon"], run["seed"])
+                    if held != name:
+                        raise ValueError(f"env_id, policy, horizon, seed: the file holds {held}")
+                    first = sha.setdefault(run["dataset_id"], run["dataset_sha256"])
+                    if run["dataset_sha256"] != first:
+                        raise ValueError(f"dataset_sha256: {run['dataset_sha256']!r}, another "
+                                         f"run of {run['dataset_id']} has {first!r}")
+                except KeyError as exc:
+                    raise ValueError(f"{path}: missing field {exc}") from None
+                except (ValueError, TypeError, FileNotFoundError) as exc:  # its data too
+                    raise ValueError(f"{path}: {' '.join(str(exc).split())}") from None
+                out_runs.append((name, run))
+    return out_runs
+
+
+def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
+            figures: bool = True, html: bool = True) -> Any:
+    """Re-score every run of the board in ``out_dir`` and replace the board as a whole (run
+    files, ``leaderboard.json``/``.csv``/``.md``, figures, page; steps in the module's
+    docstring); returns the :class:`~kcpo_gym.leaderboard.Leaderboard`. ``ValueError`` naming
+    the file and field, with nothing written, when a run file or the board is malformed."""
+    from kcpo_gym.leaderboard import Leaderboard, board_files
+    from kcpo_gym.leaderboard.schema import read_board
+
+    out = Path(out_dir)
+    with file_lock(out / "leaderboard"):  # no sweep writes into the board meanwhile
+        recover(out)
+        board = read_board(out)
+        protocol = dict(board["protocol"])
+        named = _rescored_runs(out, protocol, platform_note)
+        runs = [run for _, run in named]
+        protocol["metrics_version"] = METRICS_VERSION
+        protocol.setdefault("data", "boxddp")  # boards before data families were all boxddp
+        protocol["dataset_sha256"] = {k: v for k, v in sorted(
+            {r["dataset_id"]: r["dataset_sha256"] for r in runs}.items())}
+        protocol["rescored"] = True
+        new, markdown, files = board_files(out, runs, protocol, figures=figures, html=html)
+        staged = {f"runs/{name}.json": (json.dumps(run, indent=2, allow_nan=False) + "\n"
+                                        ).encode() for name, run in named}
+        _replace_all(out, {**staged, **files})
+    return Leaderboard(out, new, runs, markdown)
+
+
+def _stage(tmp: Path, data: bytes) -> None:
+    """Write one staged file (a new name: ``x`` mode) and flush it to disk."""
+    with open(tmp, "xb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _replace_all(out: Path, files: dict[str, bytes]) -> None:
+    """Replace the files ``{path relative to out: bytes}`` as a whole: each is written to a
+    temporary name beside its target, listed in the journal ``out/.rescore-journal`` before it
+    is created; when all are written the journal is marked committed, and only then are they
+    renamed into place. If a write fails, the temporaries and the journal are removed and the
+    old files stay; if the process dies, :func:`recover` finishes the job (committed) or
+    removes the temporaries (not committed)."""
+    journal = out / JOURNAL_NAME
+    token = f"{os.getpid()}-{secrets.token_hex(6)}"
+    staged: list[tuple[Path, Path]] = []
+    try:
+        with open(journal, "x", encoding="utf-8") as fh:
+            for rel, data in files.items():
+                target = out / rel
+                target.parent.mkdir(parents=True, exist_ok=True)
+                tmp = target.parent / f".{target.name}.{token}.tmp"
+                fh.write(f"{tmp}\t{target}\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+                staged.append((tmp, target))
+                _stage(tmp, data)
+            fh.write(f"{_COMMITTED}\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        journal.unlink(missing_ok=True)
+        raise
+    for tmp, target in staged:  # committed: from here on, a crash is rolled forward
+        commit(tmp, target)
+    journal.unlink()
+
+
+def recover(out_dir: str | os.PathLike[str]) -> bool:
+    """Finish or undo a board replacement that a killed process left in ``out_dir``
+    (:func:`_replace_all`): rename the staged files into place when the journal is committed,
+    else remove them. Only the names the journal lists (inside ``out_dir``, ending in
+    ``.tmp``) are touched. Returns whether there was one."""
+    out = Path(out_dir)
+    journal = out / JOURNAL_NAME
+    if not journal.is_file():
+        return False
+    lines = journal.read_text(encoding="utf-8").splitlines()
+    committed = bool(lines) and lines[-1] == _COMMITTED
+    root = out.resolve()
+    for line in lines:
+        tmp_text, sep, target_text = line.partition("\t")
+        if not sep:
+            continue
+        tmp, target = Path(tmp_text), Path(target_text)
+        if not (tmp.name.endswith(".tmp") and tmp.resolve().is_relative_to(root)
+                and target.resolve().is_relative_to(root)):
+            continue
+        if committed and tmp.is_file():
+            commit(tmp, target)
+        else:
+            tmp.unlink(missing_ok=True)
+    journal.unlink()
+    return True

@@ -189,6 +189,8 @@ def read_run(path: str | os.PathLike[str], expect: dict[str, Any] | None = None
 
 
 def _summary(value: Any, where: str) -> None:
+    """A metric's summary over seeds: mean, std, median (numbers or null), ci95 ([lo, hi], each
+    a number or null) and, where present, the counts n and n_null."""
     if not isinstance(value, dict) or {"mean", "std", "median", "ci95"} - set(value):
         raise ValueError(f"{where}: expected mean, std, median and ci95")
     for key in ("mean", "std", "median"):
@@ -196,11 +198,90 @@ def _summary(value: Any, where: str) -> None:
     ci = value["ci95"]
     if not isinstance(ci, list) or len(ci) != 2:
         raise ValueError(f"{where}.ci95: expected [lo, hi]")
+    for i, bound in enumerate(ci):
+        _finite_or_null(bound, f"{where}.ci95[{i}]")
+    for key in ("n", "n_null"):
+        if key in value:
+            _count(value[key], f"{where}.{key}")
+
+
+def _count(value: Any, where: str, minimum: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{where}: expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _strings(value: Any, where: str, nonempty: bool = True) -> list[str]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value) or (
+            nonempty and not value):
+        raise ValueError(f"{where}: expected a {'non-empty ' if nonempty else ''}list of "
+                         f"strings, got {value!r}")
+    return value
+
+
+def _env_id(value: Any, where: str) -> str:
+    """A registered env id (:mod:`kcpo_gym.envs`), written in full."""
+    from kcpo_gym.envs import ENV_MODULES
+
+    if not isinstance(value, str) or value not in ENV_MODULES:
+        raise ValueError(f"{where}: {value!r} is not a registered env id (known: "
+                         f"{', '.join(ENV_MODULES)})")
+    return value
+
+
+#: The protocol fields every board carries (:func:`kcpo_gym.leaderboard.run` writes them).
+PROTOCOL_FIELDS: tuple[str, ...] = ("envs", "policies", "seeds", "epochs", "horizon", "tracks",
+                                    "metrics_version", "dataset_ids", "runs")
+
+
+def _protocol(protocol: Any, where: str) -> None:
+    from kcpo_gym.data.registry import DATA_FAMILIES
+
+    if not isinstance(protocol, dict):
+        raise ValueError(f"{where}: expected an object")
+    missing = [k for k in PROTOCOL_FIELDS if k not in protocol]
+    if missing:
+        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
+    for i, env_id in enumerate(_strings(protocol["envs"], f"{where}.envs")):
+        _env_id(env_id, f"{where}.envs[{i}]")
+    _strings(protocol["policies"], f"{where}.policies")
+    seeds = protocol["seeds"]
+    if not isinstance(seeds, list) or not seeds:
+        raise ValueError(f"{where}.seeds: expected a non-empty list of seeds, got {seeds!r}")
+    for i, seed in enumerate(seeds):
+        _count(seed, f"{where}.seeds[{i}]")
+    _count(protocol["epochs"], f"{where}.epochs", 1)
+    _count(protocol["horizon"], f"{where}.horizon", 1)
+    _strings(protocol["tracks"], f"{where}.tracks", nonempty=False)
+    _count(protocol["metrics_version"], f"{where}.metrics_version", 1)
+    _strings(protocol["dataset_ids"], f"{where}.dataset_ids", nonempty=False)
+    for key in ("runs", "runs_reused", "runs_failed"):
+        if key in protocol:
+            _count(protocol[key], f"{where}.{key}")
+    if "data" in protocol and protocol["data"] not in DATA_FAMILIES:
+        raise ValueError(f"{where}.data: expected one of {', '.join(DATA_FAMILIES)}, got "
+                         f"{protocol['data']!r}")
+    if "wall_s" in protocol:
+        _finite_or_null(protocol["wall_s"], f"{where}.wall_s")
+
+
+def _numbers_of(entry: Any, where: str, text: tuple[str, ...]) -> None:
+    """An object whose fields are the strings ``text`` and otherwise numbers or null."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where}: expected an object")
+    for key, value in entry.items():
+        if key in text:
+            if not isinstance(value, str):
+                raise ValueError(f"{where}.{key}: expected a string, got {value!r}")
+        else:
+            _finite_or_null(value, f"{where}.{key}")
 
 
 def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any]:
     """Check a ``leaderboard.json`` object (layout above) as :func:`validate_run` checks runs:
-    format, version, protocol, and every row's fields and summaries. Returns it; ``ValueError``
+    format, version, the protocol (:data:`PROTOCOL_FIELDS`, registered env ids), every row's
+    fields (a registered env id) and summaries, the OOD curves, the paper's reference rows and
+    the experts' rows: every number the tables and the page print. Returns it; ``ValueError``
     naming the file and field otherwise."""
     def bad(field: str, msg: str) -> ValueError:
         return ValueError(f"{where}: {field}: {msg}")
@@ -211,8 +292,7 @@ def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any
     if not isinstance(version, int) or version > BOARD_VERSION:
         raise bad("format_version", f"{version!r} is not supported (this reader reads "
                                     f"{BOARD_VERSION}; upgrade kcpo-gym)")
-    if not isinstance(board.get("protocol"), dict):
-        raise bad("protocol", "expected an object")
+    _protocol(board.get("protocol"), f"{where}: protocol")
     rows = board.get("rows")
     if not isinstance(rows, list):
         raise bad("rows", "expected a list")
@@ -224,12 +304,31 @@ def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any
                           ("metrics", dict)):
             if not isinstance(row.get(key), kind) or isinstance(row.get(key), bool):
                 raise bad(f"{w}.{key}", f"expected {kind.__name__}, got {row.get(key)!r}")
+        _env_id(row["env_id"], f"{where}: {w}.env_id")
+        _count(row["horizon"], f"{where}: {w}.horizon", 1)
+        _count(row["n_seeds"], f"{where}: {w}.n_seeds")
+        if "n_failed" in row:
+            _count(row["n_failed"], f"{where}: {w}.n_failed")
         for name, value in row["metrics"].items():
             _summary(value, f"{where}: {w}.metrics.{name}")
-    if not isinstance(board.get("reference", []), list):
-        raise bad("reference", "expected a list")
-    if not isinstance(board.get("experts", []), list):
-        raise bad("experts", "expected a list")
+        curve = row.get("ood_curve", [])
+        if not isinstance(curve, list):
+            raise bad(f"{w}.ood_curve", "expected a list")
+        for j, point in enumerate(curve):
+            if not isinstance(point, dict) or not isinstance(point.get("label"), str):
+                raise bad(f"{w}.ood_curve[{j}]", "expected an object with a label")
+            if "scale" in point:
+                _finite_or_null(point["scale"], f"{where}: {w}.ood_curve[{j}].scale")
+            _summary(point.get("mse"), f"{where}: {w}.ood_curve[{j}].mse")
+    for key, text in (("reference", ("env_id", "policy")),
+                      ("experts", ("env_id", "dataset_id", "expert"))):
+        entries = board.get(key, [])
+        if not isinstance(entries, list):
+            raise bad(key, "expected a list")
+        for i, entry in enumerate(entries):
+            _numbers_of(entry, f"{where}: {key}[{i}]", text)
+            if key == "experts":
+                _env_id(entry.get("env_id"), f"{where}: {key}[{i}].env_id")
     return board
 
 
