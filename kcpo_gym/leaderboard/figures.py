@@ -3,8 +3,16 @@
 Per env (``<env-short>_*.png``): the test imitation MSE in-dist vs OOD per policy with error bars
 over seeds (the paper's Figs. 2–5), the learning curves (val and val_ood MSE per epoch, mean and
 one std band), and the OOD curve (MSE vs the box scale, one line per policy with its ci95 band,
-plus the two asymmetric boxes as markers). Across envs: ``closed_loop_scores.png`` (the
-closed-loop scores per policy, in-dist and OOD box, with error bars).
+plus the two asymmetric boxes as markers), and the closed-loop OOD curve
+(``<env-short>_closed_loop_curve.png``: success and median relative cost against the box scale,
+one line per policy with its stratified interval band, the data's MPC's success as a black
+line, the scales where the MPC fails crossed out and left unscored). Across envs:
+``closed_loop_scores.png`` (the closed-loop scores per policy, in-dist and OOD box, with error
+bars), ``closed_loop_aggregate.png`` (per policy, the IQM over envs × seeds × episodes of the
+per-episode normalized score with its interval, stratified by env; and the performance
+profile, the fraction of episodes with relative cost ≤ τ against τ, pooled over envs and
+seeds), and ``budget.png`` (with ``board_dir`` holding data-budget sub-boards: success and
+median relative cost against the number of train episodes K, per env and policy).
 """
 
 from __future__ import annotations
@@ -34,8 +42,12 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
-                  out_dir: str | os.PathLike[str]) -> list[Path]:
-    """Write every figure for ``board`` (leaderboard.json) and its ``runs``; returns the paths."""
+                  out_dir: str | os.PathLike[str],
+                  board_dir: str | os.PathLike[str] | None = None) -> list[Path]:
+    """Write every figure for ``board`` (leaderboard.json) and its ``runs`` under
+    ``out_dir/figures``; ``board_dir``, the board's own directory, is read for its data-budget
+    sub-boards (``budget/K<k>/``, :func:`~.report.budget_summary`) when given. Returns the
+    paths."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -110,6 +122,11 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             ax.legend(fontsize=7)
             written.append(_save(fig, fig_dir / f"{short}_ood_curve.png"))
             plt.close(fig)
+        # 3b. the closed-loop OOD curve
+        if all(r.get("closed_loop_curve") for r in rows):
+            fig = _closed_loop_curve_figure(plt, env_id, rows)
+            written.append(_save(fig, fig_dir / f"{short}_closed_loop_curve.png"))
+            plt.close(fig)
 
     # 4. closed-loop scores across envs
     envs = list(by_env)
@@ -134,9 +151,7 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
 
     # 5. the closed-loop score against the per-step compute, the data's expert on the same axes
     if envs and any("step_ms" in r["metrics"] for r in board["rows"]):
-        from kcpo_gym.leaderboard.references import closed_loop_score, references
-
-        datasets = {r["env_id"]: r.get("dataset_id") for r in runs}
+        expert_of = {e["env_id"]: e for e in board.get("experts", [])}
         fig, axes = plt.subplots(1, len(envs), figsize=(3.4 * len(envs), 3.4), squeeze=False)
         for ax, env_id in zip(axes[0], envs):
             for i, r in enumerate(by_env[env_id]):
@@ -146,12 +161,11 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
                     continue
                 ax.errorbar([x["mean"]], [y["mean"]], yerr=[_nan(y.get("std"))], fmt="o",
                             color=f"C{i}", label=r["policy"], capsize=3)
-            dataset_id = datasets.get(env_id)
-            entry = references(dataset_id)["boxes"]["test"] if dataset_id else {}
-            if "expert_step_ms" in entry:
-                score, _ = closed_loop_score(entry["J_expert"], entry)
-                ax.scatter([entry["expert_step_ms"]], [score], marker="*", s=120, color="k",
-                           label="the data's expert")
+            expert = expert_of.get(env_id, {})
+            if expert.get("step_ms") is not None and \
+                    expert.get("closed_loop_score_test") is not None:
+                ax.scatter([expert["step_ms"]], [expert["closed_loop_score_test"]], marker="*",
+                           s=120, color="k", label=f"the data's expert ({expert['expert']})")
             ax.set_xscale("log")
             ax.set_xlabel("ms per control step (batch 1, one thread)", fontsize=7)
             ax.set_ylabel("closed-loop score, in-dist box", fontsize=7)
@@ -159,4 +173,146 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             ax.legend(fontsize=6)
         written.append(_save(fig, fig_dir / "score_vs_step_ms.png"))
         plt.close(fig)
+
+    # 6. across envs: the IQM of the normalized score and the performance profile
+    if any("closed_loop_episodes_test" in r.get("metrics", {}) for r in runs):
+        fig = _aggregate_figure(plt, board, runs)
+        if fig is not None:
+            written.append(_save(fig, fig_dir / "closed_loop_aggregate.png"))
+            plt.close(fig)
+
+    # 7. the data budget
+    if board_dir is not None and any(Path(board_dir).glob("budget/K*/leaderboard.json")):
+        from kcpo_gym.leaderboard.report import budget_summary
+
+        fig = _budget_figure(plt, budget_summary(board_dir))
+        written.append(_save(fig, fig_dir / "budget.png"))
+        plt.close(fig)
     return written
+
+
+def _shown(record: dict[str, Any]) -> tuple[float, float, float]:
+    """An interval record as plottable ``(estimate, lo, hi)``: NaN where null or unbounded
+    (matplotlib leaves it out)."""
+    from kcpo_gym.leaderboard.statistics import record_values
+
+    return tuple(float("nan") if v is None or not np.isfinite(v) else float(v)
+                 for v in record_values(record))  # type: ignore[return-value]
+
+
+def _closed_loop_curve_figure(plt: Any, env_id: str, rows: list[dict[str, Any]]) -> Any:
+    """Success and median relative cost against the box scale, one line per policy with its
+    interval band; the data's MPC's success in black; where it fails, an x and no score."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for i, row in enumerate(rows):
+        points = row["closed_loop_curve"]
+        scales = [p["scale"] for p in points]
+        for ax, key in zip(axes, ("success", "rel_cost_median")):
+            est, lo, hi = zip(*(_shown(p[key]) for p in points))
+            ax.plot(scales, est, marker="o", color=f"C{i}", label=row["policy"])
+            ax.fill_between(scales, lo, hi, color=f"C{i}", alpha=0.18)
+    points = rows[0]["closed_loop_curve"]
+    expert = [(p["scale"], p["expert_success"]) for p in points
+              if p.get("expert_success") is not None]
+    if expert:
+        axes[0].plot(*zip(*expert), color="k", ls="--", marker="s", label="the data's MPC")
+    failed = [p["scale"] for p in points if p.get("expert_fails")]
+    for ax in axes:
+        for s in failed:
+            ax.axvspan(s - 0.025, s + 0.025, color="0.85", zorder=0)
+    if failed:
+        axes[0].scatter(failed, [p["expert_success"] for p in points if p.get("expert_fails")],
+                        marker="x", s=90, color="r", zorder=5,
+                        label="MPC fails (< 50%): relative cost not scored")
+    axes[0].set_ylabel("closed-loop success")
+    axes[0].set_ylim(-0.03, 1.03)
+    axes[1].set_ylabel("median relative cost J/J_MPC − 1")
+    axes[1].set_yscale("symlog", linthresh=0.1)
+    for ax, title in zip(axes, ("success", "median relative cost")):
+        ax.set_xlabel("box scale s (box = s × in-dist box)")
+        ax.invert_xaxis()
+        ax.set_title(f"{env_id}: closed-loop {title} (95% stratified intervals)", fontsize=8)
+        ax.legend(fontsize=6)
+    return fig
+
+
+def _aggregate_figure(plt: Any, board: dict[str, Any], runs: list[dict[str, Any]]) -> Any:
+    """Per policy the IQM of the per-episode normalized score over envs × seeds × episodes
+    (its interval stratified by env), in-dist and OOD; and the performance profile
+    P(relative cost ≤ τ), pooled over envs, seeds and episodes. None when no run has it."""
+    from kcpo_gym.leaderboard.report import _reference_lookup, episode_values
+    from kcpo_gym.leaderboard.statistics import stratified_bootstraps_across
+
+    lookup = _reference_lookup()
+    policies = list(dict.fromkeys(r["policy"] for r in board["rows"]))
+    values: dict[tuple[str, str], dict[str, list[Any]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        for box in ("test", "test_ood"):
+            v = episode_values(run, "", box, lookup)
+            if v is not None:
+                values[(run["policy"], box)][run["env_id"]].append(v)
+    if not values:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2 + 0.25 * len(policies)))
+    tau = np.concatenate([np.linspace(-0.5, 0.0, 11)[:-1], np.logspace(-3, 1, 81)])
+    for i, policy in enumerate(policies):
+        for k, (box, label) in enumerate((("test", "in-dist"), ("test_ood", "OOD"))):
+            by_env = values.get((policy, box), {})
+            scores = [[v["score"][0] for v in seeds] for seeds in by_env.values()
+                      if all(v["score"][0] is not None for v in seeds)]
+            y = i + 0.18 * (1 - 2 * k)
+            if scores:
+                iv = stratified_bootstraps_across(scores, ["iqm"])["iqm"]
+                lo, hi = (iv.lo if np.isfinite(iv.lo) else -100.0), iv.hi
+                axes[0].errorbar([iv.estimate], [y], xerr=[[iv.estimate - lo],
+                                                           [hi - iv.estimate]],
+                                 fmt="os"[k], color=f"C{i}", capsize=3,
+                                 label=label if i == 0 else None)
+            rel = [v["rel_cost"][0] for seeds in by_env.values() for v in seeds
+                   if v["rel_cost"][0] is not None]
+            if rel:
+                pooled = np.concatenate(rel)
+                axes[1].plot(tau, [(pooled <= t).mean() for t in tau], color=f"C{i}",
+                             ls=("-", "--")[k], drawstyle="steps-post",
+                             label=f"{policy} ({label})")
+    axes[0].set_yticks(range(len(policies)), policies)
+    axes[0].axvline(100, color="k", lw=0.8, ls="--")
+    axes[0].set_xlabel("IQM of the per-episode normalized score (0 random/zero, 100 best "
+                       "ref.), 95% interval", fontsize=7)
+    axes[0].set_title("across envs × seeds × episodes (circles in-dist, squares OOD)",
+                      fontsize=8)
+    axes[0].legend(fontsize=6)
+    axes[1].set_xscale("symlog", linthresh=1e-2)
+    axes[1].set_xlabel("τ (relative cost J/J_MPC − 1)", fontsize=7)
+    axes[1].set_ylabel("fraction of episodes with relative cost ≤ τ", fontsize=7)
+    axes[1].set_ylim(-0.02, 1.02)
+    axes[1].set_title("performance profile, pooled over envs and seeds", fontsize=8)
+    axes[1].legend(fontsize=6)
+    return fig
+
+
+def _budget_figure(plt: Any, entries: list[dict[str, Any]]) -> Any:
+    """Success and median relative cost against the data budget K, per env (rows) and policy
+    (lines with interval bars)."""
+    envs = list(dict.fromkeys(e["env_id"] for e in entries))
+    labels = sorted(dict.fromkeys(e["budget"] for e in entries),
+                    key=lambda b: (b == "all", int(b[1:]) if b != "all" else 0))
+    fig, axes = plt.subplots(len(envs), 2, figsize=(9, 3.0 * len(envs)), squeeze=False)
+    for row, env_id in zip(axes, envs):
+        mine = [e for e in entries if e["env_id"] == env_id]
+        for i, policy in enumerate(dict.fromkeys(e["policy"] for e in mine)):
+            at = {e["budget"]: e for e in mine if e["policy"] == policy}
+            xs = [j for j, b in enumerate(labels) if b in at]
+            for ax, key in zip(row, ("success", "rel_cost_median")):
+                est, lo, hi = (np.array(v) for v in zip(*(_shown(at[labels[j]][key])
+                                                          for j in xs)))
+                ax.errorbar(np.array(xs) + 0.06 * i, est, yerr=[est - lo, hi - est],
+                            marker="o", color=f"C{i}", capsize=3, label=policy)
+        for ax, key in zip(row, ("closed-loop success", "median relative cost")):
+            ax.set_xticks(range(len(labels)), [b if b == "all" else b[1:] for b in labels])
+            ax.set_xlabel("train episodes K")
+            ax.set_ylabel(key, fontsize=8)
+            ax.set_title(f"{env_id}: {key} (in-dist box)", fontsize=8)
+            ax.legend(fontsize=6)
+        row[1].set_yscale("symlog", linthresh=0.1)
+    return fig

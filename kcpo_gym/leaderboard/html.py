@@ -8,14 +8,17 @@ write_html("leaderboards/paper-T10")     # -> leaderboards/paper-T10/leaderboard
 The page holds, in one file with no network reference (figures as ``data:`` URIs, the style
 and the script inline, a Content-Security-Policy that forbids anything else):
 
-- the table of ``leaderboard.md`` (:func:`kcpo_gym.leaderboard.report.markdown_table`): mean ±
-  std over seeds per column (``n`` shown where it is below the row's ``n_seeds``), the best
-  value per column and env marked, the paper's published MSEs beside ours; a click on a column
-  header sorts the rows by it (numerically on the mean, missing values last; a second click
-  reverses the order);
+- the table of ``leaderboard.md`` (:func:`kcpo_gym.leaderboard.report.markdown_table`):
+  the closed-loop columns first (success, median relative cost, score), each with its
+  stratified interval, the others mean ± std over seeds (``n`` shown where it is below the
+  row's ``n_seeds``), every number by :func:`~kcpo_gym.leaderboard.report.format_number`;
+  green marks per env and column by :func:`~kcpo_gym.leaderboard.report.column_marks` (bold:
+  the interval is disjoint from the runner-up's; ≈: tied); the paper's published MSEs beside
+  ours; a click on a column header sorts the rows by it (numerically on the shown value,
+  missing values last; a second click reverses the order);
 - under each row, a details row opened by its ▸ button: the config, the versions, the dataset
   id and sha256, the seeds, the platform, whether the runs were reused from a baseline, every
-  metric's median and ci95, and the failed runs with their errors;
+  metric's median, ci95 over seeds and stratified interval, and the failed runs with their errors;
 - the paper's reference numbers, and the figures of each env (``figures/<env-short>_*.png``)
   and those across envs.
 
@@ -37,7 +40,16 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from kcpo_gym.leaderboard.report import HIGHER_IS_BETTER, TABLE_METRICS, _fmt
+from kcpo_gym.leaderboard.report import (
+    EXPERT_METRICS,
+    HIGHER_IS_BETTER,
+    MARKS_LEGEND,
+    TABLE_METRICS,
+    cell_interval,
+    cell_text,
+    column_marks,
+)
+from kcpo_gym.leaderboard.report import format_number as _fmt
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, RUN_FORMAT, SCALAR_METRICS
 
 __all__ = ["HTML_NAME", "render_html", "write_html"]
@@ -45,7 +57,7 @@ __all__ = ["HTML_NAME", "render_html", "write_html"]
 HTML_NAME = "leaderboard.html"
 
 #: Per-env figures in this order (then any other ``<env-short>_*.png``, by name).
-_FIGURE_ORDER = ("mse", "ood_curve", "learning")
+_FIGURE_ORDER = ("closed_loop_curve", "mse", "ood_curve", "learning")
 
 _CSS = """
 body{font:13px/1.4 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:1.5em auto;
@@ -63,7 +75,7 @@ th[aria-sort=descending] button::after{content:" \\25BC"}
 td.text,th.text{text-align:left}
 tbody.group:nth-of-type(even) tr.row{background:#fafbfc}
 tr.row:hover{background:#eef4ff}
-td.best{font-weight:700;background:#e6f4ea}
+td.best{font-weight:700;background:#e6f4ea}td.tie{background:#f4f8ec}
 td.miss{color:#8c959f;text-align:center}
 .paper{color:#57606a;background:#f8f8f8}
 .flag{font-size:.8em;border-radius:3px;padding:0 4px;margin-left:4px}
@@ -142,29 +154,16 @@ def _usable(stat: Any) -> bool:
             and math.isfinite(stat["mean"]))
 
 
-def _best(rows: list[dict[str, Any]], metric: str) -> float | None:
-    """The best mean of ``metric`` over ``rows`` (as in ``leaderboard.md``)."""
-    vals = [r["metrics"][metric]["mean"] for r in rows if _usable(r["metrics"].get(metric))]
-    if not vals:
-        return None
-    return max(vals) if metric in HIGHER_IS_BETTER else min(vals)
-
-
-def _cell_text(stat: dict[str, Any], n_seeds: int) -> str:
-    text = f"{_fmt(stat['mean'])} ± {_fmt(stat['std'])}"
-    n = stat.get("n")
-    if isinstance(n, int) and n < n_seeds:
-        text += f" (n={n})"
-    return text
-
-
 def _cell_title(stat: dict[str, Any]) -> str:
     parts = []
     if isinstance(stat.get("median"), (int, float)):
         parts.append(f"median {_fmt(stat['median'])}")
     ci = stat.get("ci95")
     if isinstance(ci, list) and len(ci) == 2:
-        parts.append(f"ci95 [{_fmt(ci[0])}, {_fmt(ci[1])}]")
+        parts.append(f"ci95 over seeds [{_fmt(ci[0])}, {_fmt(ci[1])}]")
+    iv = stat.get("interval")
+    if isinstance(iv, dict) and iv.get("reason"):
+        parts.append(f"interval: {iv['reason']}")
     if "n" in stat:
         parts.append(f"n={stat['n']}")
     if stat.get("n_null"):
@@ -247,22 +246,34 @@ def _details(row: dict[str, Any], runs: list[dict[str, Any]], reused: bool) -> s
     tracks = _unique([r.get("tracks") for r in runs if r.get("tracks")])
 
     stats = []
-    for name in SCALAR_METRICS:
+    names = [m for m in SCALAR_METRICS if m in row["metrics"]]
+    names += [m for m in row["metrics"] if m not in names]
+    for name in names:
         s = row["metrics"].get(name)
         if not isinstance(s, dict):
             continue
         if _usable(s):
             ci = s.get("ci95") or [None, None]
-            cells = [_fmt(s["mean"]), _fmt(s.get("std", 0.0)),
-                     _fmt(s["median"]) if isinstance(s.get("median"), (int, float)) else "–",
-                     f"[{_fmt(ci[0])}, {_fmt(ci[1])}]" if None not in ci else "–"]
+            std = s.get("std") or 0.0
+            cells = [_fmt(s["mean"], std), _fmt(std, std),
+                     _fmt(s["median"], std) if isinstance(s.get("median"), (int, float))
+                     else "–",
+                     f"[{_fmt(ci[0], std)}, {_fmt(ci[1], std)}]" if None not in ci else "–"]
         else:
             cells = ["–"] * 4
+        iv = s.get("interval")
+        if isinstance(iv, dict):
+            shown = cell_text({"interval": iv, "mean": None}, 0)
+            cells.append(shown if iv.get("resamples") else iv.get("reason", "–"))
+        else:
+            cells.append("–")
         cells += [str(s.get("n", "–")), str(s.get("n_null", "–"))]
         stats.append(f'<tr><th class="text">{_e(name)}</th>'
                      + "".join(f"<td>{_e(c)}</td>" for c in cells) + "</tr>")
     stats_html = ('<table class="inner"><tr><th class="text">metric</th><th>mean</th>'
-                  "<th>std</th><th>median</th><th>ci95</th><th>n</th><th>n_null</th></tr>"
+                  "<th>std</th><th>median</th><th>ci95 over seeds</th>"
+                  "<th>stratified interval (seeds, then episodes)</th><th>n</th>"
+                  "<th>n_null</th></tr>"
                   + "".join(stats) + "</table>") if stats else ""
 
     parts = [
@@ -322,7 +333,8 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
     by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         by_env[row["env_id"]].append(row)
-    best = {env: {m: _best(env_rows, m) for m in cols} for env, env_rows in by_env.items()}
+    marks = {env: {m: dict(zip((id(r) for r in env_rows), column_marks(env_rows, m)))
+                   for m in cols} for env, env_rows in by_env.items()}
 
     # -- the table ---------------------------------------------------------------------------
     head = ['<th class="text" data-col="env" data-type="text"><button type="button">env'
@@ -364,16 +376,22 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
             f'<td data-col="seeds" data-v="{n_seeds}">{n_seeds}</td>']
         for m in cols:
             s = row["metrics"].get(m)
-            if not _usable(s):
+            shown = cell_interval(s)
+            if shown is None or not math.isfinite(shown[0]) and not _usable(s):
                 text = "– (n=0)" if isinstance(s, dict) else "–"
                 title = f' title="{_e(s["n_null"])} null"' if isinstance(s, dict) \
                     and s.get("n_null") else ""
                 cells.append(f'<td class="miss" data-col="{_e(m)}"{title}>{text}</td>')
                 continue
-            is_best = best[row["env_id"]][m] is not None and s["mean"] == best[row["env_id"]][m]
-            cls = ' class="best"' if is_best else ""
-            cells.append(f'<td{cls} data-col="{_e(m)}" data-v="{_num_attr(s["mean"])}" '
-                         f'title="{_e(_cell_title(s))}">{_e(_cell_text(s, n_seeds))}</td>')
+            mark = marks[row["env_id"]][m][id(row)]
+            cls = {"best": ' class="best"', "tie": ' class="tie"'}.get(mark, "")
+            text = _e(cell_text(s, n_seeds))
+            if mark == "tie":
+                numbers, sep, note = text.partition(" (n=")
+                text = (f'{numbers} <span class="tie-mark" title="tied for the best">≈</span>'
+                        + (f" (n={note}" if sep else ""))
+            cells.append(f'<td{cls} data-col="{_e(m)}" data-v="{_num_attr(shown[0])}" '
+                         f'title="{_e(_cell_title(s))}">{text}</td>')
         ref = paper.get((row["env_id"], row["policy"]))
         for m in ("mse_test", "mse_test_ood"):
             v = ref.get(m) if ref else None
@@ -415,8 +433,7 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
     # -- the data's experts in the same closed loop -------------------------------------------
     expert_html = ""
     if board.get("experts"):
-        keys = ("closed_loop_score_test", "closed_loop_score_ood", "success_test", "success_ood",
-                "step_ms")
+        keys = EXPERT_METRICS
         lines = [f'<tr><th class="text">{_e(x.get("env_id"))}</th>'
                  f'<td class="text">{_e(x.get("expert"))} ({_e(x.get("dataset_id"))})</td>'
                  + "".join(f"<td>{_e(_fmt(x.get(k)))}</td>" for k in keys) + "</tr>"
@@ -482,12 +499,16 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
         f"<h1>{_e(title)}</h1>",
         f'<p class="protocol">{_e("; ".join(facts))}.</p>',
         "<h2>Leaderboard</h2>",
-        '<p class="note">Mean ± std over seeds (n: the seeds with a finite value, shown where '
-        "fewer than the row's seeds; hover a cell for its median and ci95). Green: the best "
-        "mean per env and column (↓ lowest, ↑ highest), each row compared on the seeds it has. "
-        "Closed-loop score: 0 = the better of random actions and doing nothing, 100 = the best "
-        "reference controller. The paper columns are its published test MSEs. Click a header "
-        "to sort (again to reverse), ▸ for a row's details.</p>",
+        '<p class="note">Closed-loop cells: value [95% interval], a stratified bootstrap over '
+        "seeds, then episodes within each seed (2000 resamples); other cells: mean ± std over "
+        "seeds; every number to the digits its interval (or std) supports (n: the seeds with a "
+        "value, shown where fewer than the row's seeds; hover a cell for its median and ci95 "
+        f"over seeds). Green, {_e(MARKS_LEGEND)} (↓ lowest, ↑ highest is better). Relative "
+        "cost: J_i / J_expert,i − 1 per episode against the data's expert from the same start "
+        "(a diverged episode counts as the worst, ∞). Closed-loop score: 0 = the better of "
+        "random actions and doing nothing, 100 = the best reference controller. The paper "
+        "columns are its published test MSEs. Click a header to sort (again to reverse), ▸ "
+        "for a row's details.</p>",
         table,
         expert_html,
         reference,

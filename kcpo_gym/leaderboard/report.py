@@ -4,14 +4,30 @@ Per (env, policy, horizon) and metric, over seeds: ``mean``, ``std`` (sample sta
 0 for one seed), ``median`` and ``ci95``, a percentile bootstrap over seeds (10 000 resamples,
 generator seed 0, so the interval is reproducible; one seed gives ``[x, x]``), computed on the
 ``n`` seeds with a finite value; ``n_null`` counts the others (a null score, a failed run). A row
-also counts its failed runs (``n_failed``). The markdown table shows mean ± std, with ``(n=k)``
-wherever a metric has fewer values than the row has seeds, marks the best value of each column
-per env in bold (lowest for costs, MSEs, violations and times, highest for scores and success;
-the comparison is on the seeds each row has, and the ``(n=k)`` says so), and puts the paper's
-published numbers beside ours. Where the board has a closed-loop track, ``experts`` lists per
-env the expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
-closed-loop score and success, in-dist and OOD, and its ms per control step (:func:`experts`),
-and the markdown prints them under the table.
+also counts its failed runs (``n_failed``).
+
+**Closed-loop cells** (:data:`CLOSED_LOOP_CELLS`: success, the score, the median and IQM of the
+relative cost, per box, and the ``mismatch_`` twins) also carry ``interval``: the two-level
+stratified bootstrap of :mod:`~kcpo_gym.leaderboard.statistics` (seeds, then episodes within
+each seed) over the runs' per-episode records (:func:`episode_values`: success per episode,
+the per-episode normalized score :func:`episode_scores`, the relative cost against the data's
+expert on the same episode); a board of runs from before per-episode records gets a null
+interval with that reason, and its tables fall back to mean ± std. A row with the
+``closed_loop_curve`` track gets ``closed_loop_curve``: per box scale, success and median
+relative cost with intervals, the data's expert's success there and ``expert_fails`` (under
+:data:`EXPERT_FAILS_BELOW`: relative cost not scored, null with its reason).
+
+The tables lead with the closed-loop columns (success, median relative cost, score), print
+every cell by :func:`cell_text` (``value [lo, hi]`` for an interval, else ``mean ± std``; every
+number by :func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever
+a cell has fewer seeds than the row, and mark each column per env by :func:`column_marks`:
+bold where the leader's interval is disjoint from the runner-up's, ``≈`` on the leaders whose
+intervals overlap. The paper's published numbers stand beside ours. Where the board has a
+closed-loop track, ``experts`` lists per env the expert its data came from (for ``mpc`` data,
+the H-step MPC) on the same scale: its closed-loop score and success, in-dist and OOD, and its
+ms per control step (:func:`experts`), and the markdown prints them under the table.
+:func:`budget_table` is the data-budget table of a dense board with ``budget/K<k>/``
+sub-boards.
 """
 
 from __future__ import annotations
@@ -19,17 +35,27 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
+import re
 from collections import defaultdict
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
+from kcpo_gym.leaderboard.statistics import (
+    interval_record,
+    record_values,
+    stratified_bootstraps,
+)
 
-__all__ = ["PAPER_REFERENCE", "aggregate", "bootstrap_ci95", "closed_loop_table",
-           "comparison_table", "experts",
-           "markdown_table", "to_csv", "summarise"]
+__all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "PAPER_REFERENCE", "aggregate",
+           "bootstrap_ci95", "budget_runs", "budget_summary", "budget_table", "cell_interval",
+           "cell_text", "closed_loop_table", "column_marks", "comparison_table",
+           "episode_scores", "episode_values", "experts", "format_number", "markdown_table",
+           "summarise", "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -51,11 +77,27 @@ PAPER_REFERENCE: list[dict[str, Any]] = [
 #: Metrics where higher is better (the rest: lower is better).
 HIGHER_IS_BETTER = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
                     "success_ood", "mismatch_closed_loop_score_test",
-                    "mismatch_closed_loop_score_ood")
+                    "mismatch_closed_loop_score_ood", "mismatch_success_test",
+                    "mismatch_success_ood")
+#: The closed-loop cells that get a stratified interval (:mod:`~.statistics`), per box and
+#: prefix (``""``, ``"mismatch_"``): cell base name -> (per-episode value, statistic).
+CLOSED_LOOP_CELLS: dict[str, tuple[str, str]] = {
+    "success": ("success", "mean"),
+    "rel_cost_median": ("rel_cost", "median"),
+    "rel_cost_iqm": ("rel_cost", "iqm"),
+    "closed_loop_score": ("score", "mean"),
+}
+#: The closed-loop columns, in the tables' order: success and relative cost lead, then score.
+CLOSED_LOOP_METRICS = ("success_test", "success_ood", "rel_cost_median_test",
+                       "rel_cost_median_ood", "closed_loop_score_test", "closed_loop_score_ood")
 #: The columns of the markdown table.
-TABLE_METRICS = ("mse_test", "mse_test_ood", "max_violation", "closed_loop_score_test",
-                 "closed_loop_score_ood", "success_test", "success_ood", "inference_ms",
-                 "step_ms", "train_s")
+TABLE_METRICS = (*CLOSED_LOOP_METRICS, "mse_test", "mse_test_ood", "max_violation",
+                 "inference_ms", "step_ms", "train_s")
+#: The closed-loop OOD curve: the data's expert "fails" at a scale where it succeeds in fewer
+#: than this share of the episodes; relative cost is not scored there.
+EXPERT_FAILS_BELOW = 0.5
+#: The boxes of a run's closed-loop record: references box -> metric tag.
+_BOXES = (("test", "test"), ("test_ood", "ood"))
 
 
 def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[float]:
@@ -89,6 +131,7 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
     for run in runs:
         groups[(run["env_id"], run["policy"], run["horizon"])].append(run)
     rows = []
+    lookup = _reference_lookup()
     for (env_id, policy, horizon), members in sorted(groups.items()):
         members.sort(key=lambda r: r["seed"])
         failed = [r["seed"] for r in members if r.get("status", "ok") == "failed"]
@@ -101,12 +144,19 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
         for name in SCALAR_METRICS:
             if any(name in r["metrics"] for r in members):
                 row["metrics"][name] = summarise(r["metrics"].get(name) for r in members)
+        for name, record in _closed_loop_cells(members, lookup).items():
+            if name not in row["metrics"]:
+                row["metrics"][name] = summarise(r["metrics"].get(name) for r in members)
+            row["metrics"][name]["interval"] = record
         curves = [r["metrics"].get("ood_curve") for r in members]
         if curves and all(curves):
             row["ood_curve"] = [
                 {"label": p["label"], "scale": p["scale"], "box": p["box"],
                  "mse": summarise(c[i]["mse"] for c in curves)}
                 for i, p in enumerate(curves[0])]
+        closed_loop_curve = _closed_loop_curve(members, lookup)
+        if closed_loop_curve is not None:
+            row["closed_loop_curve"] = closed_loop_curve
         rows.append(row)
     runs = [r for g in groups.values() for r in g]
     board = {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
@@ -120,9 +170,12 @@ def experts(runs: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (env, dataset) of the runs: the closed-loop numbers of the expert that made the data
     (:mod:`~kcpo_gym.leaderboard.references`' ``expert``), on the runs' scale: ``{"env_id",
     "dataset_id", "expert", "closed_loop_score_test", "closed_loop_score_ood", "success_test",
-    "success_ood", "step_ms"}`` (``step_ms`` None where the references predate it)."""
+    "success_ood", "step_ms"}``. ``step_ms`` is the median of the runs' ``expert_step_ms``:
+    the expert timed in each run's process beside the policy (the ``timing`` track), so both
+    are measured alike; None where no run timed it."""
     from kcpo_gym.leaderboard.references import closed_loop_score, references
 
+    runs = list(runs)
     # the finished runs' data only: a run whose data (or references) could not be had failed
     seen = sorted({(r["env_id"], r["dataset_id"]) for r in runs
                    if r.get("dataset_id") and r.get("status", "ok") == "ok"})
@@ -139,24 +192,152 @@ def experts(runs: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             entry = refs["boxes"][box]
             item[f"closed_loop_score_{tag}"] = closed_loop_score(entry["J_expert"], entry)[0]
             item[f"success_{tag}"] = entry["success"]["expert"]
-        item["step_ms"] = refs["boxes"]["test"].get("expert_step_ms")
+        timed = [r["metrics"]["expert_step_ms"] for r in runs
+                 if (r["env_id"], r["dataset_id"]) == (env_id, dataset_id)
+                 and r["metrics"].get("expert_step_ms") is not None]
+        item["step_ms"] = float(np.median(timed)) if timed else None
         out.append(item)
     return out
 
 
-def _fmt(x: float | None) -> str:
+def format_number(x: float | None, spread: float | None = None) -> str:
+    """The one number format of the tables, the CSV's neighbours and the page.
+
+    With ``spread`` (the half-width of the value's interval, or its std), the value is printed
+    to the precision the spread supports: two significant digits of the spread set the last
+    printed digit (``0.4331`` with spread ``0.06703`` -> ``"0.433"``; ``0.28`` with
+    ``0.3421`` -> ``"0.28"``; ``-188`` with ``422`` -> ``"-190"``; the spread itself with
+    itself -> ``"0.067"``, ``"0.34"``, ``"420"``). Magnitudes from 1e4 up or under 1e-3 are
+    printed in e-notation with the same digits. Without a spread (or a zero one), four
+    significant digits. None prints ``"–"``, an infinity ``"∞"`` (``"-∞"``)."""
     if x is None:
         return "–"
-    if x == 0:
-        return "0"
-    if abs(x) >= 1e4 or abs(x) < 1e-3:
-        return f"{x:.2e}"
-    return f"{x:.4g}"
+    x = float(x)
+    if math.isinf(x):
+        return "∞" if x > 0 else "-∞"
+    if math.isnan(x):
+        raise ValueError("x: NaN is no number to print")
+    if spread is None or not math.isfinite(spread) or spread <= 0:
+        if x == 0:
+            return "0"
+        if abs(x) >= 1e4 or abs(x) < 1e-3:
+            return f"{x:.2e}"
+        return f"{x:.4g}"
+    place = math.floor(math.log10(spread)) - 1  # the spread's second significant digit
+    if round(spread / 10.0 ** place) >= 100:  # 0.0996 -> 0.10: one place up
+        place += 1
+    value = round(x / 10.0 ** place) * 10.0 ** place + 0.0  # + 0.0: no "-0"
+    big = max(abs(value), spread)
+    if big >= 1e4 or big < 1e-3:
+        if value == 0:
+            return "0"
+        exponent = math.floor(math.log10(abs(value)))
+        return f"{value:.{max(0, exponent - place)}e}"
+    return f"{value:.{max(0, -place)}f}"
+
+
+def cell_interval(summary: dict[str, Any] | None) -> tuple[float, float, float] | None:
+    """``(value, lo, hi)`` a cell is shown and compared by: its stratified interval
+    (:mod:`~.statistics`) where it has one, else its mean and ci95 over seeds; None when it
+    has no value. Unbounded ends are ``±inf``."""
+    if not isinstance(summary, dict):
+        return None
+    iv = summary.get("interval")
+    if isinstance(iv, dict) and (iv.get("estimate") is not None
+                                 or any(u.startswith("estimate") for u in iv.get("unbounded", []))):
+        est, lo, hi = record_values(iv)
+        return est, lo, hi
+    mean = summary.get("mean")
+    if mean is None:
+        return None
+    ci = summary.get("ci95") or [None, None]
+    lo = mean if ci[0] is None else ci[0]
+    hi = mean if ci[1] is None else ci[1]
+    return float(mean), float(lo), float(hi)
+
+
+def _spread(value: float, lo: float, hi: float) -> float | None:
+    """The half-width that sets an interval cell's digits (one finite end: its distance)."""
+    ends = [e for e in (lo, hi) if math.isfinite(e)]
+    if len(ends) == 2:
+        return (hi - lo) / 2.0
+    if ends and math.isfinite(value):
+        return abs(value - ends[0]) or None
+    return None
+
+
+def cell_text(summary: dict[str, Any] | None, n_seeds: int) -> str:
+    """A table cell: ``value [lo, hi]`` for a cell with a stratified interval, else ``mean ±
+    std`` over seeds, every number by :func:`format_number` to the precision of its interval
+    (or std), then ``(n=k)`` where the cell has fewer seeds than the row; ``–`` when the row
+    lacks the metric, ``– (n=0)`` when no seed has a value."""
+    if not isinstance(summary, dict):
+        return "–"
+    iv = summary.get("interval")
+    shown = cell_interval(summary)
+    if shown is None:
+        return "– (n=0)"
+    if isinstance(iv, dict) and iv.get("resamples"):
+        value, lo, hi = shown
+        spread = _spread(value, lo, hi)
+        text = (f"{format_number(value, spread)} [{format_number(lo, spread)}, "
+                f"{format_number(hi, spread)}]")
+        n = iv.get("seeds", n_seeds)
+    else:
+        std = summary.get("std") or 0.0
+        mean = summary["mean"]
+        std = std if std > 1e-12 * abs(mean) else 0.0  # equal seeds: no round-off
+        text = f"{format_number(mean, std)} ± {format_number(std, std)}"
+        n = summary.get("n", n_seeds)
+    return text + (f" (n={n})" if n < n_seeds else "")
+
+
+def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
+    """The bold/tie rule of one column among ``rows`` (one env), per row: ``"best"`` where the
+    leader's interval (:func:`cell_interval`) is disjoint from the runner-up's, ``"tie"`` for
+    the leader and every row whose interval overlaps the leader's when the runner-up's does,
+    else None. A column with a single value marks nothing (there is no runner-up to be
+    separated from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
+    higher = metric in HIGHER_IS_BETTER
+    shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
+    ranked = sorted((i for i, s in enumerate(shown) if s is not None),
+                    key=lambda i: -shown[i][0] if higher else shown[i][0])
+    marks: list[str | None] = [None] * len(rows)
+    if len(ranked) < 2:
+        return marks
+    lead = shown[ranked[0]]
+
+    def overlaps(other: tuple[float, float, float]) -> bool:
+        return other[2] >= lead[1] if higher else other[1] <= lead[2]
+
+    if not overlaps(shown[ranked[1]]):
+        marks[ranked[0]] = "best"
+        return marks
+    for i in ranked:
+        if overlaps(shown[i]):
+            marks[i] = "tie"
+    return marks
+
+
+def _marked(text: str, mark: str | None) -> str:
+    """A markdown cell with its mark: bold, or ``≈`` after the numbers (before ``(n=k)``)."""
+    if mark is None:
+        return text
+    numbers, sep, note = text.partition(" (n=")
+    if mark == "best":
+        return f"**{numbers}**" + (f" (n={note}" if sep else "")
+    return f"{numbers} ≈" + (f" (n={note}" if sep else "")
+
+
+#: The tables' legend of the marks.
+MARKS_LEGEND = ("bold: the cell's interval is disjoint from the runner-up's (the best per env "
+                "and column, each row compared on the seeds it has); ≈: tied for the best (its "
+                "interval overlaps the leader's, and the runner-up's does too)")
 
 
 #: The columns of the data's expert (``board["experts"]``), in the tables' order.
-EXPERT_METRICS = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
-                  "success_ood", "step_ms")
+EXPERT_METRICS = ("success_test", "success_ood", "closed_loop_score_test",
+                  "closed_loop_score_ood", "step_ms")
 
 
 def _rows_by_env(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
@@ -167,40 +348,29 @@ def _rows_by_env(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     return by_env
 
 
-def _best(rows: list[dict[str, Any]], metric: str) -> float | None:
-    vals = [r["metrics"][metric]["mean"] for r in rows
-            if r["metrics"].get(metric, {}).get("mean") is not None]
-    if not vals:
-        return None
-    return max(vals) if metric in HIGHER_IS_BETTER else min(vals)
-
-
 def markdown_table(board: dict[str, Any]) -> str:
-    """The leaderboard as a markdown table (mean ± std over seeds, best per env in bold, the
-    paper's imitation MSEs beside ours)."""
+    """The leaderboard as a markdown table: the closed-loop columns first (success, median
+    relative cost, score: :data:`TABLE_METRICS`), each cell by :func:`cell_text` (its
+    stratified interval where it has one, else mean ± std over seeds), marked by
+    :func:`column_marks` (bold: disjoint from the runner-up; ≈: tied), the paper's imitation
+    MSEs beside ours."""
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
     head = ["env", "policy", "seeds"] + cols + ["paper mse_test", "paper mse_test_ood"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by_env = _rows_by_env(board)
     for env_id, rows in by_env.items():
-        best = {m: _best(rows, m) for m in cols}
-        for row in rows:
+        marks = {m: column_marks(rows, m) for m in cols}
+        for i, row in enumerate(rows):
             seeds = str(row["n_seeds"])
             if row.get("n_failed"):
                 seeds += f" ({row['n_failed']} failed)"
             cells = [env_id, f"{row['policy']} (T={row['horizon']})", seeds]
-            for m in cols:
-                s = row["metrics"].get(m)
-                if s is None or s["mean"] is None:
-                    cells.append("–" if s is None else "– (n=0)")
-                    continue
-                text = f"{_fmt(s['mean'])} ± {_fmt(s['std'])}"
-                if best[m] is not None and s["mean"] == best[m]:
-                    text = f"**{text}**"
-                cells.append(text + _n_note(s, row))
+            cells += [_marked(cell_text(row["metrics"].get(m), row["n_seeds"]), marks[m][i])
+                      for m in cols]
             ref = paper.get((env_id, row["policy"]))
-            cells += [_fmt(ref["mse_test"]), _fmt(ref["mse_test_ood"])] if ref else ["–", "–"]
+            cells += ([format_number(ref["mse_test"]), format_number(ref["mse_test_ood"])]
+                      if ref else ["–", "–"])
             lines.append("| " + " | ".join(cells) + " |")
     if board.get("experts"):
         lines += ["", "The data's expert in the same closed loop (score 100 where it is the best "
@@ -210,108 +380,102 @@ def markdown_table(board: dict[str, Any]) -> str:
         for e in board["experts"]:
             lines.append("| " + " | ".join(
                 [e["env_id"], f"{e['expert']} ({e['dataset_id']})"]
-                + [_fmt(e.get(k)) for k in EXPERT_METRICS]) + " |")
+                + [format_number(e.get(k)) for k in EXPERT_METRICS]) + " |")
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
-                  "Mean ± std over seeds; (n=k): over the k seeds with a value (a null score or a "
-                  "failed run is not one); bold: best per env and column, comparing each row on "
-                  "the seeds it has. Closed-loop score: 0 = the better of random actions and the "
-                  "zero action, 100 = the best reference controller. The paper's columns are its "
-                  "published test MSEs (other data and dynamics: a reference, not a target).", ""]
+                  f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
+                  "random actions and the zero action, 100 = the best reference controller; "
+                  "relative cost: J_i / J_expert,i − 1 per episode against the data's expert "
+                  "from the same start (a diverged episode counts as the worst, ∞). The paper's "
+                  "columns are its published test MSEs (other data and dynamics: a reference, "
+                  "not a target).", ""]
     return "\n".join(lines)
 
 
-def _n_note(summary: dict[str, Any], row: dict[str, Any]) -> str:
-    """`` (n=k)`` when the metric has fewer values than the row has seeds."""
-    n = summary.get("n", row["n_seeds"])
-    return f" (n={n})" if n < row["n_seeds"] else ""
+#: How the tables' cells read.
+_INTERVALS_LEGEND = ("Closed-loop cells: value [95% interval], a stratified bootstrap over "
+                     "seeds, then episodes within each seed (2000 resamples); other cells: "
+                     "mean ± std over seeds; digits as the interval (or std) supports; (n=k): "
+                     "over the k seeds with a value (a null score or a failed run is not one);")
+
+
 
 
 def comparison_table(board: dict[str, Any]) -> str:
     """The imitation MSEs beside the paper's, one line per env and policy, with the closed-loop
-    score under the OOD box (the README shows this for the committed paper preset).
+    score and success under the OOD box (the README shows this for the committed paper preset).
 
-    Cells read ``mean ± std [paper]`` (3 and 2 significant digits); bold marks the lowest mean
-    OOD MSE per env.
+    Cells read as :func:`cell_text` (``mean ± std [paper]`` for the MSEs); bold marks the
+    lowest OOD MSE per env where its interval is disjoint from the runner-up's, ≈ a tie
+    (:func:`column_marks`).
     """
-    def pm(s: dict[str, Any], row: dict[str, Any]) -> str:
-        if s["mean"] is None:
-            return "– (n=0)"
-        std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0  # equal seeds: no round-off
-        text = f"{s['mean']:.3g} ± {std:.0f}" if std >= 10 else f"{s['mean']:.3g} ± {std:.2g}"
-        return text + _n_note(s, row)
-
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
             "OOD closed-loop score", "OOD success"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_env = _rows_by_env(board)
-    for env_id, rows in by_env.items():
-        best = _best(rows, "mse_test_ood")
-        for row in rows:
+    for env_id, rows in _rows_by_env(board).items():
+        marks = column_marks(rows, "mse_test_ood")
+        for i, row in enumerate(rows):
             ref = paper.get((env_id, row["policy"]), {})
             cells = [env_id, row["policy"]]
             for m in ("mse_test", "mse_test_ood"):
-                s = row["metrics"].get(m)
-                text = "–" if s is None else pm(s, row)
-                if s is not None and m == "mse_test_ood" and s["mean"] == best:
-                    text = f"**{text}**"
-                cells.append(f"{text} [{ref[m]:.3g}]" if m in ref else text)
+                text = cell_text(row["metrics"].get(m), row["n_seeds"])
+                if m == "mse_test_ood":
+                    text = _marked(text, marks[i])
+                cells.append(f"{text} [{format_number(ref[m])}]" if m in ref else text)
             for m in ("closed_loop_score_ood", "success_ood"):
-                s = row["metrics"].get(m)
-                cells.append("–" if s is None else pm(s, row))
+                cells.append(cell_text(row["metrics"].get(m), row["n_seeds"]))
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def closed_loop_table(board: dict[str, Any]) -> str:
     """The closed-loop columns, one line per env and policy, then the data's expert (the
-    README shows this for the committed mpc preset): score and success in-dist and OOD, mean ±
-    std over seeds (``(n=k)`` where fewer), and ms per control step (batch 1, one thread).
-    Bold marks the best learned policy per env and column."""
-    metrics = EXPERT_METRICS  # the policies' columns are the expert's
-
-    def pm(s: dict[str, Any] | None, row: dict[str, Any]) -> str:
-        if s is None:
-            return "–"
-        if s["mean"] is None:
-            return "– (n=0)"
-        std = s["std"] if s["std"] > 1e-12 * abs(s["mean"]) else 0.0
-        return f"{_fmt(s['mean'])} ± {_fmt(std)}" + _n_note(s, row)
-
-    head = ["env", "policy", "score in-dist", "score OOD", "success in-dist", "success OOD",
-            "ms per step"]
+    README shows this for the committed mpc preset): success, median relative cost and score,
+    in-dist and OOD, each with its stratified interval (:func:`cell_text`; mean ± std over
+    seeds for a board from before per-episode records), and ms per control step (batch 1, one
+    thread). Marks by :func:`column_marks` among the learned policies (bold: disjoint from the
+    runner-up; ≈: tied). The expert's relative cost is 0 by definition."""
+    metrics = (*CLOSED_LOOP_METRICS, "step_ms")
+    head = ["env", "policy", "success in-dist", "success OOD", "rel. cost in-dist (median)",
+            "rel. cost OOD (median)", "score in-dist", "score OOD", "ms per step"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_env = _rows_by_env(board)
     experts = {e["env_id"]: e for e in board.get("experts", [])}
-    for env_id, rows in by_env.items():
-        best = {m: _best(rows, m) for m in metrics}
-        for row in rows:
+    for env_id, rows in _rows_by_env(board).items():
+        marks = {m: column_marks(rows, m) for m in metrics}
+        for i, row in enumerate(rows):
             cells = [env_id, row["policy"]]
-            for m in metrics:
-                s = row["metrics"].get(m)
-                text = pm(s, row)
-                if s is not None and s["mean"] is not None and s["mean"] == best[m]:
-                    text = f"**{text}**"
-                cells.append(text)
+            cells += [_marked(cell_text(row["metrics"].get(m), row["n_seeds"]), marks[m][i])
+                      for m in metrics]
             lines.append("| " + " | ".join(cells) + " |")
         e = experts.get(env_id)
         if e is not None:
-            lines.append("| " + " | ".join([env_id, f"*the data's {e['expert']}*"]
-                                           + [_fmt(e.get(m)) for m in metrics]) + " |")
+            own = {"rel_cost_median_test": "0", "rel_cost_median_ood": "0"}
+            lines.append("| " + " | ".join(
+                [env_id, f"*the data's {e['expert']}*"]
+                + [own.get(m) or format_number(e.get(m)) for m in metrics]) + " |")
     return "\n".join(lines) + "\n"
 
 
 def to_csv(board: dict[str, Any]) -> str:
-    """One line per (env, policy, horizon): mean, std, median, ci95 of every metric."""
-    metrics = [m for m in SCALAR_METRICS if any(m in r["metrics"] for r in board["rows"])]
+    """One line per (env, policy, horizon): mean, std, median, ci95 (over seeds), n and n_null
+    of every metric, and for the closed-loop cells their stratified interval (estimate, lo,
+    hi; ``inf`` where unbounded, empty where none)."""
+    present = [m for r in board["rows"] for m in r["metrics"]]
+    metrics = [m for m in SCALAR_METRICS if m in present]
+    metrics += sorted(set(present) - set(metrics), key=present.index)
+    with_interval = {m for r in board["rows"] for m, s in r["metrics"].items()
+                     if "interval" in s}
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     header = ["env_id", "policy", "horizon", "n_seeds", "n_failed"]
     for m in metrics:
         header += [f"{m}_mean", f"{m}_std", f"{m}_median", f"{m}_ci95_lo", f"{m}_ci95_hi",
                    f"{m}_n", f"{m}_n_null"]
+        if m in with_interval:
+            header += [f"{m}_interval_estimate", f"{m}_interval_lo", f"{m}_interval_hi",
+                       f"{m}_interval_seeds"]
     writer.writerow(header)
     for row in board["rows"]:
         line = [row["env_id"], row["policy"], row["horizon"], row["n_seeds"],
@@ -321,5 +485,268 @@ def to_csv(board: dict[str, Any]) -> str:
             line += ([("" if v is None else v) for v in (s["mean"], s["std"], s["median"],
                                                           *s["ci95"])]
                      + [s.get("n", ""), s.get("n_null", "")] if s else [""] * 7)
+            if m in with_interval:
+                iv = (s or {}).get("interval")
+                if iv is None:
+                    line += [""] * 4
+                else:
+                    line += [("" if v is None else v) for v in record_values(iv)]
+                    line.append(iv.get("seeds", ""))
         writer.writerow(line)
     return buf.getvalue()
+
+
+def _reference_lookup() -> Any:
+    """``lookup(dataset_id, env_id or None)`` -> the references (memoised for one call)."""
+    from kcpo_gym.leaderboard.references import references
+
+    memo: dict[tuple[str, str | None], dict[str, Any]] = {}
+
+    def lookup(dataset_id: str, env_id: str | None = None) -> dict[str, Any]:
+        if (dataset_id, env_id) not in memo:
+            memo[(dataset_id, env_id)] = references(dataset_id, env_id)
+        return memo[(dataset_id, env_id)]
+
+    return lookup
+
+
+def _twin_env(env_id: str) -> str | None:
+    """The env the ``mismatch`` track scores ``env_id``'s runs in (its engine twin)."""
+    from kcpo_gym.leaderboard.tracks import TRACKS
+
+    return TRACKS["mismatch"].twins.get(env_id)
+
+
+def episode_scores(costs: Any, entry: dict[str, Any]) -> tuple[np.ndarray | None, str | None]:
+    """The per-episode normalized score: :func:`~.references.closed_loop_score` (the one
+    formula) on each episode's cost ``costs [B]`` (null: diverged) with one box's references
+    ``entry``; a diverged episode scores ``-inf`` (the worst). ``(scores [B], None)``, or
+    ``(None, reason)`` where the marks are too close for any score."""
+    from kcpo_gym.leaderboard.references import closed_loop_score
+
+    probe, reason = closed_loop_score(entry["J_0"], entry)
+    if probe is None:
+        return None, reason
+    return np.array([-math.inf if c is None or not math.isfinite(c)
+                     else closed_loop_score(c, entry)[0] for c in costs], dtype=np.float64), None
+
+
+def episode_values(run: dict[str, Any], prefix: str, box: str, lookup: Any = None
+                   ) -> dict[str, tuple[np.ndarray | None, str | None]] | None:
+    """The per-episode values of one run's closed-loop record under ``box`` (``"test"`` or
+    ``"test_ood"``; ``prefix`` ``""`` or ``"mismatch_"``): ``{"success": ([B] 0/1, None),
+    "score": ([B], None) (:func:`episode_scores`), "rel_cost": ([B], None)
+    (:func:`~.metrics.relative_costs`, ``inf`` where diverged)}``, each ``(None, reason)``
+    where it cannot be had (references without per-episode expert costs, marks too close).
+    None when the run holds no per-episode record (a run from before them, a failed run).
+    ``lookup(dataset_id, env_id)`` gives the references (default
+    :func:`~.references.references`)."""
+    from kcpo_gym.leaderboard.metrics import relative_costs
+
+    tag = dict(_BOXES)[box]
+    record = run.get("metrics", {}).get(f"{prefix}closed_loop_episodes_{tag}")
+    if record is None or run.get("status", "ok") != "ok":
+        return None
+    lookup = lookup or _reference_lookup()
+    env = _twin_env(run["env_id"]) if prefix else None
+    entry = lookup(run["dataset_id"], env)["boxes"][box]
+    out: dict[str, tuple[np.ndarray | None, str | None]] = {
+        "success": (np.asarray(record["success"], dtype=np.float64), None),
+        "score": episode_scores(record["cost"], entry)}
+    expert = entry.get("episode_cost", {}).get("expert")
+    out["rel_cost"] = ((None, "the references hold no per-episode costs of the data's expert")
+                       if expert is None else (relative_costs(record["cost"], expert), None))
+    return out
+
+
+def _intervals(values: list[dict[str, tuple[np.ndarray | None, str | None]]],
+               cells: dict[str, tuple[str, str]]) -> dict[str, dict[str, Any]]:
+    """``{cell: interval record}`` for ``cells`` (name -> (value kind, statistic)) over the
+    seeds' :func:`episode_values` (one resampling per value kind)."""
+    out: dict[str, dict[str, Any]] = {}
+    kinds: dict[str, list[tuple[str, str]]] = defaultdict(list)
+    for name, (kind, stat) in cells.items():
+        kinds[kind].append((name, stat))
+    for kind, wanted in kinds.items():
+        reasons = [v[kind][1] for v in values if v[kind][0] is None]
+        if reasons:
+            for name, _ in wanted:
+                out[name] = interval_record(None, reasons[0])
+            continue
+        found = stratified_bootstraps([v[kind][0] for v in values], [s for _, s in wanted])
+        for name, stat in wanted:
+            out[name] = interval_record(found[stat])
+    return out
+
+
+def _closed_loop_cells(members: list[dict[str, Any]], lookup: Any) -> dict[str, dict[str, Any]]:
+    """The stratified intervals of a row's closed-loop cells (:data:`CLOSED_LOOP_CELLS`, per
+    box and prefix) from its runs' per-episode records; a cell whose runs hold no record
+    gets a null interval with that reason."""
+    out: dict[str, dict[str, Any]] = {}
+    for prefix in ("", "mismatch_"):
+        for box, tag in _BOXES:
+            key = f"{prefix}closed_loop_episodes_{tag}"
+            values = [v for v in (episode_values(r, prefix, box, lookup) for r in members)
+                      if v is not None]
+            if not values:
+                for base in CLOSED_LOOP_CELLS:  # runs from before the per-episode record
+                    name = f"{prefix}{base}_{tag}"
+                    if any(name in r["metrics"] for r in members):
+                        out[name] = interval_record(
+                            None, f"the run files hold no {key} (no per-episode record)")
+                continue
+            cells = {f"{prefix}{base}_{tag}": spec for base, spec in CLOSED_LOOP_CELLS.items()}
+            out.update(_intervals(values, cells))
+    return out
+
+
+def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any
+                       ) -> list[dict[str, Any]] | None:
+    """A row's closed-loop OOD curve over its seeds: per scale ``{"label", "scale", "box",
+    "success": interval record (mean), "rel_cost_median": interval record (median),
+    "expert_success": the data's expert's share there (None: the references hold no curve),
+    "expert_fails": whether it is under :data:`EXPERT_FAILS_BELOW` (then relative cost is
+    null, with the reason)}``; None when no run has the curve."""
+    from kcpo_gym.leaderboard.metrics import relative_costs
+
+    have = [r for r in members if r.get("status", "ok") == "ok"
+            and r["metrics"].get("closed_loop_curve")]
+    if not have:
+        return None
+    points = []
+    for first in have[0]["metrics"]["closed_loop_curve"]:
+        label = first["label"]
+        per_run = []
+        for r in have:
+            match = [q for q in r["metrics"]["closed_loop_curve"] if q["label"] == label]
+            ref = {q["label"]: q for q in lookup(r["dataset_id"]).get("curve", [])}.get(label)
+            if match:
+                per_run.append((match[0], ref))
+        ref0 = per_run[0][1]
+        expert_success = None if ref0 is None else float(ref0["success"]["expert"])
+        fails = None if expert_success is None else expert_success < EXPERT_FAILS_BELOW
+        values = []
+        for point, ref in per_run:
+            success = np.asarray(point["success"], dtype=np.float64)
+            if ref is None:
+                rel = (None, "the references hold no closed-loop curve of the data's expert")
+            elif fails:
+                rel = (None, f"the data's expert succeeds in {expert_success:.0%} of the "
+                             f"episodes here (under {EXPERT_FAILS_BELOW:.0%}): relative cost "
+                             "against a failing expert is not scored")
+            else:
+                rel = (relative_costs(point["cost"], ref["episode_cost"]["expert"]), None)
+            values.append({"success": (success, None), "rel_cost": rel})
+        found = _intervals(values, {"success": ("success", "mean"),
+                                    "rel_cost_median": ("rel_cost", "median")})
+        points.append({"label": label, "scale": first["scale"], "box": first["box"],
+                       "success": found["success"], "rel_cost_median": found["rel_cost_median"],
+                       "expert_success": expert_success, "expert_fails": fails})
+    return points
+
+
+#: The data-budget protocol's default seeds (the main board's runs compared are these).
+BUDGET_SEEDS = (0, 1, 2)
+
+
+def budget_runs(board_dir: str | os.PathLike[str]) -> dict[str, list[dict[str, Any]]]:
+    """The data-budget sweep of the dense board in ``board_dir``: ``{"K<k>" label: runs}`` per
+    sub-board ``board_dir/budget/K<k>/`` (a board directory with its ``leaderboard.json``;
+    its valid run files, each trained on the first k train episodes), in increasing k, then
+    ``"all"``: the main board's runs. Every entry keeps only the budget's seeds (the main
+    protocol's ``budget.seeds``, default :data:`BUDGET_SEEDS`), so every K compares the same
+    seeds. ``ValueError`` naming ``board_dir`` when it holds no sub-board, or when a run of
+    ``K<k>`` was trained on another number of episodes."""
+    from kcpo_gym.leaderboard.schema import read_board, read_run
+
+    root = Path(board_dir)
+    subs = []
+    for path in root.glob("budget/K*/leaderboard.json"):
+        match = re.fullmatch(r"K(\d+)", path.parent.name)
+        if match:
+            subs.append((int(match.group(1)), path.parent))
+    if not subs:
+        raise ValueError(f"board_dir: {root} holds no data-budget sub-board "
+                         "(budget/K<k>/leaderboard.json)")
+    main = read_board(root)
+    seeds = set((main["protocol"].get("budget") or {}).get("seeds", BUDGET_SEEDS))
+
+    def runs_of(directory: Path) -> list[dict[str, Any]]:
+        found = (read_run(p) for p in sorted((directory / "runs").glob("*.json")))
+        return [r for r in found if r is not None and r["seed"] in seeds]
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    for k, directory in sorted(subs):
+        runs = runs_of(directory)
+        for r in runs:
+            if r.get("train_episodes") != k:
+                raise ValueError(f"board_dir: {directory.name}: the run {r['policy']} seed "
+                                 f"{r['seed']} of {r['env_id']} was trained on "
+                                 f"{r.get('train_episodes')} episodes, not {k}")
+        out[f"K{k}"] = runs
+    out["all"] = runs_of(root)
+    return out
+
+
+def budget_summary(board_dir: str | os.PathLike[str], box: str = "test"
+                   ) -> list[dict[str, Any]]:
+    """Per (env, policy, budget) of :func:`budget_runs`: ``{"env_id", "policy", "budget"
+    ("K<k>" or "all"), "seeds": [...], "success": interval record, "rel_cost_median":
+    interval record}`` under ``box`` (``"test"`` or ``"test_ood"``), the stratified intervals
+    of :mod:`~.statistics` from the runs' per-episode records."""
+    if box not in dict(_BOXES):
+        raise ValueError(f"box: expected 'test' or 'test_ood', got {box!r}")
+    lookup = _reference_lookup()
+    out = []
+    for label, runs in budget_runs(board_dir).items():
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+        for r in runs:
+            groups[(r["env_id"], r["policy"])].append(r)
+        for (env_id, policy), members in sorted(groups.items()):
+            members.sort(key=lambda r: r["seed"])
+            values = [v for v in (episode_values(r, "", box, lookup) for r in members)
+                      if v is not None]
+            if values:
+                found = _intervals(values, {"success": ("success", "mean"),
+                                            "rel_cost_median": ("rel_cost", "median")})
+            else:
+                none = interval_record(None, "the run files hold no per-episode record")
+                found = {"success": none, "rel_cost_median": none}
+            out.append({"env_id": env_id, "policy": policy, "budget": label,
+                        "seeds": [r["seed"] for r in members], **found})
+    return out
+
+
+def budget_table(board_dir: str | os.PathLike[str], box: str = "test") -> str:
+    """The data-budget table (markdown) of the dense board in ``board_dir``: per env, one row
+    per policy, one column per budget K (the sub-boards ``budget/K<k>/``, then ``all``, the
+    main board on the same seeds), cells ``success / median relative cost`` under ``box``,
+    each ``value [95% interval]`` (:func:`budget_summary`, :func:`cell_text`'s format)."""
+    entries = budget_summary(board_dir, box)
+    labels = list(dict.fromkeys(e["budget"] for e in entries))
+    order = sorted(labels, key=lambda b: (b == "all", int(b[1:]) if b != "all" else 0))
+    cells = {(e["env_id"], e["policy"], e["budget"]): e for e in entries}
+    seeds = sorted({s for e in entries for s in e["seeds"]})
+    where = "in-dist" if box == "test" else "OOD"
+    lines = []
+    for env_id in dict.fromkeys(e["env_id"] for e in entries):
+        lines += [f"**{env_id}**, {where} box: success / median relative cost against K, the "
+                  f"number of train episodes (seeds {', '.join(map(str, seeds))})", "",
+                  "| policy | " + " | ".join("all" if b == "all" else f"K={b[1:]}"
+                                             for b in order) + " |",
+                  "|---|" + "---|" * len(order)]
+        for policy in dict.fromkeys(e["policy"] for e in entries if e["env_id"] == env_id):
+            row = [policy]
+            for b in order:
+                e = cells.get((env_id, policy, b))
+                if e is None:
+                    row.append("–")
+                    continue
+                n = len(seeds)
+                row.append(" / ".join(cell_text({"interval": e[k], "mean": None}, n)
+                                      for k in ("success", "rel_cost_median")))
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    lines.append(_INTERVALS_LEGEND.split(";")[0] + ".")
+    return "\n".join(lines) + "\n"
