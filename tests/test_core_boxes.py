@@ -102,3 +102,45 @@ def test_policies_round_through_the_helper():
     u64 = policy.double().plan(x.double(), np.array([[-1.0], [1.0]]),
                                np.array([[1.0], [1.0 + 1e-9]]))
     assert u64.dtype == torch.float64 and (u64[1] >= 1.0).all() and (u64[1] <= 1.0 + 1e-9).all()
+
+
+HUGE = (-1e39, 1e39)  # finite in float64, ±inf in float32
+
+
+def test_a_bound_float32_cannot_hold_is_refused_by_the_one_validator():
+    with pytest.raises(ValueError, match=r"env: u_bounds lo must be within float32's range "
+                                         r"\(\|bound\| <= 3.40282e\+38\), got \[-1e\+39\]"):
+        validation.check_box(*HUGE, 1, where="env")
+    with pytest.raises(ValueError, match=r"b hi must be within float32's range"):
+        validation.check_box(-1.0, np.array([[1.0], [1e39]]), 1, shape=(2,), name="b")
+    big = float(np.finfo(np.float32).max)  # the largest float32 is a bound like any other
+    lo, hi = validation.check_box(-big, big, 1)
+    assert np.isfinite(np.float32(hi)).all() and float(lo[0]) == -big
+
+
+def test_rollout_closed_loop_and_plan_refuse_a_bound_float32_cannot_hold():
+    from kcpo_gym.envs import system
+    from kcpo_gym.envs.rollout import make_vector_env, rollout, run_closed_loop
+    from kcpo_gym.leaderboard.metrics import closed_loop
+
+    env_system = system("KCPO/Pendulum-v0")
+    x0 = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    ctrl = FeedbackController("KCPO/Pendulum-v0")
+    with pytest.raises(ValueError, match=r"KCPO/Pendulum-v0: bounds hi must be within "
+                                         r"float32's range"):
+        rollout(env_system, ctrl, x0, (-1.0, 1e39), steps=2)
+    with pytest.raises(ValueError, match=r"u_lower, u_upper lo must be within float32's range"):
+        closed_loop(ctrl, "KCPO/Pendulum-v0", x0, np.full((2, 1), -1e39), np.ones((2, 1)),
+                    steps=2)
+    env = make_vector_env("KCPO/Pendulum-v0", 2)
+    try:
+        with pytest.raises(ValueError, match=r"options\['u_bounds'\] lo must be within float32"):
+            run_closed_loop(env, ctrl, 2, seed=0, options={"u_bounds": HUGE})
+    finally:
+        env.close()
+    policy = policies.make("rnn", "pendulum")
+    x = torch.zeros(2, 3)
+    x[:, 0] = 1.0
+    with pytest.raises(ValueError, match=r"rnn.plan: u_lower, u_upper hi must be within "
+                                         r"float32's range"):
+        policy.plan(x, np.array([[-1.0], [-1.0]]), np.array([[1.0], [1e39]]))

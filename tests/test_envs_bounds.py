@@ -136,3 +136,16 @@ def test_episode_box_inside_the_action_space_within_round_off_only():
     vec = make_vec(u_bounds=(-1.0, 1.0))
     with pytest.raises(ValueError, match=r"options\['u_bounds'\].*inside the action space"):
         vec.reset(seed=0, options={"u_bounds": (-1.5, 1.0)})
+
+
+@pytest.mark.parametrize("env_id", ["KCPO/Pendulum-v0", "KCPO/Reacher-v0"])
+def test_a_bound_float32_cannot_hold_is_refused_by_the_envs(env_id):
+    huge = r"u_bounds'?\]? (lo|hi) must be within float32's range"
+    with pytest.raises(ValueError, match=rf"{env_id}: {huge}"):
+        make(env_id, u_bounds=(-1e39, 1e39))
+    with pytest.raises(ValueError, match=rf"{env_id}: .*{huge}"):
+        make(env_id).reset(seed=0, options={"u_bounds": (-1.0, 1e39)})
+    with pytest.raises(ValueError, match=huge):
+        make_vec(env_id, u_bounds=(-1e39, 1.0))
+    with pytest.raises(ValueError, match=huge):
+        make_vec(env_id).reset(seed=0, options={"u_bounds": (np.full((B, 1), -1e39), 1.0)})

@@ -16,8 +16,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["as_float_array", "box_inside", "check_box", "check_finite", "check_int",
-           "round_box_inward", "split_pair"]
+__all__ = ["FLOAT32_MAX", "as_float_array", "box_inside", "check_box", "check_finite",
+           "check_int", "round_box_inward", "split_pair"]
+
+#: The largest finite float32: a box bound beyond it is refused (float32 would make it ±inf).
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def as_float_array(name: str, value: Any) -> np.ndarray:
@@ -94,8 +97,9 @@ def check_box(lo: Any, hi: Any, m: int, *, shape: tuple[int, ...] | None = None,
 
     Raises:
         TypeError: non-numeric data.
-        ValueError: a wrong shape, NaN/inf, or ``lo >= hi`` somewhere (the message names the
-            argument and the first bad index).
+        ValueError: a wrong shape, NaN/inf, a bound that float32 cannot hold (``|b| >``
+            :data:`FLOAT32_MAX`: the float32 action space and observations would be ±inf), or
+            ``lo >= hi`` somewhere (the message names the argument and the first bad index).
     """
     prefix = f"{where}: " if where else ""
     out = []
@@ -122,6 +126,9 @@ def check_box(lo: Any, hi: Any, m: int, *, shape: tuple[int, ...] | None = None,
         if not np.isfinite(a).all():
             raise ValueError(f"{prefix}{name} {side} must be finite, got "
                              f"{_show(a)}")
+        if (np.abs(a) > FLOAT32_MAX).any():  # an action space or observation of ±inf
+            raise ValueError(f"{prefix}{name} {side} must be within float32's range "
+                             f"(|bound| <= {FLOAT32_MAX:.6g}), got {_show(a)}")
     if not (lo_a < hi_a).all():
         i = tuple(np.argwhere(~(lo_a < hi_a))[0].tolist())
         at = f" at index {list(i)}" if lo_a.ndim > 1 else ""
