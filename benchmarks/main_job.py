@@ -19,36 +19,16 @@ import os
 import subprocess
 import sys
 import tempfile
-import textwrap
 import time
 from pathlib import Path
 
 from common import machine, write_results  # benchmarks/ is the script's dir
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from plugin_support import install_affine_plugin  # noqa: E402  (the one plug-in source)
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "kcpo_gym.cli"]
-PLUGIN = '''
-import torch
-
-from kcpo_gym.policies import Policy
-from kcpo_gym.policies.base import squash_into_box
-
-
-class Affine(Policy):
-    """A linear map from the state to the whole plan, squashed into the box."""
-
-    name = "affine"
-
-    def __init__(self, env_id, horizon=10):
-        super().__init__(env_id, horizon)
-        self.layer = torch.nn.Linear(self.input_dim, horizon * self.n_ctrl)
-
-    def _plan(self, x_init, u_lower, u_upper, goal):
-        y = self.layer(self.network_input(x_init, goal))
-        return squash_into_box(y.view(-1, self.horizon, self.n_ctrl), u_lower, u_upper)
-'''
-
-
 def demo(out: Path) -> dict:
     """``kcpo-gym demo``: total seconds and seconds to the first table line on stdout."""
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "MPLBACKEND": "Agg"}
@@ -69,14 +49,8 @@ def demo(out: Path) -> dict:
 
 
 def plugin_site(tmp: Path) -> Path:
-    site = tmp / "site"
-    (site / "affine_plugin").mkdir(parents=True)
-    (site / "affine_plugin" / "__init__.py").write_text(textwrap.dedent(PLUGIN))
-    info = site / "affine_plugin-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: affine-plugin\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
-    return site
+    """The ``affine`` plug-in of the tests, installed under ``tmp/site``."""
+    return install_affine_plugin(tmp / "site")
 
 
 def baseline(board: Path, out: Path, site: Path) -> dict:

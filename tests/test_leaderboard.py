@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from plugin_support import install_plugin
+from plugin_support import install_affine_plugin
 from stored_numbers import CROSS_CPU_RTOL
 
 import kcpo_gym  # noqa: F401
@@ -276,32 +276,8 @@ def test_local_process_and_ray_give_the_same_metrics(tmp_path):
         assert x["curves"] == {k: v for k, v in y["curves"].items()}
 
 
-PLUGIN = '''
-import torch
-
-from kcpo_gym.policies import Policy
-from kcpo_gym.policies.base import squash_into_box
-
-
-class Affine(Policy):
-    """A tiny plug-in: one linear layer from the state to the whole plan."""
-
-    name = "affine"
-
-    def __init__(self, env_id, horizon=10):
-        super().__init__(env_id, horizon)
-        self.layer = torch.nn.Linear(self.input_dim, horizon * self.n_ctrl)
-
-    def _plan(self, x_init, u_lower, u_upper, goal):
-        y = self.layer(self.network_input(x_init, goal))
-        return squash_into_box(y.view(-1, self.horizon, self.n_ctrl), u_lower, u_upper)
-'''
-
-
 def test_a_plugin_policy_is_scored_with_no_change(tmp_path, monkeypatch):
-    site = tmp_path / "site"
-    install_plugin(site, "affine_plugin", PLUGIN,
-                   "[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
+    site = install_affine_plugin(tmp_path / "site")
     monkeypatch.syspath_prepend(str(site))
     assert "affine" in policies.list_policies()
     board = leaderboard.run(envs=["reacher"], policies=["affine"], seeds=[0], epochs=2,
