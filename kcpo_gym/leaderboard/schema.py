@@ -7,21 +7,27 @@ Under an output directory::
     leaderboard.json, leaderboard.csv, leaderboard.md    the aggregate (kcpo_gym.leaderboard.report)
     figures/*.png
 
-A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 2)::
+A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 3)::
 
     {"format", "format_version", "status": "ok" | "failed", "error": str (failed runs),
      "env_id", "policy", "config", "horizon", "epochs", "seed", "dataset_id", "dataset_sha256",
-     "tracks": [track names], "metrics_version", "source"  <- the run identity (IDENTITY_FIELDS)
+     "train_episodes": K or null, "batch_size", "ood_curve_dataset_id", "ood_curve_sha256"
+     (null: no track), "tracks": [track names], "metrics_version", "source"
+                                                     <- the run identity (IDENTITY_FIELDS)
      "versions": {package: version}, "platform": {cpu_model, cpu_count, torch_threads, blas, ...},
      "metrics": {name: number or null, name + "_reason": str, ...,
-                 "ood_curve": [{"box", "label", "scale", "mse"}]},
+                 "ood_curve": [{"box", "label", "scale", "mse"}],
+                 "closed_loop_episodes_{test,ood}": {"cost": [B], "success": [B]} (per episode),
+                 "closed_loop_curve": [{"box", "label", "scale", "cost": [B], "success": [B]}]},
      "curves": {"epoch": [...], "train_loss": [...], "val_mse": [...], "val_ood_mse": [...]},
      "checkpoint": "checkpoints/<name>.safetensors" (relative to the output directory; null for
                    a failed run), "reused_from": the baseline board it was copied from (if any)}
 
 **The run identity** (:data:`IDENTITY_FIELDS`, :func:`identity_mismatch`) is the one definition
 of "the same run", used by resume and by ``--baseline``: env id, policy, its (resolved) config,
-horizon, epochs, seed, dataset id and sha256, the track set, :data:`METRICS_VERSION` (bumped
+horizon, epochs, seed, dataset id and sha256, the data budget (``train_episodes``), ``fit``'s
+minibatch size, the OOD-curve dataset id and sha256 (the curve of the data's own expert), the
+track set, :data:`METRICS_VERSION` (bumped
 whenever a metric's definition changes; 2: the closed-loop score's zero became
 min(J_random, J_zero)) and the source (:data:`SOURCES`: trained here, or the zoo's checkpoint).
 
@@ -54,14 +60,15 @@ __all__ = ["BOARD_FORMAT", "BOARD_VERSION", "IDENTITY_FIELDS", "METRICS_VERSION"
            "read_board", "read_run", "run_name", "run_path", "validate_board", "validate_run",
            "write_run"]
 
-RUN_FORMAT, RUN_VERSION = "kcpo-gym-run", 2
+RUN_FORMAT, RUN_VERSION = "kcpo-gym-run", 3
 BOARD_FORMAT, BOARD_VERSION = "kcpo-gym-leaderboard", 1
 #: Bumped whenever a metric's definition changes (stored runs of another version are not reused).
 METRICS_VERSION = 2
 #: The fields that make two runs the same run (resume and ``--baseline`` compare these).
 IDENTITY_FIELDS: tuple[str, ...] = ("env_id", "policy", "config", "horizon", "epochs", "seed",
-                                    "dataset_id", "dataset_sha256", "tracks", "metrics_version",
-                                    "source")
+                                    "dataset_id", "dataset_sha256", "train_episodes",
+                                    "batch_size", "ood_curve_dataset_id", "ood_curve_sha256",
+                                    "tracks", "metrics_version", "source")
 #: ``trained``: trained by the sweep; ``zoo``: the shipped pretrained checkpoint, scored as is.
 SOURCES = ("trained", "zoo")
 
@@ -105,6 +112,20 @@ def _finite_or_null(value: Any, where: str) -> None:
         raise ValueError(f"{where}: not finite ({value!r}); store null with a reason instead")
 
 
+def _episodes(value: Any, where: str) -> None:
+    """A per-episode record: ``{"cost": [number or null], "success": [bool]}`` of one length."""
+    if not isinstance(value, dict) or not isinstance(value.get("cost"), list) or \
+            not isinstance(value.get("success"), list):
+        raise ValueError(f"{where}: expected cost and success lists")
+    if len(value["cost"]) != len(value["success"]):
+        raise ValueError(f"{where}: {len(value['cost'])} costs for {len(value['success'])} "
+                         "successes")
+    for i, c in enumerate(value["cost"]):
+        _finite_or_null(c, f"{where}.cost[{i}]")
+    if not all(isinstance(v, bool) for v in value["success"]):
+        raise ValueError(f"{where}.success: expected true/false per episode")
+
+
 def identity_mismatch(run: dict[str, Any], identity: dict[str, Any],
                       ignore: tuple[str, ...] = ()) -> str | None:
     """The first field of :data:`IDENTITY_FIELDS` (not in ``ignore``) where ``run`` differs
@@ -143,7 +164,17 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
     if not isinstance(metrics, dict):
         raise ValueError("metrics: expected an object")
     for key, value in metrics.items():
-        if key == "ood_curve":
+        if "closed_loop_episodes_" in key:
+            _episodes(value, f"metrics.{key}")
+        elif key == "closed_loop_curve":
+            if not isinstance(value, list):
+                raise ValueError("metrics.closed_loop_curve: expected a list")
+            for i, point in enumerate(value):
+                if not isinstance(point, dict) or {"box", "label", "scale"} - set(point):
+                    raise ValueError(f"metrics.closed_loop_curve[{i}]: expected box, label, "
+                                     "scale, cost and success")
+                _episodes(point, f"metrics.closed_loop_curve[{i}]")
+        elif key == "ood_curve":
             if not isinstance(value, list):
                 raise ValueError("metrics.ood_curve: expected a list")
             for i, point in enumerate(value):
