@@ -260,9 +260,9 @@ def _env_id(value: Any, where: str) -> str:
     return value
 
 
-#: The protocol fields every board carries (:func:`kcpo_gym.leaderboard.run` writes them).
-PROTOCOL_FIELDS: tuple[str, ...] = ("envs", "policies", "seeds", "epochs", "horizon", "tracks",
-                                    "metrics_version", "dataset_ids", "runs")
+#: The protocol fields every board carries (:func:`kcpo_gym.leaderboard.run` writes them, and
+#: more: those are checked where present).
+PROTOCOL_FIELDS: tuple[str, ...] = ("envs", "policies", "seeds", "epochs", "horizon", "tracks")
 
 
 def _protocol(protocol: Any, where: str) -> None:
@@ -284,8 +284,10 @@ def _protocol(protocol: Any, where: str) -> None:
     _count(protocol["epochs"], f"{where}.epochs", 1)
     _count(protocol["horizon"], f"{where}.horizon", 1)
     _strings(protocol["tracks"], f"{where}.tracks", nonempty=False)
-    _count(protocol["metrics_version"], f"{where}.metrics_version", 1)
-    _strings(protocol["dataset_ids"], f"{where}.dataset_ids", nonempty=False)
+    if "metrics_version" in protocol:
+        _count(protocol["metrics_version"], f"{where}.metrics_version", 1)
+    if "dataset_ids" in protocol:
+        _strings(protocol["dataset_ids"], f"{where}.dataset_ids", nonempty=False)
     for key in ("runs", "runs_reused", "runs_failed"):
         if key in protocol:
             _count(protocol[key], f"{where}.{key}")
