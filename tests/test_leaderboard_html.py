@@ -226,8 +226,9 @@ def test_page_is_self_contained_and_escaped(board_dir):
     _check_self_contained(page)
     assert page.count("<img ") == 3
     assert "<script>alert" not in page and "&lt;script&gt;alert(&#x27;x&#x27;)" in page
-    # the cells read as the markdown table's: mean ± std, (n=k) below the row's seeds
-    assert "0.3 ± 0.03" in page and "51.5 ± 0.7071 (n=2)" in page
+    # the cells read as the markdown table's: mean ± std to the precision of the spread,
+    # (n=k) below the row's seeds
+    assert "0.300 ± 0.030" in page and "51.50 ± 0.71 " in page and "(n=2)" in page
 
 
 def test_show_html_writes_the_page(board_dir, tmp_path, capsys):

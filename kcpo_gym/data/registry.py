@@ -234,15 +234,17 @@ def default_dataset_ids(horizons: Sequence[int] = DEFAULT_HORIZONS) -> list[str]
 
 #: The data families a policy can learn from (``--data``): ``boxddp``, the paper's T-step
 #: Box-DDP plans of T-step problems at random states; ``mpc``, the H-step MPC's plans at the
-#: states its closed loop visits (``<env>/mpc-H<H>-T<T>-v0``, H per env as published).
-DATA_FAMILIES = ("boxddp", "mpc")
+#: states its closed loop visits (``<env>/mpc-H<H>-T<T>-v0``, H per env as published, every
+#: tenth step); ``mpc-dense``, the same episodes with every step kept (``-v1``).
+DATA_FAMILIES = ("boxddp", "mpc", "mpc-dense")
+_MPC_FAMILY_VERSIONS = {"mpc": 0, "mpc-dense": 1}
 
 
 def family_dataset_id(env_id: str, horizon: int = 10, family: str = "boxddp",
                       manifest: Manifest | str | os.PathLike[str] | None = None) -> str:
     """The dataset of ``family`` that trains policies for ``env_id`` at horizon T: for
-    ``boxddp`` ``<env>/boxddp-T<T>-v0``; for ``mpc`` the published ``<env>/mpc-H<H>-T<T>-v0``
-    (``ValueError`` when none, or several, is published)."""
+    ``boxddp`` ``<env>/boxddp-T<T>-v0``; for ``mpc`` the published ``<env>/mpc-H<H>-T<T>-v0``,
+    for ``mpc-dense`` its ``-v1`` (``ValueError`` when none, or several, is published)."""
     from kcpo_gym.envs import system
 
     if family not in DATA_FAMILIES:
@@ -250,11 +252,12 @@ def family_dataset_id(env_id: str, horizon: int = 10, family: str = "boxddp",
     short = system(env_id).short_name
     if family == "boxddp":
         return format_dataset_id(short, horizon, expert=DEFAULT_EXPERT)
+    suffix = f"-T{horizon}-v{_MPC_FAMILY_VERSIONS[family]}"
     found = [i for i in list_datasets(manifest)
-             if i.startswith(f"{short}/mpc-H") and i.endswith(f"-T{horizon}-v0")]
+             if i.startswith(f"{short}/mpc-H") and i.endswith(suffix)]
     if len(found) != 1:
-        raise ValueError(f"data family mpc: {len(found) or 'no'} published dataset(s) "
-                         f"{short}/mpc-H<H>-T{horizon}-v0 for {system(env_id).env_id}"
+        raise ValueError(f"data family {family}: {len(found) or 'no'} published dataset(s) "
+                         f"{short}/mpc-H<H>{suffix} for {system(env_id).env_id}"
                          + (f" ({', '.join(found)})" if found else ""))
     return found[0]
 

@@ -15,15 +15,25 @@ Protocol
 * **Starts**: split ``k`` (its index in :data:`kcpo_gym.data.schema.SPLITS`: train 0, val 1, test
   2, val_ood 3, test_ood 4) draws its episodes' initial states (Reacher: and goals) from the env's
   sampler with ``numpy.random.default_rng([seed, k, 0])``.
-* **Controller**: at every step the H-step Box-DDP expert (:class:`BoxDDPExpert`, tolerance and
-  iteration cap :func:`mpc_settings`) plans from the true float64 state, warm-started from the
+* **Controller**: at every step the H-step Box-DDP expert (:class:`BoxDDPExpert`, tolerance,
+  iteration cap and decrease bound :func:`mpc_settings`) plans from the true float64 state,
+  warm-started from the
   previous plan shifted by one step (its last control repeated; step 0 starts from zeros). A
   plan that is not certified is solved again from zeros with :data:`RETRY_MAX_ITER` iterations,
   then, while still uncertified, continued from its best plan so far (up to
   :data:`RETRY_CONTINUATIONS` times, each :data:`RETRY_MAX_ITER` iterations); the certified
-  (else the cheapest) plan is kept and ``iterations`` counts every attempt. The tolerance is
-  tight enough that no bounded descent from a label lowers its H-step cost by more than
-  1e-4·max(1, |J|) (``tests/test_mpc_datasets.py`` checks with L-BFGS-B inside the box).
+  (else the cheapest) plan is kept and ``iterations`` counts every attempt.
+* **Certificate**: a plan is certified when its scaled projected-gradient residual is at most
+  ``tol`` *and* one more full Box-DDP step predicts a decrease of at most :data:`DECREASE_TOL`
+  (cost units, hence at most ``DECREASE_TOL·max(1, |J|)``; ``decrease_tol`` of
+  :func:`kcpo_gym.control.box_ddp`). The residual alone does not bound the decrease where the
+  controls of a long horizon are strongly coupled: a published v0 label (pendulum test_ood
+  sample 19, t = 0, J = 0.0326, residual 2.8e-6 ≤ tol) is lowered by 1.1e-3 by one more step. So
+  no bounded descent from a label lowers its H-step cost by more than 1e-4·max(1, |J|)
+  (``tests/test_mpc_certificate.py`` checks every label of a small set with L-BFGS-B inside the
+  box, ``benchmarks/mpc_label_check.py`` the published ones). The published v0 files were
+  written before the decrease test (their ``expert`` parameters have no ``decrease_tol``);
+  regenerating them now gives the better labels, not their bytes.
 * **DART noise** on the executed control only: ``u_t = clip(u_plan[0] + σ ⊙ z_t, lo, hi)`` with
   ``σ = NOISE · (hi − lo)`` (10% of the box width) and ``z_t = default_rng([seed, k, 1,
   t]).standard_normal((B_k, m))`` for split ``k``'s ``B_k`` episodes at step ``t``; the next state
@@ -52,7 +62,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import warnings
 import zipfile
 from pathlib import Path
@@ -65,14 +74,19 @@ from kcpo_gym.core.files import atomic_path, file_lock
 from kcpo_gym.data.schema import OOD_SPLITS, SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
+from kcpo_gym.experts.generation import write_verified
 
-__all__ = ["DATASET_VERSION", "EPISODES", "EXPERT_NAME", "KEEP", "MPC_HORIZONS", "NOISE",
-           "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "generate_mpc_dataset", "mpc_dataset_id",
-           "mpc_dataset_ids", "mpc_parameters", "mpc_settings", "noise_draw",
-           "resolve_mpc_dataset_id", "run_mpc_episodes", "split_starts"]
+__all__ = ["DATASET_VERSION", "DECREASE_TOL", "DENSE_VERSION", "EPISODES", "EXPERT_NAME", "KEEP",
+           "MPC_HORIZONS", "NOISE", "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "certified_plans",
+           "generate_mpc_dataset", "mpc_dataset_id", "mpc_dataset_ids", "mpc_experts",
+           "mpc_parameters", "mpc_settings", "noise_draw", "resolve_mpc_dataset_id",
+           "run_mpc_episodes", "split_starts", "version_keep"]
 
 EXPERT_NAME = "mpc"
 DATASET_VERSION = 0
+#: The dense version (``-v1``): every step of every episode kept (``keep`` 1), the protocol
+#: otherwise the same (:func:`version_keep`).
+DENSE_VERSION = 1
 #: Episodes per split (each split its own).
 EPISODES: dict[str, int] = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
 #: Every KEEP-th step of an episode is kept (t = 0 always).
@@ -94,33 +108,62 @@ MPC_HORIZONS: dict[str, int] = {"pendulum": 40, "cartpole-swingup": 40, "reacher
 #: lies up to 8e-4·|J| above what a bounded descent reaches.
 _SETTINGS: dict[str, tuple[float, int]] = {}
 _DEFAULT_SETTINGS = (1e-5, 1000)
+#: The certificate's second test: one more full Box-DDP step may predict a decrease of at most
+#: this (cost units), a thousandth of the contract's 1e-4·max(1, |J|) (module docstring).
+DECREASE_TOL = 1e-7
 
 
 def mpc_settings(env_id: str) -> tuple[float, int]:
-    """``(tol, max_iter)`` of the MPC that labels this family's datasets of ``env_id``."""
+    """``(tol, max_iter)`` of the MPC that labels this family's datasets of ``env_id`` (its
+    certificate also has :data:`DECREASE_TOL`)."""
     return _SETTINGS.get(system(env_id).short_name, _DEFAULT_SETTINGS)
 
 
-def mpc_dataset_id(env_id: str, plan_horizon: int, horizon: int = 10, seed: int = 0) -> str:
-    """``("KCPO/Pendulum-v0", 40)`` -> ``"pendulum/mpc-H40-T10-v0"``."""
+def mpc_experts(env_id: str, plan_horizon: int) -> tuple[BoxDDPExpert, BoxDDPExpert]:
+    """The family's H-step planners of ``env_id``: ``(expert, retry)``, the warm-started one
+    (:func:`mpc_settings`) and the one that re-solves its uncertified plans (iteration cap
+    :data:`RETRY_MAX_ITER`); both certify with :data:`DECREASE_TOL`."""
+    tol, max_iter = mpc_settings(env_id)
+    return (BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=max_iter,
+                         decrease_tol=DECREASE_TOL),
+            BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=RETRY_MAX_ITER,
+                         decrease_tol=DECREASE_TOL))
+
+
+def version_keep(version: int) -> int:
+    """The kept-step interval of a dataset version: :data:`KEEP` for v0 (every tenth step),
+    1 for the dense :data:`DENSE_VERSION` (every step)."""
+    if version not in (DATASET_VERSION, DENSE_VERSION):
+        raise ValueError(f"version: this generator writes v{DATASET_VERSION} and "
+                         f"v{DENSE_VERSION}, got v{version}")
+    return KEEP if version == DATASET_VERSION else 1
+
+
+def mpc_dataset_id(env_id: str, plan_horizon: int, horizon: int = 10, seed: int = 0,
+                   version: int = DATASET_VERSION) -> str:
+    """``("KCPO/Pendulum-v0", 40)`` -> ``"pendulum/mpc-H40-T10-v0"`` (``version=1``: the dense
+    ``"pendulum/mpc-H40-T10-v1"``)."""
+    version_keep(version)
     return format_dataset_id(system(env_id).short_name, horizon, seed, expert=EXPERT_NAME,
-                             version=DATASET_VERSION, plan_horizon=plan_horizon)
+                             version=version, plan_horizon=plan_horizon)
 
 
-def mpc_dataset_ids(horizon: int = 10) -> list[str]:
-    """The published ids: each env of :data:`MPC_HORIZONS` at its H and ``horizon`` T."""
-    return [mpc_dataset_id(env, H, horizon) for env, H in MPC_HORIZONS.items()]
+def mpc_dataset_ids(horizon: int = 10, version: int = DATASET_VERSION) -> list[str]:
+    """The published ids: each env of :data:`MPC_HORIZONS` at its H and ``horizon`` T (of
+    ``version``: 0, or the dense 1)."""
+    return [mpc_dataset_id(env, H, horizon, version=version) for env, H in MPC_HORIZONS.items()]
 
 
 def resolve_mpc_dataset_id(dataset_id: str) -> tuple[str, int, int, int]:
     """``"pendulum/mpc-H40-T10-v0"`` -> ``("KCPO/Pendulum-v0", 40, 10, 0)`` (env id, H, T,
-    seed). ``ValueError`` naming the id for ids this generator does not write (an H below 2T
-    fails in the grammar)."""
+    seed; the version's kept steps: :func:`version_keep`). ``ValueError`` naming the id for ids
+    this generator does not write (an H below 2T fails in the grammar)."""
     name = parse_dataset_id(dataset_id)
-    if name.expert != EXPERT_NAME or name.version != DATASET_VERSION or name.plan_horizon is None:
+    if name.expert != EXPERT_NAME or name.version not in (DATASET_VERSION, DENSE_VERSION) \
+            or name.plan_horizon is None:
         raise ValueError(f"dataset_id {dataset_id!r}: this generator writes "
                          f"'<env>/{EXPERT_NAME}-H<H>-T<T>[-seed<k>]-v{DATASET_VERSION}' ids "
-                         "(H >= 2T)")
+                         f"and their dense -v{DENSE_VERSION} (H >= 2T)")
     try:
         env_id = canonical_env_id(name.env)
     except ValueError as exc:
@@ -148,14 +191,15 @@ def noise_draw(seed: int, split: str, t: int, count: int, n_ctrl: int) -> np.nda
         (count, n_ctrl))
 
 
-def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int) -> dict[str, Any]:
-    """The ``expert`` parameters recorded in a file of this family (JSON-serialisable)."""
-    tol, max_iter = mpc_settings(env_id)
-    expert = BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=max_iter)
+def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
+                   keep: int | None = None) -> dict[str, Any]:
+    """The ``expert`` parameters recorded in a file of this family (JSON-serialisable;
+    ``keep`` default :data:`KEEP`, the v0 files')."""
+    expert, _ = mpc_experts(env_id, plan_horizon)
     steps = system(env_id).max_episode_steps if STEPS is None else STEPS
     return {**expert.parameters, "horizon": plan_horizon, "label_horizon": horizon,
-            "seed": seed, "tol": tol, "max_iter": max_iter, "retry_max_iter": RETRY_MAX_ITER,
-            "episodes": dict(EPISODES), "steps": steps, "keep": KEEP,
+            "seed": seed, "retry_max_iter": RETRY_MAX_ITER,
+            "episodes": dict(EPISODES), "steps": steps, "keep": KEEP if keep is None else keep,
             "keep_rule": "steps t with t % keep == 0 (t = 0 always kept)",
             "noise": NOISE,
             "noise_model": "executed u = clip(u_plan[0] + noise*(hi - lo)*z, lo, hi), z ~ N(0, 1) "
@@ -169,9 +213,8 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int) -> d
             "boxes": "train, val, test: the in-dist box; val_ood, test_ood: the OOD box"}
 
 
-def _replan_cold(expert: BoxDDPExpert, retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray,
-                 hi: np.ndarray, goal: np.ndarray | None, sol: dict[str, np.ndarray]
-                 ) -> int:
+def _replan_cold(retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 goal: np.ndarray | None, sol: dict[str, np.ndarray]) -> int:
     """Re-solve the uncertified rows of ``sol`` (in place): from zeros, then up to
     :data:`RETRY_CONTINUATIONS` times warm-started from the row's best plan so far (a slowly
     converging solve certifies when it goes on from where it stopped); returns the number of
@@ -243,9 +286,7 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
     steps = (env_system.max_episode_steps if STEPS is None else STEPS) if steps is None else steps
     keep = KEEP if keep is None else keep
     noise = NOISE if noise is None else noise
-    tol, max_iter = mpc_settings(env_id)
-    expert = BoxDDPExpert(env_id, horizon=H, tol=tol, max_iter=max_iter)
-    retry = BoxDDPExpert(env_id, horizon=H, tol=tol, max_iter=RETRY_MAX_ITER)
+    expert, retry = mpc_experts(env_id, H)
 
     starts = split_starts(env_id, seed, episodes)
     names = list(starts)
@@ -288,7 +329,7 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
               leave=False) as bar:
         for t in range(t0, last + 1):
             sol = _plan(expert, x, lo, hi, goal, warm)
-            counts["retried_plans"] += _replan_cold(expert, retry, x, lo, hi, goal, sol)
+            counts["retried_plans"] += _replan_cold(retry, x, lo, hi, goal, sol)
             counts["unconverged_plans"] += int((~sol["converged"]).sum())
             u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])  # remove float round-off
             if t % keep == 0:
@@ -343,24 +384,32 @@ def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
     ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal). ``ValueError`` for an id
     of another family or an H below 2T.
     """
-    from kcpo_gym.data import open_dataset, write_dataset
-
     env_id, H, T, seed = resolve_mpc_dataset_id(dataset_id)
+    keep = version_keep(parse_dataset_id(dataset_id).version)
     path = Path(path)
-    params = mpc_parameters(env_id, H, T, seed)
+    params = mpc_parameters(env_id, H, T, seed, keep=keep)
     parts_dir = path.with_name(path.name + ".parts")
     key = hashlib.sha256(json.dumps({"id": dataset_id, "expert": params}, sort_keys=True)
                          .encode()).hexdigest()[:16]
     with file_lock(parts_dir):
-        splits, counts = run_mpc_episodes(env_id, H, T, seed,
+        splits, counts = run_mpc_episodes(env_id, H, T, seed, keep=keep,
                                           checkpoint=parts_dir / key / "state.npz",
                                           progress=progress)
         meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": system(env_id).env_id,
                                 "horizon": T, "plan_horizon": H, "seed": seed,
                                 "expert": {"name": EXPERT_NAME, "parameters": params}, **counts}
-        if created is not None:
-            meta["created"] = created
-        write_dataset(path, splits, meta)
-        open_dataset(path).load_all().close()  # verifies what was written
-        shutil.rmtree(parts_dir, ignore_errors=True)
+        write_verified(path, splits, meta, parts_dir, created)
     return path
+
+
+def certified_plans(env_id: str, plan_horizon: int, x: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray, goal: np.ndarray | None = None,
+                    warm: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], int]:
+    """The MPC's certified H-step plans from states ``x [B, n]`` under boxes ``lo``/``hi [B,
+    m]`` (goals ``[B, n]``), warm-started from ``warm [B, H, m]`` (None: zeros), uncertified
+    plans re-solved as in :func:`run_mpc_episodes`: ``({"x" [B, H+1, n], "u" [B, H, m],
+    "cost", "converged", "iterations" [B]}, rows retried)``. The OOD curve of the family
+    (:mod:`kcpo_gym.experts.ood_curve`) labels its boxes with it."""
+    expert, retry = mpc_experts(env_id, plan_horizon)
+    sol = _plan(expert, x, lo, hi, goal, warm)
+    return sol, _replan_cold(retry, x, lo, hi, goal, sol)

@@ -9,6 +9,18 @@ to 25%. The bounds are stored per sample (the schema needs nothing new); samples
 box, in that order. The file is written by :func:`generate_ood_curve_dataset`, the
 ``oodcurve`` entry point of the ``kcpo_gym.dataset_generators`` group, so
 ``kcpo_gym.data.load(id, generate=True)`` builds (or finds the published copy of) it.
+
+**The curve of a data family.** A run is scored on the curve of the expert that made its data
+(:func:`family_ood_curve_id`): a ``boxddp`` run on ``<env>/oodcurve-T<T>-v0`` above; an ``mpc``
+run (``<env>/mpc-H<H>-T<T>-v<k>``) on ``<env>/oodcurve-H<H>-T<T>-v<k>``: the states of the
+``test`` split of that dataset at the kept steps of v0 (``t % 10 == 0``: all of a v0 set's, a
+tenth of a dense v1 set's: 200 states), each labelled by that H-step MPC
+(:func:`kcpo_gym.experts.mpc.mpc_settings`: its tolerance and iteration cap) under every box,
+warm-started from the state's own certified plan clipped into the box, an uncertified plan
+re-solved as the MPC re-solves its own (:func:`kcpo_gym.experts.mpc.certified_plans`). ``u`` holds
+the plan's first T controls and ``u_plan`` the whole plan, so that at scale 1 the curve's labels
+are the dataset's own (re-solved only where a v0 label fails today's certificate) and its MSE
+is of the size of the run's ``mse_test``.
 """
 
 from __future__ import annotations
@@ -24,8 +36,8 @@ from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 from kcpo_gym.experts.generation import DEFAULT_COUNTS, draw_initial_states
 
-__all__ = ["CURVE_SCALES", "EXPERT_NAME", "generate_ood_curve_dataset", "ood_curve_boxes",
-           "ood_curve_dataset_id"]
+__all__ = ["CURVE_SCALES", "EXPERT_NAME", "closed_loop_curve_boxes", "family_ood_curve_id",
+           "generate_ood_curve_dataset", "ood_curve_boxes", "ood_curve_dataset_id"]
 
 EXPERT_NAME = "oodcurve"
 CURVE_SCALES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3)
@@ -46,9 +58,74 @@ def ood_curve_boxes(env_id: str) -> list[dict[str, Any]]:
     return boxes
 
 
+def closed_loop_curve_boxes(env_id: str) -> list[dict[str, Any]]:
+    """The boxes of the closed-loop OOD curve: the symmetric ``s × (in-dist box)`` of
+    :func:`ood_curve_boxes`, ``s ∈`` :data:`CURVE_SCALES` (no asymmetric ones)."""
+    return [b for b in ood_curve_boxes(env_id) if b["scale"] is not None]
+
+
 def ood_curve_dataset_id(env_id: str, horizon: int = 10) -> str:
     """``"KCPO/Pendulum-v0", 10`` -> ``"pendulum/oodcurve-T10-v0"``."""
     return format_dataset_id(system(env_id).short_name, horizon, expert=EXPERT_NAME)
+
+
+def family_ood_curve_id(dataset_id: str) -> str:
+    """The OOD-curve dataset that scores a run trained on ``dataset_id``, labelled by the expert
+    that made it: ``"pendulum/boxddp-T10-v0"`` -> ``"pendulum/oodcurve-T10-v0"``,
+    ``"pendulum/mpc-H40-T10-v1"`` -> ``"pendulum/oodcurve-H40-T10-v1"``."""
+    from kcpo_gym.experts.mpc import EXPERT_NAME as MPC_NAME
+
+    name = parse_dataset_id(dataset_id)
+    if name.expert == MPC_NAME:
+        return format_dataset_id(name.env, name.horizon, name.seed, expert=EXPERT_NAME,
+                                 version=name.version, plan_horizon=name.plan_horizon)
+    if name.expert == EXPERT_NAME:
+        raise ValueError(f"dataset_id {dataset_id!r} is itself an OOD-curve dataset")
+    return format_dataset_id(name.env, name.horizon, expert=EXPERT_NAME)
+
+
+def _boxed(boxes: list[dict[str, Any]], N: int) -> tuple[np.ndarray, np.ndarray]:
+    """The per-sample bounds of ``N`` states under every box in turn: ``lo, hi [len·N, m]``."""
+    lo = np.concatenate([np.tile(b["lower"], (N, 1)) for b in boxes])
+    hi = np.concatenate([np.tile(b["upper"], (N, 1)) for b in boxes])
+    return lo, hi
+
+
+def _mpc_curve_split(env_id: str, plan_horizon: int, horizon: int, seed: int, version: int,
+                     boxes: list[dict[str, Any]], progress: bool | None
+                     ) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
+    """The curve split of the mpc family (module docstring): ``(split, expert parameters,
+    source dataset id)``."""
+    from kcpo_gym.data import load
+    from kcpo_gym.experts.mpc import KEEP, certified_plans, mpc_dataset_id, mpc_parameters
+
+    source = mpc_dataset_id(env_id, plan_horizon, horizon, seed, version=version)
+    test = load(source, generate=True, progress=progress)["test"]
+    rows = np.flatnonzero(np.asarray(test["t"]) % KEEP == 0)  # a dense set: v0's kept steps
+    src = {k: np.asarray(test[k])[rows] for k in test}
+    N = src["x_init"].shape[0]
+    lo, hi = _boxed(boxes, N)
+    xs = np.tile(np.array(src["x_init"]), (len(boxes), 1))
+    goals = np.tile(np.array(src["goal"]), (len(boxes), 1)) if "goal" in src else None
+    warm = np.tile(np.array(src["u_plan"]), (len(boxes), 1, 1))
+    warm = np.clip(warm, lo[:, None], hi[:, None])
+    sol, _ = certified_plans(env_id, plan_horizon, xs, lo, hi, goals, warm)
+    u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])
+    split = {"x_init": xs, "u_lower": lo, "u_upper": hi, "x": sol["x"][:, :horizon + 1],
+             "u": np.ascontiguousarray(u_plan[:, :horizon]), "u_plan": u_plan,
+             "cost": sol["cost"], "converged": sol["converged"],
+             "iterations": sol["iterations"],
+             "episode": np.tile(np.array(src["episode"]), len(boxes)),
+             "t": np.tile(np.array(src["t"]), len(boxes))}
+    if goals is not None:
+        split["goal"] = goals
+    mpc = mpc_parameters(env_id, plan_horizon, horizon, seed)
+    params = {"horizon": plan_horizon, "label_horizon": horizon,
+              **{k: mpc[k] for k in ("tol", "max_iter", "decrease_tol", "certificate",
+                                     "retry_max_iter") if k in mpc},
+              "warm_start": "the state's certified plan in the source dataset, clipped into "
+                            "the box; uncertified plans re-solved as the MPC's own"}
+    return split, params, source
 
 
 def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
@@ -61,31 +138,38 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
     from kcpo_gym.data import open_dataset, write_dataset
 
     name = parse_dataset_id(dataset_id)
-    if name.expert != EXPERT_NAME:
+    if name.expert != EXPERT_NAME or name.version not in ((0,) if name.plan_horizon is None
+                                                          else (0, 1)):
         raise ValueError(f"dataset_id {dataset_id!r} is not an OOD-curve dataset id "
-                         f"('<env>/{EXPERT_NAME}-T<T>-v0')")
+                         f"('<env>/{EXPERT_NAME}-T<T>-v0', '<env>/{EXPERT_NAME}-H<H>-T<T>-v0' "
+                         "or its dense -v1)")
     env_id = canonical_env_id(name.env)
-    x0, goal = draw_initial_states(env_id, name.seed, DEFAULT_COUNTS)["test"]
     boxes = ood_curve_boxes(env_id)
-    N = x0.shape[0]
-    lo = np.concatenate([np.tile(b["lower"], (N, 1)) for b in boxes])
-    hi = np.concatenate([np.tile(b["upper"], (N, 1)) for b in boxes])
-    xs = np.tile(x0, (len(boxes), 1))
-    goals = None if goal is None else np.tile(goal, (len(boxes), 1))
-    expert = BoxDDPExpert(env_id, horizon=name.horizon)
     path = Path(path)
-    sol = expert.plan(xs, lo, hi, goals)
-    split = {"x_init": xs, "u_lower": lo, "u_upper": hi,
-             "x": sol.x.numpy(), "u": np.clip(sol.u.numpy(), lo[:, None], hi[:, None]),
-             "cost": sol.cost.numpy(), "converged": sol.converged.numpy(),
-             "iterations": sol.iterations.numpy()}
-    if goals is not None:
-        split["goal"] = goals
-    source = format_dataset_id(name.env, name.horizon, name.seed)
-    params = dict(expert.parameters, boxes=[b["label"] for b in boxes],
-                  states=f"the test split of {source}")
-    meta = {"dataset_id": dataset_id, "env_id": env_id, "horizon": name.horizon,
-            "seed": name.seed, "expert": {"name": expert.name, "parameters": params}}
+    meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": env_id,
+                            "horizon": name.horizon, "seed": name.seed}
+    if name.plan_horizon is not None:
+        split, params, source = _mpc_curve_split(env_id, name.plan_horizon, name.horizon,
+                                                 name.seed, name.version, boxes, progress)
+        meta["plan_horizon"] = name.plan_horizon
+        expert_name = "mpc"
+    else:
+        x0, goal = draw_initial_states(env_id, name.seed, DEFAULT_COUNTS)["test"]
+        lo, hi = _boxed(boxes, x0.shape[0])
+        xs = np.tile(x0, (len(boxes), 1))
+        goals = None if goal is None else np.tile(goal, (len(boxes), 1))
+        expert = BoxDDPExpert(env_id, horizon=name.horizon)
+        sol = expert.plan(xs, lo, hi, goals)
+        split = {"x_init": xs, "u_lower": lo, "u_upper": hi,
+                 "x": sol.x.numpy(), "u": np.clip(sol.u.numpy(), lo[:, None], hi[:, None]),
+                 "cost": sol.cost.numpy(), "converged": sol.converged.numpy(),
+                 "iterations": sol.iterations.numpy()}
+        if goals is not None:
+            split["goal"] = goals
+        source = format_dataset_id(name.env, name.horizon, name.seed)
+        params, expert_name = dict(expert.parameters), expert.name
+    params.update(boxes=[b["label"] for b in boxes], states=f"the test split of {source}")
+    meta["expert"] = {"name": expert_name, "parameters": params}
     if created is not None:
         meta["created"] = created
     write_dataset(path, {"test": split}, meta)

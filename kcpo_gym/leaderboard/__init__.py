@@ -51,6 +51,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the receding-horizon family; epochs: the largest val-MSE plateau over seed-0 runs, rounded
     # up to 25 (benchmarks/learning_curves.py --data mpc --epochs 250)
     "mpc": {"seeds": tuple(range(5)), "epochs": 225, "data": "mpc"},
+    # the dense board (leaderboards/mpc-T10-v1): every step of the same MPC episodes, ten seeds,
+    # the closed-loop OOD curve, and the data budget K = 10 and 30 train episodes (all = 100)
+    "mpc-dense": {"seeds": tuple(range(10)), "epochs": 40, "batch_size": 250,
+                  "data": "mpc-dense",
+                  "tracks": ("imitation", "ood_curve", "closed_loop", "closed_loop_curve",
+                             "timing"),
+                  "budget": (10, 30)},
 }
 #: The envs each data family covers (``--data``): the paper's four for ``boxddp``; for ``mpc``
 #: the differential drive whose box binds (v1) in place of v0.
@@ -59,6 +66,8 @@ FAMILY_ENVS: dict[str, tuple[str, ...]] = {
                "KCPO/DifferentialDrive-v0"),
     "mpc": ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
             "KCPO/DifferentialDrive-v1"),
+    "mpc-dense": ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+                  "KCPO/DifferentialDrive-v1"),
 }
 DEFAULT_TRACKS = ("imitation", "ood_curve", "closed_loop", "timing", "mismatch")
 
@@ -126,7 +135,8 @@ def _family(data: str) -> str:
     return data
 
 
-def _specs(envs, policies, seeds, epochs, horizon, tracks, config, data="boxddp"):
+def _specs(envs, policies, seeds, epochs, horizon, tracks, config, data="boxddp",
+           episodes=None, batch_size=100):
     from kcpo_gym.core.validation import check_int
     from kcpo_gym.data.registry import family_dataset_id
     from kcpo_gym.envs import canonical_env_id
@@ -148,9 +158,16 @@ def _specs(envs, policies, seeds, epochs, horizon, tracks, config, data="boxddp"
     for t in tracks:
         if t not in TRACKS:
             raise ValueError(f"unknown track {t!r}; known: {', '.join(TRACKS)}")
+    if episodes is not None:
+        episodes = check_int("episodes", episodes, minimum=1)
+        if data == "boxddp":
+            raise ValueError("episodes: the boxddp data has no episodes (a data budget needs "
+                             "--data mpc or mpc-dense)")
     return [RunSpec(env_id=e, policy=p, seed=s, epochs=epochs, horizon=horizon,
                     dataset_id=family_dataset_id(e, horizon, data),
-                    tracks=tuple(tracks), config=dict((config or {}).get(p, {})))
+                    tracks=tuple(tracks), config=dict((config or {}).get(p, {})),
+                    train_episodes=episodes,
+                    batch_size=check_int("batch_size", batch_size, minimum=1))
             for e in envs for p in policies for s in seeds]
 
 
@@ -180,7 +197,8 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         tracks: Sequence[str] | None = None, config: dict[str, dict[str, Any]] | None = None,
         figures: bool = True, html: bool = True,
         baseline: str | os.PathLike[str] | None = None, pretrained: bool = False,
-        data: str | None = None) -> Leaderboard:
+        data: str | None = None, episodes: int | None = None,
+        budget: Sequence[int] | None = None, batch_size: int | None = None) -> Leaderboard:
     """Train and score every (env, policy, seed) of the sweep, then aggregate.
 
     Args:
@@ -202,8 +220,17 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         pretrained: score the shipped zoo checkpoints of (policy, env) as they are, with no
             training (seed 0 and the zoo's epochs; ``kcpo-gym demo``).
         data: the data family (:data:`~kcpo_gym.data.registry.DATA_FAMILIES`): ``boxddp``
-            (default, the paper's) or ``mpc`` (the receding-horizon datasets; the ``mpc``
-            preset's); it sets the default envs (:data:`FAMILY_ENVS`) and each run's dataset.
+            (default, the paper's), ``mpc`` (the receding-horizon datasets; the ``mpc``
+            preset's) or ``mpc-dense`` (their every-step v1; the ``mpc-dense`` preset's); it
+            sets the default envs (:data:`FAMILY_ENVS`) and each run's dataset.
+        episodes: the data budget K: train on the first K train episodes of a receding-horizon
+            dataset (None: all); part of the run identity.
+        batch_size: ``fit``'s minibatch size (default the preset's, else 100); part of the
+            run identity.
+        budget: after the sweep, the data-budget sweeps: for each K the same sweep on the
+            first K train episodes with :data:`BUDGET_SEEDS`, as a board of its own under
+            ``out_dir/budget/K<k>/`` (default the preset's; the main board's protocol records
+            them and its figures plot them).
 
     A run whose file exists with the same run identity (:data:`~.schema.IDENTITY_FIELDS`) is
     not redone (a killed sweep resumes); a stored run with another identity is refused
@@ -223,14 +250,15 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
 
         baseline = resolve_board(baseline)  # a published board's name -> its shipped directory
         base_board = read_board(baseline)
-        envs, seeds, epochs, horizon, tracks, data = _baseline_protocol(
+        envs, seeds, epochs, horizon, tracks, data, episodes = _baseline_protocol(
             {"data": "boxddp", **base_board["protocol"]}, baseline, envs=envs, seeds=seeds,
-            epochs=epochs, horizon=horizon, tracks=tracks, data=data)
+            epochs=epochs, horizon=horizon, tracks=tracks, data=data, episodes=episodes)
     base = PRESETS[preset or "paper"]
     seeds = list(base["seeds"] if seeds is None else seeds)
     epochs = base["epochs"] if epochs is None else epochs
     horizon = 10 if horizon is None else horizon
-    tracks = DEFAULT_TRACKS if tracks is None else tuple(tracks)
+    tracks = tuple(base.get("tracks", DEFAULT_TRACKS)) if tracks is None else tuple(tracks)
+    batch_size = base.get("batch_size", 100) if batch_size is None else batch_size
     data = _family(base.get("data", "boxddp") if data is None else data)
     if envs is None:
         envs = default_envs(horizon, data)
@@ -252,14 +280,17 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         specs = _zoo_specs(envs, policies, horizon, tracks)
         seeds, epochs = [0], sorted({s.epochs for s in specs})[-1]
     else:
-        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data)
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data, episodes,
+                       batch_size)
+    budget = base.get("budget") if budget is None else budget
     out = Path(out_dir)
     probe_writable(out, is_dir=True)
     if base_board is not None:
         if Path(baseline).resolve() == out.resolve():
             raise ValueError(f"baseline: {baseline} is the output directory; name another --out")
         policies = list(dict.fromkeys([*base_board["protocol"]["policies"], *policies]))
-        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data)
+        specs = _specs(envs, policies, seeds, epochs, horizon, tracks, config, data, episodes,
+                       batch_size)
     with file_lock(out / "leaderboard"):  # one sweep at a time writes into a directory
         journal = TemporaryNames(out / ".leaderboard-temporaries")
         journal.remove_leftovers()
@@ -272,14 +303,47 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
             copied = _copy_baseline_runs(Path(baseline), base_board, specs, out, journal)
         board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
                        address, progress, figures, html, journal,
-                       None if baseline is None else str(baseline), data, copied)
+                       None if baseline is None else str(baseline), data, copied, episodes,
+                       _budget_protocol(budget))
         journal.close()
-        return board
+    if budget:
+        # the data budget: the same sweep on the first K train episodes, 3 seeds, one board
+        # per K under out/budget/K<k>; then the main board again, with its budget figure
+        for k in budget:
+            run(envs=envs, policies=policies, seeds=BUDGET_SEEDS, epochs=epochs,
+                horizon=horizon, executor=executor, workers=workers, address=address,
+                out_dir=out / "budget" / f"K{k}", progress=progress, tracks=tracks,
+                config=config, figures=False, html=html, data=data, episodes=k, budget=(),
+                batch_size=batch_size)
+        with file_lock(out / "leaderboard"):
+            journal = TemporaryNames(out / ".leaderboard-temporaries")
+            board = write_board(out, board.runs, board.board["protocol"], figures=figures,
+                                html=html, journal=journal)
+            journal.close()
+    return board
+
+
+#: The seeds of the data-budget sweeps (SPEC §6 "The data budget": 3 seeds per K).
+BUDGET_SEEDS = (0, 1, 2)
+
+
+def _budget_protocol(budget: Sequence[int] | None) -> dict[str, Any] | None:
+    """The main board's record of its data-budget sweeps (None without them)."""
+    if not budget:
+        return None
+    from kcpo_gym.core.validation import check_int
+
+    return {"episodes": [check_int("budget", k, minimum=1) for k in budget],
+            "seeds": list(BUDGET_SEEDS),
+            "dirs": [f"budget/K{k}" for k in budget]}
 
 
 #: the protocol fields a baseline board fixes: (run's argument, the option that sets it)
 _BASELINE_FIELDS = (("envs", "--envs"), ("seeds", "--seeds"), ("epochs", "--epochs"),
-                    ("horizon", "--horizon"), ("tracks", "tracks"), ("data", "--data"))
+                    ("horizon", "--horizon"), ("tracks", "tracks"), ("data", "--data"),
+                    ("episodes", "--episodes"))
+#: protocol fields whose null is a value (the whole train split), not a missing field
+_NULLABLE = ("episodes",)
 
 
 def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tuple[Any, ...]:
@@ -291,7 +355,7 @@ def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tu
     out = []
     for name, option in _BASELINE_FIELDS:
         theirs = protocol.get(name)
-        if theirs is None:
+        if theirs is None and name not in _NULLABLE:
             raise ValueError(f"baseline {where}: its protocol has no {name}; not a board this "
                              "version can extend")
         mine = given[name]
@@ -462,8 +526,9 @@ _RESOLVED: dict[str, Any] = {}
 
 
 def _resolved(spec: Any) -> Any:
-    """``spec`` with its identity completed: the dataset's sha256 and the policy's full config
-    (the constructor's defaults filled in, as the run file records them)."""
+    """``spec`` with its identity completed: the dataset's sha256, the policy's full config
+    (the constructor's defaults filled in, as the run file records them) and the OOD-curve
+    dataset of its data family with its sha256 (generated here, once, when not published)."""
     import dataclasses
 
     from kcpo_gym import policies
@@ -476,24 +541,30 @@ def _resolved(spec: Any) -> Any:
                   policies.make(spec.policy, spec.env_id, horizon=spec.horizon, seed=0,
                                 **spec.config))
         _RESOLVED[key] = policy.config
-    sha_key = f"sha256:{spec.dataset_id}"
-    if sha_key not in _RESOLVED:
-        _RESOLVED[sha_key] = _dataset_sha256(spec.dataset_id)
-    return dataclasses.replace(spec, resolved_config=_RESOLVED[key],
-                               dataset_sha256=_RESOLVED[sha_key])
+    curve_id = None
+    if "ood_curve" in spec.tracks:
+        from kcpo_gym.experts.ood_curve import family_ood_curve_id
+
+        curve_id = family_ood_curve_id(spec.dataset_id)
+    for dataset_id in filter(None, (spec.dataset_id, curve_id)):
+        if f"sha256:{dataset_id}" not in _RESOLVED:
+            _RESOLVED[f"sha256:{dataset_id}"] = _dataset_sha256(dataset_id)
+    return dataclasses.replace(
+        spec, resolved_config=_RESOLVED[key],
+        dataset_sha256=_RESOLVED[f"sha256:{spec.dataset_id}"], ood_curve_dataset_id=curve_id,
+        ood_curve_sha256=None if curve_id is None else _RESOLVED[f"sha256:{curve_id}"])
 
 
 def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
     """The reusable stored run of ``spec``: None when missing, broken or failed (redo it);
-    ``ValueError`` naming the field when it is another run (another identity)."""
-    from kcpo_gym.leaderboard.schema import RUN_FORMAT, RUN_VERSION, identity_mismatch, run_path
+    ``ValueError`` naming the field when it is another run (another identity). A baseline's
+    copied run (``reused_from``) was checked against the sweep in every field but its config
+    when it was copied, and is compared so again."""
+    from kcpo_gym.leaderboard.schema import RUN_VERSION, identity_mismatch, run_path
 
     path = run_path(out, spec.name)
-    try:
-        run = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
+    run = _occupant(path)
+    if run is None:
         return None
     where = f"{path}: another run is stored under this name"
     if run.get("format_version") != RUN_VERSION:
@@ -518,7 +589,8 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
            progress, figures, html, journal, baseline=None, data="boxddp",
-           copied: Iterable[str] = ()) -> Leaderboard:
+           copied: Iterable[str] = (), episodes: int | None = None,
+           budget: dict[str, Any] | None = None) -> Leaderboard:
     """Run what ``out`` lacks of ``specs`` (stored runs of the same identity are reused, with
     one warning when any was computed on another platform; ``copied``: the runs just copied
     from the baseline, warned about there), write every run file, then the board."""
@@ -553,12 +625,18 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
     protocol = {"envs": list(dict.fromkeys(s.env_id for s in specs)),
                 "policies": list(policies), "seeds": seeds, "epochs": epochs,
                 "horizon": horizon, "tracks": list(tracks), "data": data,
+                "episodes": episodes, "batch_size": specs[0].batch_size if specs else 100,
                 "metrics_version": METRICS_VERSION,
                 "dataset_ids": sorted({s.dataset_id for s in specs}),
                 "dataset_sha256": {s.dataset_id: s.dataset_sha256 for s in specs},
                 "runs": len(specs), "runs_reused": len(specs) - len(todo),
                 "runs_failed": sum(r["status"] == "failed" for r in ordered),
                 "baseline": baseline, "wall_s": time.perf_counter() - start}
+    curves = sorted({s.ood_curve_dataset_id for s in specs if s.ood_curve_dataset_id})
+    if curves:
+        protocol["ood_curve_dataset_ids"] = curves
+    if budget is not None:
+        protocol["budget"] = budget
     return write_board(out, ordered, protocol, figures=figures, html=html, journal=journal)
 
 
@@ -584,7 +662,7 @@ def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
         from kcpo_gym.leaderboard.figures import write_figures
 
         with tempfile.TemporaryDirectory(prefix="kcpo-gym-figures-") as scratch:
-            for path in write_figures(board, runs, scratch):
+            for path in write_figures(board, runs, scratch, board_dir=out):
                 pictures[path.name] = path.read_bytes()
         files.update({f"figures/{name}": data for name, data in pictures.items()})
     elif html:

@@ -26,6 +26,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserError(f"--epochs must be >= 1, got {args.epochs}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
+    if args.episodes is not None and args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.address is not None and args.executor != "ray":
         raise UserError("--address is only for --executor ray")
     try:
@@ -34,7 +38,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     workers=args.workers, address=args.address, out_dir=args.out,
                     preset=args.preset, progress=not args.no_progress,
                     figures=not args.no_figures, html=not args.no_html,
-                    baseline=args.baseline, data=args.data)
+                    baseline=args.baseline, data=args.data, episodes=args.episodes,
+                    batch_size=args.batch_size)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
     print(board.markdown)
@@ -178,8 +183,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                                    "resumes: finished runs are not redone.")
     p.add_argument("--preset", choices=tuple(PRESETS), default=None,
                    help="smoke (1 seed, 2 epochs), quick (3 seeds, 30 epochs), paper (10 "
-                        "seeds, 250 epochs; the default) or mpc (the mpc data family, 5 seeds); "
-                        "explicit options override it")
+                        "seeds, 250 epochs; the default), mpc (the mpc data family, 5 seeds) or "
+                        "mpc-dense (its every-step data, 10 seeds, the closed-loop OOD curve "
+                        "and the data budget); explicit options override it")
     p.add_argument("--envs", nargs="+", default=None, metavar="ENV",
                    help="env ids or short names (default: every env with a published dataset)")
     p.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
@@ -195,8 +201,15 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--address", default=None, help="a Ray cluster's address (--executor ray)")
     p.add_argument("--out", default="results/leaderboard", help="output directory")
     p.add_argument("--data", choices=DATA_FAMILIES, default=None,
-                   help="the data family: boxddp (the paper's T-step plans; default) or mpc "
-                        "(the receding-horizon MPC's plans at the states it visits)")
+                   help="the data family: boxddp (the paper's T-step plans; default), mpc "
+                        "(the receding-horizon MPC's plans at the states it visits, every tenth "
+                        "step) or mpc-dense (every step)")
+    p.add_argument("--episodes", type=int, default=None, metavar="K",
+                   help="the data budget: train on the first K train episodes of the mpc data "
+                        "(part of the run identity; default all)")
+    p.add_argument("--batch-size", type=int, default=None, metavar="B",
+                   help="fit's minibatch size (part of the run identity; default the preset's, "
+                        "else 100)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a published board (e.g. leaderboards/paper-T10): its protocol and "
                         "runs are reused; only what it lacks (your policies) is run")

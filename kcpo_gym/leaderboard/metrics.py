@@ -29,8 +29,8 @@ from kcpo_gym.data.imitation import (
 )
 
 __all__ = ["ClosedLoopResult", "closed_loop", "closed_loop_metrics", "episode_starts",
-           "imitation_metrics",
-           "imitation_mse", "max_violation", "plan_split", "step_time_ms"]
+           "imitation_metrics", "imitation_mse", "iqm", "max_violation", "plan_split",
+           "relative_cost_summary", "relative_costs", "step_time_ms"]
 
 
 class ClosedLoopResult(NamedTuple):
@@ -132,3 +132,49 @@ def step_time_ms(policy: Any, env_id: str, x0: Any, u_lower: Any, u_upper: Any,
     finally:
         env.close()
     return 1e3 * float(np.median(times))
+
+
+def relative_costs(costs: Any, expert_costs: Any) -> np.ndarray:
+    """Per-episode relative cost against the data's expert from the same start under the same
+    box: ``J_i / J_expert,i − 1`` ``[B]`` (0: as good as the expert; ``inf`` where the policy's
+    episode diverged, its cost ``None`` or ``inf``). ``costs``, ``expert_costs``: ``[B]``."""
+    J = np.array([np.inf if c is None else c for c in costs], dtype=np.float64)
+    ref = np.asarray(expert_costs, dtype=np.float64)
+    if ref.shape != J.shape:
+        raise ValueError(f"expert_costs: {ref.shape[0] if ref.ndim else 'no'} episodes for "
+                         f"{J.shape[0]} policy episodes")
+    if not (np.isfinite(ref).all() and (ref > 0).all()):
+        raise ValueError("expert_costs: expected finite positive episode costs")
+    return J / ref - 1.0
+
+
+def iqm(values: Any) -> float:
+    """The interquartile mean: the mean of the middle 50% of ``values`` (rliable's IQM;
+    ``scipy.stats.trim_mean`` with 25% cut from each end); ``inf`` when an infinite value
+    (a diverged episode) falls in the middle half."""
+    from scipy.stats import trim_mean
+
+    x = np.sort(np.asarray(values, dtype=np.float64))
+    with np.errstate(invalid="ignore"):
+        return float(trim_mean(x, 0.25))
+
+
+def relative_cost_summary(costs: Any, expert_costs: Any, prefix: str, tag: str
+                          ) -> dict[str, Any]:
+    """``{prefix}_median_{tag}`` and ``{prefix}_iqm_{tag}``: the median and IQM over episodes
+    of :func:`relative_costs` (a diverged episode counts as the worst); each null with a
+    ``_reason`` where it is infinite or where no per-episode expert costs exist."""
+    out: dict[str, Any] = {}
+    keys = (f"{prefix}_median_{tag}", f"{prefix}_iqm_{tag}")
+    if expert_costs is None:
+        for key in keys:
+            out[key] = None
+            out[f"{key}_reason"] = "the references hold no per-episode costs of the expert"
+        return out
+    rel = relative_costs(costs, expert_costs)
+    for key, value in zip(keys, (float(np.median(rel)), iqm(rel))):
+        out[key] = value if np.isfinite(value) else None
+        if not np.isfinite(value):
+            out[f"{key}_reason"] = (f"{int(np.sum(~np.isfinite(rel)))} of {rel.size} episodes "
+                                    "diverged")
+    return out

@@ -57,6 +57,16 @@ class RunSpec:
     resolved_config: dict[str, Any] | None = None
     #: ``trained`` (make + fit) or ``zoo`` (the shipped checkpoint of (policy, env), no training)
     source: str = "trained"
+    #: the data budget: train on the first K train episodes of a receding-horizon dataset
+    #: (None: the whole train split)
+    train_episodes: int | None = None
+    #: the minibatch size of ``fit`` (100: the paper's; the dense preset's is larger)
+    batch_size: int = 100
+    #: the OOD-curve dataset of the ``ood_curve`` track (the family's curve,
+    #: :func:`~kcpo_gym.experts.ood_curve.family_ood_curve_id`) and its sha256; set by the
+    #: driver, None when the sweep runs no ``ood_curve`` track
+    ood_curve_dataset_id: str | None = None
+    ood_curve_sha256: str | None = None
 
     @property
     def name(self) -> str:
@@ -70,6 +80,9 @@ class RunSpec:
                 "config": self.config if self.resolved_config is None else self.resolved_config,
                 "horizon": self.horizon, "epochs": self.epochs, "seed": self.seed,
                 "dataset_id": self.dataset_id, "dataset_sha256": self.dataset_sha256,
+                "train_episodes": self.train_episodes, "batch_size": self.batch_size,
+                "ood_curve_dataset_id": self.ood_curve_dataset_id,
+                "ood_curve_sha256": self.ood_curve_sha256,
                 "tracks": list(self.tracks), "metrics_version": METRICS_VERSION,
                 "source": self.source}
 
@@ -128,7 +141,8 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
             policy = policies.make(spec.policy, spec.env_id, horizon=spec.horizon,
                                    seed=spec.seed, **spec.config)
             history = policies.fit(policy, dataset, epochs=spec.epochs, seed=spec.seed,
-                                   progress=False)
+                                   progress=False, train_episodes=spec.train_episodes,
+                                   batch_size=spec.batch_size)
         train_s = time.perf_counter() - start
         context = EvalContext(spec.env_id, spec.horizon, dataset)
         metrics: dict[str, Any] = {}
@@ -141,6 +155,10 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
         if "imitation" in spec.tracks and "ood_curve_max_violation" in metrics:
             metrics["max_violation"] = max(metrics["max_violation"],
                                            metrics.pop("ood_curve_max_violation"))
+        if "closed_loop_max_violation" in metrics and "closed_loop_curve_max_violation" in metrics:
+            metrics["closed_loop_max_violation"] = max(
+                metrics["closed_loop_max_violation"],
+                metrics.pop("closed_loop_curve_max_violation"))
         with tempfile.TemporaryDirectory(prefix="kcpo-gym-run-") as tmp:
             path = policy.save(Path(tmp) / "checkpoint.safetensors")
             checkpoint = path.read_bytes()

@@ -13,10 +13,9 @@ For a dataset (its env, horizon T and test split) and each box — ``test`` (the
   same-T Box-DDP expert, receding horizon (in a twin, planning on the twin's model); for a
   receding-horizon dataset (``mpc-H<H>``) the H-step MPC that made the data
   (:meth:`~kcpo_gym.policies.ExpertPolicy.from_dataset_metadata`; in a twin too it plans on the
-  data's model, as a policy trained on that data does, so the twin's score measures mismatch).
-  Entries computed since ``step_ms`` exists also carry ``expert_step_ms``, its median time per
-  control step at batch 1 (:func:`~kcpo_gym.leaderboard.metrics.step_time_ms`; a time of the
-  machine that published it);
+  data's model, as a policy trained on that data does, so the twin's score measures mismatch);
+  :func:`expert_policy` is that controller. The references hold costs, not timings: a board
+  times the expert itself, beside each policy (the ``timing`` track's ``expert_step_ms``);
 * ``mpc``: a long-horizon Box-DDP MPC, horizon ``system.mpc_horizon`` (documented per env; not
   run where it is None, as on the physics engines, nor for a receding-horizon dataset, whose
   ``expert`` is that MPC; its ``mpc_horizon`` is then the data's H);
@@ -46,7 +45,8 @@ import numpy as np
 from kcpo_gym.core.files import file_lock, write_json
 
 __all__ = ["MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT", "REFERENCES_VERSION", "closed_loop_score",
-           "compute_references", "publish_references", "references", "success"]
+           "compute_references", "episode_record", "expert_policy", "publish_references",
+           "references", "success"]
 
 REFERENCES_FORMAT, REFERENCES_VERSION = "kcpo-gym-references", 1
 BOXES = ("test", "test_ood")
@@ -114,6 +114,14 @@ def _reference_policy(name: str, env_id: str, horizon: int, metadata: dict[str, 
     return FeedbackController(env_id)
 
 
+def expert_policy(dataset: Any, env_id: str | None = None) -> Any:
+    """The data's expert in closed loop (the ``expert`` reference) for a loaded ``dataset``,
+    acting in ``env_id`` (default the dataset's env): the H-step MPC that made a
+    receding-horizon dataset, else the same-T Box-DDP expert, receding horizon."""
+    env_id = dataset.env_id if env_id is None else env_id
+    return _reference_policy("expert", env_id, dataset.horizon, dataset.metadata)
+
+
 def compute_references(dataset: Any, env_id: str | None = None, progress: bool = False,
                        policies: tuple[str, ...] | None = None,
                        known: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -126,14 +134,20 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
     env), so a new reference is added without recomputing the rest.
 
     Returns ``{"dataset_id", "env_id", "horizon", "mpc_horizon", "episodes", "boxes": {box:
-    {"J": {policy: mean cost}, "success": {policy: share}, "J_random", "J_zero", "J_0",
-    "zero_mark", "J_expert", "J_ref", "ref"}}}``.
+    {"J": {policy: mean cost}, "success": {policy: share}, "episode_cost": {policy: [B]},
+    "episode_success": {policy: [B] bool}, "J_random", "J_zero", "J_0", "zero_mark",
+    "J_expert", "J_ref", "ref"}}, "curve": [{"label", "scale", "box", "episode_cost":
+    {"expert": [B]}, "episode_success": {"expert": [B]}, "success": {"expert": share}}]}``:
+    per episode, so that relative costs compare episode with episode; ``curve`` is the data's
+    expert on the closed-loop OOD curve's boxes
+    (:func:`~kcpo_gym.experts.ood_curve.closed_loop_curve_boxes`), from the test starts.
+    Entries published before per-episode costs existed lack ``episode_*`` and ``curve``.
     """
     from tqdm.auto import tqdm
 
     from kcpo_gym.data import load
     from kcpo_gym.envs import system
-    from kcpo_gym.leaderboard.metrics import closed_loop, episode_starts, step_time_ms
+    from kcpo_gym.leaderboard.metrics import closed_loop, episode_starts
 
     ds = load(dataset) if isinstance(dataset, str) else dataset
     env_id = ds.env_id if env_id is None else system(env_id).env_id
@@ -150,12 +164,11 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
              if n != "mpc" or (system(env_id).mpc_horizon and not receding)]
     run_names = names if policies is None else [n for n in names if n in policies]
     jobs = [(box, name) for box in BOXES for name in run_names]
+    per_box = ("J", "success", "episode_cost", "episode_success")
     for box in BOXES:
         old = (known or {}).get("boxes", {}).get(box, {})
-        out["boxes"][box] = {
-            "J": {k: v for k, v in old.get("J", {}).items() if k in names},
-            "success": {k: v for k, v in old.get("success", {}).items() if k in names},
-            **({"expert_step_ms": old["expert_step_ms"]} if "expert_step_ms" in old else {})}
+        out["boxes"][box] = {key: {k: v for k, v in old.get(key, {}).items() if k in names}
+                             for key in per_box}
     with warnings.catch_warnings():  # a few unconverged MPC steps are fine for a reference
         warnings.simplefilter("ignore", RuntimeWarning)
         for box, name in tqdm(jobs, desc=f"references {ds.dataset_id}", disable=not progress,
@@ -163,23 +176,60 @@ def compute_references(dataset: Any, env_id: str | None = None, progress: bool =
             x0, lo, hi, goal = episode_starts(ds[box])
             policy = _reference_policy(name, env_id, horizon, ds.metadata)
             result = closed_loop(policy, env_id, x0, lo, hi, goal)
-            if name == "expert" and box == "test":
-                out["boxes"][box]["expert_step_ms"] = step_time_ms(
-                    _reference_policy(name, env_id, horizon, ds.metadata), env_id,
-                    x0[0], lo[0], hi[0], None if goal is None else goal[0])
             entry = out["boxes"][box]
+            record = episode_record(result, env_id)
             entry["J"][name] = float(np.mean(result.cost))
-            entry["success"][name] = float(np.mean(success(env_id, result.final_state,
-                                                           result.goal)))
+            entry["success"][name] = float(np.mean(record["success"]))
+            entry["episode_cost"][name] = record["cost"]
+            entry["episode_success"][name] = record["success"]
+        if "expert" in run_names:
+            out["curve"] = _expert_curve(ds, env_id, horizon, progress)
+        elif known is not None and "curve" in known:
+            out["curve"] = known["curve"]
     for box, entry in out["boxes"].items():
         missing = [n for n in names if n not in entry["J"]]
         if missing:
             raise ValueError(f"references of {ds.dataset_id} [{box}]: no cost for "
                              f"{', '.join(missing)} (run them or pass a stored entry)")
-        entry["J"] = {n: entry["J"][n] for n in names}
-        entry["success"] = {n: entry["success"][n] for n in names}
+        for key in per_box:
+            entry[key] = {n: entry[key][n] for n in names if n in entry[key]}
+            if key.startswith("episode_") and set(entry[key]) != set(names):
+                del entry[key]  # a stored entry from before per-episode costs: none, not some
         _marks(entry)
     return out
+
+
+def episode_record(result: Any, env_id: str) -> dict[str, list[Any]]:
+    """The per-episode record of closed-loop episodes (a
+    :class:`~kcpo_gym.leaderboard.metrics.ClosedLoopResult` of B episodes): ``{"cost": [B]
+    (null where diverged), "success": [B] bool}``, what run files and references store so that
+    relative costs and intervals are recomputed without re-running."""
+    return {"cost": [float(c) if np.isfinite(c) else None for c in result.cost],
+            "success": [bool(v) for v in success(env_id, result.final_state, result.goal)]}
+
+
+def _expert_curve(ds: Any, env_id: str, horizon: int, progress: bool) -> list[dict[str, Any]]:
+    """The data's expert on the closed-loop OOD curve's boxes, from the test starts."""
+    from tqdm.auto import tqdm
+
+    from kcpo_gym.experts.ood_curve import closed_loop_curve_boxes
+    from kcpo_gym.leaderboard.metrics import closed_loop, episode_starts
+
+    x0, _, _, goal = episode_starts(ds["test"])
+    B = x0.shape[0]
+    points = []
+    for box in tqdm(closed_loop_curve_boxes(env_id), desc=f"expert curve {ds.dataset_id}",
+                    disable=not progress, leave=False):
+        policy = _reference_policy("expert", env_id, horizon, ds.metadata)
+        result = closed_loop(policy, env_id, x0, np.tile(box["lower"], (B, 1)),
+                             np.tile(box["upper"], (B, 1)), goal)
+        record = episode_record(result, env_id)
+        points.append({"label": box["label"], "scale": box["scale"],
+                       "box": {"lower": box["lower"], "upper": box["upper"]},
+                       "episode_cost": {"expert": record["cost"]},
+                       "episode_success": {"expert": record["success"]},
+                       "success": {"expert": float(np.mean(record["success"]))}})
+    return points
 
 
 def reference_key(dataset_id: str, env_id: str | None = None) -> str:

@@ -17,7 +17,15 @@ page. :func:`rescore`:
 
 Runs of format 1 (before the run identity) are upgraded: ``status`` ``ok``, ``source``
 ``trained``, the dataset's sha256 from the manifest (taken on trust: the files themselves are
-not re-hashed), and ``platform`` marked as not recorded.
+not re-hashed), and ``platform`` marked as not recorded. Runs of format 2 (before the data
+budget and the family's OOD curve joined the identity) are upgraded with what they were run
+with: ``train_episodes`` null (the whole train split), ``batch_size`` 100 (``fit``'s, the only
+one then), and, with an ``ood_curve`` track, the
+curve format 2 scored every run against (``<env>/oodcurve-T<T>-v0``, the T-step Box-DDP
+expert's, whatever the run's data family) and its sha256 from the manifest — so a sweep of
+the mpc family, whose curve is now its own MPC's, never reuses such a run. The relative costs
+(``rel_cost_{median,iqm}_*``) are recomputed from the per-episode costs where the run stores
+them.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from kcpo_gym.core.files import commit, file_lock
+from kcpo_gym.leaderboard.metrics import relative_cost_summary
 from kcpo_gym.leaderboard.references import closed_loop_score, references
 from kcpo_gym.leaderboard.schema import METRICS_VERSION, RUN_VERSION, validate_run
 
@@ -59,9 +68,11 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
         raise ValueError("run: expected a JSON object")
     run = json.loads(json.dumps(run))
     if run.get("format_version") == 1:
-        run.update({"format_version": RUN_VERSION, "status": "ok", "source": "trained",
+        run.update({"format_version": 2, "status": "ok", "source": "trained",
                     "dataset_sha256": dataset_sha256,
                     "platform": {"recorded": False, "note": platform_note or "not recorded"}})
+    if run.get("format_version") == 2:
+        _upgrade_from_2(run)
     validate_run(run)  # before any field is used
     for key in ("env_id", "dataset_id"):
         if not isinstance(run[key], str):
@@ -90,8 +101,33 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
             if reason is not None:
                 metrics[f"{key}_reason"] = reason
             metrics[f"{prefix}closed_loop_vs_expert_{tag}"] = vs_expert(J, refs["boxes"][box])
+            episodes = metrics.get(f"{prefix}closed_loop_episodes_{tag}")
+            if episodes is not None:
+                for stat in ("median", "iqm"):
+                    metrics.pop(f"{prefix}rel_cost_{stat}_{tag}_reason", None)
+                metrics.update(relative_cost_summary(
+                    episodes["cost"], refs["boxes"][box].get("episode_cost", {}).get("expert"),
+                    f"{prefix}rel_cost", tag))
     run["metrics_version"] = METRICS_VERSION
     return validate_run(run)
+
+
+def _upgrade_from_2(run: dict[str, Any]) -> None:
+    """Fill the identity fields format 3 added with what a format-2 run was run with (in
+    place; module docstring)."""
+    from kcpo_gym.leaderboard import _dataset_sha256
+
+    tracks, env_id, horizon = run.get("tracks"), run.get("env_id"), run.get("horizon")
+    curve = None
+    if isinstance(tracks, list) and "ood_curve" in tracks:
+        if not isinstance(env_id, str) or not isinstance(horizon, int):
+            raise ValueError("env_id, horizon: expected an env id and an int")
+        from kcpo_gym.experts.ood_curve import ood_curve_dataset_id
+
+        curve = ood_curve_dataset_id(env_id, horizon)
+    run.update({"format_version": RUN_VERSION, "train_episodes": None, "batch_size": 100,
+                "ood_curve_dataset_id": curve,
+                "ood_curve_sha256": None if curve is None else _dataset_sha256(curve)})
 
 
 def _read_json(path: Path) -> Any:

@@ -6,17 +6,24 @@ protocol (:mod:`kcpo_gym.leaderboard.protocol`) runs every track of a sweep on e
 policy. Tracks are registered in :data:`TRACKS` by name; a sweep names the tracks it runs.
 
 * ``imitation`` — :class:`ImitationTrack`: ``mse_test``, ``mse_test_ood``, ``max_violation``.
-* ``ood_curve`` — :class:`OODCurveTrack`: the imitation MSE on the test initial states under boxes
+* ``ood_curve`` — :class:`OODCurveTrack`: the imitation MSE on the test states under boxes
   ``s × (in-dist box)`` for ``s ∈ {1.0, 0.8, 0.6, 0.5, 0.4, 0.3}`` and two asymmetric boxes (the
-  lower bound shrunk to 25%, then the upper), against Box-DDP expert labels stored as a dataset
-  (``<env>/oodcurve-T<T>-v0``, :mod:`kcpo_gym.experts.ood_curve`).
+  lower bound shrunk to 25%, then the upper), against the labels of the expert that made the
+  run's data, stored as a dataset (:func:`~kcpo_gym.experts.ood_curve.family_ood_curve_id`:
+  ``<env>/oodcurve-T<T>-v0`` for the Box-DDP data, ``<env>/oodcurve-H<H>-T<T>-v0`` for the
+  H-step MPC's; the curve's id and sha256 are part of the run identity).
 * ``closed_loop`` — :class:`ClosedLoopTrack`: ``closed_loop_cost_{test,ood}``, the D4RL-style
   ``closed_loop_score_{test,ood}`` = 100·(J_0 − J_policy)/(J_0 − J_ref), J_0 = min(J_random,
   J_zero) (:func:`~.references.closed_loop_score`: ``null`` with a reason when an episode
   diverged or J_0 − J_ref < 5% of |J_0|), ``closed_loop_vs_expert_{test,ood}`` =
   J_policy / J_expert, and ``success_{test,ood}`` (:func:`~.references.success`).
+* ``closed_loop_curve`` — :class:`ClosedLoopCurveTrack`: the closed-loop OOD curve, episodes
+  from the test starts under ``s × (in-dist box)`` for every scale of the OOD curve, stored per
+  episode; success and relative cost per scale against the data's expert there.
 * ``timing`` — :class:`TimingTrack`: ``inference_ms``, the median time of one ``plan`` on the
-  100-sample test batch.
+  100-sample test batch; ``step_ms``, the median time of one closed-loop control step at batch
+  1; and ``expert_step_ms``, the same for the data's expert, measured in the same process right
+  after the policy's, under the same thread settings (the board's MPC timing is their median).
 * ``mismatch`` — :class:`MismatchTrack`: the closed-loop track run in another env with the same
   state and control (a physics-engine twin), ``mismatch_*`` metrics; it applies only to envs
   that have a twin (``twins``).
@@ -26,6 +33,7 @@ from __future__ import annotations
 
 import statistics
 import time
+import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,10 +42,16 @@ import numpy as np
 import torch
 
 from kcpo_gym.leaderboard import metrics
-from kcpo_gym.leaderboard.references import closed_loop_score, references, success
+from kcpo_gym.leaderboard.references import (
+    closed_loop_score,
+    episode_record,
+    expert_policy,
+    references,
+    success,
+)
 
-__all__ = ["TRACKS", "ClosedLoopTrack", "EvalContext", "ImitationTrack", "MismatchTrack",
-           "OODCurveTrack", "TimingTrack", "Track", "closed_loop_scores"]
+__all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopTrack", "EvalContext", "ImitationTrack",
+           "MismatchTrack", "OODCurveTrack", "TimingTrack", "Track", "closed_loop_scores"]
 
 @dataclass
 class EvalContext:
@@ -81,9 +95,9 @@ class OODCurveTrack(Track):
 
     def evaluate(self, policy, context):
         from kcpo_gym.data import load
-        from kcpo_gym.experts.ood_curve import ood_curve_boxes, ood_curve_dataset_id
+        from kcpo_gym.experts.ood_curve import family_ood_curve_id, ood_curve_boxes
 
-        curve_ds = load(ood_curve_dataset_id(context.env_id, context.horizon), generate=True)
+        curve_ds = load(family_ood_curve_id(context.dataset.dataset_id), generate=True)
         s = curve_ds["test"]
         u = metrics.plan_split(policy, s)
         points, worst = [], 0.0
@@ -105,7 +119,12 @@ def closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
     """The closed-loop track of ``policy`` in ``env_id`` (its env or a twin) from the
     dataset's test episodes' starts (:func:`~.metrics.episode_starts`), in-dist and OOD box:
     ``{prefix}closed_loop_cost_{test,ood}``, ``..._score_...`` (with ``_reason`` when null),
-    ``..._vs_expert_...``, ``success_...``, ``..._diverged_...`` and ``..._max_violation``."""
+    ``..._vs_expert_...``, ``success_...``, ``..._diverged_...``, ``..._max_violation``, the
+    per-episode record ``{prefix}closed_loop_episodes_{test,ood}``
+    (:func:`~.references.episode_record`) and the relative costs against the data's expert on
+    the same episodes,
+    ``{prefix}rel_cost_{median,iqm}_{test,ood}`` (:func:`~.metrics.relative_cost_summary`;
+    null with a reason where the references hold no per-episode expert costs)."""
     refs = references(dataset.dataset_id, None if env_id == dataset.env_id else env_id)
     out: dict[str, Any] = {}
     worst = 0.0
@@ -113,6 +132,11 @@ def closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
         r = metrics.closed_loop(policy, env_id, *metrics.episode_starts(dataset[box]))
         J = float(np.mean(r.cost))
         ref = refs["boxes"][box]
+        record = episode_record(r, env_id)
+        out[f"{prefix}closed_loop_episodes_{tag}"] = record
+        out.update(metrics.relative_cost_summary(
+            record["cost"], ref.get("episode_cost", {}).get("expert"),
+            f"{prefix}rel_cost", tag))
         key = f"{prefix}closed_loop_score_{tag}"
         out[key], reason = closed_loop_score(J, ref)
         if reason is not None:
@@ -142,10 +166,39 @@ class ClosedLoopTrack(Track):
 
 
 @dataclass(frozen=True)
+class ClosedLoopCurveTrack(Track):
+    """The closed-loop OOD curve: closed-loop episodes from the test starts under the boxes
+    ``s × (in-dist box)``, ``s ∈`` :data:`~kcpo_gym.experts.ood_curve.CURVE_SCALES`, recorded
+    per episode (``closed_loop_curve``: ``[{"label", "scale", "box", "cost", "success"}]``);
+    success and relative cost against the data's expert at each scale are derived from them
+    and the references' curve when the board aggregates them (:func:`~.report.aggregate`)."""
+
+    name: str = "closed_loop_curve"
+
+    def evaluate(self, policy, context):
+        from kcpo_gym.experts.ood_curve import closed_loop_curve_boxes
+
+        x0, lo, _, goal = metrics.episode_starts(context.dataset["test"])
+        points, worst = [], 0.0
+        for box in closed_loop_curve_boxes(context.env_id):
+            B = x0.shape[0]
+            r = metrics.closed_loop(policy, context.env_id, x0,
+                                    np.tile(box["lower"], (B, 1)), np.tile(box["upper"], (B, 1)),
+                                    goal)
+            points.append({"label": box["label"], "scale": box["scale"],
+                           "box": {"lower": box["lower"], "upper": box["upper"]},
+                           **episode_record(r, context.env_id)})
+            worst = max(worst, r.violation)
+        return {"closed_loop_curve": points, "closed_loop_curve_max_violation": worst}
+
+
+@dataclass(frozen=True)
 class TimingTrack(Track):
     """``inference_ms``: median wall time of one ``plan`` on the whole test split;
     ``step_ms``: median wall time of one closed-loop control step at batch 1
-    (:func:`~.metrics.step_time_ms`, from the first test state with the in-dist box)."""
+    (:func:`~.metrics.step_time_ms`, from the first test state with the in-dist box);
+    ``expert_step_ms``: the same protocol for the data's expert
+    (:func:`~.references.expert_policy`), in the same process and thread settings."""
 
     repeats: int = 7
     steps: int = 30
@@ -163,9 +216,14 @@ class TimingTrack(Track):
                 policy.plan(*args, goal)
                 times.append(time.perf_counter() - start)
         goal0 = s["goal"][0] if "goal" in s else None
-        step_ms = metrics.step_time_ms(policy, context.env_id, s["x_init"][0], s["u_lower"][0],
-                                       s["u_upper"][0], goal0, self.steps)
-        return {"inference_ms": 1e3 * statistics.median(times), "step_ms": step_ms}
+        start = (s["x_init"][0], s["u_lower"][0], s["u_upper"][0], goal0, self.steps)
+        step_ms = metrics.step_time_ms(policy, context.env_id, *start)
+        expert = expert_policy(context.dataset, context.env_id)
+        with warnings.catch_warnings():  # an uncertified MPC step is fine for a timing
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expert_ms = metrics.step_time_ms(expert, context.env_id, *start)
+        return {"inference_ms": 1e3 * statistics.median(times), "step_ms": step_ms,
+                "expert_step_ms": expert_ms}
 
 
 @dataclass(frozen=True)
@@ -194,5 +252,5 @@ class MismatchTrack(Track):
 
 #: name -> track (the protocol runs the tracks a sweep names, in this order).
 TRACKS: dict[str, Track] = {t.name: t for t in (ImitationTrack(), OODCurveTrack(),
-                                                ClosedLoopTrack(), TimingTrack(),
-                                                MismatchTrack())}
+                                                ClosedLoopTrack(), ClosedLoopCurveTrack(),
+                                                TimingTrack(), MismatchTrack())}

@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from kcpo_gym.core.cli import UserError, check_out_path
+from kcpo_gym.data.registry import DATA_FAMILIES
 
 __all__ = ["add_subparsers"]
 
@@ -135,7 +136,7 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=10, help="planning horizon T (default 10)")
     p.add_argument("--dataset", default=None,
                    help="dataset id (default <env>/boxddp-T<horizon>-v0)")
-    p.add_argument("--data", choices=("boxddp", "mpc"), default=None,
+    p.add_argument("--data", choices=DATA_FAMILIES, default=None,
                    help="train on the data family's dataset for ENV: boxddp (default) or mpc "
                         "(<env>/mpc-H<H>-T<horizon>-v0)")
     p.add_argument("--out", default=None, help="checkpoint file (default results/checkpoints/"

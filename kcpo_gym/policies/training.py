@@ -70,7 +70,7 @@ def dataset_id(dataset: Any) -> str | None:
 
 def fit(policy: Policy, dataset: Any, epochs: int = 250, batch_size: int = 100,
         lr: float = 1e-3, weight_decay: float = 1e-2, seed: int = 0,
-        progress: bool = True) -> list[dict[str, float]]:
+        progress: bool = True, train_episodes: int | None = None) -> list[dict[str, float]]:
     """Train ``policy`` in place by imitation on ``dataset``'s ``train`` split.
 
     Args:
@@ -81,6 +81,9 @@ def fit(policy: Policy, dataset: Any, epochs: int = 250, batch_size: int = 100,
         epochs, batch_size, lr, weight_decay: AdamW training (defaults: the paper's).
         seed: seeds the shuffling (and anything random in the policy's loss).
         progress: show a progress bar.
+        train_episodes: the data budget K: train on the samples of the first K episodes of a
+            receding-horizon dataset's train split (its ``episode`` field; ``ValueError`` for a
+            dataset without episodes, or K beyond them); None: the whole split.
 
     Returns:
         One dict per epoch: ``epoch`` (1-based), ``train_loss`` (mean loss over the epoch's
@@ -101,6 +104,10 @@ def fit(policy: Policy, dataset: Any, epochs: int = 250, batch_size: int = 100,
     dataset = resolve_dataset(dataset)
     _check_compatible(policy, dataset)
     train = split_tensors(dataset["train"], policy.dtype)
+    if train_episodes is not None:
+        keep = _first_episodes(dataset["train"], check_int("train_episodes", train_episodes,
+                                                           minimum=1))
+        train = {k: v[keep] for k, v in train.items()}
     val, val_ood = dataset["val"], dataset["val_ood"]
     n_train = train["x_init"].shape[0]
 
@@ -145,6 +152,19 @@ def fit(policy: Policy, dataset: Any, epochs: int = 250, batch_size: int = 100,
         bar.close()
     policy.dataset_id = dataset_id(dataset)
     return history
+
+
+def _first_episodes(split: Mapping[str, Any], count: int) -> torch.Tensor:
+    """The rows ``[N_K]`` of a receding-horizon split that belong to its first ``count``
+    episodes (``episode < count``)."""
+    if "episode" not in split:
+        raise ValueError("train_episodes: the dataset has no episodes (only a receding-horizon "
+                         "(mpc) dataset has)")
+    episode = np.asarray(split["episode"])
+    available = int(episode.max()) + 1
+    if count > available:
+        raise ValueError(f"train_episodes: {count} asked, the train split has {available}")
+    return torch.from_numpy(np.flatnonzero(episode < count))
 
 
 def _split_mse(policy: Policy, split: Mapping[str, Any]) -> float:
