@@ -35,7 +35,13 @@ residual ::
     kkt_residual = max_{t,i} |u − clip(u − g/h, lo, hi)|_{t,i} / (1 + max(|lo|, |hi|)_{t,i})
 
 is zero exactly at a first-order KKT point of the problem; the element is **converged** when it is
-at most ``tol``. Elements that reach ``max_iter`` steps without it stop unconverged; elements
+at most ``tol``. The residual scales each control by its own curvature ``h``: where the controls
+are strongly coupled (a long horizon on an unstable system), a plan can pass it while a coupled
+step still lowers the cost by much more than ``tol`` suggests. With ``decrease_tol`` the element
+must also pass a second test: the decrease that one more full, unregularised Box-DDP step predicts
+(the Gauss–Newton model of step 3 with ``μ = 0``, ``−ΔJ_model(1)``, in cost units) is at most
+``decrease_tol``; an element that fails it takes that step and is tested again. Elements that
+reach ``max_iter`` steps without it stop unconverged; elements
 whose line search keeps failing (``μ > 10¹⁰``) stop **stuck** (``stuck[i]``, also unconverged).
 Either way they keep their best (lowest-cost) plan, and a ``RuntimeWarning`` counts them.
 Computation is in float64; results come back in the promoted dtype of the array inputs.
@@ -68,7 +74,8 @@ class BoxDDPResult(NamedTuple):
     Attributes:
         x: ``[N, T+1, n]`` states of the returned plan (``x[:, t+1] = dynamics(x[:, t], u[:, t])``).
         u: ``[N, T, m]`` controls, inside ``[u_lower, u_upper]``.
-        converged: ``[N]`` bool: the certificate holds (``kkt_residual <= tol``).
+        converged: ``[N]`` bool: the certificate holds (``kkt_residual <= tol``, and with
+            ``decrease_tol`` the predicted decrease of one more step is at most it).
         kkt_residual: ``[N]`` scaled projected-gradient residual of the true problem at ``u``
             (module docstring).
         active: ``[N, T, m]`` bool, controls at a bound.
@@ -301,6 +308,7 @@ def box_ddp(
     max_iter: int = 500,
     tol: float = 1e-4,
     jacobians: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
+    decrease_tol: float | None = None,
 ) -> BoxDDPResult:
     """Batched Box-DDP on nonlinear dynamics (see the module docstring for the method).
 
@@ -321,6 +329,9 @@ def box_ddp(
             projected-gradient residual is at most ``tol`` (module docstring).
         jacobians: optional ``(x [K, n], u [K, m]) -> (A [K, n, n], B [K, n, m])``, the
             Jacobians of ``dynamics``, used instead of autograd.
+        decrease_tol: ``None`` (the residual alone certifies) or a positive bound, in cost
+            units, on the decrease that one more full Box-DDP step predicts at a certified plan
+            (module docstring).
 
     Returns:
         :class:`BoxDDPResult` (``x, u, converged, kkt_residual, active, iterations, cost``).
@@ -334,6 +345,12 @@ def box_ddp(
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0 or tol != tol:
         raise ValueError(f"tol must be a positive number, got {tol!r}")
     tol = float(tol)
+    if decrease_tol is not None:
+        if isinstance(decrease_tol, bool) or not isinstance(decrease_tol, (int, float)) \
+                or not decrease_tol > 0 or decrease_tol != decrease_tol:
+            raise ValueError(f"decrease_tol must be a positive number or None, got "
+                             f"{decrease_tol!r}")
+        decrease_tol = float(decrease_tol)
     for req, val in (("x0", x0), ("C", C), ("c", c), ("u_lower", u_lower), ("u_upper", u_upper)):
         if val is None:
             raise TypeError(f"{req} is required, got None")
@@ -423,12 +440,12 @@ def box_ddp(
         U = _snap(U, lo64, hi64).contiguous()
         return _solve(
             dynamics, jacobians, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol,
-            out_dtype,
+            out_dtype, decrease_tol,
         )
 
 
-def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype
-           ) -> BoxDDPResult:
+def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype,
+           decrease_tol=None) -> BoxDDPResult:
     """Box-DDP iterations; ``C`` is the true stage cost, ``Cm`` the regularised model of it."""
     N, T, m = U.shape
     n = X0.shape[-1]
@@ -459,6 +476,15 @@ def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, 
         res = _certificate(A, B, x, u, Ck, ck, Cfk, cfk, lok, hik)
         kkt[idx] = res
         certified = res <= tol
+        if decrease_tol is not None and bool(certified.any()):
+            # the second test (module docstring): one more full step must gain little
+            cand = torch.nonzero(certified).flatten()
+            ci = idx[cand]
+            _, _, d1, d2 = _backward_pass(
+                A[cand], B[cand], x[cand], u[cand], _sel(Cm, ci), _sel(ck, cand),
+                _sel(Cfk, cand), _sel(cfk, cand), lok[cand], hik[cand],
+                torch.zeros_like(muk[cand]))
+            certified[cand] = -(d1 + d2) <= decrease_tol
         conv[idx] = certified
         if it == max_iter:  # the cap: the last plan was certified (or not) above
             break

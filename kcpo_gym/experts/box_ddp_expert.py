@@ -43,18 +43,21 @@ class BoxDDPExpert:
         horizon: planning horizon T.
         tol, max_iter: Box-DDP certificate tolerance and iteration cap (default the env's
             ``expert_tol`` / ``expert_max_iter``).
+        decrease_tol: the certificate's bound on one more step's predicted decrease (cost
+            units; :func:`kcpo_gym.control.box_ddp`); None: the residual alone certifies.
     """
 
     name = "BoxDDPExpert"
 
     def __init__(self, env_id: str, horizon: int = 10, tol: float | None = None,
-                 max_iter: int | None = None):
+                 max_iter: int | None = None, decrease_tol: float | None = None):
         self.system: ControlSystem = get_system(env_id)
         self.env_id = self.system.env_id
         self.horizon = check_int("horizon", horizon, minimum=1)
         self.tol = float(self.system.expert_tol if tol is None else tol)
         self.max_iter = check_int("max_iter", self.system.expert_max_iter if max_iter is None
                                   else max_iter, minimum=1)
+        self.decrease_tol = None if decrease_tol is None else float(decrease_tol)
         if not self.tol > 0:
             raise ValueError(f"tol must be > 0, got {tol!r}")
 
@@ -63,10 +66,15 @@ class BoxDDPExpert:
         """JSON-serialisable description (stored in dataset metadata)."""
         lin = "first-order (autograd)" if self.system.differentiable else \
             "first-order (the engine's finite differences)"
-        return {"env_id": self.env_id, "horizon": self.horizon, "tol": self.tol,
-                "max_iter": self.max_iter, "linearization": lin,
-                "terminal_cost": "state part of the stage cost",
-                "certificate": "scaled projected-gradient residual <= tol"}
+        params = {"env_id": self.env_id, "horizon": self.horizon, "tol": self.tol,
+                  "max_iter": self.max_iter, "linearization": lin,
+                  "terminal_cost": "state part of the stage cost",
+                  "certificate": "scaled projected-gradient residual <= tol"}
+        if self.decrease_tol is not None:  # absent: the files written before it existed
+            params["decrease_tol"] = self.decrease_tol
+            params["certificate"] += (", and one more full Box-DDP step predicts a decrease "
+                                      "<= decrease_tol")
+        return params
 
     def plan(self, x0: Any, u_lower: Any, u_upper: Any, goal: Any = None,
              u_init: Any = None):
@@ -99,7 +107,7 @@ class BoxDDPExpert:
         sol = box_ddp(system.dynamics, x0, C, c, lo[:, None].expand(N, T, m),
                       hi[:, None].expand(N, T, m), horizon=T, C_final=C[:n, :n],
                       c_final=c[:, :n], u_init=u_init, max_iter=self.max_iter, tol=self.tol,
-                      jacobians=jacobians)
+                      jacobians=jacobians, decrease_tol=self.decrease_tol)
         return sol._replace(cost=self.plan_cost(sol.x, sol.u, g))
 
     def plan_cost(self, x: torch.Tensor, u: torch.Tensor, goal: torch.Tensor | None = None

@@ -48,7 +48,7 @@ from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
 __all__ = ["DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "dataset_id_for",
            "default_dataset_ids", "draw_initial_states", "generate_dataset",
-           "generate_splits", "generation_metadata", "resolve_dataset_id"]
+           "generate_splits", "generation_metadata", "resolve_dataset_id", "write_verified"]
 
 #: The ``-v<k>`` of the ids this generator writes, and the expert part of their name.
 DATASET_VERSION = 0
@@ -208,8 +208,6 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
     :data:`DEFAULT_COUNTS`); ``created``: the time stamp to record (default now, or
     ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal).
     """
-    from kcpo_gym.data import open_dataset, write_dataset
-
     env_id, horizon, seed = resolve_dataset_id(dataset_id)
     path = Path(path)
     parts_dir = path.with_name(path.name + ".parts")
@@ -217,10 +215,21 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
     with file_lock(parts_dir):
         splits = generate_splits(env_id, horizon, seed, counts, expert=expert,
                                  parts_dir=parts_dir, progress=progress)
-        meta = generation_metadata(dataset_id, expert, seed)
-        if created is not None:
-            meta["created"] = created
-        write_dataset(path, splits, meta)
-        open_dataset(path).load_all().close()  # verifies what was written
-        shutil.rmtree(parts_dir, ignore_errors=True)
+        write_verified(path, splits, generation_metadata(dataset_id, expert, seed),
+                       parts_dir, created)
     return path
+
+
+def write_verified(path: Path, splits: dict[str, dict[str, np.ndarray]], meta: dict[str, Any],
+                   parts_dir: Path, created: str | None = None) -> None:
+    """The end of a generation (called under the lock of ``parts_dir``): write ``splits``
+    ({split: {field: array}}) and the root attributes ``meta`` (with ``created`` when given)
+    at ``path`` atomically, read the file back through the verifying reader, then remove the
+    resume checkpoints in ``parts_dir``."""
+    from kcpo_gym.data import open_dataset, write_dataset
+
+    if created is not None:
+        meta = {**meta, "created": created}
+    write_dataset(path, splits, meta)
+    open_dataset(path).load_all().close()  # verifies what was written
+    shutil.rmtree(parts_dir, ignore_errors=True)

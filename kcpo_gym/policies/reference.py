@@ -57,7 +57,7 @@ class ExpertPolicy(BasePolicy):
         env_id: the env.
         horizon: planning horizon T (10 is the datasets' default).
         **expert_kwargs: passed to :class:`kcpo_gym.experts.BoxDDPExpert` (``tol``,
-            ``max_iter``).
+            ``max_iter``, ``decrease_tol``).
     """
 
     name = "expert"
@@ -83,7 +83,7 @@ class ExpertPolicy(BasePolicy):
         params = expert["parameters"]
         horizon = params["horizon"] if expert.get("name") == "mpc" else metadata["horizon"]
         return cls(metadata["env_id"], horizon=int(horizon), tol=params.get("tol"),
-                   max_iter=params.get("max_iter"))
+                   max_iter=params.get("max_iter"), decrease_tol=params.get("decrease_tol"))
 
     def reset(self) -> None:
         self._warm = None
