@@ -46,7 +46,7 @@ from kcpo_gym.core.files import file_lock, write_json
 
 __all__ = ["MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT", "REFERENCES_VERSION", "closed_loop_score",
            "compute_references", "episode_record", "expert_policy", "publish_references",
-           "references", "success"]
+           "references", "success", "vs_expert"]
 
 REFERENCES_FORMAT, REFERENCES_VERSION = "kcpo-gym-references", 1
 BOXES = ("test", "test_ood")
@@ -67,6 +67,12 @@ def closed_loop_score(J: float | None, entry: dict[str, Any]) -> tuple[float | N
         return None, (f"J_0 − J_ref = {spread:.3g} is under {MIN_REFERENCE_SPREAD:.0%} of "
                       f"|J_0| (J_0 = {J0:.4g}, the {entry['zero_mark']} reference)")
     return 100.0 * (J0 - J) / spread, None
+
+
+def vs_expert(J: float | None, entry: dict[str, Any]) -> float | None:
+    """``closed_loop_vs_expert``: the mean closed-loop cost ``J`` over the data's expert's
+    ``J_expert`` in one box's references ``entry`` (None when an episode diverged)."""
+    return None if J is None or not np.isfinite(J) else J / entry["J_expert"]
 
 
 def _marks(entry: dict[str, Any]) -> dict[str, Any]:

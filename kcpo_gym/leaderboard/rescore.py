@@ -38,22 +38,16 @@ from typing import Any
 
 from kcpo_gym.core.files import commit, file_lock
 from kcpo_gym.leaderboard.metrics import relative_cost_summary
-from kcpo_gym.leaderboard.references import closed_loop_score, references
+from kcpo_gym.leaderboard.references import closed_loop_score, references, vs_expert
 from kcpo_gym.leaderboard.schema import METRICS_VERSION, RUN_VERSION, validate_run
 
-__all__ = ["JOURNAL_NAME", "recover", "rescore", "rescore_run", "vs_expert"]
+__all__ = ["JOURNAL_NAME", "recover", "rescore", "rescore_run"]
 
 #: (metric prefix, the env the references were run in: None = the run's own env)
 _SCORED = (("", None), ("mismatch_", "twin"))
 #: The journal of a board being replaced (:func:`_replace_all`), under the board's directory.
 JOURNAL_NAME = ".rescore-journal"
 _COMMITTED = "commit"
-
-
-def vs_expert(J: float | None, entry: dict[str, Any]) -> float | None:
-    """``closed_loop_vs_expert``: the mean closed-loop cost ``J`` over the data's expert's
-    ``J_expert`` in one box's references ``entry`` (None when an episode diverged)."""
-    return None if J is None else J / entry["J_expert"]
 
 
 def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,

@@ -47,7 +47,7 @@ from kcpo_gym.leaderboard.references import (
     episode_record,
     expert_policy,
     references,
-    success,
+    vs_expert,
 )
 
 __all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopTrack", "EvalContext", "ImitationTrack",
@@ -146,9 +146,8 @@ def closed_loop_scores(policy: Any, env_id: str, dataset: Any, prefix: str = ""
         if not np.isfinite(J):
             out[f"{prefix}closed_loop_cost_{tag}_reason"] = (
                 f"{int(np.sum(r.diverged))} of {r.diverged.size} episodes diverged (cost inf)")
-        out[f"{prefix}closed_loop_vs_expert_{tag}"] = J / ref["J_expert"] if np.isfinite(J) \
-            else None
-        out[f"{prefix}success_{tag}"] = float(np.mean(success(env_id, r.final_state, r.goal)))
+        out[f"{prefix}closed_loop_vs_expert_{tag}"] = vs_expert(J, ref)
+        out[f"{prefix}success_{tag}"] = float(np.mean(record["success"]))
         worst = max(worst, r.violation)
     out[f"{prefix}closed_loop_max_violation"] = worst
     return out
