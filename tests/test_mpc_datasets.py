@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from scipy.optimize import minimize
+from mpc_support import descent_gain as mpc_descent_gain
 
 import kcpo_gym.data as kd
 from kcpo_gym.data import cli
@@ -54,22 +54,9 @@ def horizon_cost(env_system, x0, u, goal=None):
 
 
 def descent_gain(env_system, x0, lo, hi, u_plan, goal=None):
-    """(J(label) − J after L-BFGS-B inside the box from the label) / max(1, |J(label)|)."""
-    H, m = u_plan.shape
-    x0t = torch.tensor(x0, dtype=torch.float64)
-    gt = None if goal is None else torch.tensor(goal, dtype=torch.float64)
-
-    def f(z):
-        u = torch.tensor(z.reshape(H, m), dtype=torch.float64, requires_grad=True)
-        J = horizon_cost(env_system, x0t, u, gt)
-        J.backward()
-        return J.item(), u.grad.numpy().ravel().copy()
-
-    J0 = f(u_plan.ravel())[0]
-    res = minimize(f, u_plan.ravel(), jac=True, method="L-BFGS-B",
-                   bounds=[(lo[j], hi[j]) for _ in range(H) for j in range(m)],
-                   options={"maxiter": 3000, "maxfun": 6000, "ftol": 1e-15, "gtol": 1e-12})
-    return (J0 - min(res.fun, J0)) / max(1.0, abs(J0))
+    """The one independent check (``tests/mpc_support.py``): the relative decrease of the
+    label's H-step cost by L-BFGS-B inside the box."""
+    return mpc_descent_gain(env_system.env_id, x0, lo, hi, u_plan, goal).gain
 
 
 # -- ids ---------------------------------------------------------------------------------------
