@@ -185,3 +185,21 @@ def test_format_2_runs_upgrade_with_the_curve_they_were_scored_on():
     mismatch = identity_mismatch(run, spec.identity())
     assert mismatch is not None and mismatch.startswith("ood_curve_dataset_id")
     assert "pendulum/oodcurve-H40-T10-v0" in mismatch
+
+
+def test_the_dense_version_keeps_every_step_of_the_same_episodes():
+    """v1 (keep 1) runs the very episodes of v0 (keep 10): every step kept, and at v0's kept
+    steps its samples (states, plans, costs) equal v0's bit for bit — the extra samples cost no
+    extra MPC solve."""
+    episodes = {"train": 2, "val": 1, "test": 1, "val_ood": 1, "test_ood": 1}
+    sparse, _ = mpc.run_mpc_episodes("KCPO/Pendulum-v0", 20, 10, 0, episodes=episodes,
+                                     steps=21, keep=10, progress=False)
+    dense, _ = mpc.run_mpc_episodes("KCPO/Pendulum-v0", 20, 10, 0, episodes=episodes,
+                                    steps=21, keep=1, progress=False)
+    for split, count in episodes.items():
+        d, s = dense[split], sparse[split]
+        np.testing.assert_array_equal(d["t"], np.repeat(np.arange(21), count))
+        kept = d["t"] % 10 == 0
+        for field in s:
+            np.testing.assert_array_equal(d[field][kept], s[field], err_msg=f"{split} {field}")
+    assert mpc.version_keep(mpc.DENSE_VERSION) == 1

@@ -78,10 +78,16 @@ def test_ids_name_H_and_T_and_H_below_2T_is_refused():
             kd.load(bad, generate=True)
     with pytest.raises(ValueError, match="at least 2T"):
         format_dataset_id("pendulum", 10, expert="mpc", plan_horizon=15)
-    for bad in ("pendulum/mpc-T10-v0", "pendulum/boxddp-T10-v0", "pendulum/mpc-H40-T10-v1",
+    # v1 is the dense version of the same protocol (every step kept); no other version exists
+    assert mpc.resolve_mpc_dataset_id("pendulum/mpc-H40-T10-v1") == ("KCPO/Pendulum-v0", 40, 10, 0)
+    assert mpc.mpc_dataset_id("KCPO/Pendulum-v0", 40, version=1) == "pendulum/mpc-H40-T10-v1"
+    assert (mpc.version_keep(0), mpc.version_keep(1)) == (mpc.KEEP, 1)
+    for bad in ("pendulum/mpc-T10-v0", "pendulum/boxddp-T10-v0", "pendulum/mpc-H40-T10-v2",
                 "nope/mpc-H40-T10-v0"):
         with pytest.raises(ValueError, match="dataset_id"):
             mpc.resolve_mpc_dataset_id(bad)
+    with pytest.raises(ValueError, match="version"):
+        mpc.mpc_dataset_id("KCPO/Pendulum-v0", 40, version=2)
 
 
 def test_cli_generate_with_H_below_2T_exits_2_with_one_line(tmp_path):
