@@ -7,6 +7,7 @@ The mpc protocol is shrunk for speed (a few episodes of 21 steps, pendulum H=20,
 certified plans and the expert's own re-solve."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -112,7 +113,7 @@ def test_relative_costs_by_hand():
         relative_costs(costs, expert[:3])
 
 
-def test_run_identity_curve_budget_and_relative_costs(small):
+def test_run_identity_curve_budget_and_relative_costs(small, monkeypatch):
     """A sweep on the small mpc set: the run records the family's curve (id and sha256) and
     the data budget in its identity, trains on the first K episodes only, and its relative
     costs recompute from its stored per-episode costs and the references' expert costs."""
@@ -128,7 +129,15 @@ def test_run_identity_curve_budget_and_relative_costs(small):
     one = policies.fit(policies.make("reflexnet", "pendulum", seed=0), ds, epochs=1,
                        progress=False, train_episodes=1)
     assert one[0]["train_loss"] != full[0]["train_loss"]
+    # the expert's closed-loop curve: its first box only (each box is 100 MPC steps)
+    import kcpo_gym.experts.ood_curve as ood_curve
+
+    first_box = ood_curve.closed_loop_curve_boxes("KCPO/Pendulum-v0")[:1]
+    monkeypatch.setattr(ood_curve, "closed_loop_curve_boxes", lambda env_id: first_box)
     refs = compute_references(ds, policies=("random", "zero", "expert", "controller"))
+    assert [p["scale"] for p in refs["curve"]] == [1.0]
+    assert refs["curve"][0]["episode_cost"]["expert"] == \
+        refs["boxes"]["test"]["episode_cost"]["expert"]  # scale 1 is the in-dist box
     cache = small / "home" / "references"
     cache.mkdir(parents=True)
 
@@ -203,3 +212,30 @@ def test_the_dense_version_keeps_every_step_of_the_same_episodes():
         for field in s:
             np.testing.assert_array_equal(d[field][kept], s[field], err_msg=f"{split} {field}")
     assert mpc.version_keep(mpc.DENSE_VERSION) == 1
+
+
+def test_budget_sweeps_train_on_the_first_k_episodes_with_as_many_updates(tmp_path):
+    """``budget=`` runs the same sweep on the first K train episodes (3 seeds) as a board of
+    its own under ``budget/K<k>/``, with the full run's number of gradient updates; the main
+    board's protocol records it."""
+    assert leaderboard.budget_epochs(40, 100, 10) == 400
+    assert leaderboard.budget_epochs(40, 100, 30) == 134  # ceil(4000 / 30)
+    assert leaderboard.budget_epochs(40, 100, 100) == 40
+    with pytest.raises(ValueError, match="budget: 101 episodes"):
+        leaderboard.budget_epochs(40, 100, 101)
+    out = tmp_path / "board"
+    board = leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0], epochs=1,
+                            data="mpc", tracks=("imitation",), budget=(50,), executor="local",
+                            out_dir=out, progress=False, figures=False, html=False)
+    assert board.board["protocol"]["budget"] == {"episodes": [50], "seeds": [0, 1, 2],
+                                                 "dirs": ["budget/K50"]}
+    assert board.runs[0]["train_episodes"] is None and board.runs[0]["epochs"] == 1
+    sub = leaderboard.show(out / "budget" / "K50")
+    assert "reflexnet" in sub
+    for seed in (0, 1, 2):
+        run = json.loads((out / "budget" / "K50" / "runs" /
+                          f"pendulum__reflexnet__T10__seed{seed}.json").read_text())
+        assert (run["train_episodes"], run["epochs"]) == (50, 2)
+    with pytest.raises(ValueError, match="episodes: the boxddp data has no episodes"):
+        leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0], epochs=1,
+                        episodes=3, out_dir=tmp_path / "x", executor="local", progress=False)

@@ -6,8 +6,7 @@ import json
 import shutil
 
 import pytest
-from plugin_support import install_plugin
-from test_leaderboard import PLUGIN
+from plugin_support import install_affine_plugin
 
 import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard, policies
@@ -29,9 +28,7 @@ def baseline(tmp_path_factory):
 
 @pytest.fixture
 def plugin(tmp_path, monkeypatch):
-    site = tmp_path / "site"
-    install_plugin(site, "affine_plugin", PLUGIN,
-                   "[kcpo_gym.policies]\naffine = affine_plugin:Affine\n")
+    site = install_affine_plugin(tmp_path / "site")
     monkeypatch.syspath_prepend(str(site))
     assert "affine" in policies.list_policies()
 

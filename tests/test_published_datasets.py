@@ -11,8 +11,8 @@ import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
 from kcpo_gym.envs import env_ids, system
 from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
-from kcpo_gym.experts.mpc import mpc_dataset_ids
-from kcpo_gym.experts.ood_curve import ood_curve_boxes, ood_curve_dataset_id
+from kcpo_gym.experts.mpc import DENSE_VERSION, mpc_dataset_ids
+from kcpo_gym.experts.ood_curve import family_ood_curve_id, ood_curve_boxes, ood_curve_dataset_id
 
 IDS = default_dataset_ids()
 #: Published beside the default ids: the physics-engine variants' T=10 datasets (tested in
@@ -22,8 +22,12 @@ ENGINE_IDS = [dataset_id_for(e, 10) for e in env_ids() if not system(e).differen
 CURVE_IDS = [ood_curve_dataset_id(e, 10) for e in env_ids() if system(e).differentiable]
 #: The receding-horizon (mpc) datasets (tested in tests/test_mpc_datasets.py).
 MPC_IDS = mpc_dataset_ids()
-#: Published, not shipped: the T=20 sets, served by the Hub on loopback (tests/hub_server.py).
-REMOTE_IDS = [i for i in IDS if "-T20-" in i]
+#: The dense (every-step) mpc datasets and their OOD curves (the MPC's labels on their states).
+DENSE_IDS = mpc_dataset_ids(version=DENSE_VERSION)
+DENSE_CURVE_IDS = [family_ood_curve_id(i) for i in DENSE_IDS]
+#: Published, not shipped: the T=20 sets and the dense mpc sets with their curves, served by the
+#: Hub on loopback (tests/hub_server.py).
+REMOTE_IDS = [i for i in IDS if "-T20-" in i] + DENSE_IDS + DENSE_CURVE_IDS
 REMOTE = DATASETS_FIXTURE
 
 
@@ -39,7 +43,8 @@ def offline(monkeypatch, tmp_path):
 
 
 def test_manifest_lists_all_default_ids():
-    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS)
+    assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS +
+                                                DENSE_IDS + DENSE_CURVE_IDS)
 
 
 def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
@@ -53,6 +58,29 @@ def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
     monkeypatch.delenv("KCPO_GYM_REMOTE")
     with pytest.raises(kd.DatasetNotFoundError, match="KCPO_GYM_REMOTE"):
         kd.load(REMOTE_IDS[0])
+
+
+@pytest.mark.parametrize("dataset_id", DENSE_IDS)
+def test_dense_mpc_set_from_the_hub(dataset_id):
+    """Every step of the v0 protocol's episodes (100 train, 20 per other split), each label
+    certified, fetched from the Hub (loopback) at its commit and checked by sha256; its OOD
+    curve holds the MPC's certified labels on v0's kept steps of its test states."""
+    ds = kd.load(dataset_id, progress=False)
+    assert ds.source == "remote" and ds.path.stat().st_size == kd.get_entry(dataset_id).size
+    episodes = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
+    assert ds.counts == {k: 100 * v for k, v in episodes.items()}
+    assert ds.metadata["expert"]["parameters"]["keep"] == 1
+    assert ds.metadata["expert"]["parameters"]["decrease_tol"] == 1e-7
+    for split, count in episodes.items():
+        s = ds[split]
+        assert s["converged"].all()
+        np.testing.assert_array_equal(np.sort(s["t"]), np.repeat(np.arange(100), count))
+        np.testing.assert_array_equal(s["u"], s["u_plan"][:, :ds.horizon])
+    curve = kd.load(family_ood_curve_id(dataset_id), progress=False)
+    c, test = curve["test"], ds["test"]
+    N = int((np.asarray(test["t"]) % 10 == 0).sum())
+    assert c.n_samples == N * len(ood_curve_boxes(ds.env_id)) and c["converged"].mean() > 0.99
+    np.testing.assert_array_equal(c["x_init"][:N], test["x_init"][test["t"] % 10 == 0])
 
 
 @pytest.mark.parametrize("dataset_id", CURVE_IDS)

@@ -308,9 +308,12 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         journal.close()
     if budget:
         # the data budget: the same sweep on the first K train episodes, 3 seeds, one board
-        # per K under out/budget/K<k>; then the main board again, with its budget figure
+        # per K under out/budget/K<k>, as many gradient updates as the full runs (epochs
+        # scaled by all/K); then the main board again, with its budget figure
+        available = _train_episodes(specs[0].dataset_id)
         for k in budget:
-            run(envs=envs, policies=policies, seeds=BUDGET_SEEDS, epochs=epochs,
+            run(envs=envs, policies=policies, seeds=BUDGET_SEEDS,
+                epochs=budget_epochs(epochs, available, k),
                 horizon=horizon, executor=executor, workers=workers, address=address,
                 out_dir=out / "budget" / f"K{k}", progress=progress, tracks=tracks,
                 config=config, figures=False, html=html, data=data, episodes=k, budget=(),
@@ -325,6 +328,28 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
 
 #: The seeds of the data-budget sweeps (SPEC §6 "The data budget": 3 seeds per K).
 BUDGET_SEEDS = (0, 1, 2)
+
+
+def budget_epochs(epochs: int, available: int, k: int) -> int:
+    """The epochs of a data-budget run on ``k`` of ``available`` train episodes: as many
+    gradient updates as the full run's ``epochs`` (``ceil(epochs · available / k)``), so that
+    the budget measures data, not optimisation."""
+    if not 1 <= k <= available:
+        raise ValueError(f"budget: {k} episodes asked, the train split has {available}")
+    return -(-epochs * available // k)
+
+
+def _train_episodes(dataset_id: str) -> int:
+    """The number of train episodes of a receding-horizon dataset."""
+    import numpy as np
+
+    from kcpo_gym.data import load
+
+    split = load(dataset_id)["train"]
+    if "episode" not in split:
+        raise ValueError(f"budget: {dataset_id} has no episodes (a data budget needs --data "
+                         "mpc or mpc-dense)")
+    return int(np.max(split["episode"])) + 1
 
 
 def _budget_protocol(budget: Sequence[int] | None) -> dict[str, Any] | None:
