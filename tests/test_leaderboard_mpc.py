@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from hub_server import DATASET_REPO, DATASETS_FIXTURE, LoopbackHub
 
 from kcpo_gym.cli import main
 from kcpo_gym.data import load
@@ -24,10 +25,20 @@ CLI = [sys.executable, "-m", "kcpo_gym.cli"]
 
 @pytest.fixture(scope="module")
 def smoke_mpc(tmp_path_factory):
+    """The smoke preset on the mpc data; the family's OOD curves (the MPC's labels, published
+    but not shipped) come from the Hub on loopback at its commit, into an empty cache."""
+    import os
+
     out = tmp_path_factory.mktemp("smoke-mpc")
-    r = subprocess.run([*CLI, "leaderboard", "run", "--preset", "smoke", "--data", "mpc",
-                        "--out", str(out), "--workers", "2", "--no-progress"],
-                       capture_output=True, text=True, timeout=900)
+    home = tmp_path_factory.mktemp("home")
+    with LoopbackHub({("dataset", DATASET_REPO): DATASETS_FIXTURE}, lifetime=1200) as hub:
+        env = {**os.environ, "KCPO_GYM_HOME": str(home), "HF_ENDPOINT": hub.url,
+               "HF_HUB_DISABLE_TELEMETRY": "1", "HF_HUB_DISABLE_XET": "1",
+               "KCPO_GYM_REMOTE": f"hf://{DATASET_REPO}@{hub.commit('dataset', DATASET_REPO)}"}
+        env.pop("HF_HUB_OFFLINE", None)
+        r = subprocess.run([*CLI, "leaderboard", "run", "--preset", "smoke", "--data", "mpc",
+                            "--out", str(out), "--workers", "2", "--no-progress"],
+                           capture_output=True, text=True, timeout=900, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r.stdout
 

@@ -227,11 +227,12 @@ def _closed_loop_curve_figure(plt: Any, env_id: str, rows: list[dict[str, Any]])
     axes[0].set_ylabel("closed-loop success")
     axes[0].set_ylim(-0.03, 1.03)
     axes[1].set_ylabel("median relative cost J/J_MPC − 1")
-    axes[1].set_yscale("symlog", linthresh=0.1)
+    axes[1].axhline(0.0, color="k", lw=0.6, ls=":")  # as costly as the MPC
     for ax, title in zip(axes, ("success", "median relative cost")):
         ax.set_xlabel("box scale s (box = s × in-dist box)")
         ax.invert_xaxis()
-        ax.set_title(f"{env_id}: closed-loop {title} (95% stratified intervals)", fontsize=8)
+        ax.set_title(f"{system(env_id).short_name}: closed-loop {title}\n(95% stratified "
+                     "intervals)", fontsize=8)
         ax.legend(fontsize=6)
     return fig
 

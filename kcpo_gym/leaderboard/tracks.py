@@ -191,13 +191,32 @@ class ClosedLoopCurveTrack(Track):
         return {"closed_loop_curve": points, "closed_loop_curve_max_violation": worst}
 
 
+#: (process id, dataset id, env id, threads) -> the expert's step_ms timed in this process
+_EXPERT_TIMES: dict[tuple[Any, ...], float] = {}
+
+
+def _expert_step_ms(context: EvalContext, start: tuple[Any, ...]) -> float:
+    """The data's expert's ``step_ms`` by the policies' protocol, timed once per process,
+    dataset and thread setting (the runs of a worker share it: same process, same footing)."""
+    import os
+
+    key = (os.getpid(), context.dataset.dataset_id, context.env_id, torch.get_num_threads())
+    if key not in _EXPERT_TIMES:
+        expert = expert_policy(context.dataset, context.env_id)
+        with warnings.catch_warnings():  # an uncertified MPC step is fine for a timing
+            warnings.simplefilter("ignore", RuntimeWarning)
+            _EXPERT_TIMES[key] = metrics.step_time_ms(expert, context.env_id, *start)
+    return _EXPERT_TIMES[key]
+
+
 @dataclass(frozen=True)
 class TimingTrack(Track):
     """``inference_ms``: median wall time of one ``plan`` on the whole test split;
     ``step_ms``: median wall time of one closed-loop control step at batch 1
     (:func:`~.metrics.step_time_ms`, from the first test state with the in-dist box);
     ``expert_step_ms``: the same protocol for the data's expert
-    (:func:`~.references.expert_policy`), in the same process and thread settings."""
+    (:func:`~.references.expert_policy`), in the same process and thread settings (timed once
+    per process and dataset)."""
 
     repeats: int = 7
     steps: int = 30
@@ -217,12 +236,8 @@ class TimingTrack(Track):
         goal0 = s["goal"][0] if "goal" in s else None
         start = (s["x_init"][0], s["u_lower"][0], s["u_upper"][0], goal0, self.steps)
         step_ms = metrics.step_time_ms(policy, context.env_id, *start)
-        expert = expert_policy(context.dataset, context.env_id)
-        with warnings.catch_warnings():  # an uncertified MPC step is fine for a timing
-            warnings.simplefilter("ignore", RuntimeWarning)
-            expert_ms = metrics.step_time_ms(expert, context.env_id, *start)
         return {"inference_ms": 1e3 * statistics.median(times), "step_ms": step_ms,
-                "expert_step_ms": expert_ms}
+                "expert_step_ms": _expert_step_ms(context, start)}
 
 
 @dataclass(frozen=True)
