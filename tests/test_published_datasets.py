@@ -27,7 +27,9 @@ DENSE_IDS = mpc_dataset_ids(version=DENSE_VERSION)
 DENSE_CURVE_IDS = [family_ood_curve_id(i) for i in DENSE_IDS]
 #: Published, not shipped: the T=20 sets and the dense mpc sets with their curves, served by the
 #: Hub on loopback (tests/hub_server.py).
-REMOTE_IDS = [i for i in IDS if "-T20-" in i] + DENSE_IDS + DENSE_CURVE_IDS
+#: The mpc v0 sets' OOD curves (their MPC's labels), published and not shipped either.
+MPC_CURVE_IDS = [family_ood_curve_id(i) for i in MPC_IDS]
+REMOTE_IDS = [i for i in IDS if "-T20-" in i] + DENSE_IDS + DENSE_CURVE_IDS + MPC_CURVE_IDS
 REMOTE = DATASETS_FIXTURE
 
 
@@ -44,7 +46,7 @@ def offline(monkeypatch, tmp_path):
 
 def test_manifest_lists_all_default_ids():
     assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS +
-                                                DENSE_IDS + DENSE_CURVE_IDS)
+                                                MPC_CURVE_IDS + DENSE_IDS + DENSE_CURVE_IDS)
 
 
 def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):

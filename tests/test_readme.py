@@ -101,7 +101,7 @@ def test_paper_table_is_the_committed_leaderboard():
     assert comparison_table(board) in README.read_text()
 
 
-@pytest.mark.parametrize("marker", ["zoo-table", "paper-table", "bench-table"])
+@pytest.mark.parametrize("marker", ["zoo-table", "paper-table", "bench-table", "dense-table"])
 def test_generated_tables_are_filled(marker):
     """The README's result tables are filled in (no placeholder left)."""
     assert f"<!-- {marker} -->" not in README.read_text()
@@ -147,4 +147,20 @@ def test_mpc_table_is_the_committed_leaderboard():
     assert list(protocol["seeds"]) == list(PRESETS["mpc"]["seeds"])
     assert sorted({r["env_id"] for r in board["rows"]}) == sorted(FAMILY_ENVS["mpc"])
     assert len(board["experts"]) == len(FAMILY_ENVS["mpc"])
+    assert closed_loop_table(board) in README.read_text()
+
+
+def test_dense_table_is_the_committed_leaderboard():
+    """The README's dense-board table is generated from leaderboards/mpc-T10-v1 (whatever runs
+    it holds: the board runs across sessions), not typed, on the mpc-dense protocol."""
+    import json
+
+    from kcpo_gym.leaderboard import PRESETS
+    from kcpo_gym.leaderboard.report import closed_loop_table
+
+    board = json.loads((ROOT / "leaderboards" / "mpc-T10-v1" / "leaderboard.json").read_text())
+    protocol, preset = board["protocol"], PRESETS["mpc-dense"]
+    assert protocol["data"] == "mpc-dense" and protocol["epochs"] == preset["epochs"]
+    assert protocol["batch_size"] == preset["batch_size"]
+    assert list(protocol["seeds"]) == list(preset["seeds"])
     assert closed_loop_table(board) in README.read_text()
