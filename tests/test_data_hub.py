@@ -192,9 +192,9 @@ def test_stage_writes_the_files_and_a_card_that_parses(tmp_path, monkeypatch, ca
     assert meta["sha256"] == ENTRY.sha256 and meta["env_id"] == "KCPO/Pendulum-v0"
     assert meta["generator"]["parameters"]["tol"] == ENTRY.expert["parameters"]["tol"]
     assert f"`{ENTRY.sha256}`" in card.text and "hf://kcpo-gym/kcpo-gym-datasets@" in card.text
-    # the committed fixture is what `stage` writes for the T=20 sets
-    assert DatasetCard.load(DATASETS_FIXTURE / "README.md").data.kcpo_gym["datasets"].keys() == {
-        i for i in kd.list_datasets() if "-T20-" in i}
+    # the committed fixture is what `stage` writes for the published sets that do not ship
+    assert DatasetCard.load(DATASETS_FIXTURE / "README.md").data.kcpo_gym["datasets"].keys() == \
+        set(kd.list_datasets()) - set(kd.shipped_datasets())
 
 
 def test_a_bad_hub_block_is_a_manifest_error(tmp_path):
