@@ -240,19 +240,3 @@ def test_budget_sweeps_train_on_the_first_k_episodes_with_as_many_updates(tmp_pa
         leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0], epochs=1,
                         episodes=3, out_dir=tmp_path / "x", executor="local", progress=False)
 
-
-def test_the_curve_of_a_dense_set_samples_its_test_states_uniformly():
-    """A v0 test split (200 states) is labelled whole; a dense one (2,000) by a seeded uniform
-    sample of 200, so that the scale-1 MSE estimates mse_test (every tenth step would hold all
-    twenty episode starts, the hardest states, and sit twice above it)."""
-    from kcpo_gym.experts.ood_curve import CURVE_STATES, curve_states
-
-    np.testing.assert_array_equal(curve_states(200), np.arange(200))
-    rows = curve_states(2000)
-    assert rows.size == CURVE_STATES == 200 and np.unique(rows).size == 200
-    assert (np.diff(rows) > 0).all() and rows.max() < 2000
-    np.testing.assert_array_equal(rows, curve_states(2000))  # seeded
-    assert not np.array_equal(rows, curve_states(2000, seed=1))
-    # uniform: each tenth of the split holds about a tenth of the sample
-    counts = np.bincount(rows // 200, minlength=10)
-    assert counts.min() >= 10 and counts.max() <= 30

@@ -80,7 +80,12 @@ def test_the_data_s_mpc_is_the_expert_reference_and_is_shown(smoke_mpc):
         # the data's MPC is the long-horizon reference: no second MPC is run beside it
         assert set(refs["boxes"]["test"]["J"]) == {"random", "zero", "expert", "controller"}
         assert ExpertPolicy.from_dataset_metadata(ds.metadata).horizon == H
-        assert e["step_ms"] == refs["boxes"]["test"]["expert_step_ms"] > 0
+        # timed by the board, beside the policies (the runs' median), not by the references
+        assert "expert_step_ms" not in refs["boxes"]["test"]
+        timed = [read_run(p)["metrics"]["expert_step_ms"] for p in (out / "runs").glob("*.json")
+                 if read_run(p)["env_id"] == env_id]
+        assert timed and e["step_ms"] == pytest.approx(float(np.median(timed))) and \
+            e["step_ms"] > 0
         entry = refs["boxes"]["test"]
         assert e["closed_loop_score_test"] == pytest.approx(
             100.0 * (entry["J_0"] - entry["J_expert"]) / (entry["J_0"] - entry["J_ref"]))

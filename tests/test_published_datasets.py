@@ -12,12 +12,7 @@ from kcpo_gym.control import box_lq
 from kcpo_gym.envs import env_ids, system
 from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
 from kcpo_gym.experts.mpc import DENSE_VERSION, mpc_dataset_ids
-from kcpo_gym.experts.ood_curve import (
-    curve_states,
-    family_ood_curve_id,
-    ood_curve_boxes,
-    ood_curve_dataset_id,
-)
+from kcpo_gym.experts.ood_curve import family_ood_curve_id, ood_curve_boxes, ood_curve_dataset_id
 
 IDS = default_dataset_ids()
 #: Published beside the default ids: the physics-engine variants' T=10 datasets (tested in
@@ -71,7 +66,7 @@ def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
 def test_dense_mpc_set_from_the_hub(dataset_id):
     """Every step of the v0 protocol's episodes (100 train, 20 per other split), each label
     certified, fetched from the Hub (loopback) at its commit and checked by sha256; its OOD
-    curve holds the MPC's certified labels on a uniform sample of its test states."""
+    curve holds the MPC's certified labels on its test states."""
     ds = kd.load(dataset_id, progress=False)
     assert ds.source == "remote" and ds.path.stat().st_size == kd.get_entry(dataset_id).size
     episodes = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
@@ -85,11 +80,11 @@ def test_dense_mpc_set_from_the_hub(dataset_id):
         np.testing.assert_array_equal(s["u"], s["u_plan"][:, :ds.horizon])
     curve = kd.load(family_ood_curve_id(dataset_id), progress=False)
     c, test = curve["test"], ds["test"]
-    rows = curve_states(test.n_samples)  # a uniform sample of the test states
-    N = rows.size
-    assert N == 200 and c.n_samples == N * len(ood_curve_boxes(ds.env_id))
-    assert c["converged"].mean() > 0.99
-    np.testing.assert_array_equal(c["x_init"][:N], test["x_init"][rows])
+    N = test.n_samples  # every test state, under every box
+    assert c.n_samples == N * len(ood_curve_boxes(ds.env_id)) and c["converged"].mean() > 0.99
+    np.testing.assert_array_equal(c["x_init"][:N], test["x_init"])
+    # at scale 1 the labels are the data's own certified plans
+    np.testing.assert_allclose(c["u"][:N], test["u"], atol=1e-9)
 
 
 @pytest.mark.parametrize("dataset_id", CURVE_IDS)

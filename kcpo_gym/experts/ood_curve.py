@@ -13,8 +13,9 @@ box, in that order. The file is written by :func:`generate_ood_curve_dataset`, t
 **The curve of a data family.** A run is scored on the curve of the expert that made its data
 (:func:`family_ood_curve_id`): a ``boxddp`` run on ``<env>/oodcurve-T<T>-v0`` above; an ``mpc``
 run (``<env>/mpc-H<H>-T<T>-v<k>``) on ``<env>/oodcurve-H<H>-T<T>-v<k>``: the states of the
-``test`` split of that dataset (:func:`curve_states`: all 200 of a v0 set's, a uniform sample
-of 200 of a dense v1 set's 2,000), each labelled by that H-step MPC
+``test`` split of that dataset (all of them: 200 of a v0 set, 2,000 of a dense v1 set; a sample
+of them made the scale-1 MSE drift from ``mse_test`` by 2× either way, the policies' errors being
+heavy-tailed), each labelled by that H-step MPC
 (:func:`kcpo_gym.experts.mpc.mpc_settings`: its tolerance and iteration cap) under every box,
 warm-started from the state's own certified plan clipped into the box, an uncertified plan
 re-solved as the MPC re-solves its own (:func:`kcpo_gym.experts.mpc.certified_plans`). ``u`` holds
@@ -36,9 +37,8 @@ from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 from kcpo_gym.experts.generation import DEFAULT_COUNTS, draw_initial_states
 
-__all__ = ["CURVE_SCALES", "CURVE_STATES", "EXPERT_NAME", "closed_loop_curve_boxes",
-           "curve_states", "family_ood_curve_id", "generate_ood_curve_dataset", "ood_curve_boxes",
-           "ood_curve_dataset_id"]
+__all__ = ["CURVE_SCALES", "EXPERT_NAME", "closed_loop_curve_boxes", "family_ood_curve_id",
+           "generate_ood_curve_dataset", "ood_curve_boxes", "ood_curve_dataset_id"]
 
 EXPERT_NAME = "oodcurve"
 CURVE_SCALES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3)
@@ -85,21 +85,6 @@ def family_ood_curve_id(dataset_id: str) -> str:
     return format_dataset_id(name.env, name.horizon, expert=EXPERT_NAME)
 
 
-#: The states of an mpc family's curve: all of a test split up to this many, else a uniform
-#: sample of this many (a dense set's 2,000 states would cost ten times the MPC solves).
-CURVE_STATES = 200
-
-
-def curve_states(n: int, seed: int = 0) -> np.ndarray:
-    """The rows ``[k]`` of an ``n``-state test split that an mpc family's curve labels: all of
-    them when ``n <= CURVE_STATES``, else a uniform sample of :data:`CURVE_STATES` without
-    replacement (``numpy.random.default_rng([seed, 2, 3])``, sorted) — so that the curve's
-    states are distributed as the split's and its scale-1 MSE estimates ``mse_test``."""
-    if n <= CURVE_STATES:
-        return np.arange(n)
-    return np.sort(np.random.default_rng([seed, 2, 3]).choice(n, CURVE_STATES, replace=False))
-
-
 def _boxed(boxes: list[dict[str, Any]], N: int) -> tuple[np.ndarray, np.ndarray]:
     """The per-sample bounds of ``N`` states under every box in turn: ``lo, hi [len·N, m]``."""
     lo = np.concatenate([np.tile(b["lower"], (N, 1)) for b in boxes])
@@ -117,8 +102,7 @@ def _mpc_curve_split(env_id: str, plan_horizon: int, horizon: int, seed: int, ve
 
     source = mpc_dataset_id(env_id, plan_horizon, horizon, seed, version=version)
     test = load(source, generate=True, progress=progress)["test"]
-    rows = curve_states(np.asarray(test["t"]).shape[0], seed)
-    src = {k: np.asarray(test[k])[rows] for k in test}
+    src = {k: np.asarray(test[k]) for k in test}
     N = src["x_init"].shape[0]
     lo, hi = _boxed(boxes, N)
     xs = np.tile(np.array(src["x_init"]), (len(boxes), 1))
