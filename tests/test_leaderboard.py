@@ -56,9 +56,12 @@ def test_smoke_preset_writes_every_output(smoke):
         assert row["n_seeds"] == 1
         m = row["metrics"]
         assert m["max_violation"]["mean"] == 0.0  # every plan inside its box, every box
-        for key in ("mse_test", "mse_test_ood", "closed_loop_cost_test", "success_ood",
-                    "inference_ms", "train_s"):
+        for key in ("mse_test", "mse_test_ood", "closed_loop_cost_test", "inference_ms",
+                    "train_s"):
             assert set(m[key]) == {"mean", "std", "median", "ci95", "n", "n_null"}
+        # a closed-loop cell also carries its stratified interval over seeds and episodes
+        assert set(m["success_ood"]) == {"mean", "std", "median", "ci95", "n", "n_null",
+                                         "interval"}
         assert len(row["ood_curve"]) == 8
     cartpole = [r for r in board["rows"] if r["env_id"] == "KCPO/CartpoleSwingUp-v0"]
     assert all("mismatch_closed_loop_cost_test" in r["metrics"] for r in cartpole)
