@@ -289,7 +289,9 @@ def test_a_plugin_policy_is_scored_with_no_change(tmp_path, monkeypatch):
     (row,) = board.rows
     assert row["policy"] == "affine" and row["metrics"]["max_violation"]["mean"] == 0.0
     assert set(row["metrics"]) >= {"mse_test", "closed_loop_score_test", "success_test"}
-    assert set(row["metrics"]) <= set(SCALAR_METRICS)
+    # the scalar metrics, and the relative costs the board derives per episode
+    assert set(row["metrics"]) - set(SCALAR_METRICS) <= {
+        f"rel_cost_{stat}_{tag}" for stat in ("median", "iqm") for tag in ("test", "ood")}
 
 
 @pytest.mark.parametrize("args, match", [

@@ -53,7 +53,8 @@ def _expected_data() -> dict[str, dict]:
                             "_datasets/references.json": {}, "_zoo/manifest.json": {}}
     datasets = json.loads((PACKAGE / "_datasets" / "manifest.json").read_text())["datasets"]
     datasets = {i: e for i, e in datasets.items() if i in shipped_datasets()}
-    assert len(datasets) == len(list_datasets()) - 5  # the five T=20 sets stay out
+    # the T=20 sets, the dense mpc sets and the mpc families' OOD curves stay out
+    assert len(datasets) == len(shipped_datasets()) == len(list_datasets()) - 17
     zoo = json.loads((PACKAGE / "_zoo" / "manifest.json").read_text())["policies"]
     for folder, entries in (("_datasets", datasets), ("_zoo", zoo)):
         for entry in entries.values():
@@ -276,8 +277,9 @@ def _check_wheel(dists, tmp_path, hub):
     assert {"KCPO/Pendulum-v0", "KCPO/ReacherMujoco-v0", "KCPO/CartpoleSwingUpPymunk-v0"} <= set(
         here)
     assert sorted(result["datasets"]) == sorted(shipped_datasets())
-    t20 = [i for i in list_datasets() if "-T20-" in i]
-    assert result["remote_datasets"] == {i: "remote" for i in t20} and t20
+    unshipped = sorted(set(list_datasets()) - set(shipped_datasets()))
+    assert result["remote_datasets"] == {i: "remote" for i in unshipped}
+    assert sum("-T20-" in i for i in unshipped) == 5
     for dataset_id, got in result["datasets"].items():
         assert got["source"] == "shipped" and got["rows"] > 0, dataset_id
         assert Path(got["path"]).parent == site / "_datasets", dataset_id
