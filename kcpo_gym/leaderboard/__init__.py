@@ -326,7 +326,7 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
     return board
 
 
-#: The seeds of the data-budget sweeps (SPEC §6 "The data budget": 3 seeds per K).
+#: The seeds of the data-budget sweeps (3 seeds per K; README "The dense board").
 BUDGET_SEEDS = (0, 1, 2)
 
 

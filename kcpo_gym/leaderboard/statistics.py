@@ -20,7 +20,7 @@ which has it, is archived). The draws are, in this order, ``rng = np.random.defa
 size=(R, S, B))`` (the episodes drawn within each of them), so anyone can redo them.
 
 **Infinite values** (a diverged episode's relative cost is ``+inf``, its per-episode score
-``-inf``) count as the worst, as SPEC §6 asks: they take part in the median and the IQM as
+``-inf``) count as the worst: they take part in the median and the IQM as
 values beyond every finite one, so a statistic (and either bound) may itself be infinite. The
 percentiles interpolate linearly between the two neighbouring order statistics as numpy's
 default does, except that a point between a finite value and an infinite one is that infinity
@@ -49,7 +49,7 @@ __all__ = ["CONFIDENCE", "METHOD", "RESAMPLES", "SEED", "STATISTICS", "Interval"
            "stratified_bootstrap", "stratified_bootstraps",
            "stratified_bootstraps_across"]
 
-#: Resamples per interval (SPEC §6: at least 2000).
+#: Resamples per interval (at least 2000, seeded).
 RESAMPLES = 2000
 #: The interval's coverage.
 CONFIDENCE = 0.95
