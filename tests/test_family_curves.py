@@ -30,6 +30,7 @@ from kcpo_gym.leaderboard.references import (
     compute_references,
 )
 from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, identity_mismatch, validate_run
+from kcpo_gym.leaderboard.sweep import _resolved
 
 SMALL_ID = "pendulum/mpc-H20-T10-v0"
 SMALL_CURVE = "pendulum/oodcurve-H20-T10-v0"
@@ -147,7 +148,7 @@ def test_run_identity_curve_budget_and_relative_costs(small, monkeypatch):
     spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet", seed=0, epochs=1, horizon=10,
                    dataset_id=SMALL_ID, tracks=("ood_curve", "closed_loop"),
                    train_episodes=2)
-    spec = leaderboard._resolved(spec)
+    spec = _resolved(spec)
     assert spec.ood_curve_dataset_id == SMALL_CURVE and len(spec.ood_curve_sha256) == 64
     run, _ = execute_run(spec)
     validate_run(run, expect=spec.identity())

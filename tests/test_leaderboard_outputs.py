@@ -18,7 +18,7 @@ import pytest
 import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard
 from kcpo_gym.cli import main
-from kcpo_gym.leaderboard import protocol, rescore
+from kcpo_gym.leaderboard import journal, protocol, rescore
 from kcpo_gym.leaderboard.references import references
 
 TRACKS = ("imitation", "closed_loop")
@@ -173,7 +173,7 @@ def test_a_rescore_that_fails_midway_leaves_the_old_board(board, tmp_path, monke
     run["metrics"]["closed_loop_vs_expert_test"] = 123.0
     path.write_text(json.dumps(run))
     before = _snapshot(out)
-    real, calls = rescore._stage, []
+    real, calls = journal._stage, []
 
     def disk_full(tmp, data):
         calls.append(tmp)
@@ -181,7 +181,7 @@ def test_a_rescore_that_fails_midway_leaves_the_old_board(board, tmp_path, monke
             raise OSError(28, "No space left on device")
         real(tmp, data)
 
-    monkeypatch.setattr(rescore, "_stage", disk_full)
+    monkeypatch.setattr(journal, "_stage", disk_full)
     with pytest.raises(OSError, match="No space"):
         rescore.rescore(out, figures=False)
     assert len(calls) == 3
@@ -191,7 +191,7 @@ def test_a_rescore_that_fails_midway_leaves_the_old_board(board, tmp_path, monke
 def test_a_rescore_killed_while_renaming_is_rolled_forward(board, tmp_path, monkeypatch):
     clean, killed = _copy(board, tmp_path, "clean"), _copy(board, tmp_path, "killed")
     rescore.rescore(clean, figures=False, html=False)
-    real, calls = rescore.commit, []
+    real, calls = journal.commit, []
 
     def killed_after_one(tmp, target):
         calls.append(target)
@@ -199,16 +199,16 @@ def test_a_rescore_killed_while_renaming_is_rolled_forward(board, tmp_path, monk
             raise KeyboardInterrupt  # the process dies between two renames
         return real(tmp, target)
 
-    monkeypatch.setattr(rescore, "commit", killed_after_one)
+    monkeypatch.setattr(journal, "commit", killed_after_one)
     with pytest.raises(KeyboardInterrupt):
         rescore.rescore(killed, figures=False, html=False)
-    assert (killed / rescore.JOURNAL_NAME).is_file()
-    monkeypatch.setattr(rescore, "commit", real)
+    assert (killed / journal.JOURNAL_NAME).is_file()
+    monkeypatch.setattr(journal, "commit", real)
     # the next command in that directory finishes the committed replacement first
     leaderboard.run(envs=["pendulum"], policies=["reflexnet"], seeds=[0, 1], epochs=1,
                     executor="local", out_dir=killed, progress=False, figures=False,
                     html=False, tracks=TRACKS)
-    assert not (killed / rescore.JOURNAL_NAME).exists()
+    assert not (killed / journal.JOURNAL_NAME).exists()
     assert not [p for p in killed.rglob("*.tmp")]
     for name in (f"runs/{RUN0}.json", "runs/pendulum__reflexnet__T10__seed1.json"):
         assert (killed / name).read_bytes() == (clean / name).read_bytes()

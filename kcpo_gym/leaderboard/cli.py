@@ -18,7 +18,7 @@ __all__ = ["add_subparsers"]
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from kcpo_gym.leaderboard import run
+    from kcpo_gym.leaderboard.sweep import run
 
     if args.seeds is not None and any(s < 0 for s in args.seeds):
         raise UserError(f"--seeds must be non-negative, got {args.seeds}")
@@ -54,7 +54,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from kcpo_gym.leaderboard import show
+    from kcpo_gym.leaderboard.board import show
 
     if args.out is not None and not args.html:
         raise UserError("--out is only for --html")
@@ -122,7 +122,7 @@ def _cmd_rescore(args: argparse.Namespace) -> int:
 def _cmd_references(args: argparse.Namespace) -> int:
     from kcpo_gym.data.registry import family_dataset_id
     from kcpo_gym.envs import canonical_env_id
-    from kcpo_gym.leaderboard import default_envs
+    from kcpo_gym.leaderboard.presets import default_envs
     from kcpo_gym.leaderboard.references import publish_references, references
     from kcpo_gym.leaderboard.tracks import TRACKS
 
@@ -170,8 +170,8 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                         "the dataset it was trained on)")
     p.set_defaults(func=_cmd_evaluate)
 
-    from kcpo_gym.leaderboard import PRESETS
     from kcpo_gym.leaderboard.executors import EXECUTORS
+    from kcpo_gym.leaderboard.presets import PRESETS
 
     lb = subparsers.add_parser("leaderboard", help="score every policy on every env: run, show",
                                description="The leaderboard: imitation (in-dist and OOD), the "

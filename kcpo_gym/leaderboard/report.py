@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from kcpo_gym.leaderboard.presets import BUDGET_SEEDS
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 from kcpo_gym.leaderboard.statistics import (
     interval_record,
@@ -646,17 +647,13 @@ def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any
     return points
 
 
-#: The data-budget protocol's default seeds (the main board's runs compared are these).
-BUDGET_SEEDS = (0, 1, 2)
-
-
 def budget_runs(board_dir: str | os.PathLike[str]) -> dict[str, list[dict[str, Any]]]:
     """The data-budget sweep of the dense board in ``board_dir``: ``{"K<k>" label: runs}`` per
     sub-board ``board_dir/budget/K<k>/`` (a board directory with its ``leaderboard.json``;
     its valid run files, each trained on the first k train episodes), in increasing k, then
     ``"all"``: the main board's runs. Every entry keeps only the budget's seeds (the main
-    protocol's ``budget.seeds``, default :data:`BUDGET_SEEDS`), so every K compares the same
-    seeds. ``ValueError`` naming ``board_dir`` when it holds no sub-board, or when a run of
+    protocol's ``budget.seeds``, default :data:`~.presets.BUDGET_SEEDS`), so every K compares
+    the same seeds. ``ValueError`` naming ``board_dir`` when it holds no sub-board, or when a run of
     ``K<k>`` was trained on another number of episodes."""
     from kcpo_gym.leaderboard.schema import read_board, read_run
 

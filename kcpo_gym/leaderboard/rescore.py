@@ -10,10 +10,10 @@ page. :func:`rescore`:
 1. reads and validates every run file of the board's protocol first, and re-scores it in memory
    (a malformed file is one ``ValueError`` naming the file and the field; nothing is written);
 2. builds the new board, its tables, figures and page in memory;
-3. replaces the whole board at once or not at all (:func:`_replace_all`: every file is staged
-   under a journaled temporary name, the journal is marked committed, and only then are the
-   files renamed into place; a crash before the mark leaves the old board, one after it is
-   rolled forward by the next ``rescore`` or ``leaderboard run`` in that directory).
+3. replaces the whole board at once or not at all (:func:`~.journal.replace_all`: every file
+   is staged under a journaled temporary name, the journal is marked committed, and only then
+   are the files renamed into place; a crash before the mark leaves the old board, one after it
+   is rolled forward by the next ``rescore`` or ``leaderboard run`` in that directory).
 
 Runs of format 1 (before the run identity) are upgraded: ``status`` ``ok``, ``source``
 ``trained``, the dataset's sha256 from the manifest (taken on trust: the files themselves are
@@ -32,22 +32,21 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 from pathlib import Path
 from typing import Any
 
-from kcpo_gym.core.files import commit, file_lock
+from kcpo_gym.core.files import file_lock
+from kcpo_gym.leaderboard.board import Leaderboard, board_files
+from kcpo_gym.leaderboard.journal import JOURNAL_NAME, recover, replace_all
 from kcpo_gym.leaderboard.metrics import relative_cost_summary
 from kcpo_gym.leaderboard.references import closed_loop_score, references, vs_expert
 from kcpo_gym.leaderboard.schema import METRICS_VERSION, RUN_VERSION, validate_run
+from kcpo_gym.leaderboard.sweep import _dataset_sha256
 
 __all__ = ["JOURNAL_NAME", "recover", "rescore", "rescore_run"]
 
 #: (metric prefix, the env the references were run in: None = the run's own env)
 _SCORED = (("", None), ("mismatch_", "twin"))
-#: The journal of a board being replaced (:func:`_replace_all`), under the board's directory.
-JOURNAL_NAME = ".rescore-journal"
-_COMMITTED = "commit"
 
 
 def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
@@ -109,8 +108,6 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
 def _upgrade_from_2(run: dict[str, Any]) -> None:
     """Fill the identity fields format 3 added with what a format-2 run was run with (in
     place; module docstring)."""
-    from kcpo_gym.leaderboard import _dataset_sha256
-
     tracks, env_id, horizon = run.get("tracks"), run.get("env_id"), run.get("horizon")
     curve = None
     if isinstance(tracks, list) and "ood_curve" in tracks:
@@ -139,7 +136,6 @@ def _rescored_runs(out: Path, protocol: dict[str, Any], platform_note: str | Non
                    ) -> list[tuple[str, dict[str, Any]]]:
     """Every run of the board's protocol, read, validated and re-scored in memory, as (name,
     run); ``ValueError`` naming the first malformed file and its field."""
-    from kcpo_gym.leaderboard import _dataset_sha256
     from kcpo_gym.leaderboard.schema import run_name, run_path
 
     out_runs = []
@@ -178,7 +174,6 @@ def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
     files, ``leaderboard.json``/``.csv``/``.md``, figures, page; steps in the module's
     docstring); returns the :class:`~kcpo_gym.leaderboard.Leaderboard`. ``ValueError`` naming
     the file and field, with nothing written, when a run file or the board is malformed."""
-    from kcpo_gym.leaderboard import Leaderboard, board_files
     from kcpo_gym.leaderboard.schema import read_board
 
     out = Path(out_dir)
@@ -196,75 +191,5 @@ def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
         new, markdown, files = board_files(out, runs, protocol, figures=figures, html=html)
         staged = {f"runs/{name}.json": (json.dumps(run, indent=2, allow_nan=False) + "\n"
                                         ).encode() for name, run in named}
-        _replace_all(out, {**staged, **files})
+        replace_all(out, {**staged, **files})
     return Leaderboard(out, new, runs, markdown)
-
-
-def _stage(tmp: Path, data: bytes) -> None:
-    """Write one staged file (a new name: ``x`` mode) and flush it to disk."""
-    with open(tmp, "xb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
-def _replace_all(out: Path, files: dict[str, bytes]) -> None:
-    """Replace the files ``{path relative to out: bytes}`` as a whole: each is written to a
-    temporary name beside its target, listed in the journal ``out/.rescore-journal`` before it
-    is created; when all are written the journal is marked committed, and only then are they
-    renamed into place. If a write fails, the temporaries and the journal are removed and the
-    old files stay; if the process dies, :func:`recover` finishes the job (committed) or
-    removes the temporaries (not committed)."""
-    journal = out / JOURNAL_NAME
-    token = f"{os.getpid()}-{secrets.token_hex(6)}"
-    staged: list[tuple[Path, Path]] = []
-    try:
-        with open(journal, "x", encoding="utf-8") as fh:
-            for rel, data in files.items():
-                target = out / rel
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = target.parent / f".{target.name}.{token}.tmp"
-                fh.write(f"{tmp}\t{target}\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-                staged.append((tmp, target))
-                _stage(tmp, data)
-            fh.write(f"{_COMMITTED}\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-    except BaseException:
-        for tmp, _ in staged:
-            tmp.unlink(missing_ok=True)
-        journal.unlink(missing_ok=True)
-        raise
-    for tmp, target in staged:  # committed: from here on, a crash is rolled forward
-        commit(tmp, target)
-    journal.unlink()
-
-
-def recover(out_dir: str | os.PathLike[str]) -> bool:
-    """Finish or undo a board replacement that a killed process left in ``out_dir``
-    (:func:`_replace_all`): rename the staged files into place when the journal is committed,
-    else remove them. Only the names the journal lists (inside ``out_dir``, ending in
-    ``.tmp``) are touched. Returns whether there was one."""
-    out = Path(out_dir)
-    journal = out / JOURNAL_NAME
-    if not journal.is_file():
-        return False
-    lines = journal.read_text(encoding="utf-8").splitlines()
-    committed = bool(lines) and lines[-1] == _COMMITTED
-    root = out.resolve()
-    for line in lines:
-        tmp_text, sep, target_text = line.partition("\t")
-        if not sep:
-            continue
-        tmp, target = Path(tmp_text), Path(target_text)
-        if not (tmp.name.endswith(".tmp") and tmp.resolve().is_relative_to(root)
-                and target.resolve().is_relative_to(root)):
-            continue
-        if committed and tmp.is_file():
-            commit(tmp, target)
-        else:
-            tmp.unlink(missing_ok=True)
-    journal.unlink()
-    return True
