@@ -31,6 +31,7 @@ from kcpo_gym.core.validation import check_box, check_finite, check_int, round_b
 from kcpo_gym.envs import canonical_env_id, twins
 from kcpo_gym.envs import system as get_system
 from kcpo_gym.envs.system import ControlSystem
+from kcpo_gym.policies.serialization import save_policy
 
 __all__ = ["BasePolicy", "Observation", "Policy", "parse_observation", "squash_into_box"]
 
@@ -321,9 +322,7 @@ class Policy(BasePolicy, torch.nn.Module):
         """Write a checkpoint (weights and metadata, one file, atomically); see
         :mod:`kcpo_gym.policies.checkpoint`. ``weights_dtype="float16"`` halves the file (or
         ``{weight name: "float16"}`` for some weights)."""
-        from kcpo_gym.policies import checkpoint
-
-        return checkpoint.save(self, path, weights_dtype=weights_dtype)
+        return save_policy(self, path, weights_dtype=weights_dtype)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(name={self.name!r}, env_id={self.env_id!r}, "
