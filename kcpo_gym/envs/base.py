@@ -155,7 +155,31 @@ def env_config(system: ControlSystem, u_bounds: Any, u_bounds_sampler: Any, cons
 
 
 class BoxConstrainedEnv(gym.Env):
-    """Base of every kcpo-gym env: subclasses set ``system`` and implement ``_draw``."""
+    """Base of every kcpo-gym env: subclasses set ``system`` and implement ``_draw``.
+
+    The bounds contract: ``u_bounds`` is the fixed action space; each episode has its own box
+    inside it, observed as ``u_lower``/``u_upper`` and enforced by the env.
+
+    Args:
+        u_bounds: ``(lo, hi)``, scalars or length-m: the action space (default the system's
+            in-distribution box). A box that float32 cannot tell apart (``(1, 1 + 1e-9)``) is a
+            ``ValueError`` naming it; a ``[B, m]`` box belongs to the vector env.
+        u_bounds_sampler: each episode's box when ``reset`` is not given one: a callable
+            ``rng -> (lo, hi)`` or a JSON range spec ``{"lower": [a, b], "upper": [c, d]}``
+            (default: the whole action space).
+        constraint_mode: ``"clip"`` (default: clip into the box and report), ``"raise"``
+            (``ValueError``) or ``"allow"`` (apply as given and report).
+        flatten: observe the flat ``Box`` of ``gymnasium.wrappers.FlattenObservation`` instead
+            of the ``Dict``.
+        render_mode: ``"rgb_array"`` (500×500×3) or ``"human"`` (pygame).
+        obs_dtype: ``"float32"`` (default) or ``"float64"``.
+
+    ``reset(options=...)`` takes ``u_bounds`` (this episode's box), ``state`` (an exact x0) and,
+    for goal-conditioned envs, ``goal``. ``step`` reports ``info["constraint_violation"]`` (the
+    L∞ distance of the action outside the box; an action equal to a bound in float32 is not a
+    violation) and ``info["violating_steps"]`` (the episode's count); a state that turns
+    non-finite terminates the episode with ``info["diverged"] = True``.
+    """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
     system: ControlSystem

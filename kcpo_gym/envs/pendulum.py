@@ -88,7 +88,7 @@ class PendulumEnv(BoxConstrainedEnv):
     ## Episode End
     Truncation after 100 steps; termination only if the state becomes non-finite
     (``info["diverged"]``). An episode counts as a success when ½ Σ wᵢ (xᵢ − goalᵢ)² ≤ 0.05 at
-    its end (about |θ| ≤ 0.3 at rest).
+    its end (about ``|θ| ≤ 0.3`` at rest).
 
     ## Bounds
     In-distribution (−2, 2), out-of-distribution (−1, 1).
