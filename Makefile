@@ -1,10 +1,12 @@
-# The README's two commands: `make demo` (main job on embedded defaults) and `make test`.
+# The README's two commands: `make demo` (main job on embedded defaults) and `make test`; `make docs`
+# builds the site (docs/) into docs/_build/html with warnings as errors.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test docs lint bench venv clean
 
 $(STAMP): setup.cfg pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -14,6 +16,10 @@ $(STAMP): setup.cfg pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test,sb3,minari,mujoco,pymunk,ray,video]'
 	touch $(STAMP)
 
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[docs]'
+	touch $(DOCS_STAMP)
+
 venv: $(STAMP)
 
 demo: $(STAMP)
@@ -22,6 +28,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check kcpo_gym tests benchmarks
 	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q
+
+# -E: a fresh environment every time (autodoc does not notice a changed docstring otherwise).
+docs: $(DOCS_STAMP)
+	$(BIN)/sphinx-build -W --keep-going -E -q -b html docs docs/_build/html
+	@echo "docs: docs/_build/html/index.html"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_step.py
@@ -33,4 +44,4 @@ bench: $(STAMP)
 	SDL_VIDEODRIVER=dummy $(BIN)/python benchmarks/main_job.py
 
 clean:
-	rm -rf $(VENV) results
+	rm -rf $(VENV) results docs/_build
