@@ -25,9 +25,11 @@ venv: $(STAMP)
 demo: $(STAMP)
 	SDL_VIDEODRIVER=dummy $(BIN)/kcpo-gym demo
 
-test: $(STAMP)
+# -n auto --dist loadfile: one worker per core, each test file on one worker (its module
+# fixtures built once); the suite builds the docs too, so it installs their extra.
+test: $(DOCS_STAMP)
 	$(BIN)/ruff check kcpo_gym tests benchmarks
-	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q
+	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile --durations=15
 
 # -E: a fresh environment every time (autodoc does not notice a changed docstring otherwise).
 docs: $(DOCS_STAMP)

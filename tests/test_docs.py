@@ -241,9 +241,6 @@ def _inventory(path) -> set[str]:
 def test_the_site_builds_without_a_warning(tmp_path):
     """``sphinx-build -W`` (as ``make docs``): every page, every autodoc target imported and
     rendered; the inventory holds every public name of every package."""
-    pytest.importorskip("sphinx")
-    pytest.importorskip("myst_parser")
-    pytest.importorskip("furo")
     out = tmp_path / "html"
     proc = subprocess.run(
         [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-E", "-b", "html",
