@@ -11,8 +11,9 @@ print(leaderboard.show("results/leaderboard"))                 # the markdown ta
 - :func:`run` — train and score a sweep (resumable; local, process or Ray executor).
 - :func:`show` — the markdown table of a finished sweep.
 - :data:`PRESETS` — ``smoke`` (1 seed, 2 epochs), ``quick`` (3 seeds, 30 epochs), ``paper``
-  (10 seeds, 250 epochs), ``mpc`` (the receding-horizon data, 5 seeds, 225 epochs); all envs of
-  the data family and all registered policies.
+  (10 seeds, 250 epochs), ``mpc`` (the receding-horizon data, 5 seeds, 225 epochs),
+  ``mpc-dense`` (its every-step v1, 10 seeds, 40 epochs at batch 250, with the data budget);
+  all envs of the data family and all registered policies.
 - :mod:`~kcpo_gym.leaderboard.tracks` — what is measured; :mod:`~.metrics` — the metric
   definitions; :mod:`~.references` — the closed-loop 0 and 100 marks; :mod:`~.schema` — the
   results layout; :mod:`~.protocol`, :mod:`~.executors`, :mod:`~.report`, :mod:`~.figures`.
