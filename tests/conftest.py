@@ -45,3 +45,17 @@ def isolated_data(tmp_path, monkeypatch):
         generated=home / "datasets" / "generated" / entry["file"],
     )
     reg.set_generator(previous)
+
+
+@pytest.fixture
+def generating_home(tmp_path, monkeypatch):
+    """The real entry-point generators with an empty home, no remote and no manifest (a test
+    shrinks the protocol it generates); yields ``tmp_path``."""
+    from kcpo_gym import data as kd
+
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [])
+    previous = kd.set_generator(None)
+    yield tmp_path
+    kd.set_generator(previous)

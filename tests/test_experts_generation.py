@@ -266,15 +266,10 @@ def test_two_processes_generating_one_id(tmp_path):
 
 
 @pytest.fixture
-def small_registry(tmp_path, monkeypatch):
+def small_registry(generating_home, monkeypatch):
     """The real entry-point generator with small counts, an empty home and no manifest."""
     monkeypatch.setattr(generation, "DEFAULT_COUNTS", SMALL)
-    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [])
-    previous = kd.set_generator(None)
-    yield tmp_path
-    kd.set_generator(previous)
+    return generating_home
 
 
 def test_load_generates_any_horizon_and_seed(small_registry):

@@ -38,16 +38,11 @@ SMALL_EPISODES = {"train": 3, "val": 2, "test": 2, "val_ood": 2, "test_ood": 2}
 
 
 @pytest.fixture
-def small(tmp_path, monkeypatch):
+def small(generating_home, monkeypatch):
     """The real generators on a shrunk mpc protocol, an empty home and no manifest."""
     monkeypatch.setattr(mpc, "EPISODES", SMALL_EPISODES)
     monkeypatch.setattr(mpc, "STEPS", 21)
-    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [])
-    previous = kd.set_generator(None)
-    yield tmp_path
-    kd.set_generator(previous)
+    return generating_home
 
 
 def test_family_curve_ids():

@@ -30,16 +30,11 @@ CREATED = "2026-01-01T00:00:00Z"
 
 
 @pytest.fixture
-def small(tmp_path, monkeypatch):
+def small(generating_home, monkeypatch):
     """The real entry-point generator on a shrunk protocol, an empty home and no manifest."""
     monkeypatch.setattr(mpc, "EPISODES", SMALL_EPISODES)
     monkeypatch.setattr(mpc, "STEPS", SMALL_STEPS)
-    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [])
-    previous = kd.set_generator(None)
-    yield tmp_path
-    kd.set_generator(previous)
+    return generating_home
 
 
 def horizon_cost(env_system, x0, u, goal=None):
