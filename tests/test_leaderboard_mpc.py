@@ -6,6 +6,7 @@ and bad input."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,3 +125,21 @@ def test_unknown_data_family_is_one_line_and_exit_2(argv, capsys):
     assert exited.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "Traceback" not in err and "nope" in err and "--data" in err
+
+
+def test_the_papers_numbers_stand_only_beside_a_board_on_the_papers_data():
+    """The paper's imitation MSEs are for T=10 Box-DDP data: beside the committed paper board,
+    not beside the mpc boards (other data, other labels)."""
+    from kcpo_gym.leaderboard import report
+    from kcpo_gym.leaderboard.schema import read_board
+
+    root = Path(__file__).resolve().parents[1] / "leaderboards"
+    paper = read_board(root / "paper-T10")
+    assert paper["reference"] == report.PAPER_REFERENCE
+    assert "paper mse_test" in report.markdown_table(paper)
+    for name in ("mpc-T10", "mpc-T10-v1"):
+        board = read_board(root / name)
+        assert board["reference"] == []
+        assert "paper" not in report.markdown_table(board).splitlines()[0]
+    assert report.paper_reference({"data": "boxddp", "horizon": 20}) == []
+    assert report.paper_reference({"horizon": 10}) == report.PAPER_REFERENCE

@@ -56,7 +56,7 @@ __all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "PAPER_REFERENCE", "aggreg
            "bootstrap_ci95", "budget_runs", "budget_summary", "budget_table", "cell_interval",
            "cell_text", "closed_loop_table", "column_marks", "comparison_table",
            "episode_scores", "episode_values", "experts", "format_number", "markdown_table",
-           "summarise", "to_csv"]
+           "paper_reference", "summarise", "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -74,6 +74,13 @@ PAPER_REFERENCE: list[dict[str, Any]] = [
     }.items()
     for policy, (ind, ood) in row.items()
 ]
+
+def paper_reference(protocol: dict[str, Any]) -> list[dict[str, Any]]:
+    """:data:`PAPER_REFERENCE` for a board on the paper's kind of data (the boxddp family at
+    T = 10), else ``[]``: beside a board trained on other data its numbers compare nothing."""
+    same = protocol.get("data", "boxddp") == "boxddp" and protocol.get("horizon") == 10
+    return PAPER_REFERENCE if same else []
+
 
 #: Metrics where higher is better (the rest: lower is better).
 HIGHER_IS_BETTER = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
@@ -161,7 +168,7 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
         rows.append(row)
     runs = [r for g in groups.values() for r in g]
     board = {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
-             "rows": rows, "reference": PAPER_REFERENCE}
+             "rows": rows, "reference": paper_reference(protocol)}
     if "closed_loop" in protocol.get("tracks", ()):
         board["experts"] = experts(runs)
     return board
@@ -357,7 +364,8 @@ def markdown_table(board: dict[str, Any]) -> str:
     MSEs beside ours."""
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
-    head = ["env", "policy", "seeds"] + cols + ["paper mse_test", "paper mse_test_ood"]
+    head = ["env", "policy", "seeds"] + cols + (["paper mse_test", "paper mse_test_ood"]
+                                                 if paper else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by_env = _rows_by_env(board)
     for env_id, rows in by_env.items():
@@ -370,8 +378,9 @@ def markdown_table(board: dict[str, Any]) -> str:
             cells += [_marked(cell_text(row["metrics"].get(m), row["n_seeds"]), marks[m][i])
                       for m in cols]
             ref = paper.get((env_id, row["policy"]))
-            cells += ([format_number(ref["mse_test"]), format_number(ref["mse_test_ood"])]
-                      if ref else ["–", "–"])
+            if paper:
+                cells += ([format_number(ref["mse_test"]), format_number(ref["mse_test_ood"])]
+                          if ref else ["–", "–"])
             lines.append("| " + " | ".join(cells) + " |")
     if board.get("experts"):
         lines += ["", "The data's expert in the same closed loop (score 100 where it is the best "
@@ -388,9 +397,9 @@ def markdown_table(board: dict[str, Any]) -> str:
                   f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
                   "random actions and the zero action, 100 = the best reference controller; "
                   "relative cost: J_i / J_expert,i − 1 per episode against the data's expert "
-                  "from the same start (a diverged episode counts as the worst, ∞). The paper's "
-                  "columns are its published test MSEs (other data and dynamics: a reference, "
-                  "not a target).", ""]
+                  "from the same start (a diverged episode counts as the worst, ∞)."
+                  + (" The paper's columns are its published test MSEs (other data and "
+                     "dynamics: a reference, not a target)." if paper else ""), ""]
     return "\n".join(lines)
 
 
