@@ -24,8 +24,9 @@ a cell has fewer seeds than the row, and mark each column per env by :func:`colu
 bold where the leader's interval is disjoint from the runner-up's, ``≈`` on the leaders whose
 intervals overlap. The paper's published numbers stand beside a board on its kind of data
 (boxddp, T = 10). Where the board has a closed-loop track, ``experts`` lists per env the
-expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its closed-loop score and success, in-dist and OOD, and its
-ms per control step (:func:`experts`), and the markdown prints them under the table.
+expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
+closed-loop score and success, in-dist and OOD, and its ms per control step
+(:func:`experts`), and the markdown prints them under the table.
 :func:`budget_table` is the data-budget table of a dense board with ``budget/K<k>/``
 sub-boards.
 """
