@@ -30,6 +30,7 @@ from kcpo_gym.leaderboard.references import (
     compute_references,
 )
 from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, identity_mismatch, validate_run
+from kcpo_gym.leaderboard.sweep import _resolved
 
 SMALL_ID = "pendulum/mpc-H20-T10-v0"
 SMALL_CURVE = "pendulum/oodcurve-H20-T10-v0"
@@ -37,16 +38,11 @@ SMALL_EPISODES = {"train": 3, "val": 2, "test": 2, "val_ood": 2, "test_ood": 2}
 
 
 @pytest.fixture
-def small(tmp_path, monkeypatch):
+def small(generating_home, monkeypatch):
     """The real generators on a shrunk mpc protocol, an empty home and no manifest."""
     monkeypatch.setattr(mpc, "EPISODES", SMALL_EPISODES)
     monkeypatch.setattr(mpc, "STEPS", 21)
-    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
-    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
-    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [])
-    previous = kd.set_generator(None)
-    yield tmp_path
-    kd.set_generator(previous)
+    return generating_home
 
 
 def test_family_curve_ids():
@@ -147,7 +143,7 @@ def test_run_identity_curve_budget_and_relative_costs(small, monkeypatch):
     spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet", seed=0, epochs=1, horizon=10,
                    dataset_id=SMALL_ID, tracks=("ood_curve", "closed_loop"),
                    train_episodes=2)
-    spec = leaderboard._resolved(spec)
+    spec = _resolved(spec)
     assert spec.ood_curve_dataset_id == SMALL_CURVE and len(spec.ood_curve_sha256) == 64
     run, _ = execute_run(spec)
     validate_run(run, expect=spec.identity())

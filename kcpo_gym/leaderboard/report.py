@@ -22,10 +22,11 @@ every cell by :func:`cell_text` (``value [lo, hi]`` for an interval, else ``mean
 number by :func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever
 a cell has fewer seeds than the row, and mark each column per env by :func:`column_marks`:
 bold where the leader's interval is disjoint from the runner-up's, ``≈`` on the leaders whose
-intervals overlap. The paper's published numbers stand beside ours. Where the board has a
-closed-loop track, ``experts`` lists per env the expert its data came from (for ``mpc`` data,
-the H-step MPC) on the same scale: its closed-loop score and success, in-dist and OOD, and its
-ms per control step (:func:`experts`), and the markdown prints them under the table.
+intervals overlap. The paper's published numbers stand beside a board on its kind of data
+(boxddp, T = 10). Where the board has a closed-loop track, ``experts`` lists per env the
+expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
+closed-loop score and success, in-dist and OOD, and its ms per control step
+(:func:`experts`), and the markdown prints them under the table.
 :func:`budget_table` is the data-budget table of a dense board with ``budget/K<k>/``
 sub-boards.
 """
@@ -44,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from kcpo_gym.leaderboard.presets import BUDGET_SEEDS
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 from kcpo_gym.leaderboard.statistics import (
     interval_record,
@@ -55,7 +57,7 @@ __all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "PAPER_REFERENCE", "aggreg
            "bootstrap_ci95", "budget_runs", "budget_summary", "budget_table", "cell_interval",
            "cell_text", "closed_loop_table", "column_marks", "comparison_table",
            "episode_scores", "episode_values", "experts", "format_number", "markdown_table",
-           "summarise", "to_csv"]
+           "paper_reference", "summarise", "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -73,6 +75,13 @@ PAPER_REFERENCE: list[dict[str, Any]] = [
     }.items()
     for policy, (ind, ood) in row.items()
 ]
+
+def paper_reference(protocol: dict[str, Any]) -> list[dict[str, Any]]:
+    """:data:`PAPER_REFERENCE` for a board on the paper's kind of data (the boxddp family at
+    T = 10), else ``[]``: beside a board trained on other data its numbers compare nothing."""
+    same = protocol.get("data", "boxddp") == "boxddp" and protocol.get("horizon") == 10
+    return PAPER_REFERENCE if same else []
+
 
 #: Metrics where higher is better (the rest: lower is better).
 HIGHER_IS_BETTER = ("closed_loop_score_test", "closed_loop_score_ood", "success_test",
@@ -160,7 +169,7 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
         rows.append(row)
     runs = [r for g in groups.values() for r in g]
     board = {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
-             "rows": rows, "reference": PAPER_REFERENCE}
+             "rows": rows, "reference": paper_reference(protocol)}
     if "closed_loop" in protocol.get("tracks", ()):
         board["experts"] = experts(runs)
     return board
@@ -356,7 +365,8 @@ def markdown_table(board: dict[str, Any]) -> str:
     MSEs beside ours."""
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
-    head = ["env", "policy", "seeds"] + cols + ["paper mse_test", "paper mse_test_ood"]
+    head = ["env", "policy", "seeds"] + cols + (["paper mse_test", "paper mse_test_ood"]
+                                                 if paper else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by_env = _rows_by_env(board)
     for env_id, rows in by_env.items():
@@ -369,8 +379,9 @@ def markdown_table(board: dict[str, Any]) -> str:
             cells += [_marked(cell_text(row["metrics"].get(m), row["n_seeds"]), marks[m][i])
                       for m in cols]
             ref = paper.get((env_id, row["policy"]))
-            cells += ([format_number(ref["mse_test"]), format_number(ref["mse_test_ood"])]
-                      if ref else ["–", "–"])
+            if paper:
+                cells += ([format_number(ref["mse_test"]), format_number(ref["mse_test_ood"])]
+                          if ref else ["–", "–"])
             lines.append("| " + " | ".join(cells) + " |")
     if board.get("experts"):
         lines += ["", "The data's expert in the same closed loop (score 100 where it is the best "
@@ -387,9 +398,9 @@ def markdown_table(board: dict[str, Any]) -> str:
                   f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
                   "random actions and the zero action, 100 = the best reference controller; "
                   "relative cost: J_i / J_expert,i − 1 per episode against the data's expert "
-                  "from the same start (a diverged episode counts as the worst, ∞). The paper's "
-                  "columns are its published test MSEs (other data and dynamics: a reference, "
-                  "not a target).", ""]
+                  "from the same start (a diverged episode counts as the worst, ∞)."
+                  + (" The paper's columns are its published test MSEs (other data and "
+                     "dynamics: a reference, not a target)." if paper else ""), ""]
     return "\n".join(lines)
 
 
@@ -646,17 +657,13 @@ def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any
     return points
 
 
-#: The data-budget protocol's default seeds (the main board's runs compared are these).
-BUDGET_SEEDS = (0, 1, 2)
-
-
 def budget_runs(board_dir: str | os.PathLike[str]) -> dict[str, list[dict[str, Any]]]:
     """The data-budget sweep of the dense board in ``board_dir``: ``{"K<k>" label: runs}`` per
     sub-board ``board_dir/budget/K<k>/`` (a board directory with its ``leaderboard.json``;
     its valid run files, each trained on the first k train episodes), in increasing k, then
     ``"all"``: the main board's runs. Every entry keeps only the budget's seeds (the main
-    protocol's ``budget.seeds``, default :data:`BUDGET_SEEDS`), so every K compares the same
-    seeds. ``ValueError`` naming ``board_dir`` when it holds no sub-board, or when a run of
+    protocol's ``budget.seeds``, default :data:`~.presets.BUDGET_SEEDS`), so every K compares
+    the same seeds. ``ValueError`` naming ``board_dir`` when it holds no sub-board, or when a run of
     ``K<k>`` was trained on another number of episodes."""
     from kcpo_gym.leaderboard.schema import read_board, read_run
 
