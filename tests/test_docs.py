@@ -255,3 +255,14 @@ def test_the_site_builds_without_a_warning(tmp_path):
     for page in docs_pages():
         html = out / page.relative_to(DOCS).with_suffix(".html")
         assert html.is_file(), html
+
+
+def test_budget_tables_are_the_committed_sub_boards():
+    """The data-budget tables (in-dist and OOD) are generated from leaderboards/mpc-T10-v1 and
+    its budget/K<k>/ sub-boards (whatever runs they hold so far), not typed."""
+    from kcpo_gym.leaderboard.report import budget_table
+
+    board = ROOT / "leaderboards" / "mpc-T10-v1"
+    page = text(DOCS / "results.md")
+    for box in ("test", "test_ood"):
+        assert budget_table(board, box) in page, box
