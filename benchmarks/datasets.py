@@ -3,6 +3,7 @@ with ``--mpc``, the receding-horizon (MPC) datasets.
 
     .venv/bin/python benchmarks/datasets.py [--horizons 10 20]
     .venv/bin/python benchmarks/datasets.py --mpc [--envs pendulum ...] [--publish DIR]
+    .venv/bin/python benchmarks/datasets.py --dense [--envs pendulum ...] [--workers 2]
 
 Target: the four default T=10 datasets in <= 60 s on 2 cores. The expert's latency is the median
 time of one receding-horizon step of ``ExpertPolicy.act`` (one system, warm-started) over
@@ -18,6 +19,13 @@ under the OOD box: success (:func:`kcpo_gym.leaderboard.references.success` on t
 within ``system.success_cost``) and the share of controls at a bound over each episode's first
 20 steps. ``--publish DIR`` writes the files into DIR (with ``$SOURCE_DATE_EPOCH`` for the time
 stamp) and adds their entries to ``DIR/manifest.json``, the success table in the description.
+
+``--dense`` (results in ``results/datasets_mpc_v1.*``): each published dense
+``<env>/mpc-H<H>-T10-v1`` and its OOD-curve set ``<env>/oodcurve-H<H>-T10-v1``, generated the way
+a user's first ``load(id, generate=True)`` does (:func:`kcpo_gym.data.registry.generate`, into
+the cache's ``generated/``, where the leaderboard then finds them), ``--workers`` processes at
+once with one thread each, the envs dealt so that the two workers' loads are even; each file's
+sha256 is compared with the manifest's (bit-for-bit reproduction on this CPU).
 """
 
 from __future__ import annotations
@@ -197,6 +205,85 @@ def run_mpc(envs: list[str] | None, publish: str | None) -> None:
     print(f"recorded in {write_results('datasets_mpc', {'rows': rows}, text)}")
 
 
+#: Busy-machine seconds of the last recording (pendulum, cart-pole, reacher, diff. drive): the
+#: order in which the dense sets are dealt to the workers (longest first, each to the lighter).
+DENSE_ORDER = ("pendulum", "cartpole-swingup", "differential-drive-v1", "reacher")
+
+
+def _generate_dense(ids: list[str]) -> list[dict]:
+    """Generate ``ids`` one after another in this process (one thread); their rows."""
+    torch.set_num_threads(1)
+    from kcpo_gym.data import get_entry
+    from kcpo_gym.data.registry import check_copy, generate
+
+    rows = []
+    for did in ids:
+        t = time.perf_counter()
+        path = generate(did, progress=False)
+        took = time.perf_counter() - t
+        with open_dataset(path) as ds:
+            meta, counts = ds.metadata, {k: int(v) for k, v in ds.counts.items()}
+        entry = get_entry(did)
+        problem = check_copy(path, did, entry)
+        rows.append({"id": did, "seconds": took, "size": path.stat().st_size, "counts": counts,
+                     "unconverged_plans": meta.get("unconverged_plans"),
+                     "retried_plans": meta.get("retried_plans"),
+                     "matches_manifest": problem is None, "mismatch": problem})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def run_dense(envs: list[str] | None, workers: int) -> None:
+    """The ``--dense`` mode (module docstring)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from kcpo_gym.experts import mpc
+    from kcpo_gym.experts.ood_curve import family_ood_curve_id
+
+    ids = [i for i in mpc.mpc_dataset_ids(version=mpc.DENSE_VERSION)
+           if envs is None or i.split("/")[0] in envs]
+    ids.sort(key=lambda i: DENSE_ORDER.index(i.split("/")[0]) if i.split("/")[0] in DENSE_ORDER
+             else len(DENSE_ORDER))
+    queues: list[list[str]] = [[] for _ in range(max(1, workers))]
+    for k, did in enumerate(ids):  # snake order: longest with shortest
+        lane = k % len(queues) if (k // len(queues)) % 2 == 0 else -1 - k % len(queues)
+        queues[lane] += [did, family_ood_curve_id(did)]
+    start = time.perf_counter()
+    with ProcessPoolExecutor(len(queues)) as pool:
+        rows = [r for lane in pool.map(_generate_dense, queues) for r in lane]
+    wall = time.perf_counter() - start
+    info = machine()
+    order = {i: k for k, i in enumerate(
+        [j for did in mpc.mpc_dataset_ids(version=mpc.DENSE_VERSION)
+         for j in (did, family_ood_curve_id(did))])}
+    rows.sort(key=lambda r: order.get(r["id"], len(order)))
+    lines = ["# Dense (v1) mpc datasets: generation", "",
+             f"Machine: {info['cpu']}, {info['cores']} cores; {len(queues)} generations at "
+             f"once, one thread each (torch {info['torch']}). Wall time of all: {wall:.0f} s.",
+             "",
+             "Each file generated as a user's first `load(id, generate=True)` does, into the "
+             "cache; `sha256 = manifest` says the file reproduced the published checksum bit for "
+             "bit on this CPU.", "",
+             "| dataset | samples | size | plans retried cold | generation | sha256 = manifest |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        samples = " / ".join(f"{v:,}" for v in r["counts"].values())
+        lines.append(f"| `{r['id']}` | {samples} | {r['size'] / 1e6:.1f} MB | "
+                     f"{r['retried_plans']} | {r['seconds']:.0f} s | "
+                     f"{'yes' if r['matches_manifest'] else 'no'} |")
+    lines += ["", f"Target (SPEC §4b): <= {MPC_TARGET_S:.0f} s per env on 2 cores for the "
+              "dense set (the OOD-curve set, generated on first use by the board, is listed "
+              "apart):", ""]
+    lines += [f"- `{r['id']}`: {r['seconds']:.0f} s "
+              f"({'met' if r['seconds'] <= MPC_TARGET_S else 'missed'})"
+              for r in rows if "/mpc-" in r["id"]]
+    lines.append("")
+    text = "\n".join(lines)
+    print(text)
+    recorded = write_results("datasets_mpc_v1", {"datasets": rows, "wall_s": wall}, text)
+    print(f"recorded in {recorded}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--horizons", type=int, nargs="+", default=[10])
@@ -204,7 +291,13 @@ def main() -> None:
     p.add_argument("--envs", nargs="+", default=None, help="--mpc: these envs (short names)")
     p.add_argument("--publish", default=None, metavar="DIR",
                    help="--mpc: write the files into DIR and add them to DIR/manifest.json")
+    p.add_argument("--dense", action="store_true",
+                   help="the dense (v1) mpc datasets and their OOD-curve sets, into the cache")
+    p.add_argument("--workers", type=int, default=2, help="--dense: generations at once")
     args = p.parse_args()
+    if args.dense:
+        run_dense(args.envs, args.workers)
+        return
     if args.mpc:
         run_mpc(args.envs, args.publish)
         return

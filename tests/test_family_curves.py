@@ -89,6 +89,21 @@ def test_mpc_curve_is_labelled_by_the_datas_own_mpc(small):
     np.testing.assert_array_equal(sol["u"].clip(-1.0, 1.0), s["u_plan"][rows])
 
 
+def test_a_sweep_makes_its_datasets_available_before_any_run(small):
+    """The runs to do read datasets the sweep generates first, in the driver, once (a fresh
+    machine has no cache: workers must neither race to generate nor each fail on it)."""
+    from kcpo_gym.leaderboard.sweep import _ensure_datasets
+
+    spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet", seed=0, epochs=1, horizon=10,
+                   dataset_id=SMALL_ID, tracks=("ood_curve",), ood_curve_dataset_id=SMALL_CURVE)
+    for dataset_id in (SMALL_ID, SMALL_CURVE):
+        with pytest.raises(kd.DatasetNotFoundError):
+            kd.load(dataset_id)
+    _ensure_datasets([spec, dataclasses.replace(spec, seed=1)])
+    for dataset_id in (SMALL_ID, SMALL_CURVE):
+        assert kd.load(dataset_id).source == "generated"
+
+
 def test_relative_costs_by_hand():
     costs = [12.0, None, 9.0, 30.0, 10.0]
     expert = [10.0, 10.0, 10.0, 10.0, 10.0]

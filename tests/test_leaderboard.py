@@ -263,6 +263,30 @@ def test_a_killed_sweep_resumes_without_redoing_runs(tmp_path):
     assert all(r["n_seeds"] == 2 for r in board["rows"])
 
 
+def test_a_board_committed_without_its_checkpoints_resumes_without_redoing_runs(tmp_path):
+    """Boards commit their run files, not their checkpoints (.gitignore): a fresh clone
+    resumes the sweep with every stored run reused (one warning), and runs only what it lacks."""
+    import shutil
+
+    sweep = dict(envs=["pendulum"], policies=["reflexnet"], seeds=[0, 1, 2], epochs=1,
+                 tracks=("imitation",), executor="local", progress=False, figures=False,
+                 html=False)
+    out = tmp_path / "board"
+    leaderboard.run(out_dir=out, **sweep)
+    shutil.rmtree(out / "checkpoints")
+    (out / "runs" / "pendulum__reflexnet__T10__seed2.json").unlink()
+    kept = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / "runs").glob("*")}
+    with pytest.warns(UserWarning, match="2 of the 2 stored runs have no checkpoint here"):
+        board = leaderboard.run(out_dir=out, **sweep)
+    assert board.board["protocol"]["runs_reused"] == 2
+    for name, (data, mtime) in kept.items():
+        path = out / "runs" / name
+        assert path.read_bytes() == data and path.stat().st_mtime_ns == mtime
+    assert read_run(out / "runs" / "pendulum__reflexnet__T10__seed2.json")["status"] == "ok"
+    assert [p.name for p in (out / "checkpoints").glob("*")] == \
+        ["pendulum__reflexnet__T10__seed2.safetensors"]
+
+
 def _comparable(board):
     return {(r["env_id"], r["policy"]): {k: v for k, v in r["metrics"].items()
                                          if k not in TIMINGS} for r in board.rows}

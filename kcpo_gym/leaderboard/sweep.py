@@ -334,11 +334,33 @@ def _stored(out: Path, spec: Any) -> dict[str, Any] | None:
         raise ValueError(f"{where}: {mismatch} (use another --out, or remove the run)")
     if run["status"] != "ok":
         return None
-    if run.get("reused_from"):
-        return run  # a baseline's run: its checkpoint, if any, came with it
-    if not (out / run["checkpoint"]).is_file():
-        return None
+    # a board commits its run files, not its checkpoints (.gitignore): a run whose checkpoint
+    # is not here stands on its stored metrics and costs (the checkpoint is written first, so
+    # a missing one was removed, not half-written)
     return run
+
+
+def _warn_checkpoints(out: Path, runs: list[dict[str, Any]]) -> None:
+    """One warning when reused runs have no checkpoint here (their scores are kept)."""
+    import warnings
+
+    gone = [r for r in runs if r.get("checkpoint") and not r.get("reused_from")
+            and not (out / r["checkpoint"]).is_file()]
+    if gone:
+        warnings.warn(f"resuming {out}: {len(gone)} of the {len(runs)} stored runs have no "
+                      "checkpoint here (a board commits its runs, not its checkpoints); their "
+                      "stored metrics are reused", stacklevel=3)
+
+
+def _ensure_datasets(todo: list[Any]) -> None:
+    """Make every dataset the runs to do read available here, once, before any worker starts:
+    a cached, shipped or generated copy, else generated now (``load(id, generate=True)``), so
+    that workers never race to generate one and a missing one fails here, not in every run."""
+    from kcpo_gym.data import load
+
+    for dataset_id in dict.fromkeys(i for s in todo
+                                    for i in (s.dataset_id, s.ood_curve_dataset_id) if i):
+        load(dataset_id, generate=True, progress=False)
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
@@ -366,6 +388,8 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
             todo.append(spec)
     _warn_platform([(name, run) for name, run in runs.items() if name not in copied],
                    f"resuming {out}")
+    _warn_checkpoints(out, [run for name, run in runs.items() if name not in copied])
+    _ensure_datasets(todo)
     with tqdm(total=len(specs), initial=len(runs), desc="leaderboard runs", unit="run",
               disable=not progress) as bar:
         for spec, result, checkpoint in execute(todo, executor, workers, address):
