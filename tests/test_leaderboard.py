@@ -287,6 +287,29 @@ def test_a_board_committed_without_its_checkpoints_resumes_without_redoing_runs(
         ["pendulum__reflexnet__T10__seed2.safetensors"]
 
 
+def test_no_run_writes_the_board_of_the_stored_runs_marked_partial(tmp_path, capsys):
+    """``--no-run`` runs nothing and writes the board of what is stored, saying how partial it
+    is; the same sweep without it then runs only the missing seed."""
+    out = tmp_path / "board"
+    args = ["leaderboard", "run", "--envs", "pendulum", "--policies", "reflexnet", "--epochs",
+            "1", "--executor", "local", "--no-figures", "--no-html", "--no-progress",
+            "--out", str(out)]
+    assert main([*args, "--seeds", "0", "1"]) == 0
+    stored = {p.name: p.read_bytes() for p in (out / "runs").glob("*")}
+    assert main([*args, "--seeds", "0", "1", "2", "--no-run"]) == 0
+    assert {p.name: p.read_bytes() for p in (out / "runs").glob("*")} == stored
+    board = json.loads((out / "leaderboard.json").read_text())
+    proto = board["protocol"]
+    assert proto["partial"] == "2 of 3 runs of the sweep so far (the sweep resumes)"
+    assert (proto["runs"], proto["runs_reused"], proto["wall_s"]) == (2, 2, None)
+    assert [r["n_seeds"] for r in board["rows"]] == [2]
+    assert "Partial: 2 of 3 runs" in (out / "leaderboard.md").read_text()
+    capsys.readouterr()
+    assert main([*args, "--seeds", "0", "1", "2"]) == 0
+    proto = json.loads((out / "leaderboard.json").read_text())["protocol"]
+    assert "partial" not in proto and (proto["runs"], proto["runs_reused"]) == (3, 2)
+
+
 def _comparable(board):
     return {(r["env_id"], r["policy"]): {k: v for k, v in r["metrics"].items()
                                          if k not in TIMINGS} for r in board.rows}

@@ -39,7 +39,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     preset=args.preset, progress=not args.no_progress,
                     figures=not args.no_figures, html=not args.no_html,
                     baseline=args.baseline, data=args.data, episodes=args.episodes,
-                    batch_size=args.batch_size)
+                    batch_size=args.batch_size, run_missing=not args.no_run)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
     print(board.markdown)
@@ -213,6 +213,9 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a published board (e.g. leaderboards/paper-T10): its protocol and "
                         "runs are reused; only what it lacks (your policies) is run")
+    p.add_argument("--no-run", action="store_true",
+                   help="run nothing: write the boards of the runs already stored (a board "
+                        "missing runs of the sweep is marked partial; run again to resume)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--no-html", action="store_true", help="skip leaderboard.html")

@@ -395,7 +395,8 @@ def markdown_table(board: dict[str, Any]) -> str:
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
-                  f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
+                  + (f"Partial: {proto['partial']}. " if proto.get("partial") else "")
+                  + f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
                   "random actions and the zero action, 100 = the best reference controller; "
                   "relative cost: J_i / J_expert,i − 1 per episode against the data's expert "
                   "from the same start (a diverged episode counts as the worst, ∞)."

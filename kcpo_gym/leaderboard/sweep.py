@@ -103,7 +103,8 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         figures: bool = True, html: bool = True,
         baseline: str | os.PathLike[str] | None = None, pretrained: bool = False,
         data: str | None = None, episodes: int | None = None,
-        budget: Sequence[int] | None = None, batch_size: int | None = None) -> Leaderboard:
+        budget: Sequence[int] | None = None, batch_size: int | None = None,
+        run_missing: bool = True) -> Leaderboard:
     """Train and score every (env, policy, seed) of the sweep, then aggregate.
 
     Args:
@@ -136,6 +137,10 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
             first K train episodes with :data:`~.presets.BUDGET_SEEDS`, as a board of its own under
             ``out_dir/budget/K<k>/`` (default the preset's; the main board's protocol records
             them and its figures plot them).
+        run_missing: False: run nothing, write the boards (and the budget sub-boards) of the
+            runs already stored; a board that lacks runs of the sweep says so in its
+            protocol's ``partial`` (``"122 of 160 runs ..."``). A long sweep committed as it
+            goes is written so, and resumed later by the same call with ``run_missing=True``.
 
     A run whose file exists with the same run identity (:data:`~.schema.IDENTITY_FIELDS`) is
     not redone (a killed sweep resumes); a stored run with another identity is refused
@@ -207,7 +212,7 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
         board = _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers,
                        address, progress, figures, html, journal,
                        None if baseline is None else str(baseline), data, copied, episodes,
-                       _budget_protocol(budget))
+                       _budget_protocol(budget), run_missing)
         journal.close()
     if budget:
         # the data budget: the same sweep on the first K train episodes, 3 seeds, one board
@@ -220,7 +225,7 @@ def run(envs: Sequence[str] | None = None, policies: Sequence[str] | None = None
                 horizon=horizon, executor=executor, workers=workers, address=address,
                 out_dir=out / "budget" / f"K{k}", progress=progress, tracks=tracks,
                 config=config, figures=False, html=html, data=data, episodes=k, budget=(),
-                batch_size=batch_size)
+                batch_size=batch_size, run_missing=run_missing)
         with file_lock(out / "leaderboard"):
             journal = TemporaryNames(out / ".leaderboard-temporaries")
             board = write_board(out, board.runs, board.board["protocol"], figures=figures,
@@ -366,10 +371,11 @@ def _ensure_datasets(todo: list[Any]) -> None:
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
            progress, figures, html, journal, baseline=None, data="boxddp",
            copied: Iterable[str] = (), episodes: int | None = None,
-           budget: dict[str, Any] | None = None) -> Leaderboard:
+           budget: dict[str, Any] | None = None, run_missing: bool = True) -> Leaderboard:
     """Run what ``out`` lacks of ``specs`` (stored runs of the same identity are reused, with
     one warning when any was computed on another platform; ``copied``: the runs just copied
-    from the baseline, warned about there), write every run file, then the board."""
+    from the baseline, warned about there), write every run file, then the board (without
+    ``run_missing``: the board of the stored runs, ``partial`` when some are missing)."""
     import time
 
     from tqdm.auto import tqdm
@@ -389,6 +395,8 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
     _warn_platform([(name, run) for name, run in runs.items() if name not in copied],
                    f"resuming {out}")
     _warn_checkpoints(out, [run for name, run in runs.items() if name not in copied])
+    missing = [] if run_missing else todo
+    todo = todo if run_missing else []
     _ensure_datasets(todo)
     with tqdm(total=len(specs), initial=len(runs), desc="leaderboard runs", unit="run",
               disable=not progress) as bar:
@@ -399,7 +407,7 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
             journal.write_json(run_path(out, spec.name), result)
             runs[spec.name] = result
             bar.update()
-    ordered = [runs[s.name] for s in specs]
+    ordered = [runs[s.name] for s in specs if s.name in runs]
     protocol = {"envs": list(dict.fromkeys(s.env_id for s in specs)),
                 "policies": list(policies), "seeds": seeds, "epochs": epochs,
                 "horizon": horizon, "tracks": list(tracks), "data": data,
@@ -407,9 +415,13 @@ def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, worke
                 "metrics_version": METRICS_VERSION,
                 "dataset_ids": sorted({s.dataset_id for s in specs}),
                 "dataset_sha256": {s.dataset_id: s.dataset_sha256 for s in specs},
-                "runs": len(specs), "runs_reused": len(specs) - len(todo),
+                "runs": len(ordered), "runs_reused": len(ordered) - len(todo),
                 "runs_failed": sum(r["status"] == "failed" for r in ordered),
-                "baseline": baseline, "wall_s": time.perf_counter() - start}
+                "baseline": baseline,
+                "wall_s": time.perf_counter() - start if run_missing else None}
+    if missing:
+        protocol["partial"] = (f"{len(ordered)} of {len(specs)} runs of the sweep so far "
+                               "(the sweep resumes)")
     curves = sorted({s.ood_curve_dataset_id for s in specs if s.ood_curve_dataset_id})
     if curves:
         protocol["ood_curve_dataset_ids"] = curves
