@@ -16,7 +16,11 @@ def machine() -> dict:
     from kcpo_gym.core.platform import platform_info
 
     info = platform_info()
-    return {"cpu": info["cpu_model"], "cores": info["cpu_count"], "python": info["python"],
+    cpu = info["cpu_model"]
+    if info.get("cpu_family"):
+        cpu += (f" ({info.get('cpu_vendor')}, family {info['cpu_family']}, model "
+                f"{info.get('cpu_model_number')}, stepping {info.get('cpu_stepping')})")
+    return {"cpu": cpu, "cores": info["cpu_count"], "python": info["python"],
             "torch": info["versions"].get("torch"), "numpy": info["versions"].get("numpy"),
             "torch_threads": info["torch_threads"], "blas": info["blas"],
             "platform": info["system"]}

@@ -188,6 +188,34 @@ def test_generation_is_deterministic_loads_and_verifies(small, capsys):
     assert "regenerate: OK" in out and "verify: OK" in out, out
 
 
+def test_first_use_generation_writes_the_published_bytes(small, monkeypatch):
+    """A published entry records its file's ``created``: ``load(id, generate=True)`` on a
+    machine without the file writes it byte for byte (the sha256 verifies); a manifest whose
+    sha256 the generation does not reproduce gets one warning, and the copy is used."""
+    import warnings
+
+    from kcpo_gym.data.manifest import make_entry, write_manifest
+
+    published = mpc.generate_mpc_dataset(SMALL_ID, small / "published.h5", progress=False,
+                                         created=CREATED)
+    key, entry = make_entry(published)
+    assert key == SMALL_ID and entry["created"] == CREATED
+    shipped = small / "shipped"
+    shipped.mkdir()
+    manifest = {"format": "kcpo-gym-manifest", "manifest_version": 1, "datasets": {key: entry}}
+    write_manifest(shipped / "manifest.json", manifest)
+    monkeypatch.setattr(kd.registry, "shipped_dirs", lambda: [shipped])
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ds = kd.load(SMALL_ID, generate=True, progress=False)
+    assert ds.source == "generated" and ds.path.read_bytes() == published.read_bytes()
+    manifest["datasets"][key] = {**entry, "sha256": "0" * 64}
+    write_manifest(shipped / "manifest.json", manifest)
+    with pytest.warns(UserWarning, match="is not the published file"):
+        kd.registry.generate(SMALL_ID, progress=False)
+
+
 def test_verify_catches_a_changed_label(small, capsys):
     path = mpc.generate_mpc_dataset(SMALL_ID, small / "a.h5", progress=False)
     with kd.open_dataset(path) as ds:

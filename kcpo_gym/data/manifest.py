@@ -22,6 +22,7 @@ Format (``manifest_version`` 1)::
                      "ood":     {"lower": [-1.0], "upper": [1.0]}},
           "expert": {"name": "BoxDDPExpert", "parameters": {"tol": 0.001, "max_iter": 500}},
           "description": "...",                 # optional
+          "created": "2026-12-15T00:00:00Z",    # optional: the published file's time stamp
           "stats": {...},                       # optional, free-form JSON (converged fraction...)
           "hub": {"repo": "kcpo-gym/kcpo-gym-datasets",   # optional: where the file is on the
                   "path": "boxddp/pendulum_boxddp-T10-v0.h5",  # Hugging Face Hub, pinned to
@@ -32,7 +33,9 @@ Format (``manifest_version`` 1)::
 
 An entry without ``sha256`` describes a dataset that is not published: it can be generated
 (``load(id, generate=True)``) but not downloaded, and a local copy is checked for format only.
-Unknown keys are rejected (they are usually typos). :func:`make_entry` builds an entry from a
+``created`` (the file's own ``created`` attribute) lets a local generation write the published
+bytes: the file's only field that is not a function of the protocol. Unknown keys are rejected
+(they are usually typos). :func:`make_entry` builds an entry from a
 dataset file and :func:`write_manifest` writes a manifest atomically, sorted and indented.
 """
 
@@ -80,7 +83,8 @@ _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)$")
 _REQUIRED = ("file", "format_version", "env_id", "horizon", "seed", "splits", "bounds", "expert")
 _OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "plan_horizon", "description", "stats",
-             "hub")
+             "hub", "created")
+_CREATED = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}Z$")
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,7 @@ class DatasetEntry:
     stats: dict[str, Any] = field(default_factory=dict)
     plan_horizon: int | None = None
     hub: HubLocation | None = None
+    created: str | None = None
 
     @property
     def published(self) -> bool:
@@ -146,6 +151,8 @@ class DatasetEntry:
             out["stats"] = self.stats
         if self.hub is not None:
             out["hub"] = self.hub.to_json()
+        if self.created is not None:
+            out["created"] = self.created
         return out
 
 
@@ -275,6 +282,10 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
     stats = value.get("stats", {})
     if not isinstance(stats, dict):
         raise _fail(f"{w}.stats", "expected an object")
+    created = value.get("created")
+    if created is not None and (not isinstance(created, str) or not _CREATED.match(created)):
+        raise _fail(f"{w}.created", f"expected a UTC time stamp like 2026-12-15T00:00:00Z, got "
+                                    f"{created!r}")
     bounds = _parse_bounds(value["bounds"], f"{w}.bounds")
     n_ctrl = value.get("n_ctrl")
     if n_ctrl is not None:
@@ -325,6 +336,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
         stats=dict(stats),
         plan_horizon=plan_horizon,
         hub=hub,
+        created=created,
     )
 
 
@@ -435,6 +447,7 @@ def make_entry(
             "splits": dict(ds.counts),
             "bounds": dict(bounds),
             "expert": meta["expert"],
+            **({"created": meta["created"]} if published and meta.get("created") else {}),
         }
         dataset_id = ds.dataset_id
     if description is not None:

@@ -38,15 +38,19 @@ Resolution of ``load(dataset_id, remote=None, generate=False)``
 A copy in 1 or 2 is used only if its size and sha256 match the manifest (when the manifest knows
 them) and the file verifies as a dataset with the right id; a copy that fails is skipped with a
 warning and resolution goes on. Generated copies are checked for format and id (their bytes need not
-equal the published file). When nothing works, :class:`DatasetNotFoundError` lists every source
-tried.
+equal the published file: a generation that does not reproduce the published sha256, say from
+another CPU's last bits, warns once and is used). When nothing works,
+:class:`DatasetNotFoundError` lists every source tried.
 
 Generator hook
 --------------
 The generator is ``generator(dataset_id: str, path: pathlib.Path, *, progress: bool | None) ->
 pathlib.Path``: it writes a complete dataset file for ``dataset_id`` at ``path`` (atomically, e.g.
 with :func:`kcpo_gym.data.write_dataset`) and returns the path written; ``progress`` shows a
-progress bar (``None``: on a terminal). It is the callable registered with :func:`set_generator`,
+progress bar (``None``: on a terminal). When the manifest records the published file's
+``created`` stamp (and ``$SOURCE_DATE_EPOCH`` is unset), a generator that takes ``created=`` is
+passed it, so that a deterministic generation writes the published bytes. It is the callable
+registered with :func:`set_generator`,
 else the entry point of the group :data:`GENERATOR_GROUP` named after the id's expert
 (``boxddp`` -> ``kcpo_gym.experts.generation:generate_dataset``, declared by the kcpo-gym
 distribution): the data layer never imports the packages that generate. Two processes generating
@@ -415,17 +419,43 @@ def _run_generator(dataset_id: str, target: Path, *, progress: bool | None,
     """Generate under the target's lock; with ``reuse``, a good file that another process wrote
     meanwhile is taken instead."""
     fn = get_generator(dataset_id)
+    try:
+        entry: DatasetEntry | None = get_entry(dataset_id)
+    except ValueError:
+        entry = None
+    stamp = {}
+    if entry is not None and entry.created is not None and not os.environ.get(
+            "SOURCE_DATE_EPOCH") and _takes_created(fn):
+        stamp = {"created": entry.created}
     with file_lock(target):
         if reuse and target.is_file() and check_copy(target, dataset_id) is None:
             return target
-        result = fn(dataset_id, target, progress=progress)
+        result = fn(dataset_id, target, progress=progress, **stamp)
     written = Path(os.fspath(result)) if result is not None else target
     ds = open_dataset(written)
     if ds.dataset_id != dataset_id:
         raise DatasetFormatError(
             f"{written}: the generator wrote dataset {ds.dataset_id!r}, not {dataset_id!r}"
         )
+    if stamp and entry is not None and entry.sha256 is not None:
+        digest = _sha256_cached(written)
+        if digest != entry.sha256:
+            warnings.warn(
+                f"generated {dataset_id!r} is not the published file (sha256 {digest}, the "
+                f"manifest's {entry.sha256}): floats from another CPU or library can differ in "
+                "the last bits; this copy is used", stacklevel=3)
     return written
+
+
+def _takes_created(fn: Callable[..., Any]) -> bool:
+    """Whether the generator accepts ``created=`` (a keyword, or ``**kwargs``)."""
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "created" or p.kind is p.VAR_KEYWORD for p in params)
 
 
 # --------------------------------------------------------------------------------------------------
