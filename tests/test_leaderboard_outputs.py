@@ -6,10 +6,7 @@ refused before any work, a run whose data cannot be had is a failed run on a wri
 ``show`` validates what it prints."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -229,17 +226,36 @@ def test_a_family_without_data_at_the_horizon_is_refused_before_any_work(tmp_pat
     assert not out.exists()
 
 
-def test_a_run_whose_data_cannot_be_had_is_a_failed_run_on_a_written_board(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != "KCPO_GYM_REMOTE"}
-    env.update(KCPO_GYM_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
+def test_a_run_whose_data_cannot_be_had_is_a_failed_run_on_a_written_board(
+        tmp_path, monkeypatch, capsys):
+    """The T=20 sets do not ship and no remote is set; the sweep would generate one on first
+    use, but here its generator cannot run: one warning, and the run fails on a written board
+    (exit 1)."""
+    import kcpo_gym.data as kd
+    from kcpo_gym.data.registry import GENERATOR_GROUP, _load_entry_point
+    from kcpo_gym.data.schema import parse_dataset_id
+
+    def generator(dataset_id, path, **kwargs):
+        if dataset_id == "pendulum/boxddp-T20-v0":
+            raise kd.GeneratorUnavailableError("no expert on this machine")
+        name = parse_dataset_id(dataset_id).expert
+        return _load_entry_point(GENERATOR_GROUP, name, "generator")(dataset_id, path, **kwargs)
+
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    previous = kd.set_generator(generator)
     out = tmp_path / "lb"
-    r = subprocess.run([sys.executable, "-m", "kcpo_gym.cli", "leaderboard", "run",
-                        "--horizon", "20", "--envs", "pendulum", "--policies", "reflexnet",
-                        "--seeds", "0", "--epochs", "1", "--executor", "local", "--no-figures",
-                        "--no-html", "--no-progress", "--out", str(out)],
-                       capture_output=True, text=True, env=env, timeout=600)
-    assert r.returncode == 1, r.stderr
-    assert "1 run(s) failed" in r.stderr and "pendulum__reflexnet__T20__seed0" in r.stderr
+    try:
+        code = main(["leaderboard", "run", "--horizon", "20", "--envs", "pendulum",
+                     "--policies", "reflexnet", "--seeds", "0", "--epochs", "1", "--executor",
+                     "local", "--no-figures", "--no-html", "--no-progress", "--out", str(out)])
+    finally:
+        kd.set_generator(previous)
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "warning: dataset 'pendulum/boxddp-T20-v0' could not be had here (no expert on " \
+           "this machine); its runs will fail" in err
+    assert "1 run(s) failed" in err and "pendulum__reflexnet__T20__seed0" in err
     failed = json.loads((out / "runs" / "pendulum__reflexnet__T20__seed0.json").read_text())
     assert failed["status"] == "failed" and "not available" in failed["error"]
     written = json.loads((out / "leaderboard.json").read_text())

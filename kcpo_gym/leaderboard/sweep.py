@@ -359,13 +359,22 @@ def _warn_checkpoints(out: Path, runs: list[dict[str, Any]]) -> None:
 
 def _ensure_datasets(todo: list[Any]) -> None:
     """Make every dataset the runs to do read available here, once, before any worker starts:
-    a cached, shipped or generated copy, else generated now (``load(id, generate=True)``), so
-    that workers never race to generate one and a missing one fails here, not in every run."""
+    a cached, shipped or downloaded copy, else generated now (``load(id, generate=True)``: the
+    first use of a published set that does not ship), so that workers never race to generate
+    one. One that cannot be had (no copy, no remote, a generation that fails) is warned about
+    in one line, and its runs fail on the board with the loader's reason."""
+    import warnings
+
     from kcpo_gym.data import load
 
     for dataset_id in dict.fromkeys(i for s in todo
                                     for i in (s.dataset_id, s.ood_curve_dataset_id) if i):
-        load(dataset_id, generate=True, progress=False)
+        try:
+            load(dataset_id, generate=True, progress=False)
+        except Exception as exc:  # noqa: BLE001 - the runs record it; the sweep goes on
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            warnings.warn(f"dataset {dataset_id!r} could not be had here ({first}); its runs "
+                          "will fail", stacklevel=3)
 
 
 def _sweep(specs, out, seeds, epochs, horizon, policies, tracks, executor, workers, address,
