@@ -438,12 +438,12 @@ def _run_generator(dataset_id: str, target: Path, *, progress: bool | None,
             f"{written}: the generator wrote dataset {ds.dataset_id!r}, not {dataset_id!r}"
         )
     if stamp and entry is not None and entry.sha256 is not None:
-        digest = _sha256_cached(written)
-        if digest != entry.sha256:
+        problem = check_copy(written, dataset_id, entry)
+        if problem is not None:
             warnings.warn(
-                f"generated {dataset_id!r} is not the published file (sha256 {digest}, the "
-                f"manifest's {entry.sha256}): floats from another CPU or library can differ in "
-                "the last bits; this copy is used", stacklevel=3)
+                f"generated {dataset_id!r} is not the published file ({problem}): floats from "
+                "another CPU or library can differ in the last bits; this copy is used",
+                stacklevel=3)
     return written
 
 
