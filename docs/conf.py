@@ -63,10 +63,10 @@ def _sections_to_rubrics(app, what, name, obj, options, lines: list[str]) -> Non
     lines[:] = out
 
 
-# A constant a package re-exports (``kcpo_gym.data.FORMAT`` from ``kcpo_gym/data/schema.py``) has its
-# ``#:`` comment in the module that defines it, which autodoc does not read: it would print the
-# docstring of the value's type (``str(object='') -> str ...``). Take the comment from whichever
-# kcpo_gym module defines the name, so the page follows the code when a constant moves.
+# A constant a package re-exports (``kcpo_gym.data.FORMAT`` from ``kcpo_gym/data/schema.py``)
+# has its ``#:`` comment in the module that defines it, which autodoc does not read: it would
+# print the docstring of the value's type (``str(object='') -> str ...``). Take the comment from
+# whichever kcpo_gym module defines the name, so the page follows the code when a constant moves.
 def _defining_comment(app, what, name, obj, options, lines: list[str]) -> None:
     if what not in ("data", "attribute") or not isinstance(type(obj).__doc__, str):
         return
