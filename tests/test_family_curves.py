@@ -30,7 +30,7 @@ from kcpo_gym.leaderboard.references import (
     compute_references,
 )
 from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, identity_mismatch, validate_run
-from kcpo_gym.leaderboard.sweep import _resolved
+from kcpo_gym.leaderboard.sweep import _ensure_datasets, _resolved
 
 SMALL_ID = "pendulum/mpc-H20-T10-v0"
 SMALL_CURVE = "pendulum/oodcurve-H20-T10-v0"
@@ -92,8 +92,6 @@ def test_mpc_curve_is_labelled_by_the_datas_own_mpc(small):
 def test_a_sweep_makes_its_datasets_available_before_any_run(small):
     """The runs to do read datasets the sweep generates first, in the driver, once (a fresh
     machine has no cache: workers must neither race to generate nor each fail on it)."""
-    from kcpo_gym.leaderboard.sweep import _ensure_datasets
-
     spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet", seed=0, epochs=1, horizon=10,
                    dataset_id=SMALL_ID, tracks=("ood_curve",), ood_curve_dataset_id=SMALL_CURVE)
     for dataset_id in (SMALL_ID, SMALL_CURVE):
@@ -158,8 +156,10 @@ def test_run_identity_curve_budget_and_relative_costs(small, monkeypatch):
     spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet", seed=0, epochs=1, horizon=10,
                    dataset_id=SMALL_ID, tracks=("ood_curve", "closed_loop"),
                    train_episodes=2)
-    spec = _resolved(spec)
-    assert spec.ood_curve_dataset_id == SMALL_CURVE and len(spec.ood_curve_sha256) == 64
+    spec = _resolved(spec)  # the curve is not here yet: its bytes are not known
+    assert spec.ood_curve_dataset_id == SMALL_CURVE and spec.ood_curve_sha256 is None
+    spec = _resolved(spec, _ensure_datasets([spec]))  # had, as the sweep has them
+    assert len(spec.ood_curve_sha256) == 64
     run, _ = execute_run(spec)
     validate_run(run, expect=spec.identity())
     assert run["status"] == "ok" and run["train_episodes"] == 2

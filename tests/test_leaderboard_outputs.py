@@ -2,7 +2,7 @@
 never replaces a run of another identity, ``show --html --out`` never writes over a file of the
 board (a trailing ``/`` is a directory), ``rescore`` validates every run first, recomputes every
 derived metric and replaces the board as a whole, a family without data at the asked horizon is
-refused before any work, a run whose data cannot be had is a failed run on a written board, and
+refused before any work, runs whose data cannot be had are one line naming the three ways, and
 ``show`` validates what it prints."""
 
 import json
@@ -226,11 +226,11 @@ def test_a_family_without_data_at_the_horizon_is_refused_before_any_work(tmp_pat
     assert not out.exists()
 
 
-def test_a_run_whose_data_cannot_be_had_is_a_failed_run_on_a_written_board(
+def test_runs_whose_data_cannot_be_had_are_one_line_naming_the_three_ways_and_exit_2(
         tmp_path, monkeypatch, capsys):
     """The T=20 sets do not ship and no remote is set; the sweep would generate one on first
-    use, but here its generator cannot run: one warning, and the run fails on a written board
-    (exit 1)."""
+    use, but here its generator cannot run: one line naming the id and the three ways to get
+    it, exit 2, before any run (no run file, no board)."""
     import kcpo_gym.data as kd
     from kcpo_gym.data.registry import GENERATOR_GROUP, _load_entry_point
     from kcpo_gym.data.schema import parse_dataset_id
@@ -251,16 +251,12 @@ def test_a_run_whose_data_cannot_be_had_is_a_failed_run_on_a_written_board(
                      "local", "--no-figures", "--no-html", "--no-progress", "--out", str(out)])
     finally:
         kd.set_generator(previous)
-    err = capsys.readouterr().err
-    assert code == 1, err
-    assert "warning: dataset 'pendulum/boxddp-T20-v0' could not be had here (no expert on " \
-           "this machine); its runs will fail" in err
-    assert "1 run(s) failed" in err and "pendulum__reflexnet__T20__seed0" in err
-    failed = json.loads((out / "runs" / "pendulum__reflexnet__T20__seed0.json").read_text())
-    assert failed["status"] == "failed" and "not available" in failed["error"]
-    written = json.loads((out / "leaderboard.json").read_text())
-    assert written["protocol"]["runs_failed"] == 1 and written["rows"][0]["n_failed"] == 1
-    assert "(1 failed)" in (out / "leaderboard.md").read_text()
+    assert code == 2
+    err = _one_line(capsys)
+    assert "dataset 'pendulum/boxddp-T20-v0' cannot be had here (no expert on this machine)" \
+        in err
+    assert "from the Hub" in err and "from a remote" in err and "generate it" in err
+    assert not (out / "runs").exists() and not (out / "leaderboard.json").exists()
 
 
 # -- show validates what it prints --------------------------------------------------------------

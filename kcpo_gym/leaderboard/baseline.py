@@ -1,49 +1,35 @@
-"""The runs a sweep reuses rather than recomputes: a ``--baseline`` board's protocol, which
-becomes the sweep's (:func:`_baseline_protocol`), and its runs, copied in after the run-identity
-check (:func:`_copy_baseline_runs`); and the two checks a resumed sweep shares with it: what a
-stored run file holds (:func:`_occupant`) and whether stored runs were computed on another
-platform (:func:`_warn_platform`)."""
+"""The runs a sweep reuses rather than recomputes: a ``--baseline`` board's whole protocol,
+which becomes the sweep's (:func:`baseline_protocol`), and its runs, copied in after the
+run-identity check (:func:`_copy_baseline_runs`); and the two checks a resumed sweep shares
+with it: what a stored run file holds (:func:`_occupant`) and whether stored runs were
+computed on another platform (:func:`_warn_platform`)."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 from kcpo_gym.leaderboard.journal import TemporaryNames
 from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, validate_run
 
-#: the protocol fields a baseline board fixes: (run's argument, the option that sets it)
-_BASELINE_FIELDS = (("envs", "--envs"), ("seeds", "--seeds"), ("epochs", "--epochs"),
-                    ("horizon", "--horizon"), ("tracks", "tracks"), ("data", "--data"),
-                    ("episodes", "--episodes"))
-#: protocol fields whose null is a value (the whole train split), not a missing field
-_NULLABLE = ("episodes",)
 
+def baseline_protocol(baseline: str | os.PathLike[str]) -> tuple[Path, dict[str, Any], Any]:
+    """The baseline board's directory (a directory, or a published board's name), its board
+    (an interrupted re-scoring recovered first) and its whole protocol
+    (:meth:`~.protocol.Protocol.from_record`). ``ValueError`` naming the board when it is not
+    one this version can extend."""
+    from kcpo_gym.leaderboard.journal import recover
+    from kcpo_gym.leaderboard.protocol import Protocol
+    from kcpo_gym.leaderboard.published import resolve_board
+    from kcpo_gym.leaderboard.schema import read_board
 
-def _baseline_protocol(protocol: dict[str, Any], where: Any, **given: Any) -> tuple[Any, ...]:
-    """The sweep's envs, seeds, epochs, horizon, tracks and data family from a baseline board's
-    protocol;
-    an explicit value that contradicts it is a ``ValueError`` naming the option."""
-    from kcpo_gym.envs import canonical_env_id
-
-    out = []
-    for name, option in _BASELINE_FIELDS:
-        theirs = protocol.get(name)
-        if theirs is None and name not in _NULLABLE:
-            raise ValueError(f"baseline {where}: its protocol has no {name}; not a board this "
-                             "version can extend")
-        mine = given[name]
-        if mine is not None:
-            if name == "envs":
-                mine = [canonical_env_id(e) for e in mine]
-            same = (list(mine) == list(theirs)) if isinstance(theirs, list) else mine == theirs
-            if not same:
-                shown = " ".join(map(str, mine)) if isinstance(mine, (list, tuple)) else mine
-                raise ValueError(f"{option} {shown} contradicts the baseline board {where} "
-                                 f"({name} {theirs}); leave it out to use the baseline's")
-        out.append(list(theirs) if isinstance(theirs, list) else theirs)
-    return tuple(out)
+    where = Path(resolve_board(baseline))
+    if (where / "leaderboard.json").is_file():
+        recover(where)
+    board = read_board(where)
+    return where, board, Protocol.from_record(board["protocol"], f"baseline {where}")
 
 
 def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any], out: Path,

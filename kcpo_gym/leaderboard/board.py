@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,12 +19,14 @@ __all__ = ["Leaderboard", "board_files", "show", "write_board"]
 @dataclass
 class Leaderboard:
     """A finished sweep: ``rows`` (the aggregate rows), ``runs`` (the run files), ``out_dir``,
-    ``markdown`` (the table)."""
+    ``markdown`` (the table), ``sub_boards`` (its data-budget boards, ``{"budget/K<k>":
+    Leaderboard}``)."""
 
     out_dir: Path
     board: dict[str, Any]
     runs: list[dict[str, Any]]
     markdown: str
+    sub_boards: dict[str, Leaderboard] = field(default_factory=dict)
 
     @property
     def rows(self) -> list[dict[str, Any]]:
@@ -32,21 +34,24 @@ class Leaderboard:
 
     @property
     def failed(self) -> list[str]:
-        """The names of the runs that failed (``runs/<name>.json`` holds each error)."""
+        """The names of the runs that failed (``runs/<name>.json`` holds each error), those of
+        the sub-boards as ``budget/K<k>/<name>``."""
         from kcpo_gym.leaderboard.schema import run_name
 
         return [run_name(r["env_id"], r["policy"], r["horizon"], r["seed"])
-                for r in self.runs if r.get("status") == "failed"]
+                for r in self.runs if r.get("status") == "failed"] + \
+            [f"{where}/{name}" for where, sub in self.sub_boards.items() for name in sub.failed]
 
 
 def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
-                figures: bool = True, html: bool = True
+                figures: bool = True, html: bool = True, budget_dir: Path | None = None
                 ) -> tuple[dict[str, Any], str, dict[str, bytes]]:
     """The board of ``runs`` (:func:`~.report.aggregate`), its markdown, and every file of it
     in memory, ``{path relative to out: bytes}``: ``leaderboard.json``/``.csv``/``.md``, the
     figures (``figures/*.png``, rendered in a scratch folder outside ``out``) and
-    ``leaderboard.html`` (with the new figures, else those already in ``out``). Nothing under
-    ``out`` is written."""
+    ``leaderboard.html`` (with the new figures, else those already in ``out``). The budget
+    figure plots the data-budget sub-boards under ``budget_dir`` (default ``out``). Nothing
+    under ``out`` is written."""
     import tempfile
 
     from kcpo_gym.leaderboard.report import aggregate, markdown_table, to_csv
@@ -61,7 +66,8 @@ def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
         from kcpo_gym.leaderboard.figures import write_figures
 
         with tempfile.TemporaryDirectory(prefix="kcpo-gym-figures-") as scratch:
-            for path in write_figures(board, runs, scratch, board_dir=out):
+            for path in write_figures(board, runs, scratch,
+                                      board_dir=out if budget_dir is None else budget_dir):
                 pictures[path.name] = path.read_bytes()
         files.update({f"figures/{name}": data for name, data in pictures.items()})
     elif html:

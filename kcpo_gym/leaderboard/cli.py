@@ -18,7 +18,7 @@ __all__ = ["add_subparsers"]
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from kcpo_gym.leaderboard.sweep import run
+    from kcpo_gym.leaderboard.sweep import run, sweep_protocol
 
     if args.seeds is not None and any(s < 0 for s in args.seeds):
         raise UserError(f"--seeds must be non-negative, got {args.seeds}")
@@ -32,14 +32,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.address is not None and args.executor != "ray":
         raise UserError("--address is only for --executor ray")
+    given = {"envs": args.envs, "seeds": args.seeds, "epochs": args.epochs,
+             "horizon": args.horizon, "data": args.data, "episodes": args.episodes,
+             "batch_size": args.batch_size}
+    protocol = sweep_protocol(args.preset, args.baseline, **given)
     try:
-        board = run(envs=args.envs, policies=args.policies, seeds=args.seeds,
-                    epochs=args.epochs, horizon=args.horizon, executor=args.executor,
-                    workers=args.workers, address=args.address, out_dir=args.out,
-                    preset=args.preset, progress=not args.no_progress,
-                    figures=not args.no_figures, html=not args.no_html,
-                    baseline=args.baseline, data=args.data, episodes=args.episodes,
-                    batch_size=args.batch_size, run_missing=not args.no_run)
+        board = run(protocol, args.policies, args.out, args.executor, args.workers,
+                    args.address, progress=not args.no_progress, figures=not args.no_figures,
+                    html=not args.no_html, baseline=args.baseline,
+                    run_missing=not args.no_run)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
     print(board.markdown)
@@ -115,7 +116,8 @@ def _cmd_rescore(args: argparse.Namespace) -> int:
 
     board = rescore(args.dir, platform_note=args.platform_note, figures=not args.no_figures)
     print(board.markdown)
-    print(f"re-scored {len(board.runs)} runs in {board.out_dir}/ from their stored costs")
+    subs = "".join(f", {len(sub.runs)} in {where}/" for where, sub in board.sub_boards.items())
+    print(f"re-scored {len(board.runs)} runs in {board.out_dir}/{subs} from their stored costs")
     return 0
 
 

@@ -1,4 +1,8 @@
-"""The protocol of one leaderboard run (env, policy, seed), the same on every executor.
+"""The protocol: the sweep's one value (:class:`Protocol`: what every run is asked, read by
+the sweep, ``--baseline``, the run identity and the board) and one run of it (env, policy,
+seed; :class:`RunSpec`, :func:`execute_run`), the same on every executor.
+
+A run:
 
 1. ``policies.make(policy, env, horizon, seed, **config)``;
 2. ``policies.fit`` on the ``train`` split of ``<env>/boxddp-T<T>-v0`` with the in-dist box for
@@ -17,6 +21,7 @@ One torch thread per run: results do not depend on the executor or the machine's
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 import time
@@ -36,7 +41,218 @@ from kcpo_gym.leaderboard.schema import (
     run_name,
 )
 
-__all__ = ["RunSpec", "execute_run", "failed_run"]
+__all__ = ["Protocol", "RunSpec", "build_protocol", "execute_run", "failed_run"]
+
+#: The :class:`Protocol` fields a sweep's caller may set, with the CLI option that sets each
+#: (its name in a one-line error).
+PROTOCOL_OPTIONS: dict[str, str] = {
+    "envs": "--envs", "seeds": "--seeds", "epochs": "--epochs", "horizon": "--horizon",
+    "data": "--data", "tracks": "tracks", "batch_size": "--batch-size",
+    "episodes": "--episodes", "budget": "budget", "budget_seeds": "budget seeds",
+}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What every run of a sweep is asked: one value, built by the CLI (:func:`build_protocol`)
+    or by ``leaderboard.run(protocol=...)``, read by the sweep (:meth:`specs`), by
+    ``--baseline`` (:meth:`from_record` of the baseline board's ``protocol``), by the run
+    identity (each :class:`RunSpec` carries its fields) and by the board (:meth:`record`).
+    A new axis of the protocol is one field here.
+
+    Fields: ``envs`` (canonical ids), ``seeds``, ``epochs``, ``horizon`` (T), ``data`` (the
+    data family), ``tracks``, ``batch_size`` (``fit``'s minibatch), ``episodes`` (the data
+    budget K of this board: train on the first K train episodes; None: all), ``budget`` (the
+    data-budget sub-boards ``budget/K<k>/`` run after the main sweep, each on
+    ``budget_seeds``), ``source`` (``trained``, or ``zoo``: the shipped checkpoints scored
+    as they are).
+    """
+
+    envs: tuple[str, ...]
+    seeds: tuple[int, ...]
+    epochs: int
+    horizon: int = 10
+    data: str = "boxddp"
+    tracks: tuple[str, ...] = ()
+    batch_size: int = 100
+    episodes: int | None = None
+    budget: tuple[int, ...] = ()
+    budget_seeds: tuple[int, ...] = (0, 1, 2)
+    source: str = "trained"
+
+    def __post_init__(self) -> None:
+        from kcpo_gym.core.validation import check_int
+        from kcpo_gym.envs import canonical_env_id
+        from kcpo_gym.leaderboard.presets import _family
+        from kcpo_gym.leaderboard.tracks import TRACKS
+
+        def ints(name: str, values: Any, minimum: int) -> tuple[int, ...]:
+            if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+                raise TypeError(f"{name}: expected a sequence of ints, got {values!r}")
+            return tuple(check_int(name, v, minimum=minimum) for v in values)
+
+        if isinstance(self.envs, str) or not self.envs:
+            raise ValueError("envs: name at least one env")
+        set_ = object.__setattr__  # frozen: normalised once, here
+        set_(self, "envs", tuple(dict.fromkeys(canonical_env_id(e) for e in self.envs)))
+        set_(self, "seeds", ints("seeds", self.seeds, 0))
+        if not self.seeds:
+            raise ValueError("seeds: name at least one seed")
+        set_(self, "epochs", check_int("epochs", self.epochs, minimum=1))
+        set_(self, "horizon", check_int("horizon", self.horizon, minimum=1))
+        set_(self, "data", _family(self.data))
+        set_(self, "tracks", tuple(self.tracks))
+        for t in self.tracks:
+            if t not in TRACKS:
+                raise ValueError(f"unknown track {t!r}; known: {', '.join(TRACKS)}")
+        set_(self, "batch_size", check_int("batch_size", self.batch_size, minimum=1))
+        if self.episodes is not None:
+            set_(self, "episodes", check_int("episodes", self.episodes, minimum=1))
+        set_(self, "budget", ints("budget", self.budget, 1))
+        set_(self, "budget_seeds", ints("budget_seeds", self.budget_seeds, 0))
+        if (self.episodes is not None or self.budget) and self.data == "boxddp":
+            raise ValueError("episodes: the boxddp data has no episodes (a data budget needs "
+                             "--data mpc or mpc-dense)")
+        if self.source not in ("trained", "zoo"):
+            raise ValueError(f"source: expected 'trained' or 'zoo', got {self.source!r}")
+
+    def dataset_id(self, env_id: str) -> str:
+        """The dataset the runs on ``env_id`` train on (the data family's at T)."""
+        from kcpo_gym.data.registry import family_dataset_id
+
+        return family_dataset_id(env_id, self.horizon, self.data)
+
+    def specs(self, policies: list[str], config: dict[str, dict[str, Any]] | None = None
+              ) -> list[RunSpec]:
+        """One :class:`RunSpec` per (env, policy, seed), in that order (identity not yet
+        completed: the sweep resolves configs and sha256). ``ValueError`` naming an unknown
+        policy; a broken plug-in fails here, before any run."""
+        from kcpo_gym.policies import list_policies, policy_class
+
+        known = list_policies()
+        for name in policies:
+            if name not in known:
+                raise ValueError(f"unknown policy {name!r}; known: {', '.join(known)}")
+            policy_class(name)
+        return [RunSpec(env_id=e, policy=p, seed=s, epochs=self.epochs, horizon=self.horizon,
+                        dataset_id=self.dataset_id(e), tracks=self.tracks,
+                        config=dict((config or {}).get(p, {})), source=self.source,
+                        train_episodes=self.episodes, batch_size=self.batch_size)
+                for e in self.envs for p in policies for s in self.seeds]
+
+    def budget_board(self, k: int, available: int) -> Protocol:
+        """The protocol of the data-budget sub-board ``budget/K<k>/``: the same sweep on the
+        first ``k`` of the ``available`` train episodes, on :attr:`budget_seeds`, with as many
+        gradient updates as the main runs (:func:`budget_epochs`) and no budget of its own."""
+        return dataclasses.replace(self, seeds=self.budget_seeds, episodes=k, budget=(),
+                                   epochs=budget_epochs(self.epochs, available, k))
+
+    def record(self) -> dict[str, Any]:
+        """The protocol as a board records it (``leaderboard.json``'s ``protocol``, less what
+        the sweep adds: policies, runs, sha256s)."""
+        out: dict[str, Any] = {"envs": list(self.envs), "seeds": list(self.seeds),
+                               "epochs": self.epochs, "horizon": self.horizon,
+                               "tracks": list(self.tracks), "data": self.data,
+                               "episodes": self.episodes, "batch_size": self.batch_size}
+        if self.budget:
+            out["budget"] = {"episodes": list(self.budget), "seeds": list(self.budget_seeds),
+                             "dirs": [f"budget/K{k}" for k in self.budget]}
+        if self.source != "trained":
+            out["source"] = self.source
+        return out
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any], where: Any = "board") -> Protocol:
+        """The protocol a board recorded (:meth:`record`; boards written before a field
+        existed ran with its then only value: data ``boxddp``, batch 100, no budget).
+        ``ValueError`` naming ``where`` and the field when it lacks one this version needs."""
+        for name in ("envs", "seeds", "epochs", "horizon", "tracks"):
+            if record.get(name) is None:
+                raise ValueError(f"{where}: its protocol has no {name}; not a board this "
+                                 "version can extend")
+        budget = record.get("budget") or {}
+        try:
+            return cls(envs=tuple(record["envs"]), seeds=tuple(record["seeds"]),
+                       epochs=record["epochs"], horizon=record["horizon"],
+                       data=record.get("data") or "boxddp", tracks=tuple(record["tracks"]),
+                       batch_size=record.get("batch_size") or 100,
+                       episodes=record.get("episodes"),
+                       budget=tuple(budget.get("episodes", ())),
+                       budget_seeds=tuple(budget.get("seeds", (0, 1, 2))),
+                       source=record.get("source", "trained"))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: its protocol: {exc}") from None
+
+    def contradiction(self, given: dict[str, Any]) -> str | None:
+        """The first explicit field of ``given`` ({field: value or None}) that differs from
+        this protocol, as ``"<option> <value> (<field> <ours>)"``; None when all agree."""
+        from kcpo_gym.envs import canonical_env_id
+
+        for name, value in given.items():
+            if value is None:
+                continue
+            ours = getattr(self, name)
+            mine = value
+            if name == "envs":
+                mine = tuple(canonical_env_id(e) for e in value)
+            if isinstance(ours, tuple):
+                mine = tuple(mine)
+            if mine != ours:
+                shown = " ".join(map(str, mine)) if isinstance(mine, tuple) else mine
+                theirs = list(ours) if isinstance(ours, tuple) else ours
+                return f"{PROTOCOL_OPTIONS.get(name, name)} {shown} ({name} {theirs})"
+        return None
+
+
+def budget_epochs(epochs: int, available: int, k: int) -> int:
+    """The epochs of a data-budget run on ``k`` of ``available`` train episodes: as many
+    gradient updates as the full run's ``epochs`` (``ceil(epochs · available / k)``), so that
+    the budget measures data, not optimisation."""
+    if not 1 <= k <= available:
+        raise ValueError(f"budget: {k} episodes asked, the train split has {available}")
+    return -(-epochs * available // k)
+
+
+def build_protocol(preset: str | None = None, *, envs: Any = None, seeds: Any = None,
+                   epochs: int | None = None, horizon: int | None = None,
+                   data: str | None = None, tracks: Any = None,
+                   batch_size: int | None = None, episodes: int | None = None,
+                   budget: Any = None, budget_seeds: Any = None,
+                   source: str = "trained") -> Protocol:
+    """The :class:`Protocol` of a preset (default ``paper``) with every explicit field in
+    place of the preset's (None: the preset's). The default envs are the data family's with a
+    published dataset at T (:func:`~.presets.default_envs`)."""
+    from kcpo_gym.leaderboard.presets import (
+        BUDGET_SEEDS,
+        DEFAULT_TRACKS,
+        PRESETS,
+        _family,
+        _family_horizons,
+        default_envs,
+    )
+
+    if preset is not None and preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    base = PRESETS[preset or "paper"]
+    horizon = 10 if horizon is None else horizon
+    data = _family(base.get("data", "boxddp") if data is None else data)
+    if envs is None:
+        envs = default_envs(horizon, data)
+        if not envs:
+            raise ValueError(f"horizon {horizon}: the {data} data family publishes no dataset "
+                             f"at T={horizon} (it does at T="
+                             f"{', '.join(map(str, _family_horizons(data))) or 'none'}; see "
+                             "`kcpo-gym datasets list`)")
+    if not list(envs):
+        raise ValueError("envs: name at least one env")
+    return Protocol(
+        envs=tuple(envs), seeds=tuple(base["seeds"] if seeds is None else seeds),
+        epochs=base["epochs"] if epochs is None else epochs, horizon=horizon, data=data,
+        tracks=tuple(base.get("tracks", DEFAULT_TRACKS) if tracks is None else tracks),
+        batch_size=base.get("batch_size", 100) if batch_size is None else batch_size,
+        episodes=episodes, budget=tuple(base.get("budget", ()) if budget is None else budget),
+        budget_seeds=tuple(BUDGET_SEEDS if budget_seeds is None else budget_seeds),
+        source=source)
 
 
 @dataclass(frozen=True)
@@ -87,6 +303,28 @@ class RunSpec:
                 "source": self.source}
 
 
+def bytes_read(dataset: Any, curve: Any = None) -> dict[str, Any]:
+    """The identity of the bytes a run read: the sha256 of the dataset file loaded and of the
+    OOD-curve file (``curve``, or None), and ``published``: whether both are the published
+    files (the manifest's sha256). A generated copy that differs from the published bytes, by
+    one ulp of one label, is other data: ``published`` false, and its sha256 its own."""
+    from kcpo_gym.data import get_entry
+    from kcpo_gym.data.registry import _sha256_cached
+
+    out: dict[str, Any] = {"dataset_sha256": _sha256_cached(Path(dataset.path))}
+    published = True
+    for ds, key in ((dataset, "dataset_sha256"), (curve, "ood_curve_sha256")):
+        if ds is None:
+            continue
+        sha = out[key] = _sha256_cached(Path(ds.path))
+        try:
+            published &= get_entry(ds.dataset_id).sha256 == sha
+        except ValueError:  # not in the manifest
+            published = False
+    out["published"] = bool(published)
+    return out
+
+
 def _run_record(spec: RunSpec, status: str) -> dict[str, Any]:
     return {"format": RUN_FORMAT, "format_version": RUN_VERSION, "status": status,
             **spec.identity(), "versions": versions(), "platform": platform_info()}
@@ -133,6 +371,8 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
     try:
         record = _run_record(spec, "ok")  # the platform as the run sees it (one torch thread)
         dataset = load(spec.dataset_id)
+        curve = None if spec.ood_curve_dataset_id is None else load(spec.ood_curve_dataset_id)
+        record.update(bytes_read(dataset, curve))
         start = time.perf_counter()
         if spec.source == "zoo":
             policy = policies.load_pretrained(spec.policy, spec.env_id, horizon=spec.horizon)
@@ -144,7 +384,7 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
                                    progress=False, train_episodes=spec.train_episodes,
                                    batch_size=spec.batch_size)
         train_s = time.perf_counter() - start
-        context = EvalContext(spec.env_id, spec.horizon, dataset)
+        context = EvalContext(spec.env_id, spec.horizon, dataset, ood_curve=curve)
         metrics: dict[str, Any] = {}
         for name in spec.tracks:
             track = TRACKS[name]

@@ -145,6 +145,8 @@ def _rescored_runs(out: Path, protocol: dict[str, Any], platform_note: str | Non
             for seed in protocol["seeds"]:
                 name = run_name(env_id, policy, protocol["horizon"], seed)
                 path = run_path(out, name)
+                if protocol.get("partial") and not path.exists():
+                    continue  # a partial board holds the runs of the sweep so far
                 stored = _read_json(path)
                 try:
                     known = None
@@ -168,28 +170,75 @@ def _rescored_runs(out: Path, protocol: dict[str, Any], platform_note: str | Non
     return out_runs
 
 
-def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
-            figures: bool = True, html: bool = True) -> Any:
-    """Re-score every run of the board in ``out_dir`` and replace the board as a whole (run
-    files, ``leaderboard.json``/``.csv``/``.md``, figures, page; steps in the module's
-    docstring); returns the :class:`~kcpo_gym.leaderboard.Leaderboard`. ``ValueError`` naming
-    the file and field, with nothing written, when a run file or the board is malformed."""
+def _rescored_board(out: Path, platform_note: str | None
+                    ) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
+    """The protocol of the board in ``out`` and its runs as (name, run), re-scored in
+    memory."""
     from kcpo_gym.leaderboard.schema import read_board
 
+    protocol = dict(read_board(out)["protocol"])
+    named = _rescored_runs(out, protocol, platform_note)
+    runs = [run for _, run in named]
+    protocol["metrics_version"] = METRICS_VERSION
+    protocol.setdefault("data", "boxddp")  # boards before data families were all boxddp
+    protocol["dataset_sha256"] = {k: v for k, v in sorted(
+        {r["dataset_id"]: r["dataset_sha256"] for r in runs}.items())}
+    protocol["rescored"] = True
+    return protocol, named
+
+
+def _board_bytes(out: Path, protocol: dict[str, Any], named: list[tuple[str, dict[str, Any]]],
+                 figures: bool, html: bool, budget_dir: Path | None = None
+                 ) -> tuple[Leaderboard, dict[str, bytes]]:
+    """The re-scored board and every file of it, ``{path relative to out: bytes}`` (run
+    files, tables, figures, page)."""
+    runs = [run for _, run in named]
+    new, markdown, files = board_files(out, runs, protocol, figures=figures, html=html,
+                                       budget_dir=budget_dir)
+    staged = {f"runs/{name}.json": _run_bytes(run) for name, run in named}
+    return Leaderboard(out, new, runs, markdown), {**staged, **files}
+
+
+def _run_bytes(run: dict[str, Any]) -> bytes:
+    return (json.dumps(run, indent=2, allow_nan=False) + "\n").encode()
+
+
+def rescore(out_dir: str | os.PathLike[str], platform_note: str | None = None,
+            figures: bool = True, html: bool = True) -> Any:
+    """Re-score every run of the board in ``out_dir`` and of its data-budget sub-boards
+    (``budget/K<k>/``), partial boards included, and replace the board and its sub-boards as
+    one whole (run files, ``leaderboard.json``/``.csv``/``.md``, figures, pages; steps in the
+    module's docstring); returns the :class:`~kcpo_gym.leaderboard.Leaderboard` (its
+    ``sub_boards`` too). ``ValueError`` naming the file and field, with nothing written,
+    when a run file or a board is malformed."""
+    import contextlib
+    import tempfile
+
     out = Path(out_dir)
-    with file_lock(out / "leaderboard"):  # no sweep writes into the board meanwhile
+    with contextlib.ExitStack() as locks:
+        locks.enter_context(file_lock(out / "leaderboard"))  # no sweep writes meanwhile
         recover(out)
-        board = read_board(out)
-        protocol = dict(board["protocol"])
-        named = _rescored_runs(out, protocol, platform_note)
-        runs = [run for _, run in named]
-        protocol["metrics_version"] = METRICS_VERSION
-        protocol.setdefault("data", "boxddp")  # boards before data families were all boxddp
-        protocol["dataset_sha256"] = {k: v for k, v in sorted(
-            {r["dataset_id"]: r["dataset_sha256"] for r in runs}.items())}
-        protocol["rescored"] = True
-        new, markdown, files = board_files(out, runs, protocol, figures=figures, html=html)
-        staged = {f"runs/{name}.json": (json.dumps(run, indent=2, allow_nan=False) + "\n"
-                                        ).encode() for name, run in named}
+        protocol, named = _rescored_board(out, platform_note)
+        staged: dict[str, bytes] = {}
+        subs: dict[str, Leaderboard] = {}
+        for rel in (protocol.get("budget") or {}).get("dirs", []):
+            locks.enter_context(file_lock(out / rel / "leaderboard"))
+            sub, files = _board_bytes(out / rel, *_rescored_board(out / rel, platform_note),
+                                      figures=False, html=html)
+            subs[rel] = sub
+            staged.update({f"{rel}/{name}": data for name, data in files.items()})
+        with tempfile.TemporaryDirectory(prefix="kcpo-gym-rescore-") as scratch:
+            budget_dir = None
+            if subs and figures:  # the budget figure plots the re-scored boards
+                budget_dir = Path(scratch)
+                copies = {**{f"runs/{n}.json": _run_bytes(r) for n, r in named},
+                          "leaderboard.json": (out / "leaderboard.json").read_bytes(),
+                          **{rel: data for rel, data in staged.items()
+                             if rel.endswith("/leaderboard.json") or "/runs/" in rel}}
+                for rel, data in copies.items():
+                    (budget_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (budget_dir / rel).write_bytes(data)
+            board, files = _board_bytes(out, protocol, named, figures, html, budget_dir)
         replace_all(out, {**staged, **files})
-    return Leaderboard(out, new, runs, markdown)
+    board.sub_boards.update(subs)
+    return board

@@ -14,6 +14,8 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 3)::
      "train_episodes": K or null, "batch_size", "ood_curve_dataset_id", "ood_curve_sha256"
      (null: no track), "tracks": [track names], "metrics_version", "source"
                                                      <- the run identity (IDENTITY_FIELDS)
+     "published": whether the bytes read (dataset_sha256, ood_curve_sha256: the files the run
+                  loaded) are the published files (runs before this field: not recorded),
      "versions": {package: version}, "platform": {cpu_model, cpu_count, torch_threads, blas, ...},
      "metrics": {name: number or null, name + "_reason": str, ...,
                  "ood_curve": [{"box", "label", "scale", "mse"}],
@@ -25,8 +27,10 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 3)::
 
 **The run identity** (:data:`IDENTITY_FIELDS`, :func:`identity_mismatch`) is the one definition
 of "the same run", used by resume and by ``--baseline``: env id, policy, its (resolved) config,
-horizon, epochs, seed, dataset id and sha256, the data budget (``train_episodes``), ``fit``'s
-minibatch size, the OOD-curve dataset id and sha256 (the curve of the data's own expert), the
+horizon, epochs, seed, dataset id and the sha256 of the file the run read (not the manifest's:
+a generated copy that differs from the published bytes is other data), the data budget
+(``train_episodes``), ``fit``'s minibatch size, the OOD-curve dataset id and the sha256 of the
+file read (the curve of the data's own expert), the
 track set, :data:`METRICS_VERSION` (bumped
 whenever a metric's definition changes; 2: the closed-loop score's zero became
 min(J_random, J_zero)) and the source (:data:`SOURCES`: trained here, or the zoo's checkpoint).
@@ -189,6 +193,8 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
     curves = run["curves"]
     if not isinstance(curves, dict) or set(_CURVE_KEYS) - set(curves):
         raise ValueError(f"curves: expected the keys {', '.join(_CURVE_KEYS)}")
+    if "published" in run and not isinstance(run["published"], bool):
+        raise ValueError(f"published: expected true or false, got {run['published']!r}")
     if run["source"] not in SOURCES:
         raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {run['source']!r}")
     lengths = {len(curves[k]) for k in _CURVE_KEYS}

@@ -55,11 +55,14 @@ __all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopTrack", "EvalContext", "
 
 @dataclass
 class EvalContext:
-    """What a track may read: the run's env, horizon and dataset (loaded)."""
+    """What a track may read: the run's env, horizon and dataset (loaded), and the OOD-curve
+    dataset of its data family (loaded by the run, whose identity records its bytes; None:
+    loaded by the track)."""
 
     env_id: str
     horizon: int
     dataset: Any
+    ood_curve: Any = None
 
 
 class Track(ABC):
@@ -97,7 +100,9 @@ class OODCurveTrack(Track):
         from kcpo_gym.data import load
         from kcpo_gym.experts.ood_curve import family_ood_curve_id, ood_curve_boxes
 
-        curve_ds = load(family_ood_curve_id(context.dataset.dataset_id), generate=True)
+        curve_ds = context.ood_curve
+        if curve_ds is None:
+            curve_ds = load(family_ood_curve_id(context.dataset.dataset_id), generate=True)
         s = curve_ds["test"]
         u = metrics.plan_split(policy, s)
         points, worst = [], 0.0
