@@ -481,6 +481,10 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
         facts.append(f"{proto['runs']} runs ({proto.get('runs_reused', 0)} reused)")
     if proto.get("partial"):
         facts.append(f"partial: {proto['partial']}")
+    if proto.get("unpublished_data"):
+        from kcpo_gym.leaderboard.report import unpublished_note
+
+        facts.append(unpublished_note(proto).strip())
     if isinstance(proto.get("wall_s"), (int, float)):
         facts.append(f"wall {proto['wall_s']:.0f} s")
     n_failed_all = sum(1 for r in runs if r.get("status") == "failed")

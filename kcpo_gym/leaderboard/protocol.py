@@ -109,7 +109,8 @@ class Protocol:
         if self.episodes is not None:
             set_(self, "episodes", check_int("episodes", self.episodes, minimum=1))
         set_(self, "budget", ints("budget", self.budget, 1))
-        set_(self, "budget_seeds", ints("budget_seeds", self.budget_seeds, 0))
+        set_(self, "budget_seeds", ints("budget_seeds", self.budget_seeds, 0)
+             if self.budget else (0, 1, 2))  # no budget: its seeds are no part of the value
         if (self.episodes is not None or self.budget) and self.data == "boxddp":
             raise ValueError("episodes: the boxddp data has no episodes (a data budget needs "
                              "--data mpc or mpc-dense)")

@@ -357,6 +357,18 @@ def _rows_by_env(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     return by_env
 
 
+def unpublished_note(protocol: dict[str, Any]) -> str:
+    """The board's one line on data whose bytes are not the published file's (``""`` when
+    every run read the published bytes)."""
+    ids = protocol.get("unpublished_data") or []
+    if not ids:
+        return ""
+    shas = protocol.get("dataset_sha256") or {}
+    named = ", ".join(f"{i} (sha256 {str(shas.get(i, '?'))[:12]}…)" for i in ids)
+    return (f"Other data: the runs read {named}, not the published bytes; they compare with "
+            "runs on the same bytes only. ")
+
+
 def markdown_table(board: dict[str, Any]) -> str:
     """The leaderboard as a markdown table: the closed-loop columns first (success, median
     relative cost, score: :data:`TABLE_METRICS`), each cell by :func:`cell_text` (its
@@ -396,6 +408,7 @@ def markdown_table(board: dict[str, Any]) -> str:
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
                   + (f"Partial: {proto['partial']}. " if proto.get("partial") else "")
+                  + unpublished_note(proto)
                   + f"{_INTERVALS_LEGEND} {MARKS_LEGEND}. Closed-loop score: 0 = the better of "
                   "random actions and the zero action, 100 = the best reference controller; "
                   "relative cost: J_i / J_expert,i − 1 per episode against the data's expert "
