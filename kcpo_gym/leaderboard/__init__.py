@@ -4,11 +4,16 @@ Ray cluster — and whether it generalises to control bounds it never saw in tra
 ```python
 from kcpo_gym import leaderboard
 board = leaderboard.run(preset="quick", executor="process")   # or envs=, policies=, seeds=, ...
+proto = leaderboard.build_protocol("mpc-dense", envs=["pendulum"])   # the protocol, one value
+board = leaderboard.run(proto, ["kcpo", "reflexnet"], "results/pendulum")
 board.rows                                # the aggregate rows of leaderboard.json
 print(leaderboard.show("results/leaderboard"))                 # the markdown table
 ```
 
 - :func:`run` — train and score a sweep (resumable; local, process or Ray executor).
+- :class:`Protocol` — what every run of a sweep is asked (envs, seeds, epochs, horizon, data
+  family, tracks, batch size, data budget), one frozen value; :func:`build_protocol` — a
+  preset's, with explicit fields in place of its own.
 - :func:`show` — the markdown table of a finished sweep.
 - :data:`PRESETS` — ``smoke`` (1 seed, 2 epochs), ``quick`` (3 seeds, 30 epochs), ``paper``
   (10 seeds, 250 epochs), ``mpc`` (the receding-horizon data, 5 seeds, 225 epochs),
@@ -43,9 +48,10 @@ from kcpo_gym.leaderboard.presets import BUDGET_SEEDS as BUDGET_SEEDS
 from kcpo_gym.leaderboard.presets import DEFAULT_TRACKS as DEFAULT_TRACKS
 from kcpo_gym.leaderboard.presets import FAMILY_ENVS as FAMILY_ENVS
 from kcpo_gym.leaderboard.presets import PRESETS, default_envs
-from kcpo_gym.leaderboard.sweep import budget_epochs as budget_epochs
+from kcpo_gym.leaderboard.protocol import Protocol, build_protocol
+from kcpo_gym.leaderboard.protocol import budget_epochs as budget_epochs
 from kcpo_gym.leaderboard.sweep import run
 
-__all__ = ["PRESETS", "ClosedLoopResult", "Leaderboard", "closed_loop", "closed_loop_metrics",
-           "default_envs", "imitation_metrics", "imitation_mse", "max_violation", "plan_split",
-           "run", "show"]
+__all__ = ["PRESETS", "ClosedLoopResult", "Leaderboard", "Protocol", "build_protocol",
+           "closed_loop", "closed_loop_metrics", "default_envs", "imitation_metrics",
+           "imitation_mse", "max_violation", "plan_split", "run", "show"]
