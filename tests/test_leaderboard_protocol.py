@@ -297,3 +297,32 @@ def test_a_baseline_recovers_an_interrupted_rescore_first(budget_board, tmp_path
         assert json.loads((killed / sub / "leaderboard.json").read_text())["protocol"][
             "rescored"] is True
     assert {r["policy"] for r in board.runs} == {"reflexnet", "affine"}
+
+
+def test_a_sub_board_run_to_do_gets_its_data_first_or_one_line_and_exit_2(
+        tmp_path, monkeypatch, capsys):
+    """From an empty home with no remote, a resume of the dense board whose budget/K10 lacks a
+    run must have that run's dataset first; here it can be neither fetched nor generated: one
+    line naming the id and the three ways, exit 2, and the run is not attempted."""
+    import kcpo_gym.data as kd
+
+    def generator(dataset_id, path, **kwargs):
+        raise kd.GeneratorUnavailableError("no expert on this machine")
+
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    out = Path(shutil.copytree(DENSE, tmp_path / "dense"))
+    (out / "budget" / "K10" / "runs" / "pendulum__kcpo__T10__seed0.json").unlink()
+    previous = kd.set_generator(generator)
+    try:
+        code = main(["leaderboard", "run", "--preset", "mpc-dense", "--no-figures", "--no-html",
+                     "--no-progress", "--out", str(out)])
+    finally:
+        kd.set_generator(previous)
+    assert code == 2
+    lines = capsys.readouterr().err.strip().splitlines()  # the resume's warnings, then one error
+    errors = [line for line in lines if line.startswith("kcpo-gym: error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0] and "Traceback" not in "".join(lines)
+    assert "dataset 'pendulum/mpc-H40-T10-v1' cannot be had here" in errors[0]
+    assert "from the Hub" in errors[0]
+    assert not (out / "budget" / "K10" / "runs" / "pendulum__kcpo__T10__seed0.json").exists()
