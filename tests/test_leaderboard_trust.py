@@ -16,7 +16,7 @@ import kcpo_gym  # noqa: F401
 from kcpo_gym import leaderboard
 from kcpo_gym.cli import main
 from kcpo_gym.data import load
-from kcpo_gym.leaderboard import protocol
+from kcpo_gym.leaderboard import journal, protocol
 from kcpo_gym.leaderboard.executors import THREAD_LIMITS, process_pool
 from kcpo_gym.leaderboard.metrics import closed_loop
 from kcpo_gym.leaderboard.references import closed_loop_score, references
@@ -173,6 +173,92 @@ def test_a_sweep_removes_only_the_temporaries_it_created(tmp_path):
     leaderboard.run(out_dir=out, **QUICK)
     assert all(p.read_text() == "the user's" for p in mine)
     assert not leftover.exists() and not (out / ".leaderboard-temporaries").exists()
+
+
+def test_a_listed_name_outside_the_board_is_never_removed(tmp_path):
+    out = tmp_path / "lb"
+    (out / "runs").mkdir(parents=True)
+    (tmp_path / "elsewhere").mkdir()
+    (out / "link").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    outside = [tmp_path / "x.tmp", tmp_path / "elsewhere" / "y.tmp"]
+    for p in outside:
+        p.write_text("not the board's")
+    leftover = out / "runs" / ".a.json.1-ab.tmp"
+    leftover.write_text("half written")
+    listed = [f"{out}/../x.tmp", f"{out}/runs/../../x.tmp", f"{out}/link/y.tmp", str(leftover)]
+    (out / ".leaderboard-temporaries").write_text("\n".join(listed) + "\n")
+    leaderboard.TemporaryNames(out / ".leaderboard-temporaries").remove_leftovers()
+    assert all(p.read_text() == "not the board's" for p in outside)
+    assert not leftover.exists() and not (out / ".leaderboard-temporaries").exists()
+    # a re-scoring's journal the same: neither renamed into the board nor removed
+    (out / "leaderboard.json").write_text("old")
+    (out / journal.JOURNAL_NAME).write_text(
+        f"{out}/../x.tmp\t{out}/leaderboard.json\n{out}/link/y.tmp\t{out}/runs/a.json\ncommit\n")
+    assert journal.recover(out) is True
+    assert all(p.read_text() == "not the board's" for p in outside)
+    assert (out / "leaderboard.json").read_text() == "old" and not (out / "runs/a.json").exists()
+
+
+def _interrupted_rescore(out: Path, monkeypatch, committed: bool) -> tuple[dict, dict]:
+    """The paper board's ``leaderboard.json`` in ``out``, and a re-scoring of it killed before
+    its first rename (``committed``: after its journal was marked committed, else while staging
+    its second file); returns (the old board, the new one)."""
+    out.mkdir()
+    old = json.loads((PAPER / "leaderboard.json").read_text())
+    (out / "leaderboard.json").write_text(json.dumps(old))
+    new = json.loads(json.dumps(old))
+    new["rows"][0]["metrics"]["mse_test"]["mean"] = 0.0512345
+    files = {"leaderboard.json": json.dumps(new).encode(), "leaderboard.md": b"new table\n"}
+
+    def killed(*args):
+        raise KeyboardInterrupt  # the process dies here, leaving what it wrote
+
+    real_stage, staged = journal._stage, []
+
+    def stage_then_die(tmp, data):
+        if staged and not committed:
+            killed()
+        staged.append(tmp)
+        real_stage(tmp, data)
+
+    monkeypatch.setattr(journal, "_stage", stage_then_die)
+    monkeypatch.setattr(journal, "commit", killed)
+    # a kill runs no cleanup: the journal and its temporaries stay as they were at that instant
+    monkeypatch.setattr(Path, "unlink", lambda self, missing_ok=False: None)
+    with pytest.raises(KeyboardInterrupt):
+        journal.replace_all(out, files)
+    monkeypatch.undo()
+    assert (out / journal.JOURNAL_NAME).is_file() and staged
+    assert json.loads((out / "leaderboard.json").read_text()) == old
+    return old, new
+
+
+@pytest.mark.parametrize("committed", [True, False])
+def test_show_finishes_or_undoes_an_interrupted_rescore_first(tmp_path, monkeypatch, capsys,
+                                                             committed):
+    out = tmp_path / "lb"
+    old, new = _interrupted_rescore(out, monkeypatch, committed)
+    want = markdown_table(new if committed else old)
+    assert markdown_table(new) != markdown_table(old)
+    assert leaderboard.show(out) == want
+    assert not (out / journal.JOURNAL_NAME).exists() and not list(out.glob("*.tmp"))
+    assert json.loads((out / "leaderboard.json").read_text()) == (new if committed else old)
+    # the command line the same, and --html writes the page of that one board
+    cli_out = tmp_path / "cli"
+    _interrupted_rescore(cli_out, monkeypatch, committed)
+    assert main(["leaderboard", "show", str(cli_out)]) == 0
+    assert capsys.readouterr().out.strip() == want.strip()
+    assert not (cli_out / journal.JOURNAL_NAME).exists() and not list(cli_out.glob("*.tmp"))
+
+
+def test_show_html_finishes_an_interrupted_rescore_first(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "lb"
+    _, new = _interrupted_rescore(out, monkeypatch, committed=True)
+    assert main(["leaderboard", "show", str(out), "--html"]) == 0
+    assert not (out / journal.JOURNAL_NAME).exists()
+    assert json.loads((out / "leaderboard.json").read_text()) == new
+    page = (out / "leaderboard.html").read_text()
+    assert "0.0512" in page and "0.0536" not in page, "the page is not of the new board"
 
 
 def test_show_of_a_malformed_board_is_one_line_and_exit_2(tmp_path, capsys):

@@ -92,8 +92,15 @@ def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
 
 def show(out_dir: str | os.PathLike[str]) -> str:
     """The markdown table of the sweep in ``out_dir`` (from its ``leaderboard.json``, validated
-    by :func:`~kcpo_gym.leaderboard.schema.validate_board`)."""
+    by :func:`~kcpo_gym.leaderboard.schema.validate_board`). A re-scoring that a kill
+    interrupted there, or in a data-budget sub-board ``budget/K<k>/``, is finished or undone
+    first (:func:`~kcpo_gym.leaderboard.journal.recover_pending`), so the table is of the
+    whole old board or the whole new one."""
+    from kcpo_gym.leaderboard.journal import recover_pending
     from kcpo_gym.leaderboard.report import markdown_table
     from kcpo_gym.leaderboard.schema import read_board
 
+    out = Path(out_dir)
+    for board_dir in (out, *sorted(out.glob("budget/K*"))):
+        recover_pending(board_dir)
     return markdown_table(read_board(out_dir))

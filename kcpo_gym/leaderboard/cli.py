@@ -58,7 +58,9 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
     if args.out is not None and not args.html:
         raise UserError("--out is only for --html")
-    table = show(args.dir)  # validates the board: one line and exit 2 if it is not one
+    # finishes or undoes an interrupted re-scoring first (the page too is then of one board),
+    # and validates the board: one line and exit 2 if it is not one
+    table = show(args.dir)
     if not args.html:
         print(table)
         return 0

@@ -1,8 +1,8 @@
 """The journals of temporary names: every file a sweep or a re-scoring writes into a board goes
 through a temporary name listed, and flushed to disk, before the file is created, so that a
 command killed mid-write is cleaned up (or finished) by the next one in that directory, which
-touches only the names listed (inside the board, ending in ``.tmp``) and never matches a pattern
-(a user's ``.draft.tmp.md`` is never touched).
+touches only the names listed (inside the board once resolved, ending in ``.tmp``) and never
+matches a pattern (a user's ``.draft.tmp.md`` is never touched).
 
 - :class:`TemporaryNames` — a sweep's journal (``.leaderboard-temporaries``): each file is
   renamed into place on its own; a killed sweep's leftovers are removed.
@@ -19,9 +19,9 @@ import secrets
 from pathlib import Path
 from typing import IO, Any
 
-from kcpo_gym.core.files import commit
+from kcpo_gym.core.files import commit, file_lock
 
-__all__ = ["JOURNAL_NAME", "TemporaryNames", "recover", "replace_all"]
+__all__ = ["JOURNAL_NAME", "TemporaryNames", "recover", "recover_pending", "replace_all"]
 
 #: The journal of a board being replaced (:func:`replace_all`), under the board's directory.
 JOURNAL_NAME = ".rescore-journal"
@@ -37,6 +37,19 @@ def _temporary(target: Path, token: str) -> Path:
     """The temporary name beside ``target`` (its folder created if missing)."""
     target.parent.mkdir(parents=True, exist_ok=True)
     return target.parent / f".{target.name}.{token}.tmp"
+
+
+def _listed(text: str, root: Path) -> Path | None:
+    """The temporary a journal line names, resolved (its folder's links and ``..`` followed,
+    the name itself kept, so a listed link is removed, never what it points to), when it ends in
+    ``.tmp`` and lies inside the resolved board ``root``; else ``None`` (never touched)."""
+    if not text:
+        return None
+    path = Path(text)
+    if not path.name.endswith(".tmp"):
+        return None
+    resolved = path.parent.resolve() / path.name
+    return resolved if resolved.is_relative_to(root) else None
 
 
 def _log(fh: IO[str], line: str) -> None:
@@ -58,10 +71,10 @@ class TemporaryNames:
         """Remove the temporaries a killed sweep listed, then the list."""
         if not self.path.is_file():
             return
+        root = self.path.parent.resolve()
         for line in self.path.read_text(encoding="utf-8").splitlines():
-            name = Path(line)
-            if line and name.name.endswith(".tmp") and name.parent.is_relative_to(
-                    self.path.parent):
+            name = _listed(line, root)
+            if name is not None:
                 name.unlink(missing_ok=True)
         self.path.unlink()
 
@@ -139,9 +152,8 @@ def recover(out_dir: str | os.PathLike[str]) -> bool:
         tmp_text, sep, target_text = line.partition("\t")
         if not sep:
             continue
-        tmp, target = Path(tmp_text), Path(target_text)
-        if not (tmp.name.endswith(".tmp") and tmp.resolve().is_relative_to(root)
-                and target.resolve().is_relative_to(root)):
+        tmp, target = _listed(tmp_text, root), Path(target_text).resolve()
+        if tmp is None or not target.is_relative_to(root):
             continue
         if committed and tmp.is_file():
             commit(tmp, target)
@@ -149,3 +161,15 @@ def recover(out_dir: str | os.PathLike[str]) -> bool:
             tmp.unlink(missing_ok=True)
     journal.unlink()
     return True
+
+
+def recover_pending(out_dir: str | os.PathLike[str]) -> bool:
+    """:func:`recover` for a reader (``show``): only when ``out_dir`` holds a journal (a board
+    without one, a read-only installed board say, is never written), and then under the lock a
+    sweep and a re-scoring hold on the board (``file_lock(out_dir / "leaderboard")``), so that a
+    re-scoring still running is waited for, never undone. Returns whether one was recovered."""
+    out = Path(out_dir)
+    if not (out / JOURNAL_NAME).is_file():
+        return False
+    with file_lock(out / "leaderboard"):
+        return recover(out)
