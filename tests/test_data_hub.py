@@ -137,6 +137,24 @@ def test_remote_parsing():
         kd.download(ID, remote=f"hf://models/org/name@{'a' * 40}")
 
 
+@pytest.mark.parametrize("commit", ["a" * 40 + "\n", "a" * 41, "\n" + "a" * 40, "a" * 39])
+def test_a_commit_with_a_trailing_newline_or_41_digits_is_refused(commit):
+    with pytest.raises(ValueError, match="is not a 40-hex commit"):
+        hub.check_commit(commit)
+    with pytest.raises(ValueError, match="commit: expected 40 lowercase hex"):
+        hub.HubLocation.from_json({"repo": "org/name", "path": "a.h5", "commit": commit}, "hub")
+    assert hub.check_commit("a" * 40) == "a" * 40
+
+
+@pytest.mark.parametrize("key, bad", [("repo", "org/name\n"), ("path", "boxddp/a.h5\n")])
+def test_a_hub_repo_or_path_with_a_trailing_newline_is_refused(key, bad):
+    block = {"repo": "org/name", "path": "boxddp/a.h5", "commit": None, key: bad}
+    with pytest.raises(ValueError, match=f"hub.{key}: expected"):
+        hub.HubLocation.from_json(block, "hub")
+    with pytest.raises(ValueError, match="expected hf://"):
+        hub.parse_remote(f"hf://org/name\n@{'a' * 40}")
+
+
 def _manifest_copy(tmp_path: Path) -> Path:
     path = tmp_path / "manifest.json"
     shutil.copyfile(reg.manifest_path(), path)

@@ -65,9 +65,10 @@ ZOO_REPO = "kcpo-gym/kcpo-gym-zoo"
 REPO_TYPES = ("dataset", "model")
 LICENSE = "mit"
 
-_COMMIT = re.compile(r"^[0-9a-f]{40}$")
-_REPO = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
-_PATH = re.compile(r"^(?!/)(?!.*\.\.)[A-Za-z0-9._/-]+$")
+# whole-string grammars: always ``fullmatch`` (``$`` would also match before a final newline)
+_COMMIT = re.compile(r"[0-9a-f]{40}")
+_REPO = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*")
+_PATH = re.compile(r"(?!/)(?!.*\.\.)[A-Za-z0-9._/-]+")
 _TYPE_PREFIX = {"datasets": "dataset", "models": "model"}
 
 
@@ -94,12 +95,12 @@ class HubLocation:
             raise ValueError(f"{where}: expected {{'repo': 'org/name', 'path': str, "
                              f"'commit': 40 hex digits or null}}, got {value!r}")
         repo, path, commit = value["repo"], value["path"], value["commit"]
-        if not isinstance(repo, str) or not _REPO.match(repo):
+        if not isinstance(repo, str) or not _REPO.fullmatch(repo):
             raise ValueError(f"{where}.repo: expected 'org/name', got {repo!r}")
-        if not isinstance(path, str) or not _PATH.match(path):
+        if not isinstance(path, str) or not _PATH.fullmatch(path):
             raise ValueError(f"{where}.path: expected a relative path inside the repo, got "
                              f"{path!r}")
-        if commit is not None and (not isinstance(commit, str) or not _COMMIT.match(commit)):
+        if commit is not None and (not isinstance(commit, str) or not _COMMIT.fullmatch(commit)):
             raise ValueError(f"{where}.commit: expected 40 lowercase hex digits or null, got "
                              f"{commit!r}")
         return cls(repo, path, commit)
@@ -135,7 +136,7 @@ def parse_remote(remote: str) -> HubRemote:
     if head in _TYPE_PREFIX and rest.count("/") >= 2:
         repo_type, rest = _TYPE_PREFIX[head], rest.split("/", 1)[1]
     repo, _, revision = rest.partition("@")
-    if not _REPO.match(repo):
+    if not _REPO.fullmatch(repo):
         raise ValueError(f"remote {remote!r}: expected hf://<org>/<repo>@<commit> (the Hub "
                          f"repo as org/name), got repo {repo!r}")
     if revision:
@@ -146,7 +147,7 @@ def parse_remote(remote: str) -> HubRemote:
 def check_commit(value: Any, what: str = "commit") -> str:
     """``value`` when it is a 40-hex commit; else ``ValueError`` in one line (a branch or tag is
     refused: the published files are pinned to commits)."""
-    if isinstance(value, str) and _COMMIT.match(value):
+    if isinstance(value, str) and _COMMIT.fullmatch(value):
         return value
     if isinstance(value, str) and re.fullmatch(r"[0-9a-fA-F]{40}", value):
         raise ValueError(f"{what}: commit {value!r} must be lowercase hex")

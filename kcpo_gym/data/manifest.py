@@ -79,12 +79,12 @@ __all__ = [
 MANIFEST_FORMAT = "kcpo-gym-manifest"
 MANIFEST_VERSION = 1
 
-_SHA256 = re.compile(r"^[0-9a-f]{64}$")
-_FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)$")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_FILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*\.(h5|hdf5)")
 _REQUIRED = ("file", "format_version", "env_id", "horizon", "seed", "splits", "bounds", "expert")
 _OPTIONAL = ("size", "sha256", "n_state", "n_ctrl", "plan_horizon", "description", "stats",
              "hub", "created")
-_CREATED = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}Z$")
+_CREATED = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}Z")
 
 
 @dataclass(frozen=True)
@@ -252,11 +252,11 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
     if unknown:
         raise _fail(w, f"unknown key(s) {', '.join(unknown)}")
     file = _str(value["file"], f"{w}.file")
-    if not _FILE_NAME.match(file):
+    if not _FILE_NAME.fullmatch(file):
         raise _fail(f"{w}.file", f"expected a plain file name ending in .h5 or .hdf5, got {file!r}")
     sha, size = value.get("sha256"), value.get("size")
     if sha is not None:
-        if not isinstance(sha, str) or not _SHA256.match(sha):
+        if not isinstance(sha, str) or not _SHA256.fullmatch(sha):
             raise _fail(f"{w}.sha256", f"expected 64 lowercase hex digits or null, got {sha!r}")
         size = _int(size, f"{w}.size", 1)
     elif size is not None:
@@ -283,7 +283,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
     if not isinstance(stats, dict):
         raise _fail(f"{w}.stats", "expected an object")
     created = value.get("created")
-    if created is not None and (not isinstance(created, str) or not _CREATED.match(created)):
+    if created is not None and (not isinstance(created, str) or not _CREATED.fullmatch(created)):
         raise _fail(f"{w}.created", f"expected a UTC time stamp like 2026-12-15T00:00:00Z, got "
                                     f"{created!r}")
     bounds = _parse_bounds(value["bounds"], f"{w}.bounds")
@@ -302,7 +302,7 @@ def _parse_entry(dataset_id: str, value: Any, where: str) -> DatasetEntry:
     if plan_horizon is not None:
         _int(plan_horizon, f"{w}.plan_horizon", horizon)
     named = None
-    if EXPERT_ID_PATTERN.match(dataset_id):
+    if EXPERT_ID_PATTERN.fullmatch(dataset_id):
         try:
             named = parse_dataset_id(dataset_id).plan_horizon
         except ValueError as exc:  # an id of the grammar with too short an H

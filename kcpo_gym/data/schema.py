@@ -186,17 +186,19 @@ ROOT_ATTRS: tuple[str, ...] = (
 #: ``x[:, 0]`` may differ from ``x_init``, before validation rejects the plan.
 BOUND_TOLERANCE = 1e-9
 
-#: Dataset ids look like ``<env-slug>/<name>``, e.g. ``pendulum/boxddp-T10-v0``.
-DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
+#: Dataset ids look like ``<env-slug>/<name>``, e.g. ``pendulum/boxddp-T10-v0``. The grammars
+#: end in ``\Z``, not ``$`` (which also matches before a final newline), and are used with
+#: ``fullmatch``.
+DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]*\Z")
 
 #: The expert-dataset grammar (see the module docstring); seed 0 has no ``-seed`` part, so every
 #: dataset has exactly one id.
 EXPERT_ID_PATTERN = re.compile(
     r"^(?P<env>[a-z0-9][a-z0-9-]*)/(?P<expert>[a-z][a-z0-9]*)(?:-H(?P<plan_horizon>[1-9][0-9]*))?"
-    r"-T(?P<horizon>[1-9][0-9]*)(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)$"
+    r"-T(?P<horizon>[1-9][0-9]*)(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)\Z"
 )
 
-_ISO8601 = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)$")
+_ISO8601 = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)")
 
 #: Target size of one compressed chunk before compression (bytes); see :func:`chunk_shape`.
 CHUNK_BYTES = 64 * 1024
@@ -249,7 +251,7 @@ def chunk_shape(shape: tuple, itemsize: int) -> tuple:
 
 def validate_dataset_id(dataset_id: Any) -> str:
     """Check a dataset id (``<env-slug>/<name>``) and return it."""
-    if not isinstance(dataset_id, str) or not DATASET_ID_PATTERN.match(dataset_id):
+    if not isinstance(dataset_id, str) or not DATASET_ID_PATTERN.fullmatch(dataset_id):
         raise ValueError(
             f"dataset_id: {dataset_id!r} is not a valid dataset id "
             "(expected '<env-slug>/<name>', e.g. 'pendulum/boxddp-T10-v0')"
@@ -289,7 +291,7 @@ def format_dataset_id(env: str, horizon: int, seed: int = 0, *, expert: str = "b
     if plan_horizon is not None:
         plan_part = f"-H{check_int('plan_horizon', plan_horizon, minimum=1)}"
     dataset_id = f"{env}/{expert}{plan_part}-T{horizon}{seed_part}-v{version}"
-    if not EXPERT_ID_PATTERN.match(dataset_id):
+    if not EXPERT_ID_PATTERN.fullmatch(dataset_id):
         raise ValueError(f"env {env!r} / expert {expert!r}: not valid in a dataset id "
                          "(lowercase letters, digits and '-'; the expert name without '-')")
     _check_plan_horizon(dataset_id, plan_horizon, horizon)
@@ -302,7 +304,7 @@ def parse_dataset_id(dataset_id: Any) -> DatasetName:
     ``ValueError`` naming ``dataset_id`` for anything else (including ``-seed0``: seed 0 has no
     seed part, and a plan horizon ``-H<H>`` below ``2T``).
     """
-    m = EXPERT_ID_PATTERN.match(dataset_id) if isinstance(dataset_id, str) else None
+    m = EXPERT_ID_PATTERN.fullmatch(dataset_id) if isinstance(dataset_id, str) else None
     if m is None:
         raise ValueError(
             f"dataset_id {dataset_id!r} is not an expert dataset id "
@@ -411,7 +413,7 @@ def validate_metadata(meta: Mapping[str, Any]) -> dict[str, Any]:
     out["seed"] = _int_attr(meta, "seed", 0)
     out["kcpo_gym_version"] = _str_attr(meta, "kcpo_gym_version")
     created = _str_attr(meta, "created")
-    if not _ISO8601.match(created):
+    if not _ISO8601.fullmatch(created):
         raise ValueError(
             "created: expected a UTC ISO 8601 time stamp like '2026-01-01T00:00:00Z', "
             f"got {created!r}"

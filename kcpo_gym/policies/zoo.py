@@ -71,8 +71,8 @@ PLAN_TOLERANCE = 1e-3
 #: The envs of the shipped zoo (the paper's four analytic envs).
 ZOO_ENVS = ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
             "KCPO/DifferentialDrive-v0")
-_ID = re.compile(r"^(?P<policy>[A-Za-z0-9_.\-]+)/(?P<env>[a-z0-9\-]+)-T(?P<horizon>[1-9][0-9]*)"
-                 r"-v(?P<version>0)$")
+_ID = re.compile(r"(?P<policy>[A-Za-z0-9_.\-]+)/(?P<env>[a-z0-9\-]+)-T(?P<horizon>[1-9][0-9]*)"
+                 r"-v(?P<version>0)")
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent
 
 
@@ -109,7 +109,7 @@ def zoo_id(policy: str, env_id: str, horizon: int = 10) -> str:
 
 def parse_zoo_id(value: str) -> ZooEntry:
     """``"kcpo/pendulum-T10-v0"`` -> ``ZooEntry("kcpo", "KCPO/Pendulum-v0", 10)``."""
-    m = _ID.match(value) if isinstance(value, str) else None
+    m = _ID.fullmatch(value) if isinstance(value, str) else None
     if m is None:
         raise ZooError(f"bad zoo id {value!r}: expected '<policy>/<env>-T<horizon>-v0', e.g. "
                        f"'kcpo/pendulum-T10-v0'")
@@ -551,7 +551,7 @@ def resolve(spec: str, env_id: str, seed: int = 0) -> BasePolicy:
         return ExpertPolicy(env_id)
     if spec in list_policies():
         return load_pretrained(spec, env_id)
-    if _ID.match(spec):
+    if _ID.fullmatch(spec):
         e = parse_zoo_id(spec)
         if e.env_id != env_id:
             raise ValueError(f"policy {spec!r} is for {e.env_id}, not {env_id}")
