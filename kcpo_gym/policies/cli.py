@@ -102,7 +102,7 @@ def _cmd_zoo_stage(args: argparse.Namespace) -> int:
     out = check_out_path("DIR", args.out, is_dir=True)
     board = args.board
     if board is None:  # the published paper board, shipped with the package
-        from kcpo_gym.leaderboard.published import board_dir
+        from kcpo_gym.core.published import board_dir
 
         board = board_dir("paper-T10") / "leaderboard.json"
     written = stage(out, args.ids or None, board=board)
