@@ -1,6 +1,7 @@
 """Packaging (SPEC §11): ``python -m build`` gives an sdist and a wheel built from it, ``twine
-check`` passes on both, both carry the package data as real files, and the wheel installed into a
-fresh venv outside the checkout runs every env, dataset, zoo policy and the smoke leaderboard.
+check`` passes on both, both carry the package data as real files (every committed board with its
+data-budget sub-boards among them), and the wheel installed into a fresh venv outside the
+checkout runs every env, dataset, zoo policy and the smoke leaderboard.
 
 The fresh venv reuses the installed torch without downloading it: a ``.pth`` file puts a folder
 on its path that links to torch's own top-level entries only (from torch's RECORD), so pip sees
@@ -68,6 +69,18 @@ def _expected_data() -> dict[str, dict]:
     return out
 
 
+def _board_files() -> dict[str, set[str]]:
+    """Per committed board of ``leaderboards/``: the paths (relative to ``leaderboards/``) a
+    distribution must carry, ``leaderboard.*`` and ``runs/*.json``, of the board and of each
+    data-budget sub-board ``budget/K<k>/``."""
+    out = {}
+    for board in sorted(p for p in (ROOT / "leaderboards").iterdir() if p.is_dir()):
+        files = [*board.glob("leaderboard.*"), *board.glob("runs/*.json"),
+                 *board.glob("budget/K*/leaderboard.*"), *board.glob("budget/K*/runs/*.json")]
+        out[board.name] = {f.relative_to(board.parent).as_posix() for f in files}
+    return out
+
+
 @pytest.fixture(scope="module")
 def dists(tmp_path_factory):
     """``python -m build``: the sdist, then the wheel built from that sdist (isolated build)."""
@@ -110,15 +123,25 @@ def test_wheel_carries_the_package_data_as_real_files(dists):
                 assert len(data) == want["size"], path
                 assert hashlib.sha256(data).hexdigest() == want["sha256"], path
         assert f"{info}/licenses/LICENSE" in members
-        # the published boards: run files, JSON, CSV, markdown and page as in the checkout; no PNG
-        for board in ("paper-T10", "mpc-T10"):
-            local = ROOT / "leaderboards" / board
-            want = {f"kcpo_gym/_leaderboards/{board}/{p.relative_to(local).as_posix()}"
-                    for p in [*local.glob("leaderboard.*"), *local.glob("runs/*.json")]}
+        # every committed board: run files, JSON, CSV, markdown and page as in the checkout, its
+        # data-budget sub-boards budget/K<k>/ the same; no PNG
+        boards = _board_files()
+        assert {"paper-T10", "mpc-T10", "mpc-T10-v1"} <= set(boards)
+        assert {n.split("/")[2] for n in members if n.startswith("kcpo_gym/_leaderboards/")
+                } == set(boards)
+        for board, want in boards.items():
             got = {n for n in members if n.startswith(f"kcpo_gym/_leaderboards/{board}/")}
-            assert got == want and want, board
-            assert whl.read(f"kcpo_gym/_leaderboards/{board}/leaderboard.json") == (
-                local / "leaderboard.json").read_bytes()
+            assert got == {f"kcpo_gym/_leaderboards/{n}" for n in want} and want, board
+            for name in want:
+                if name.endswith("leaderboard.json"):
+                    assert whl.read(f"kcpo_gym/_leaderboards/{name}") == (
+                        ROOT / "leaderboards" / name).read_bytes(), name
+        budget = {n for n in boards["mpc-T10-v1"] if "/budget/" in n}
+        for k in ("K10", "K30"):  # the sub-boards: board files and every run
+            sub = ROOT / "leaderboards" / "mpc-T10-v1" / "budget" / k
+            assert f"mpc-T10-v1/budget/{k}/leaderboard.json" in budget
+            assert sum(n.startswith(f"mpc-T10-v1/budget/{k}/runs/") for n in budget) == len(
+                list(sub.glob("runs/*.json"))) > 0
         metadata = whl.read(f"{info}/METADATA").decode()
     assert f"\nVersion: {version}\n" in metadata
     assert "\nLicense-Expression: MIT\n" in metadata
@@ -139,6 +162,9 @@ def test_sdist_carries_the_package_data_as_real_files(dists):
         assert member is not None and member.isfile(), f"the sdist lacks kcpo_gym/{name}"
         if want:
             assert member.size == want["size"], name
+    for name in set().union(*_board_files().values()):  # the boards, budget sub-boards too
+        member = members.get(f"{top}/kcpo_gym/_leaderboards/{name}")
+        assert member is not None and member.isfile(), f"the sdist lacks {name}"
 
 
 def test_license_and_changelog():
