@@ -137,7 +137,7 @@ def _column(driver, col: str) -> list[str]:
 
 
 def _mean(text: str) -> float | None:
-    return None if text.startswith("–") else float(text.split(" ± ")[0])
+    return None if text.startswith("–") else float(text.split(" [")[0])
 
 
 def test_no_console_error_and_images_decode(driver, board_dir):
@@ -226,9 +226,10 @@ def test_page_is_self_contained_and_escaped(board_dir):
     _check_self_contained(page)
     assert page.count("<img ") == 3
     assert "<script>alert" not in page and "&lt;script&gt;alert(&#x27;x&#x27;)" in page
-    # the cells read as the markdown table's: mean ± std to the precision of the spread,
-    # (n=k) below the row's seeds
-    assert "0.300 ± 0.030" in page and "51.50 ± 0.71 " in page and "(n=2)" in page
+    # the cells read as the markdown table's: the mean and its ci95 over seeds (the interval
+    # the marks compare) to the precision of the interval, (n=k) below the row's seeds
+    assert "0.300 [0.270, 0.330]" in page and "51.50 [51.00, 52.00] (n=2)" in page
+    assert " ± " not in page.split('<table id="board">')[1].split("</table>")[0]
 
 
 def test_show_html_writes_the_page(board_dir, tmp_path, capsys):
@@ -270,5 +271,5 @@ def test_render_html_needs_no_runs_or_figures():
     board = aggregate([{"env_id": "KCPO/Pendulum-v0", "policy": "kcpo", "horizon": 10,
                         "seed": 0, "metrics": {"mse_test": 2e-4}}], {})
     page = render_html(board)
-    assert page.count('<tr class="row">') == 1 and "2.00e-04 ± 0" in page
+    assert page.count('<tr class="row">') == 1 and "2.00e-04 [2.00e-04, 2.00e-04]" in page
     assert "<img" not in page

@@ -136,7 +136,7 @@ def _rows(*cells, metric="success_test"):
              "metrics": {metric: c}} for i, c in enumerate(cells)]
 
 
-def test_bold_only_where_the_interval_is_disjoint_from_the_runner_up():
+def test_bold_only_where_the_interval_is_disjoint_from_every_other_row():
     disjoint = _rows(_cell(0.9, 0.85, 0.95), _cell(0.5, 0.4, 0.6), _cell(0.1, 0.0, 0.2))
     assert report.column_marks(disjoint, "success_test") == ["best", None, None]
     overlapping = _rows(_cell(0.9, 0.7, 1.0), _cell(0.8, 0.6, 0.9), _cell(0.1, 0.0, 0.2))
@@ -149,9 +149,52 @@ def test_bold_only_where_the_interval_is_disjoint_from_the_runner_up():
              "protocol": {}}
     md = report.markdown_table(board)
     assert "| 0.90 [0.70, 1.00] ≈ |" in md and "0.80 [0.60, 0.90] ≈ (n=2)" in md
-    assert "≈: tied for the best" in md and "**" not in md.split("\n\n")[0]
+    assert report.MARKS_LEGEND in md and "**" not in md.split("\n\n")[0]
     board["rows"] = _rows(_cell(0.9, 0.85, 0.95), _cell(0.5, 0.4, 0.6, seeds=2))[::-1]
     assert "| **0.900 [0.850, 0.950]** |" in report.markdown_table(board)
+
+
+def test_a_wide_interval_below_the_runner_up_still_ties_the_leader():
+    """The runner-up by value is apart from the leader, but a third row with a wide interval
+    reaches into the leader's: no bold (the rule of the runner-up alone gave one), a tie
+    naming the leader and that row, not the runner-up."""
+    for metric, cells in (
+            ("success_test", (_cell(0.9, 0.85, 0.95), _cell(0.7, 0.65, 0.75),
+                              _cell(0.5, 0.05, 0.88))),
+            ("rel_cost_median_test", (_cell(0.1, 0.05, 0.15), _cell(0.3, 0.25, 0.35),
+                                      _cell(0.5, 0.12, 0.9)))):
+        rows = _rows(*cells, metric=metric)
+        assert report.column_marks(rows, metric) == ["tie", None, "tie"], metric
+        table = report.markdown_table({"rows": rows, "protocol": {}}).split("\n\n")[0]
+        assert "**" not in table and table.count("≈") == 2, metric
+    # widened so it no longer reaches the leader: bold again
+    rows = _rows(_cell(0.9, 0.85, 0.95), _cell(0.7, 0.65, 0.75), _cell(0.5, 0.05, 0.84))
+    assert report.column_marks(rows, "success_test") == ["best", None, None]
+    # touching intervals share a point: a tie
+    rows = _rows(_cell(0.9, 0.85, 0.95), _cell(0.7, 0.65, 0.85))
+    assert report.column_marks(rows, "success_test") == ["tie", "tie"]
+
+
+def test_a_marked_column_shows_the_interval_it_was_decided_on():
+    """A cell without a stratified interval (timings, imitation MSE, an old board's closed-loop
+    cells) is printed as its mean and ci95 over seeds, the interval column_marks compares; its
+    std is not an interval and is not printed."""
+    def seeds_cell(mean, lo, hi, std):
+        return {"mean": mean, "std": std, "median": mean, "ci95": [lo, hi], "n": 10,
+                "n_null": 0}
+
+    rows = _rows(seeds_cell(0.92, 0.74, 1.18, 0.38), seeds_cell(2.49, 2.00, 3.36, 1.3),
+                 seeds_cell(4.4, 3.6, 5.5, 1.7), metric="step_ms")
+    for r in rows:
+        r["n_seeds"] = 10
+    assert report.column_marks(rows, "step_ms") == ["best", None, None]
+    table = report.markdown_table({"rows": rows, "protocol": {}})
+    assert "| **0.92 [0.74, 1.18]** |" in table and "±" not in table.split("\n\n")[0]
+    for r in rows:
+        lo, hi = r["metrics"]["step_ms"]["ci95"]
+        text = report.cell_text(r["metrics"]["step_ms"], 10)
+        assert text.endswith(f"{report.format_number(lo, (hi - lo) / 2)}, "
+                             f"{report.format_number(hi, (hi - lo) / 2)}]"), text
 
 
 # -- the aggregate on per-episode records --------------------------------------------------------
@@ -254,7 +297,8 @@ def test_runs_without_episode_records_keep_their_seed_statistics():
              {"success_test": 0.5 + 0.1 * k}} for k in range(3)]
     cell = report.aggregate(runs, {"tracks": []})["rows"][0]["metrics"]["success_test"]
     assert cell["interval"]["estimate"] is None and "per-episode" in cell["interval"]["reason"]
-    assert report.cell_text(cell, 3) == "0.60 ± 0.10"
+    assert cell["ci95"] == pytest.approx([0.5, 0.7])
+    assert report.cell_text(cell, 3) == "0.60 [0.50, 0.70]"  # the mean and its ci95 over seeds
     assert "rel_cost_median_test" not in report.aggregate(runs, {"tracks": []})["rows"][0][
         "metrics"]
 

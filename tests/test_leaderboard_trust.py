@@ -84,7 +84,7 @@ def test_null_seeds_are_counted_and_shown_never_hidden():
             b["metrics"]["closed_loop_score_test"]["n_null"]) == (4, 0)
     md = markdown_table(board)
     line = next(row for row in md.splitlines() if "| a (T=10)" in row)
-    assert "**90 ± 0** (n=1)" in line  # best on 1 seed, and it says so
+    assert "**90 [90, 90]** (n=1)" in line  # best on 1 seed, and it says so
     assert "(n=" not in next(row for row in md.splitlines() if "| b (T=10)" in row)
 
 

@@ -10,10 +10,12 @@ and the script inline, a Content-Security-Policy that forbids anything else):
 
 - the table of ``leaderboard.md`` (:func:`kcpo_gym.leaderboard.report.markdown_table`):
   the closed-loop columns first (success, median relative cost, score), each with its
-  stratified interval, the others mean ± std over seeds (``n`` shown where it is below the
-  row's ``n_seeds``), every number by :func:`~kcpo_gym.leaderboard.report.format_number`;
-  green marks per env and column by :func:`~kcpo_gym.leaderboard.report.column_marks` (bold:
-  the interval is disjoint from the runner-up's; ≈: tied); the paper's published MSEs beside
+  stratified interval, the others the mean with its ci95 over seeds (``n`` shown where it is
+  below the row's ``n_seeds``), every number by
+  :func:`~kcpo_gym.leaderboard.report.format_number`; green marks per env and column by
+  :func:`~kcpo_gym.leaderboard.report.column_marks`, decided on the shown intervals (bold: the
+  leader, its interval disjoint from every other row's; ≈: the leader and every row whose
+  interval overlaps the leader's); the paper's published MSEs beside
   ours; a click on a column header sorts the rows by it (numerically on the shown value,
   missing values last; a second click reverses the order);
 - under each row, a details row opened by its ▸ button: the config, the versions, the dataset
@@ -44,6 +46,7 @@ from kcpo_gym.leaderboard.report import (
     EXPERT_METRICS,
     HIGHER_IS_BETTER,
     MARKS_LEGEND,
+    SEED_RESAMPLES,
     TABLE_METRICS,
     cell_interval,
     cell_text,
@@ -51,6 +54,7 @@ from kcpo_gym.leaderboard.report import (
 )
 from kcpo_gym.leaderboard.report import format_number as _fmt
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, RUN_FORMAT, SCALAR_METRICS
+from kcpo_gym.leaderboard.statistics import RESAMPLES
 
 __all__ = ["HTML_NAME", "render_html", "write_html"]
 
@@ -156,6 +160,8 @@ def _usable(stat: Any) -> bool:
 
 def _cell_title(stat: dict[str, Any]) -> str:
     parts = []
+    if isinstance(stat.get("std"), (int, float)):
+        parts.append(f"std over seeds {_fmt(stat['std'])}")
     if isinstance(stat.get("median"), (int, float)):
         parts.append(f"median {_fmt(stat['median'])}")
     ci = stat.get("ci95")
@@ -501,11 +507,12 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
         f"<h1>{_e(title)}</h1>",
         f'<p class="protocol">{_e("; ".join(facts))}.</p>',
         "<h2>Leaderboard</h2>",
-        '<p class="note">Closed-loop cells: value [95% interval], a stratified bootstrap over '
-        "seeds, then episodes within each seed (2000 resamples); other cells: mean ± std over "
-        "seeds; every number to the digits its interval (or std) supports (n: the seeds with a "
-        "value, shown where fewer than the row's seeds; hover a cell for its median and ci95 "
-        f"over seeds). Green, {_e(MARKS_LEGEND)} (↓ lowest, ↑ highest is better). Relative "
+        f'<p class="note">Closed-loop cells: value [95% interval], a stratified bootstrap over '
+        f"seeds, then episodes within each seed ({RESAMPLES} resamples); other cells: mean "
+        f"[95% interval], a percentile bootstrap of the mean over seeds ({SEED_RESAMPLES:,} "
+        "resamples); every number to the digits its interval supports (n: the seeds with a "
+        "value, shown where fewer than the row's seeds; hover a cell for its std, median and "
+        f"ci95 over seeds). Green, {_e(MARKS_LEGEND)} (↓ lowest, ↑ highest is better). Relative "
         "cost: J_i / J_expert,i − 1 per episode against the data's expert from the same start "
         "(a diverged episode counts as the worst, ∞). Closed-loop score: 0 = the better of "
         "random actions and doing nothing, 100 = the best reference controller. The paper "

@@ -18,14 +18,15 @@ relative cost with intervals, the data's expert's success there and ``expert_fai
 :data:`EXPERT_FAILS_BELOW`: relative cost not scored, null with its reason).
 
 The tables lead with the closed-loop columns (success, median relative cost, score), print
-every cell by :func:`cell_text` (``value [lo, hi]`` for an interval, else ``mean ± std``; every
-number by :func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever
-a cell has fewer seeds than the row, and mark each column per env by :func:`column_marks`:
-bold where the leader's interval is disjoint from the runner-up's, ``≈`` on the leaders whose
-intervals overlap. The paper's published numbers stand beside a board on its kind of data
-(boxddp, T = 10). Where the board has a closed-loop track, ``experts`` lists per env the
-expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
-closed-loop score and success, in-dist and OOD, and its ms per control step
+every cell by :func:`cell_text` as ``value [lo, hi]`` (the stratified interval, else the mean
+and its ci95 over seeds: the interval its mark is decided on; every number by
+:func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever a cell
+has fewer seeds than the row, and mark each column per env by :func:`column_marks`: bold on
+the leader where its interval is disjoint from every other row's, else ``≈`` on the leader and
+every row whose interval overlaps the leader's. The paper's published numbers stand beside a
+board on its kind of data (boxddp, T = 10). Where the board has a closed-loop track,
+``experts`` lists per env the expert its data came from (for ``mpc`` data, the H-step MPC) on
+the same scale: its closed-loop score and success, in-dist and OOD, and its ms per control step
 (:func:`experts`), and the markdown prints them under the table.
 :func:`budget_table` is the data-budget table of a dense board with ``budget/K<k>/``
 sub-boards.
@@ -48,6 +49,7 @@ import numpy as np
 from kcpo_gym.leaderboard.presets import BUDGET_SEEDS
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 from kcpo_gym.leaderboard.statistics import (
+    RESAMPLES,
     interval_record,
     record_values,
     stratified_bootstraps,
@@ -109,7 +111,11 @@ EXPERT_FAILS_BELOW = 0.5
 _BOXES = (("test", "test"), ("test_ood", "ood"))
 
 
-def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[float]:
+#: Resamples of the percentile bootstrap over seeds (:func:`bootstrap_ci95`).
+SEED_RESAMPLES = 10_000
+
+
+def bootstrap_ci95(values: Iterable[float], resamples: int = SEED_RESAMPLES) -> list[float]:
     """Percentile bootstrap 95% interval of the mean (generator seed 0)."""
     x = np.asarray(list(values), dtype=np.float64)
     if x.size == 1:
@@ -276,37 +282,41 @@ def _spread(value: float, lo: float, hi: float) -> float | None:
 
 
 def cell_text(summary: dict[str, Any] | None, n_seeds: int) -> str:
-    """A table cell: ``value [lo, hi]`` for a cell with a stratified interval, else ``mean ±
-    std`` over seeds, every number by :func:`format_number` to the precision of its interval
-    (or std), then ``(n=k)`` where the cell has fewer seeds than the row; ``–`` when the row
-    lacks the metric, ``– (n=0)`` when no seed has a value."""
+    """A table cell: ``value [lo, hi]``, the interval :func:`cell_interval` gives (the
+    stratified one of a closed-loop cell, else the mean and its ci95 over seeds): the interval
+    the cell's mark is decided on (:func:`column_marks`). Every number by
+    :func:`format_number` to the precision of the interval, then ``(n=k)`` where the cell has
+    fewer seeds than the row; ``–`` when the row lacks the metric, ``– (n=0)`` when no seed
+    has a value."""
     if not isinstance(summary, dict):
         return "–"
     iv = summary.get("interval")
     shown = cell_interval(summary)
     if shown is None:
         return "– (n=0)"
+    value, lo, hi = shown
+    spread = _spread(value, lo, hi)
+    text = (f"{format_number(value, spread)} [{format_number(lo, spread)}, "
+            f"{format_number(hi, spread)}]")
     if isinstance(iv, dict) and iv.get("resamples"):
-        value, lo, hi = shown
-        spread = _spread(value, lo, hi)
-        text = (f"{format_number(value, spread)} [{format_number(lo, spread)}, "
-                f"{format_number(hi, spread)}]")
         n = iv.get("seeds", n_seeds)
     else:
-        std = summary.get("std") or 0.0
-        mean = summary["mean"]
-        std = std if std > 1e-12 * abs(mean) else 0.0  # equal seeds: no round-off
-        text = f"{format_number(mean, std)} ± {format_number(std, std)}"
         n = summary.get("n", n_seeds)
     return text + (f" (n={n})" if n < n_seeds else "")
 
 
+def _disjoint(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
+    """Whether the intervals ``(value, lo, hi)`` of two cells share no point."""
+    return a[2] < b[1] or b[2] < a[1]
+
+
 def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
-    """The bold/tie rule of one column among ``rows`` (one env), per row: ``"best"`` where the
-    leader's interval (:func:`cell_interval`) is disjoint from the runner-up's, ``"tie"`` for
-    the leader and every row whose interval overlaps the leader's when the runner-up's does,
-    else None. A column with a single value marks nothing (there is no runner-up to be
-    separated from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
+    """The bold/tie rule of one column among ``rows`` (one env), per row, on the intervals
+    the cells show (:func:`cell_interval`): the leader is the row with the best value;
+    ``"best"`` on the leader where its interval is disjoint from every other row's interval;
+    else ``"tie"`` on the leader and on every row whose interval overlaps the leader's; None
+    on the rest. A column with a single value marks nothing (there is nothing to be separated
+    from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
     higher = metric in HIGHER_IS_BETTER
     shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
     ranked = sorted((i for i, s in enumerate(shown) if s is not None),
@@ -315,16 +325,12 @@ def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
     if len(ranked) < 2:
         return marks
     lead = shown[ranked[0]]
-
-    def overlaps(other: tuple[float, float, float]) -> bool:
-        return other[2] >= lead[1] if higher else other[1] <= lead[2]
-
-    if not overlaps(shown[ranked[1]]):
+    tied = [i for i in ranked[1:] if not _disjoint(shown[i], lead)]
+    if not tied:
         marks[ranked[0]] = "best"
         return marks
-    for i in ranked:
-        if overlaps(shown[i]):
-            marks[i] = "tie"
+    for i in (ranked[0], *tied):
+        marks[i] = "tie"
     return marks
 
 
@@ -338,10 +344,11 @@ def _marked(text: str, mark: str | None) -> str:
     return f"{numbers} ≈" + (f" (n={note}" if sep else "")
 
 
-#: The tables' legend of the marks.
-MARKS_LEGEND = ("bold: the cell's interval is disjoint from the runner-up's (the best per env "
-                "and column, each row compared on the seeds it has); ≈: tied for the best (its "
-                "interval overlaps the leader's, and the runner-up's does too)")
+#: The tables' legend of the marks (the rule of :func:`column_marks`).
+MARKS_LEGEND = ("per env and column, the leader is the row with the best value; bold: the "
+                "leader, its interval disjoint from every other row's interval; ≈: tied for "
+                "the best, the leader and every row whose interval overlaps the leader's; "
+                "each row compared on the seeds it has")
 
 
 #: The columns of the data's expert (``board["experts"]``), in the tables' order.
@@ -360,9 +367,9 @@ def _rows_by_env(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
 def markdown_table(board: dict[str, Any]) -> str:
     """The leaderboard as a markdown table: the closed-loop columns first (success, median
     relative cost, score: :data:`TABLE_METRICS`), each cell by :func:`cell_text` (its
-    stratified interval where it has one, else mean ± std over seeds), marked by
-    :func:`column_marks` (bold: disjoint from the runner-up; ≈: tied), the paper's imitation
-    MSEs beside ours."""
+    stratified interval where it has one, else the mean and its ci95 over seeds), marked by
+    :func:`column_marks` (bold: disjoint from every other row; ≈: tied with the leader), the
+    paper's imitation MSEs beside ours."""
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
     head = ["env", "policy", "seeds"] + cols + (["paper mse_test", "paper mse_test_ood"]
@@ -406,9 +413,10 @@ def markdown_table(board: dict[str, Any]) -> str:
 
 
 #: How the tables' cells read.
-_INTERVALS_LEGEND = ("Closed-loop cells: value [95% interval], a stratified bootstrap over "
-                     "seeds, then episodes within each seed (2000 resamples); other cells: "
-                     "mean ± std over seeds; digits as the interval (or std) supports; (n=k): "
+_INTERVALS_LEGEND = (f"Closed-loop cells: value [95% interval], a stratified bootstrap over "
+                     f"seeds, then episodes within each seed ({RESAMPLES} resamples); other "
+                     f"cells: mean [95% interval], a percentile bootstrap of the mean over seeds "
+                     f"({SEED_RESAMPLES:,} resamples); digits as the interval supports; (n=k): "
                      "over the k seeds with a value (a null score or a failed run is not one);")
 
 
@@ -418,12 +426,12 @@ def comparison_table(board: dict[str, Any]) -> str:
     """The imitation MSEs beside the paper's, one line per env and policy, with the closed-loop
     score and success under the OOD box (the README shows this for the committed paper preset).
 
-    Cells read as :func:`cell_text` (``mean ± std [paper]`` for the MSEs); bold marks the
-    lowest OOD MSE per env where its interval is disjoint from the runner-up's, ≈ a tie
-    (:func:`column_marks`).
+    Cells read as :func:`cell_text` (``mean [ci95] (paper)`` for the MSEs); bold marks the
+    lowest OOD MSE per env where its interval is disjoint from every other row's, ≈ the leader
+    and the rows whose intervals overlap its own (:func:`column_marks`).
     """
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
-    head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
+    head = ["env", "policy", "test MSE (paper)", "test_ood MSE (paper)",
             "OOD closed-loop score", "OOD success"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for env_id, rows in _rows_by_env(board).items():
@@ -435,7 +443,7 @@ def comparison_table(board: dict[str, Any]) -> str:
                 text = cell_text(row["metrics"].get(m), row["n_seeds"])
                 if m == "mse_test_ood":
                     text = _marked(text, marks[i])
-                cells.append(f"{text} [{format_number(ref[m])}]" if m in ref else text)
+                cells.append(f"{text} ({format_number(ref[m])})" if m in ref else text)
             for m in ("closed_loop_score_ood", "success_ood"):
                 cells.append(cell_text(row["metrics"].get(m), row["n_seeds"]))
             lines.append("| " + " | ".join(cells) + " |")
@@ -445,10 +453,11 @@ def comparison_table(board: dict[str, Any]) -> str:
 def closed_loop_table(board: dict[str, Any]) -> str:
     """The closed-loop columns, one line per env and policy, then the data's expert (the
     README shows this for the committed mpc preset): success, median relative cost and score,
-    in-dist and OOD, each with its stratified interval (:func:`cell_text`; mean ± std over
-    seeds for a board from before per-episode records), and ms per control step (batch 1, one
-    thread). Marks by :func:`column_marks` among the learned policies (bold: disjoint from the
-    runner-up; ≈: tied). The expert's relative cost is 0 by definition."""
+    in-dist and OOD, each with its stratified interval (:func:`cell_text`; the mean and its
+    ci95 over seeds for a board from before per-episode records), and ms per control step
+    (batch 1, one thread; the mean and its ci95 over seeds). Marks by :func:`column_marks`
+    among the learned policies (bold: disjoint from every other row; ≈: tied with the leader).
+    The expert's relative cost is 0 by definition."""
     metrics = (*CLOSED_LOOP_METRICS, "step_ms")
     head = ["env", "policy", "success in-dist", "success OOD", "rel. cost in-dist (median)",
             "rel. cost OOD (median)", "score in-dist", "score OOD", "ms per step"]
