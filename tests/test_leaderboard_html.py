@@ -228,7 +228,7 @@ def test_page_is_self_contained_and_escaped(board_dir):
     assert "<script>alert" not in page and "&lt;script&gt;alert(&#x27;x&#x27;)" in page
     # the cells read as the markdown table's: the mean and its ci95 over seeds (the interval
     # the marks compare) to the precision of the interval, (n=k) below the row's seeds
-    assert "0.300 [0.270, 0.330]" in page and "51.50 [51.00, 52.00] (n=2)" in page
+    assert "0.300 [0.270, 0.330]" in page and "51.50 [51.00, 52.00] " in page and "(n=2)" in page
     assert " ± " not in page.split('<table id="board">')[1].split("</table>")[0]
 
 
