@@ -266,3 +266,51 @@ def test_budget_tables_are_the_committed_sub_boards():
     page = text(DOCS / "results.md")
     for box in ("test", "test_ood"):
         assert budget_table(board, box) in page, box
+
+
+def test_traced_claims_name_their_script(monkeypatch):
+    """Each traced claim on the results page names benchmarks/traced.py and a subcommand the
+    script has; a claim said to be run has its record, and prints the recorded numbers
+    (benchmarks/results/traced_<claim>.json); the others say they are not yet run."""
+    import importlib.util
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("traced", ROOT / "benchmarks" / "traced.py")
+    traced = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(traced)
+    section = text(DOCS / "results.md").split("### Traced claims")[1].split("\n### ")[0]
+    assert "`benchmarks/traced.py`" in section and "`benchmarks/results/traced.md`" in section
+    named = re.findall(r"^- `([a-z-]+)` \(", section, flags=re.M)
+    assert sorted(named) == sorted(traced.CLAIMS)
+    bullets = {name: " ".join(part.split()) for name, part in zip(
+        named, re.split(r"^- `[a-z-]+` ", section, flags=re.M)[1:])}
+    for name in named:
+        recorded = ROOT / "benchmarks" / "results" / f"traced_{name.replace('-', '_')}.json"
+        assert recorded.is_file() == ("run once" in bullets[name]), name
+        assert recorded.is_file() != ("not yet run" in bullets[name]), name
+    result = json.loads((ROOT / "benchmarks" / "results" / "traced_pendulum_ood.json")
+                        .read_text())
+    rows = {r["policy"]: r for r in result["rows"]}
+    assert result["epochs"] == "the preset's" and result["seed"] == 0
+    words = bullets["pendulum-ood"]
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f}".rstrip("0").rstrip(".") + "%"
+
+    expected = [
+        f"{pct(rows['reflexnet']['at_bound_first10'])} of its first 10 steps",
+        f"the MPC's are in {pct(rows['mpc']['at_bound_first10'])}",
+        f"KCPO's in {pct(rows['kcpo']['at_bound_first10'])}",
+        f"|E| {rows['reflexnet']['median_closest_abs_energy']:.3g}",
+        f"KCPO {rows['kcpo']['median_closest_abs_energy']:.2g}",
+        f"the MPC {rows['mpc']['median_closest_abs_energy']:.2f}",
+        f"{rows['reflexnet']['end_swinging']} of its {rows['reflexnet']['episodes']} episodes",
+        f"({rows['reflexnet']['failed']} fail)",
+        f"catch it in {rows['kcpo']['failed']} of {rows['kcpo']['episodes']}",
+        f"ReflexNet succeeds in {pct(rows['reflexnet']['success'])}, as the board's seed 0 "
+        f"does" if rows["reflexnet"]["success"] == rows["reflexnet"]["committed_success_ood"]
+        else "no such sentence",
+        f"KCPO in {pct(rows['kcpo']['success'])}, the board's in "
+        f"{pct(rows['kcpo']['committed_success_ood'])}"]
+    for fragment in expected:
+        assert fragment in words, fragment

@@ -91,3 +91,79 @@ def test_readme_says_what_the_extras_bring():
     body = text(README)
     for extra in extras - {"bench"}:
         assert f"| `[{extra}]` |" in body, extra
+
+
+#: The README's generated plain words on the dense board (inside its section).
+DENSE_WORDS = ("<!-- dense-words: start -->", "<!-- dense-words: end -->")
+DENSE = ROOT / "leaderboards" / "mpc-T10-v1"
+
+
+def test_dense_board_words_are_generated_from_the_board():
+    """Every number and every tie of the README's plain words on the dense board is
+    report.dense_board_words of the committed board, byte for byte (regenerate after a board
+    changes: replace the text between the dense-words markers with it)."""
+    from kcpo_gym.leaderboard.report import dense_board_words
+
+    words = between(README, *DENSE_WORDS)
+    assert DENSE_WORDS[0] in between(README, *DENSE_BOARD)
+    assert words == "\n" + dense_board_words(DENSE)
+
+
+def test_the_words_name_every_tie_the_table_marks():
+    """Per env and column the words name, as "a tie of", exactly the policies the table marks
+    ≈, and as bold the one it prints bold: read back from the README's own table."""
+    from kcpo_gym.leaderboard.report import ENV_NAMES, POLICY_NAMES
+
+    section = between(README, *DENSE_BOARD)
+    columns = {"success in-dist": "In-dist success", "success OOD": "Success under the OOD box",
+               "rel. cost OOD (median)": "Median relative cost under the OOD box"}
+    head = next(line for line in section.splitlines() if line.startswith("| env |"))
+    names = [c.strip() for c in head.strip("|").split("|")]
+    words = " ".join(between(README, *DENSE_WORDS).split())
+    checked = 0
+    for column, title in columns.items():
+        k = names.index(column)
+        bullet = words.split(f"**{title}")[1].split("- **")[0]
+        for env_id, env in ENV_NAMES.items():
+            rows = [[c.strip() for c in line.strip("|").split("|")]
+                    for line in section.splitlines()
+                    if line.startswith(f"| {env_id} |") and "*the data's" not in line]
+            if not rows:
+                continue
+            clause = bullet.split(f" {env}: ")[1].split("; ")[0]
+            tied = sorted(POLICY_NAMES[r[1]] for r in rows if r[k].endswith("≈"))
+            bold = [POLICY_NAMES[r[1]] for r in rows if r[k].startswith("**")]
+            if tied:
+                assert clause.startswith("a tie of"), (column, env, clause)
+                named = sorted(p for p in POLICY_NAMES.values() if f"{p} " in clause)
+                assert named == tied, (column, env, clause, tied)
+            else:
+                assert len(bold) == 1 and clause.startswith(bold[0]) and "bold" in clause, (
+                    column, env, clause)
+            checked += 1
+    assert checked == 12
+
+
+def test_the_budget_ranges_cover_every_policy():
+    """The words' in-dist success range per env and K is the lowest to the highest of every
+    policy's success on that budget, the RNN's included (recomputed here from the sub-boards)."""
+    from kcpo_gym.leaderboard.report import ENV_NAMES, budget_summary
+    from kcpo_gym.leaderboard.statistics import record_values
+
+    def pct(x: float) -> str:
+        return f"{100 * x:.1f}".rstrip("0").rstrip(".")
+
+    words = " ".join(between(README, *DENSE_WORDS).split()).split("**The data budget**")[1]
+    entries = budget_summary(DENSE, "test")
+    policies = {e["policy"] for e in entries}
+    assert "rnn" in policies and len(policies) == 4
+    for env_id in {e["env_id"] for e in entries}:
+        for budget in {e["budget"] for e in entries}:
+            values = [record_values(e["success"])[0] for e in entries
+                      if (e["env_id"], e["budget"]) == (env_id, budget)]
+            assert len(values) == len(policies)
+            lo, hi = pct(min(values)), pct(max(values))
+            span = f"{lo}%" if lo == hi else f"{lo}–{hi}%"
+            where = "with all" if budget == "all" else f"at K = {budget[1:]}"
+            segment = words.split(f" {ENV_NAMES[env_id]} ", 1)[1].split(";")[0]
+            assert f"{span} {where}" in segment, (env_id, budget, span, segment)

@@ -55,11 +55,12 @@ from kcpo_gym.leaderboard.statistics import (
     stratified_bootstraps,
 )
 
-__all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "PAPER_REFERENCE", "aggregate",
-           "bootstrap_ci95", "budget_runs", "budget_summary", "budget_table", "cell_interval",
-           "cell_text", "closed_loop_table", "column_marks", "comparison_table",
-           "episode_scores", "episode_values", "experts", "format_number", "markdown_table",
-           "paper_reference", "summarise", "to_csv"]
+__all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "MARKS_LEGEND", "PAPER_REFERENCE",
+           "SEED_RESAMPLES", "aggregate", "bootstrap_ci95", "budget_paragraph", "budget_runs",
+           "budget_summary", "budget_table", "budget_words", "cell_interval", "cell_text",
+           "closed_loop_table", "column_marks", "column_words", "comparison_table",
+           "dense_board_words", "episode_scores", "episode_values", "experts", "format_number",
+           "markdown_table", "paper_reference", "summarise", "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -767,3 +768,188 @@ def budget_table(board_dir: str | os.PathLike[str], box: str = "test") -> str:
         lines.append("")
     lines.append(_INTERVALS_LEGEND.split(";")[0] + ".")
     return "\n".join(lines) + "\n"
+
+
+# -- the boards' plain words ----------------------------------------------------------------------
+#: How the plain words name a policy and an env.
+POLICY_NAMES = {"kcpo": "KCPO", "rnn": "the RNN", "reflexnet": "ReflexNet",
+                "riccatinet": "RiccatiNet"}
+ENV_NAMES = {"KCPO/Pendulum-v0": "pendulum", "KCPO/CartpoleSwingUp-v0": "cart-pole",
+             "KCPO/Reacher-v0": "reacher", "KCPO/DifferentialDrive-v0": "differential drive",
+             "KCPO/DifferentialDrive-v1": "differential drive"}
+#: Metrics the plain words print as percentages.
+_PERCENT = ("success_test", "success_ood")
+
+
+def _name(policy: str) -> str:
+    return POLICY_NAMES.get(policy, policy)
+
+
+def _join(items: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _words_value(summary: dict[str, Any] | None, metric: str, interval: bool = True) -> str:
+    """One cell in the plain words: as :func:`cell_text` prints it (its interval with it
+    unless ``interval`` is false), success in percent (the interval's numbers too)."""
+    shown = cell_interval(summary)
+    if shown is None:
+        return "–"
+    scale = 100.0 if metric in _PERCENT else 1.0
+    value, lo, hi = (scale * v for v in shown)
+    spread = _spread(value, lo, hi)
+    unit = "%" if metric in _PERCENT else ""
+    text = f"{format_number(value, spread)}{unit}"
+    if interval and (lo, hi) != (value, value):
+        text += f" [{format_number(lo, spread)}, {format_number(hi, spread)}]"
+    return text
+
+
+def column_words(rows: list[dict[str, Any]], metric: str) -> str:
+    """One env's column in words, by :func:`column_marks`: the bold leader (``"X v [lo, hi],
+    bold"``) or the tie (``"a tie of X v [..] and Y v [..]"``: the leader and every row whose
+    interval overlaps its own), then the other rows in order of value (``"then Z v [..]"``);
+    ``rows`` of one env."""
+    marks = column_marks(rows, metric)
+    higher = metric in HIGHER_IS_BETTER
+    have = [i for i, r in enumerate(rows) if cell_interval(r["metrics"].get(metric))]
+    have.sort(key=lambda i: (-1 if higher else 1) * cell_interval(rows[i]["metrics"][metric])[0])
+
+    def item(i: int) -> str:
+        return f"{_name(rows[i]['policy'])} {_words_value(rows[i]['metrics'][metric], metric)}"
+
+    marked = [i for i in have if marks[i] is not None]
+    rest = [item(i) for i in have if marks[i] is None]
+    if not marked:
+        return _join([item(i) for i in have])
+    if marks[marked[0]] == "best":
+        head = f"{item(marked[0])}, bold"
+    else:
+        head = f"a tie of {_join([item(i) for i in marked])}"
+    return head + (f"; then {_join(rest)}" if rest else "")
+
+
+def dense_board_words(board_dir: str | os.PathLike[str]) -> str:
+    """The README's plain words on the dense board in ``board_dir`` (a markdown list), every
+    number and every tie generated from its ``leaderboard.json`` and its data-budget
+    sub-boards (:func:`column_words`, :func:`budget_words`), so the words cannot drift from
+    the table: per env, in-dist success, OOD success and the OOD median relative cost (bold
+    and ≈ as in the table), the best learned success against the data's MPC, then the data
+    budget."""
+    from kcpo_gym.leaderboard.schema import read_board
+
+    board = read_board(Path(board_dir))
+    by_env = _rows_by_env(board)
+    order = sorted(by_env, key=lambda e: ENV_NAMES.get(e, e))
+    n_seeds = sorted({r["n_seeds"] for r in board["rows"]})
+    seeds = "/".join(map(str, n_seeds))
+    lines = [f"In plain words (generated from the board: {len(order)} envs × "
+             f"{len({r['policy'] for r in board['rows']})} policies × {seeds} seeds; "
+             "bold: the leader's interval is apart from every other policy's; a tie: the leader "
+             "and every policy whose interval overlaps the leader's):", ""]
+    for metric, title in (("success_test", "In-dist success"),
+                          ("success_ood", "Success under the OOD box"),
+                          ("rel_cost_median_ood", "Median relative cost under the OOD box "
+                                                  "(above the MPC's cost from the same start)")):
+        parts = [f"{ENV_NAMES.get(e, e)}: {column_words(by_env[e], metric)}" for e in order]
+        lines.append(f"- **{title}**: " + "; ".join(parts) + ".")
+    experts = {e["env_id"]: e for e in board.get("experts", [])}
+    if experts:
+        parts = []
+        for e in order:
+            best = []
+            for m in ("success_test", "success_ood"):
+                top = max((r for r in by_env[e] if cell_interval(r["metrics"].get(m))),
+                          key=lambda r: cell_interval(r["metrics"][m])[0])
+                best.append(f"{_words_value(top['metrics'][m], m, False)} "
+                            f"({_name(top['policy'])})")
+            ex = experts.get(e, {})
+            parts.append(f"{ENV_NAMES.get(e, e)} {best[0]} and {best[1]}, the MPC "
+                         f"{_percent(ex.get('success_test'))} and "
+                         f"{_percent(ex.get('success_ood'))}")
+        lines.append("- **The best learned success against the data's MPC** (in-dist, then "
+                     "under the OOD box): " + "; ".join(parts) + ".")
+    budget = budget_words(board_dir)
+    if budget:
+        lines.append(f"- **The data budget**: {budget}")
+    return "\n".join(_wrap(line) for line in lines) + "\n"
+
+
+def _wrap(line: str, width: int = 100) -> str:
+    """A markdown paragraph or list item wrapped to ``width`` columns (never at a hyphen,
+    inside an interval or inside ``K = k``)."""
+    import textwrap
+
+    if not line:
+        return line
+    glued = re.sub(r"\[[^\]]*\]|K = \d+", lambda m: m.group(0).replace(" ", "\x00"), line)
+    indent = "  " if line.startswith("- ") else ""
+    return textwrap.fill(glued, width, subsequent_indent=indent, break_on_hyphens=False,
+                         break_long_words=False).replace("\x00", " ")
+
+
+def _percent(share: float | None) -> str:
+    """A share in whole percent, or to one decimal where it is not whole (``0.9667`` ->
+    ``"96.7%"``, ``0.65`` -> ``"65%"``); None -> ``"–"``."""
+    if share is None:
+        return "–"
+    return f"{100.0 * share:.1f}".rstrip("0").rstrip(".") + "%"
+
+
+def _budget_range(entries: list[dict[str, Any]]) -> str:
+    """``lo–hi%``: the range of the entries' success estimates."""
+    values = [record_values(e["success"])[0] for e in entries
+              if record_values(e["success"])[0] is not None]
+    a, b = _percent(min(values)), _percent(max(values))
+    return a if a == b else f"{a[:-1]}–{b}"
+
+
+def budget_words(board_dir: str | os.PathLike[str]) -> str:
+    """The data budget of the dense board in ``board_dir`` in words (:func:`budget_summary`):
+    per env, the range of in-dist success over every policy at each K, then per env the
+    policy with the highest in-dist success at the smallest K, with its success at each K
+    in-dist and under the OOD box; ``""`` without budget sub-boards."""
+    try:
+        ind = budget_summary(board_dir, "test")
+    except ValueError:
+        return ""
+    ood = {(e["env_id"], e["policy"], e["budget"]): e for e in budget_summary(board_dir,
+                                                                               "test_ood")}
+    labels = list(dict.fromkeys(e["budget"] for e in ind))
+    labels.sort(key=lambda b: (b == "all", int(b[1:]) if b != "all" else 0))
+    seeds = sorted({s for e in ind for s in e["seeds"]})
+    envs = sorted({e["env_id"] for e in ind}, key=lambda e: ENV_NAMES.get(e, e))
+    ks = [b[1:] for b in labels if b != "all"]
+
+    def k_name(b: str) -> str:
+        return "with all" if b == "all" else f"at K = {b[1:]}"
+
+    def pct(e: dict[str, Any]) -> str:
+        return _percent(record_values(e["success"])[0])
+
+    text = (f"K = {', '.join(ks)} and all train episodes, seeds "
+            f"{seeds[0]}–{seeds[-1]}; the docs have its tables. In-dist success over every "
+            "policy: ")
+    parts = []
+    for env in envs:
+        spans = [f"{_budget_range([e for e in ind if (e['env_id'], e['budget']) == (env, b)])} "
+                 f"{k_name(b)}" for b in labels]
+        parts.append(f"{ENV_NAMES.get(env, env)} {', '.join(spans)}")
+    text += "; ".join(parts) + ". The most at the smallest K: "
+    parts = []
+    for env in envs:
+        first = [e for e in ind if (e["env_id"], e["budget"]) == (env, labels[0])]
+        top = max(first, key=lambda e: record_values(e["success"])[0] or 0.0)
+        series = [pct(e) for b in labels for e in ind
+                  if (e["env_id"], e["policy"], e["budget"]) == (env, top["policy"], b)]
+        series_ood = [pct(ood[(env, top["policy"], b)]) for b in labels
+                      if (env, top["policy"], b) in ood]
+        parts.append(f"{_name(top['policy'])} on {ENV_NAMES.get(env, env)} "
+                     f"({', '.join(series)} in-dist, {', '.join(series_ood)} under the OOD box)")
+    return text + "; ".join(parts) + "."
+
+
+def budget_paragraph(board_dir: str | os.PathLike[str]) -> str:
+    """:func:`budget_words` as the docs' paragraph (wrapped, between their markers)."""
+    return _wrap("In words (generated from the sub-boards): " + budget_words(board_dir)) + "\n"

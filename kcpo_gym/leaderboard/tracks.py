@@ -21,7 +21,7 @@ policy. Tracks are registered in :data:`TRACKS` by name; a sweep names the track
   from the test starts under ``s × (in-dist box)`` for every scale of the OOD curve, stored per
   episode; success and relative cost per scale against the data's expert there.
 * ``timing`` — :class:`TimingTrack`: ``inference_ms``, the median time of one ``plan`` on the
-  100-sample test batch; ``step_ms``, the median time of one closed-loop control step at batch
+  whole test split; ``step_ms``, the median time of one closed-loop control step at batch
   1; and ``expert_step_ms``, the same for the data's expert, measured in the same process right
   after the policy's, under the same thread settings (the board's MPC timing is their median).
 * ``mismatch`` — :class:`MismatchTrack`: the closed-loop track run in another env with the same
