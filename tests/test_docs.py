@@ -314,3 +314,180 @@ def test_traced_claims_name_their_script(monkeypatch):
         f"{pct(rows['kcpo']['committed_success_ood'])}"]
     for fragment in expected:
         assert fragment in words, fragment
+
+
+# -- the published boards' plain words ------------------------------------------------------------
+#: A number in the plain words: "−60", "0.0137", "61,990", "2.4e-3" (a range "139–153" is two).
+NUMBER = re.compile(r"(?<![\w.])[−-]?\d[\d,]*(?:\.\d+)?(?:e[−-]?\d+)?")
+
+#: Per section, the numbers of its plain words that are not values of the board, and why.
+NOT_ON_THE_BOARD = {
+    "paper-T10": {
+        "4": "the ratio 0.0544 / 0.0137", "2.5": "the ratio 2.80 / 1.10",
+        "3.1": "the paper's ratio 0.046 / 0.0147", "2.1": "the paper's ratio 2.77 / 1.31",
+        "100": "the protocol's steps, the score's 100 mark, the controls' ±100",
+        "10": "T=10, the seeds", "0": "the score's zero",
+        "1": "the T=10 expert's swing-up success (references)",
+        "61,990": "the old zero, random wheel speeds (references)",
+        "94.5": "the old zero's score of doing nothing (before the rescore)",
+        "43": "the old zero's scores (before the rescore)",
+        "99": "the old zero's scores (before the rescore)",
+        "0.58": "a train loss (the runs' curves)",
+    },
+    "mpc-T10": {
+        "10": "T=10", "100": "the score's mark, the episodes", "70": "the target",
+        "3": "of the 4 envs", "4": "of the 4 envs",
+        "15.7": "the MPC's time at the references' publication",
+        "19.7": "the MPC's time at the references' publication",
+        "27.5": "the MPC's time at the references' publication",
+        "52.5": "the MPC's time at the references' publication",
+        "20": "the ratio 0.70 / 15.7", "40": "the ratio 0.73 / 27.5",
+        "47": "learning_curves_mpc.md", "3.4": "learning_curves_mpc.md",
+        "1000": "the dataset's train samples",
+    },
+}
+
+
+def _board_values(name: str) -> set[float]:
+    """Every number a board holds: per row and metric its mean, std, median, ci95 and stratified
+    interval, the data's expert's numbers, every run's metrics (success also in percent)."""
+    import math
+
+    board_dir = ROOT / "leaderboards" / name
+    board = json.loads((board_dir / "leaderboard.json").read_text())
+    out: set[float] = set()
+
+    def add(v, percent: bool) -> None:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            out.update({float(v), 100.0 * v} if percent else {float(v)})
+
+    for row in board["rows"]:
+        for metric, s in row["metrics"].items():
+            percent = "success" in metric
+            for key in ("mean", "std", "median"):
+                add(s.get(key), percent)
+            for v in [*(s.get("ci95") or []), *((s.get("interval") or {}).get("ci95") or [])]:
+                add(v, percent)
+    for e in board.get("experts", []):
+        for key, v in e.items():
+            add(v, "success" in key)
+    for path in sorted((board_dir / "runs").glob("*.json")):
+        for metric, v in json.loads(path.read_text())["metrics"].items():
+            add(v, "success" in metric)
+    return out
+
+
+def _plain_words(section: str) -> str:
+    """The plain words under a board's section of the results page."""
+    page = text(DOCS / "results.md")
+    if section == "paper-T10":
+        body = page.split("## The paper preset")[1].split("## The mpc preset")[0]
+    else:
+        body = page.split("## The mpc preset")[1].split("```{include} ../README.md")[0]
+    return "In plain words" + body.split("In plain words", 1)[1]
+
+
+def _matches(token: str, values: set[float]) -> bool:
+    """Whether a board value prints as ``token`` (to its last printed digit)."""
+    t = token.replace("−", "-").replace(",", "")
+    mantissa, _, exponent = t.partition("e")
+    digits = len(mantissa.split(".")[1]) if "." in mantissa else 0
+    half = 0.5 * 10.0 ** ((int(exponent) if exponent else 0) - digits)
+    return any(abs(v - float(t)) <= half * (1 + 1e-9) for v in values)
+
+
+@pytest.mark.parametrize("section", sorted(NOT_ON_THE_BOARD))
+def test_every_number_of_the_plain_words_is_on_the_board(section):
+    """Each number of a published board's plain words is a value of that board (the mpc
+    section also cites the paper board) printed to its digits, or is listed, with why, in
+    NOT_ON_THE_BOARD; and nothing listed there is stale."""
+    values = _board_values(section)
+    if section == "mpc-T10":
+        values |= _board_values("paper-T10")
+    allowed = NOT_ON_THE_BOARD[section]
+    words = _plain_words(section)
+    tokens = [m.group(0).rstrip(",") for m in NUMBER.finditer(words)]
+    missing = [t for t in tokens if t not in allowed and not _matches(t, values)]
+    assert missing == []
+    assert set(allowed) <= set(tokens)
+
+
+#: The plain words' marks: (board, env, metric, the marks the words state, a fragment of them).
+STATED_MARKS = [
+    ("paper-T10", "KCPO/Pendulum-v0", "mse_test_ood", {"kcpo": "best"}, "pendulum: 0.0137"),
+    ("paper-T10", "KCPO/CartpoleSwingUp-v0", "mse_test_ood", {"kcpo": "best"},
+     "cart-pole: 1.10"),
+    ("paper-T10", "KCPO/Reacher-v0", "mse_test_ood", {"kcpo": "best"}, "reacher: 0.0059"),
+    ("paper-T10", "KCPO/Pendulum-v0", "mse_test", {"kcpo": "tie", "reflexnet": "tie"},
+     "tied with ReflexNet on pendulum"),
+    ("paper-T10", "KCPO/CartpoleSwingUp-v0", "mse_test", {"kcpo": "tie", "rnn": "tie"},
+     "the RNN on cart-pole"),
+    ("paper-T10", "KCPO/Reacher-v0", "mse_test",
+     {"kcpo": "tie", "rnn": "tie", "reflexnet": "tie"}, "all three tied"),
+    ("paper-T10", "KCPO/DifferentialDrive-v0", "mse_test_ood",
+     {p: "tie" for p in ("kcpo", "reflexnet", "riccatinet", "rnn")}, "139–153, all four tied"),
+    ("paper-T10", "KCPO/CartpoleSwingUp-v0", "closed_loop_score_test", {"rnn": "best"},
+     "bold in-dist and OOD"),
+    ("paper-T10", "KCPO/CartpoleSwingUp-v0", "closed_loop_score_ood", {"rnn": "best"},
+     "bold in-dist and OOD"),
+    ("paper-T10", "KCPO/Pendulum-v0", "closed_loop_score_ood",
+     {"kcpo": "tie", "riccatinet": "tie"}, "tied with RiccatiNet's 7 [−8, 22]"),
+    ("paper-T10", "KCPO/Pendulum-v0", "success_ood", {"kcpo": "tie", "riccatinet": "tie"},
+     "the same tie"),
+    ("paper-T10", "KCPO/Pendulum-v0", "closed_loop_score_test",
+     {p: "tie" for p in ("kcpo", "reflexnet", "riccatinet", "rnn")}, "every policy ties"),
+    ("paper-T10", "KCPO/Reacher-v0", "closed_loop_score_test",
+     {"kcpo": "tie", "reflexnet": "tie"}, "tied with ReflexNet's 98.3"),
+    ("paper-T10", "KCPO/Reacher-v0", "closed_loop_score_ood", {"kcpo": "best"}, "98.5, bold"),
+    ("paper-T10", "KCPO/DifferentialDrive-v0", "closed_loop_score_ood",
+     {"rnn": "tie", "riccatinet": "tie"}, "tied with RiccatiNet's wide interval"),
+    ("mpc-T10", "KCPO/Pendulum-v0", "closed_loop_score_test", {"reflexnet": "best"},
+     "(ReflexNet, bold, 100% success"),
+    ("mpc-T10", "KCPO/Reacher-v0", "closed_loop_score_test", {"reflexnet": "best"},
+     "(ReflexNet, bold; all four"),
+    ("mpc-T10", "KCPO/DifferentialDrive-v1", "closed_loop_score_test",
+     {"reflexnet": "tie", "rnn": "tie"}, "tied with the RNN's 83.9"),
+    ("mpc-T10", "KCPO/CartpoleSwingUp-v0", "closed_loop_score_test",
+     {p: "tie" for p in ("kcpo", "reflexnet", "riccatinet", "rnn")}, "all four tied"),
+    ("mpc-T10", "KCPO/Pendulum-v0", "success_ood", {"kcpo": "best"},
+     "bold on pendulum by success"),
+    ("mpc-T10", "KCPO/Reacher-v0", "success_ood", {"kcpo": "best"},
+     "on reacher by success and score"),
+    ("mpc-T10", "KCPO/Reacher-v0", "closed_loop_score_ood", {"kcpo": "best"},
+     "on reacher by success and score"),
+    ("mpc-T10", "KCPO/CartpoleSwingUp-v0", "closed_loop_score_ood",
+     {p: "tie" for p in ("kcpo", "reflexnet", "riccatinet", "rnn")}, "the policies tie"),
+    ("mpc-T10", "KCPO/DifferentialDrive-v1", "closed_loop_score_ood",
+     {"kcpo": "tie", "riccatinet": "tie", "rnn": "tie"}, "the policies tie"),
+    ("mpc-T10", "KCPO/DifferentialDrive-v1", "success_ood",
+     {"reflexnet": "tie", "riccatinet": "tie", "rnn": "tie"}, "by success ReflexNet's 41%"),
+    *[("mpc-T10", env, "step_ms", {"reflexnet": "best"}, "(bold on every env)")
+      for env in ("KCPO/Pendulum-v0", "KCPO/CartpoleSwingUp-v0", "KCPO/Reacher-v0",
+                  "KCPO/DifferentialDrive-v1")],
+]
+
+
+@pytest.mark.parametrize("board, env_id, metric, marks, fragment", STATED_MARKS,
+                         ids=[f"{b}-{e.split('/')[1]}-{m}" for b, e, m, _, _ in STATED_MARKS])
+def test_the_plain_words_state_the_boards_marks(board, env_id, metric, marks, fragment):
+    """Every bold and tie the plain words state is the one report.column_marks gives that
+    column (the table's), on the policies named, and no other policy is marked."""
+    from kcpo_gym.leaderboard.report import column_marks
+
+    data = json.loads((ROOT / "leaderboards" / board / "leaderboard.json").read_text())
+    rows = [r for r in data["rows"] if r["env_id"] == env_id]
+    found = {r["policy"]: m for r, m in zip(rows, column_marks(rows, metric)) if m}
+    assert found == marks
+    assert fragment in " ".join(_plain_words(board).split())
+
+
+def test_budget_words_are_generated_from_the_sub_boards():
+    """The data budget's plain words on the results page are report.budget_paragraph of the
+    committed dense board and its sub-boards, byte for byte (every range over every policy)."""
+    from doc_blocks import between
+
+    from kcpo_gym.leaderboard.report import budget_paragraph
+
+    words = between(DOCS / "results.md", "<!-- budget-words: start -->",
+                    "<!-- budget-words: end -->")
+    assert words == "\n" + budget_paragraph(ROOT / "leaderboards" / "mpc-T10-v1")

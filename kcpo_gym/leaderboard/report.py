@@ -872,7 +872,7 @@ def dense_board_words(board_dir: str | os.PathLike[str]) -> str:
                      "under the OOD box): " + "; ".join(parts) + ".")
     budget = budget_words(board_dir)
     if budget:
-        lines.append(f"- **The data budget**: {budget}")
+        lines.append(f"- **The data budget** (the docs have its tables): {budget}")
     return "\n".join(_wrap(line) for line in lines) + "\n"
 
 
@@ -929,8 +929,7 @@ def budget_words(board_dir: str | os.PathLike[str]) -> str:
         return _percent(record_values(e["success"])[0])
 
     text = (f"K = {', '.join(ks)} and all train episodes, seeds "
-            f"{seeds[0]}–{seeds[-1]}; the docs have its tables. In-dist success over every "
-            "policy: ")
+            f"{seeds[0]}–{seeds[-1]}. In-dist success over every policy: ")
     parts = []
     for env in envs:
         spans = [f"{_budget_range([e for e in ind if (e['env_id'], e['budget']) == (env, b)])} "
