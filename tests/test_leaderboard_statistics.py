@@ -175,6 +175,19 @@ def test_a_wide_interval_below_the_runner_up_still_ties_the_leader():
     assert report.column_marks(rows, "success_test") == ["tie", "tie"]
 
 
+def test_the_words_of_a_column_name_the_tie_the_marks_give():
+    """report.column_words says what column_marks marks: the wide third row is in the tie, the
+    runner-up by value is not; a bold leader is called bold."""
+    rows = _rows(_cell(0.9, 0.85, 0.95), _cell(0.7, 0.65, 0.75), _cell(0.5, 0.05, 0.88))
+    for r, name in zip(rows, ("kcpo", "rnn", "reflexnet")):
+        r["policy"] = name
+    assert report.column_words(rows, "success_test") == (
+        "a tie of KCPO 90.0% [85.0, 95.0] and ReflexNet 50% [5, 88]; then the RNN 70.0% "
+        "[65.0, 75.0]")
+    rows[2]["metrics"]["success_test"] = _cell(0.5, 0.05, 0.84)
+    assert report.column_words(rows, "success_test").startswith("KCPO 90.0% [85.0, 95.0], bold;")
+
+
 def test_a_marked_column_shows_the_interval_it_was_decided_on():
     """A cell without a stratified interval (timings, imitation MSE, an old board's closed-loop
     cells) is printed as its mean and ci95 over seeds, the interval column_marks compares; its
