@@ -117,6 +117,16 @@ def _success(env_id: str, result: object, goal: np.ndarray | None) -> np.ndarray
     return success(env_id, result.final_state, g)
 
 
+def _goals(env_id: str, goal: np.ndarray | None, n: int) -> np.ndarray:
+    """``[n, n_state]`` goals: ``goal``, else the env's default goal for every row."""
+    from kcpo_gym.envs import canonical_env_id, system
+
+    if goal is not None:
+        return goal
+    values = np.asarray(system(canonical_env_id(env_id)).goal_values, np.float64)
+    return np.broadcast_to(values, (n, values.size))
+
+
 def _at_bound(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """``[B, S, m]`` controls at a bound of their box ``[B, m]`` (to 1e-6 of its width)."""
     tol = 1e-6 * (hi - lo)[:, None, :]
@@ -160,7 +170,8 @@ def near_goal(seed: int) -> dict:
     test = ds["test"]
     x = np.asarray(test["x_init"])
     lo, hi = np.asarray(test["u_lower"]), np.asarray(test["u_upper"])
-    goal = np.asarray(test["goal"])
+    given = "goal" in test
+    goal = _goals(env_id, np.asarray(test["goal"]) if given else None, len(x))
     label = np.asarray(test["u"])[:, 0]  # [N, m] the MPC's first control
     binds = _at_bound(label[:, None], lo, hi)[:, 0].any(axis=-1)
     dist = np.hypot(x[:, 0] - goal[:, 0], x[:, 1] - goal[:, 1])
@@ -173,10 +184,11 @@ def near_goal(seed: int) -> dict:
         policy, train_s = _train(name, env_id, seed)
         with torch.no_grad():
             plan = policy.plan(torch.as_tensor(x), torch.as_tensor(lo), torch.as_tensor(hi),
-                               torch.as_tensor(goal))
+                               torch.as_tensor(goal) if given else None)
         first = np.asarray(plan[:, 0].double().numpy())
         rel = np.linalg.norm(first - label, axis=-1) / np.linalg.norm(label, axis=-1)
-        r, (_, lo0, hi0, goal0) = _rollout(policy, env_id, test)
+        r, (x0, lo0, hi0, goal0) = _rollout(policy, env_id, test)
+        goal0 = _goals(env_id, goal0, len(x0))
         end = np.hypot(r.final_state[:, 0] - goal0[:, 0], r.final_state[:, 1] - goal0[:, 1])
         half = (hi0 - lo0) / 2.0
         last = np.abs(r.u[:, -1]) / half
