@@ -18,14 +18,15 @@ relative cost with intervals, the data's expert's success there and ``expert_fai
 :data:`EXPERT_FAILS_BELOW`: relative cost not scored, null with its reason).
 
 The tables lead with the closed-loop columns (success, median relative cost, score), print
-every cell by :func:`cell_text` (``value [lo, hi]`` for an interval, else ``mean ± std``; every
-number by :func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever
-a cell has fewer seeds than the row, and mark each column per env by :func:`column_marks`:
-bold where the leader's interval is disjoint from the runner-up's, ``≈`` on the leaders whose
-intervals overlap. The paper's published numbers stand beside a board on its kind of data
-(boxddp, T = 10). Where the board has a closed-loop track, ``experts`` lists per env the
-expert its data came from (for ``mpc`` data, the H-step MPC) on the same scale: its
-closed-loop score and success, in-dist and OOD, and its ms per control step
+every cell by :func:`cell_text` as ``value [lo, hi]`` (the stratified interval, else the mean
+and its ci95 over seeds: the interval its mark is decided on; every number by
+:func:`format_number`, to the digits its interval supports), with ``(n=k)`` wherever a cell
+has fewer seeds than the row, and mark each column per env by :func:`column_marks`: bold on
+the leader where its interval is disjoint from every other row's, else ``≈`` on the leader and
+every row whose interval overlaps the leader's. The paper's published numbers stand beside a
+board on its kind of data (boxddp, T = 10). Where the board has a closed-loop track,
+``experts`` lists per env the expert its data came from (for ``mpc`` data, the H-step MPC) on
+the same scale: its closed-loop score and success, in-dist and OOD, and its ms per control step
 (:func:`experts`), and the markdown prints them under the table.
 :func:`budget_table` is the data-budget table of a dense board with ``budget/K<k>/``
 sub-boards.
@@ -48,16 +49,18 @@ import numpy as np
 from kcpo_gym.leaderboard.presets import BUDGET_SEEDS
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 from kcpo_gym.leaderboard.statistics import (
+    RESAMPLES,
     interval_record,
     record_values,
     stratified_bootstraps,
 )
 
-__all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "PAPER_REFERENCE", "aggregate",
-           "bootstrap_ci95", "budget_runs", "budget_summary", "budget_table", "cell_interval",
-           "cell_text", "closed_loop_table", "column_marks", "comparison_table",
-           "episode_scores", "episode_values", "experts", "format_number", "markdown_table",
-           "paper_reference", "summarise", "to_csv"]
+__all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "MARKS_LEGEND", "PAPER_REFERENCE",
+           "SEED_RESAMPLES", "aggregate", "bootstrap_ci95", "budget_paragraph", "budget_runs",
+           "budget_summary", "budget_table", "budget_words", "cell_interval", "cell_text",
+           "closed_loop_table", "column_marks", "column_words", "comparison_table",
+           "dense_board_words", "episode_scores", "episode_values", "experts", "format_number",
+           "markdown_table", "paper_reference", "summarise", "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -109,7 +112,11 @@ EXPERT_FAILS_BELOW = 0.5
 _BOXES = (("test", "test"), ("test_ood", "ood"))
 
 
-def bootstrap_ci95(values: Iterable[float], resamples: int = 10_000) -> list[float]:
+#: Resamples of the percentile bootstrap over seeds (:func:`bootstrap_ci95`).
+SEED_RESAMPLES = 10_000
+
+
+def bootstrap_ci95(values: Iterable[float], resamples: int = SEED_RESAMPLES) -> list[float]:
     """Percentile bootstrap 95% interval of the mean (generator seed 0)."""
     x = np.asarray(list(values), dtype=np.float64)
     if x.size == 1:
@@ -276,37 +283,41 @@ def _spread(value: float, lo: float, hi: float) -> float | None:
 
 
 def cell_text(summary: dict[str, Any] | None, n_seeds: int) -> str:
-    """A table cell: ``value [lo, hi]`` for a cell with a stratified interval, else ``mean ±
-    std`` over seeds, every number by :func:`format_number` to the precision of its interval
-    (or std), then ``(n=k)`` where the cell has fewer seeds than the row; ``–`` when the row
-    lacks the metric, ``– (n=0)`` when no seed has a value."""
+    """A table cell: ``value [lo, hi]``, the interval :func:`cell_interval` gives (the
+    stratified one of a closed-loop cell, else the mean and its ci95 over seeds): the interval
+    the cell's mark is decided on (:func:`column_marks`). Every number by
+    :func:`format_number` to the precision of the interval, then ``(n=k)`` where the cell has
+    fewer seeds than the row; ``–`` when the row lacks the metric, ``– (n=0)`` when no seed
+    has a value."""
     if not isinstance(summary, dict):
         return "–"
     iv = summary.get("interval")
     shown = cell_interval(summary)
     if shown is None:
         return "– (n=0)"
+    value, lo, hi = shown
+    spread = _spread(value, lo, hi)
+    text = (f"{format_number(value, spread)} [{format_number(lo, spread)}, "
+            f"{format_number(hi, spread)}]")
     if isinstance(iv, dict) and iv.get("resamples"):
-        value, lo, hi = shown
-        spread = _spread(value, lo, hi)
-        text = (f"{format_number(value, spread)} [{format_number(lo, spread)}, "
-                f"{format_number(hi, spread)}]")
         n = iv.get("seeds", n_seeds)
     else:
-        std = summary.get("std") or 0.0
-        mean = summary["mean"]
-        std = std if std > 1e-12 * abs(mean) else 0.0  # equal seeds: no round-off
-        text = f"{format_number(mean, std)} ± {format_number(std, std)}"
         n = summary.get("n", n_seeds)
     return text + (f" (n={n})" if n < n_seeds else "")
 
 
+def _disjoint(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
+    """Whether the intervals ``(value, lo, hi)`` of two cells share no point."""
+    return a[2] < b[1] or b[2] < a[1]
+
+
 def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
-    """The bold/tie rule of one column among ``rows`` (one env), per row: ``"best"`` where the
-    leader's interval (:func:`cell_interval`) is disjoint from the runner-up's, ``"tie"`` for
-    the leader and every row whose interval overlaps the leader's when the runner-up's does,
-    else None. A column with a single value marks nothing (there is no runner-up to be
-    separated from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
+    """The bold/tie rule of one column among ``rows`` (one env), per row, on the intervals
+    the cells show (:func:`cell_interval`): the leader is the row with the best value;
+    ``"best"`` on the leader where its interval is disjoint from every other row's interval;
+    else ``"tie"`` on the leader and on every row whose interval overlaps the leader's; None
+    on the rest. A column with a single value marks nothing (there is nothing to be separated
+    from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
     higher = metric in HIGHER_IS_BETTER
     shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
     ranked = sorted((i for i, s in enumerate(shown) if s is not None),
@@ -315,16 +326,12 @@ def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
     if len(ranked) < 2:
         return marks
     lead = shown[ranked[0]]
-
-    def overlaps(other: tuple[float, float, float]) -> bool:
-        return other[2] >= lead[1] if higher else other[1] <= lead[2]
-
-    if not overlaps(shown[ranked[1]]):
+    tied = [i for i in ranked[1:] if not _disjoint(shown[i], lead)]
+    if not tied:
         marks[ranked[0]] = "best"
         return marks
-    for i in ranked:
-        if overlaps(shown[i]):
-            marks[i] = "tie"
+    for i in (ranked[0], *tied):
+        marks[i] = "tie"
     return marks
 
 
@@ -338,10 +345,11 @@ def _marked(text: str, mark: str | None) -> str:
     return f"{numbers} ≈" + (f" (n={note}" if sep else "")
 
 
-#: The tables' legend of the marks.
-MARKS_LEGEND = ("bold: the cell's interval is disjoint from the runner-up's (the best per env "
-                "and column, each row compared on the seeds it has); ≈: tied for the best (its "
-                "interval overlaps the leader's, and the runner-up's does too)")
+#: The tables' legend of the marks (the rule of :func:`column_marks`).
+MARKS_LEGEND = ("per env and column, the leader is the row with the best value; bold: the "
+                "leader, its interval disjoint from every other row's interval; ≈: tied for "
+                "the best, the leader and every row whose interval overlaps the leader's; "
+                "each row compared on the seeds it has")
 
 
 #: The columns of the data's expert (``board["experts"]``), in the tables' order.
@@ -372,9 +380,9 @@ def unpublished_note(protocol: dict[str, Any]) -> str:
 def markdown_table(board: dict[str, Any]) -> str:
     """The leaderboard as a markdown table: the closed-loop columns first (success, median
     relative cost, score: :data:`TABLE_METRICS`), each cell by :func:`cell_text` (its
-    stratified interval where it has one, else mean ± std over seeds), marked by
-    :func:`column_marks` (bold: disjoint from the runner-up; ≈: tied), the paper's imitation
-    MSEs beside ours."""
+    stratified interval where it has one, else the mean and its ci95 over seeds), marked by
+    :func:`column_marks` (bold: disjoint from every other row; ≈: tied with the leader), the
+    paper's imitation MSEs beside ours."""
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
     cols = [m for m in TABLE_METRICS if any(m in r["metrics"] for r in board["rows"])]
     head = ["env", "policy", "seeds"] + cols + (["paper mse_test", "paper mse_test_ood"]
@@ -419,9 +427,10 @@ def markdown_table(board: dict[str, Any]) -> str:
 
 
 #: How the tables' cells read.
-_INTERVALS_LEGEND = ("Closed-loop cells: value [95% interval], a stratified bootstrap over "
-                     "seeds, then episodes within each seed (2000 resamples); other cells: "
-                     "mean ± std over seeds; digits as the interval (or std) supports; (n=k): "
+_INTERVALS_LEGEND = (f"Closed-loop cells: value [95% interval], a stratified bootstrap over "
+                     f"seeds, then episodes within each seed ({RESAMPLES} resamples); other "
+                     f"cells: mean [95% interval], a percentile bootstrap of the mean over seeds "
+                     f"({SEED_RESAMPLES:,} resamples); digits as the interval supports; (n=k): "
                      "over the k seeds with a value (a null score or a failed run is not one);")
 
 
@@ -431,12 +440,12 @@ def comparison_table(board: dict[str, Any]) -> str:
     """The imitation MSEs beside the paper's, one line per env and policy, with the closed-loop
     score and success under the OOD box (the README shows this for the committed paper preset).
 
-    Cells read as :func:`cell_text` (``mean ± std [paper]`` for the MSEs); bold marks the
-    lowest OOD MSE per env where its interval is disjoint from the runner-up's, ≈ a tie
-    (:func:`column_marks`).
+    Cells read as :func:`cell_text` (``mean [ci95] (paper)`` for the MSEs); bold marks the
+    lowest OOD MSE per env where its interval is disjoint from every other row's, ≈ the leader
+    and the rows whose intervals overlap its own (:func:`column_marks`).
     """
     paper = {(r["env_id"], r["policy"]): r for r in board.get("reference", [])}
-    head = ["env", "policy", "test MSE [paper]", "test_ood MSE [paper]",
+    head = ["env", "policy", "test MSE (paper)", "test_ood MSE (paper)",
             "OOD closed-loop score", "OOD success"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for env_id, rows in _rows_by_env(board).items():
@@ -448,7 +457,7 @@ def comparison_table(board: dict[str, Any]) -> str:
                 text = cell_text(row["metrics"].get(m), row["n_seeds"])
                 if m == "mse_test_ood":
                     text = _marked(text, marks[i])
-                cells.append(f"{text} [{format_number(ref[m])}]" if m in ref else text)
+                cells.append(f"{text} ({format_number(ref[m])})" if m in ref else text)
             for m in ("closed_loop_score_ood", "success_ood"):
                 cells.append(cell_text(row["metrics"].get(m), row["n_seeds"]))
             lines.append("| " + " | ".join(cells) + " |")
@@ -458,10 +467,11 @@ def comparison_table(board: dict[str, Any]) -> str:
 def closed_loop_table(board: dict[str, Any]) -> str:
     """The closed-loop columns, one line per env and policy, then the data's expert (the
     README shows this for the committed mpc preset): success, median relative cost and score,
-    in-dist and OOD, each with its stratified interval (:func:`cell_text`; mean ± std over
-    seeds for a board from before per-episode records), and ms per control step (batch 1, one
-    thread). Marks by :func:`column_marks` among the learned policies (bold: disjoint from the
-    runner-up; ≈: tied). The expert's relative cost is 0 by definition."""
+    in-dist and OOD, each with its stratified interval (:func:`cell_text`; the mean and its
+    ci95 over seeds for a board from before per-episode records), and ms per control step
+    (batch 1, one thread; the mean and its ci95 over seeds). Marks by :func:`column_marks`
+    among the learned policies (bold: disjoint from every other row; ≈: tied with the leader).
+    The expert's relative cost is 0 by definition."""
     metrics = (*CLOSED_LOOP_METRICS, "step_ms")
     head = ["env", "policy", "success in-dist", "success OOD", "rel. cost in-dist (median)",
             "rel. cost OOD (median)", "score in-dist", "score OOD", "ms per step"]
@@ -771,3 +781,187 @@ def budget_table(board_dir: str | os.PathLike[str], box: str = "test") -> str:
         lines.append("")
     lines.append(_INTERVALS_LEGEND.split(";")[0] + ".")
     return "\n".join(lines) + "\n"
+
+
+# -- the boards' plain words ----------------------------------------------------------------------
+#: How the plain words name a policy and an env.
+POLICY_NAMES = {"kcpo": "KCPO", "rnn": "the RNN", "reflexnet": "ReflexNet",
+                "riccatinet": "RiccatiNet"}
+ENV_NAMES = {"KCPO/Pendulum-v0": "pendulum", "KCPO/CartpoleSwingUp-v0": "cart-pole",
+             "KCPO/Reacher-v0": "reacher", "KCPO/DifferentialDrive-v0": "differential drive",
+             "KCPO/DifferentialDrive-v1": "differential drive"}
+#: Metrics the plain words print as percentages.
+_PERCENT = ("success_test", "success_ood")
+
+
+def _name(policy: str) -> str:
+    return POLICY_NAMES.get(policy, policy)
+
+
+def _join(items: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _words_value(summary: dict[str, Any] | None, metric: str, interval: bool = True) -> str:
+    """One cell in the plain words: as :func:`cell_text` prints it (its interval with it
+    unless ``interval`` is false), success in percent (the interval's numbers too)."""
+    shown = cell_interval(summary)
+    if shown is None:
+        return "–"
+    scale = 100.0 if metric in _PERCENT else 1.0
+    value, lo, hi = (scale * v for v in shown)
+    spread = _spread(value, lo, hi)
+    unit = "%" if metric in _PERCENT else ""
+    text = f"{format_number(value, spread)}{unit}"
+    if interval and (lo, hi) != (value, value):
+        text += f" [{format_number(lo, spread)}, {format_number(hi, spread)}]"
+    return text
+
+
+def column_words(rows: list[dict[str, Any]], metric: str) -> str:
+    """One env's column in words, by :func:`column_marks`: the bold leader (``"X v [lo, hi],
+    bold"``) or the tie (``"a tie of X v [..] and Y v [..]"``: the leader and every row whose
+    interval overlaps its own), then the other rows in order of value (``"then Z v [..]"``);
+    ``rows`` of one env."""
+    marks = column_marks(rows, metric)
+    higher = metric in HIGHER_IS_BETTER
+    have = [i for i, r in enumerate(rows) if cell_interval(r["metrics"].get(metric))]
+    have.sort(key=lambda i: (-1 if higher else 1) * cell_interval(rows[i]["metrics"][metric])[0])
+
+    def item(i: int) -> str:
+        return f"{_name(rows[i]['policy'])} {_words_value(rows[i]['metrics'][metric], metric)}"
+
+    marked = [i for i in have if marks[i] is not None]
+    rest = [item(i) for i in have if marks[i] is None]
+    if not marked:
+        return _join([item(i) for i in have])
+    if marks[marked[0]] == "best":
+        head = f"{item(marked[0])}, bold"
+    else:
+        head = f"a tie of {_join([item(i) for i in marked])}"
+    return head + (f"; then {_join(rest)}" if rest else "")
+
+
+def dense_board_words(board_dir: str | os.PathLike[str]) -> str:
+    """The README's plain words on the dense board in ``board_dir`` (a markdown list), every
+    number and every tie generated from its ``leaderboard.json`` and its data-budget
+    sub-boards (:func:`column_words`, :func:`budget_words`), so the words cannot drift from
+    the table: per env, in-dist success, OOD success and the OOD median relative cost (bold
+    and ≈ as in the table), the best learned success against the data's MPC, then the data
+    budget."""
+    from kcpo_gym.leaderboard.schema import read_board
+
+    board = read_board(Path(board_dir))
+    by_env = _rows_by_env(board)
+    order = sorted(by_env, key=lambda e: ENV_NAMES.get(e, e))
+    n_seeds = sorted({r["n_seeds"] for r in board["rows"]})
+    seeds = "/".join(map(str, n_seeds))
+    lines = [f"In plain words (generated from the board: {len(order)} envs × "
+             f"{len({r['policy'] for r in board['rows']})} policies × {seeds} seeds; "
+             "bold: the leader's interval is apart from every other policy's; a tie: the leader "
+             "and every policy whose interval overlaps the leader's):", ""]
+    for metric, title in (("success_test", "In-dist success"),
+                          ("success_ood", "Success under the OOD box"),
+                          ("rel_cost_median_ood", "Median relative cost under the OOD box "
+                                                  "(above the MPC's cost from the same start)")):
+        parts = [f"{ENV_NAMES.get(e, e)}: {column_words(by_env[e], metric)}" for e in order]
+        lines.append(f"- **{title}**: " + "; ".join(parts) + ".")
+    experts = {e["env_id"]: e for e in board.get("experts", [])}
+    if experts:
+        parts = []
+        for e in order:
+            best = []
+            for m in ("success_test", "success_ood"):
+                top = max((r for r in by_env[e] if cell_interval(r["metrics"].get(m))),
+                          key=lambda r: cell_interval(r["metrics"][m])[0])
+                best.append(f"{_words_value(top['metrics'][m], m, False)} "
+                            f"({_name(top['policy'])})")
+            ex = experts.get(e, {})
+            parts.append(f"{ENV_NAMES.get(e, e)} {best[0]} and {best[1]}, the MPC "
+                         f"{_percent(ex.get('success_test'))} and "
+                         f"{_percent(ex.get('success_ood'))}")
+        lines.append("- **The best learned success against the data's MPC** (in-dist, then "
+                     "under the OOD box): " + "; ".join(parts) + ".")
+    budget = budget_words(board_dir)
+    if budget:
+        lines.append(f"- **The data budget** (the docs have its tables): {budget}")
+    return "\n".join(_wrap(line) for line in lines) + "\n"
+
+
+def _wrap(line: str, width: int = 100) -> str:
+    """A markdown paragraph or list item wrapped to ``width`` columns (never at a hyphen,
+    inside an interval or inside ``K = k``)."""
+    import textwrap
+
+    if not line:
+        return line
+    glued = re.sub(r"\[[^\]]*\]|K = \d+", lambda m: m.group(0).replace(" ", "\x00"), line)
+    indent = "  " if line.startswith("- ") else ""
+    return textwrap.fill(glued, width, subsequent_indent=indent, break_on_hyphens=False,
+                         break_long_words=False).replace("\x00", " ")
+
+
+def _percent(share: float | None) -> str:
+    """A share in whole percent, or to one decimal where it is not whole (``0.9667`` ->
+    ``"96.7%"``, ``0.65`` -> ``"65%"``); None -> ``"–"``."""
+    if share is None:
+        return "–"
+    return f"{100.0 * share:.1f}".rstrip("0").rstrip(".") + "%"
+
+
+def _budget_range(entries: list[dict[str, Any]]) -> str:
+    """``lo–hi%``: the range of the entries' success estimates."""
+    values = [record_values(e["success"])[0] for e in entries
+              if record_values(e["success"])[0] is not None]
+    a, b = _percent(min(values)), _percent(max(values))
+    return a if a == b else f"{a[:-1]}–{b}"
+
+
+def budget_words(board_dir: str | os.PathLike[str]) -> str:
+    """The data budget of the dense board in ``board_dir`` in words (:func:`budget_summary`):
+    per env, the range of in-dist success over every policy at each K, then per env the
+    policy with the highest in-dist success at the smallest K, with its success at each K
+    in-dist and under the OOD box; ``""`` without budget sub-boards."""
+    try:
+        ind = budget_summary(board_dir, "test")
+    except ValueError:
+        return ""
+    ood = {(e["env_id"], e["policy"], e["budget"]): e for e in budget_summary(board_dir,
+                                                                               "test_ood")}
+    labels = list(dict.fromkeys(e["budget"] for e in ind))
+    labels.sort(key=lambda b: (b == "all", int(b[1:]) if b != "all" else 0))
+    seeds = sorted({s for e in ind for s in e["seeds"]})
+    envs = sorted({e["env_id"] for e in ind}, key=lambda e: ENV_NAMES.get(e, e))
+    ks = [b[1:] for b in labels if b != "all"]
+
+    def k_name(b: str) -> str:
+        return "with all" if b == "all" else f"at K = {b[1:]}"
+
+    def pct(e: dict[str, Any]) -> str:
+        return _percent(record_values(e["success"])[0])
+
+    text = (f"K = {', '.join(ks)} and all train episodes, seeds "
+            f"{seeds[0]}–{seeds[-1]}. In-dist success over every policy: ")
+    parts = []
+    for env in envs:
+        spans = [f"{_budget_range([e for e in ind if (e['env_id'], e['budget']) == (env, b)])} "
+                 f"{k_name(b)}" for b in labels]
+        parts.append(f"{ENV_NAMES.get(env, env)} {', '.join(spans)}")
+    text += "; ".join(parts) + ". The most at the smallest K: "
+    parts = []
+    for env in envs:
+        first = [e for e in ind if (e["env_id"], e["budget"]) == (env, labels[0])]
+        top = max(first, key=lambda e: record_values(e["success"])[0] or 0.0)
+        series = [pct(e) for b in labels for e in ind
+                  if (e["env_id"], e["policy"], e["budget"]) == (env, top["policy"], b)]
+        series_ood = [pct(ood[(env, top["policy"], b)]) for b in labels
+                      if (env, top["policy"], b) in ood]
+        parts.append(f"{_name(top['policy'])} on {ENV_NAMES.get(env, env)} "
+                     f"({', '.join(series)} in-dist, {', '.join(series_ood)} under the OOD box)")
+    return text + "; ".join(parts) + "."
+
+
+def budget_paragraph(board_dir: str | os.PathLike[str]) -> str:
+    """:func:`budget_words` as the docs' paragraph (wrapped, between their markers)."""
+    return _wrap("In words (generated from the sub-boards): " + budget_words(board_dir)) + "\n"
