@@ -28,6 +28,7 @@ import gymnasium as gym
 import pytest
 import torch
 from hub_server import DATASET_REPO, DATASETS_FIXTURE, LoopbackHub
+from plugin_support import install_affine_plugin
 
 import kcpo_gym
 from kcpo_gym.data import list_datasets, shipped_datasets
@@ -322,6 +323,20 @@ def _check_wheel(dists, tmp_path, hub):
     _run([venv / "bin" / "kcpo-gym", "leaderboard", "run", "--baseline", "paper-T10", "--out",
           copied, "--no-progress", "--no-html"], timeout=900, cwd=work, env=env)
     assert json.loads((copied / "leaderboard.json").read_text())["protocol"]["runs_reused"] == 160
+    # the dense board by name, its whole protocol (batch 250, the data budget) carried to a
+    # plug-in: --no-run writes the board and both sub-boards of the reused runs, partial
+    dense = tmp_path / "dense-board"
+    site = install_affine_plugin(tmp_path / "plugin-site")
+    _run([venv / "bin" / "kcpo-gym", "leaderboard", "run", "--baseline", "mpc-T10-v1",
+          "--policies", "affine", "--no-run", "--no-progress", "--no-figures", "--out", dense],
+         timeout=300, cwd=work, env={**env, "PYTHONPATH": str(site)})
+    proto = json.loads((dense / "leaderboard.json").read_text())["protocol"]
+    assert (proto["batch_size"], proto["budget"]["episodes"], proto["runs_reused"]) == \
+        (250, [10, 30], 160)
+    assert proto["policies"][-1] == "affine" and proto["partial"].startswith("160 of 200")
+    for k in ("K10", "K30"):
+        sub = json.loads((dense / "budget" / k / "leaderboard.json").read_text())["protocol"]
+        assert sub["runs"] == 48 and sub["partial"].startswith("48 of 60"), k
 
     out = tmp_path / "board"
     _run([venv / "bin" / "kcpo-gym", "leaderboard", "run", "--preset", "smoke", "--envs",
