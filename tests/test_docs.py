@@ -12,7 +12,7 @@ import pytest
 from doc_blocks import DOCS, ROOT, docs_pages, run, tags, text
 
 #: package -> its API page. A package with ``__all__`` is documented by exactly those names;
-#: ``kcpo_gym.core``, which has none, is its four modules, each by its own ``__all__``.
+#: ``kcpo_gym.core``, which has none, is its five modules, each by its own ``__all__``.
 API_PAGES = {
     "kcpo_gym": "kcpo_gym.md",
     "kcpo_gym.envs": "envs.md",
@@ -25,6 +25,7 @@ API_PAGES = {
     "kcpo_gym.core.files": "core.md",
     "kcpo_gym.core.cli": "core.md",
     "kcpo_gym.core.platform": "core.md",
+    "kcpo_gym.core.published": "core.md",
 }
 AUTO = re.compile(r"^\.\. auto(?:class|function|data|exception|attribute)::\s+(\S+)\s*$", re.M)
 
