@@ -60,7 +60,7 @@ from kcpo_gym.control import _inputs as inputs
 from kcpo_gym.control.boxqp import small_box_qp
 from kcpo_gym.core.validation import check_box, check_finite
 
-__all__ = ["box_ddp", "BoxDDPResult"]
+__all__ = ["box_ddp", "BoxDDPResult", "DDPArgs", "parse_ddp_args"]
 
 _ALPHAS = tuple(2.0**-i for i in range(10))
 _ARMIJO = 1e-4
@@ -340,6 +340,40 @@ def box_ddp(
         raise TypeError(f"dynamics must be callable, got {type(dynamics).__name__}")
     if jacobians is not None and not callable(jacobians):
         raise TypeError(f"jacobians must be callable or None, got {type(jacobians).__name__}")
+    a = parse_ddp_args(x0, C, c, u_lower, u_upper, horizon, C_final, c_final, u_init,
+                       max_iter, tol, decrease_tol)
+    with torch.no_grad():
+        return _solve(
+            dynamics, jacobians, a.x0, a.u, a.C, a.Cm, a.c, a.Cf, a.cf, a.lo, a.hi, max_iter,
+            a.tol, a.out_dtype, a.decrease_tol,
+        )
+
+
+class DDPArgs(NamedTuple):
+    """The canonical float64 problem of :func:`box_ddp` (:func:`parse_ddp_args`): ``x0 [N, n]``,
+    ``u [N, T, m]`` (the snapped initial plan), ``C`` the symmetric stage cost and ``Cm`` its
+    regularised model ``[NB, TB, n+m, n+m]``, ``c [NB, TB, n+m]``, ``Cf [NB, n, n]``,
+    ``cf [NB, n]``, ``lo, hi [N, T, m]``; ``tol``, ``decrease_tol`` and the result dtype."""
+
+    x0: Tensor
+    u: Tensor
+    C: Tensor
+    Cm: Tensor
+    c: Tensor
+    Cf: Tensor
+    cf: Tensor
+    lo: Tensor
+    hi: Tensor
+    tol: float
+    decrease_tol: float | None
+    out_dtype: torch.dtype
+
+
+def parse_ddp_args(x0: Any, C: Any, c: Any, u_lower: Any, u_upper: Any, horizon: int | None,
+                   C_final: Any, c_final: Any, u_init: Any, max_iter: int, tol: float,
+                   decrease_tol: float | None) -> DDPArgs:
+    """Validate and canonicalise the problem arguments of :func:`box_ddp` (its docstring);
+    ``ValueError``/``TypeError`` naming the argument."""
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0 or tol != tol:
@@ -438,10 +472,8 @@ def box_ddp(
             else torch.zeros(N, T, m, dtype=f64, device=dev)
         )
         U = _snap(U, lo64, hi64).contiguous()
-        return _solve(
-            dynamics, jacobians, X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, max_iter, tol,
-            out_dtype, decrease_tol,
-        )
+        return DDPArgs(X0, U, Csym, Cmodel, c64, Cf64, cf64, lo64, hi64, tol, decrease_tol,
+                       out_dtype)
 
 
 def _solve(dynamics, jacobians, X0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, out_dtype,
