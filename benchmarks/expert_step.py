@@ -491,7 +491,7 @@ def main() -> None:
                   f"<= {TARGET_CROC_RATIO:.0f}x); ours / crocoddyl on the Python model: "
                   f"{croc['ratio_ours_to_python_model']:.2f}x.", "",
                   f"Like for like, crocoddyl's unicycle problem (H=20, box ±1, its cost) in our "
-                  f"compiled Box-DDP (the mpc certificate, ``solve_arrays`` without ``label``'s "
+                  f"compiled Box-DDP (the mpc certificate, `solve_arrays` without `label`'s "
                   f"checks): {croc['ours_unicycle']['ms']:.3f} ms (median "
                   f"{croc['ours_unicycle']['iterations_median']:.0f} iterations), "
                   f"{croc['ratio_unicycle_like_for_like']:.2f}x crocoddyl; the plans' costs "

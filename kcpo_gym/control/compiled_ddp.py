@@ -107,13 +107,14 @@ def compiled_box_ddp(
 ) -> BoxDDPResult:
     """:func:`kcpo_gym.control.box_ddp`, compiled (module docstring).
 
+    Every argument but ``dynamics`` is that of :func:`~kcpo_gym.control.box_ddp` (``x0 [N,
+    n]``, ``C [N, T, n+m, n+m]`` or shared, ``c [N, T, n+m]`` or shared, bounds up to ``[N, T,
+    m]``, ``u_init [N, T, m]``, ``max_iter``, ``tol``, ``decrease_tol``); there is no
+    ``jacobians``: they are generated with the dynamics.
+
     Args:
         dynamics: an analytic env id or short name (``"KCPO/Pendulum-v0"``, ``"pendulum"``),
             or its :class:`~kcpo_gym.envs.compiled.CompiledDynamics`.
-        x0, C, c, u_lower, u_upper, horizon, C_final, c_final, u_init, max_iter, tol,
-            decrease_tol: as :func:`~kcpo_gym.control.box_ddp` (``x0 [N, n]``, ``C [N, T, n+m,
-            n+m]`` or shared, ``c [N, T, n+m]`` or shared, bounds up to ``[N, T, m]``,
-            ``u_init [N, T, m]``).
 
     Returns:
         :class:`~kcpo_gym.control.ddp.BoxDDPResult` (``x [N, T+1, n]``, ``u [N, T, m]``,
