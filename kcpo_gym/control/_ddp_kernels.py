@@ -10,21 +10,25 @@ and ``step_jac`` (numba ``cfunc``\\ s of the signatures in :mod:`kcpo_gym.envs.c
 these kernels are compiled once (and cached on disk) for every env.
 
 No fast-math flag is set: every floating operation is IEEE in its written order, so an
-element's answer is the same bits whether it is solved alone, in a batch, by the serial kernel
-or by the threaded one.
+element's answer is the same bits whether it is solved alone, in a batch or on any thread.
+
+numba's on-disk cache keys a function on its own file only: after an edit of
+:mod:`kcpo_gym.control._qp_kernels` (whose box-QP kernels the ``m > 2`` step calls), delete the
+cached ``_ddp_kernels`` entries in ``__pycache__`` (or touch this file).
 
 Array layout (C-contiguous float64 unless stated): ``x0 [N, n]``; ``U [N, T, m]`` (in: the
 snapped initial plan, out: the plan); ``C``/``Cm`` the true and the regularised stage cost
 ``[NC, TC, d, d]`` (``d = n + m``; ``NC``/``TC`` 1 when shared over the batch/time); ``c [Nc,
 Tc, d]``; ``Cf [NF, n, n]``, ``cf [Nf, n]``; ``lo, hi [N, T, m]``. Outputs: ``X [N, T+1, n]``,
 ``J [N]``, ``kkt [N]``, ``iters [N]`` int64, ``flags [N, 3]`` bool (converged, stuck,
-initial rollout not finite).
+initial rollout not finite). :func:`solve_kernel` solves the rows it is given and releases the
+GIL: :mod:`kcpo_gym.control.compiled_ddp` deals the rows of a batch to threads.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from kcpo_gym.control import _qp_kernels
 
@@ -549,20 +553,11 @@ def _element(step, step_jac, e, x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, 
     flags[e, 2] = bad
 
 
-@njit(cache=True, error_model="numpy")
-def solve_kernel(step, step_jac, x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol, use_decrease,
-                 decrease_tol, X, J, kkt, iters, flags):  # pragma: no cover - compiled
-    """Every element in turn (module docstring for the layout)."""
-    for e in range(x0.shape[0]):
-        _element(step, step_jac, e, x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol,
-                 use_decrease, decrease_tol, X, J, kkt, iters, flags)
-
-
-@njit(cache=True, parallel=True, error_model="numpy")
-def solve_kernel_threaded(step, step_jac, x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol,
-                          use_decrease, decrease_tol, X, J, kkt, iters, flags
-                          ):  # pragma: no cover - compiled
-    """:func:`solve_kernel` with the elements spread over numba's threads (the same bits)."""
-    for e in prange(x0.shape[0]):
-        _element(step, step_jac, np.int64(e), x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol,
+@njit(cache=True, nogil=True, error_model="numpy")
+def solve_kernel(step, step_jac, rows, x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol,
+                 use_decrease, decrease_tol, X, J, kkt, iters, flags):  # pragma: no cover
+    """The elements ``rows`` (int64) in turn (module docstring for the layout); releases the GIL,
+    so that threads may solve disjoint rows at once."""
+    for r in range(rows.shape[0]):
+        _element(step, step_jac, rows[r], x0, U, C, Cm, c, Cf, cf, lo, hi, max_iter, tol,
                  use_decrease, decrease_tol, X, J, kkt, iters, flags)

@@ -21,12 +21,15 @@ Jacobians.
 Every element is solved on its own data with its own state: the answer of an element is the
 same bits alone or in any batch, on one thread or several (no fast-math: IEEE operations in
 their written order). With more than one element and more than one numba thread
-(``numba.set_num_threads``, ``NUMBA_NUM_THREADS``) the elements are spread over the threads.
+(``numba.set_num_threads``, ``NUMBA_NUM_THREADS``) the elements are dealt round-robin to that
+many Python threads, each running the compiled kernel on its rows without the GIL.
 """
 
 from __future__ import annotations
 
+import functools
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numba
@@ -48,6 +51,12 @@ def _dynamics(dynamics: Any):
         return compiled_dynamics(dynamics)
     raise TypeError(f"dynamics must be an env id or a CompiledDynamics "
                     f"(kcpo_gym.envs.compiled.compiled_dynamics), got {type(dynamics).__name__}")
+
+
+@functools.cache
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=numba.config.NUMBA_NUM_THREADS,
+                              thread_name_prefix="compiled_box_ddp")
 
 
 def solve_arrays(dyn: Any, x0: np.ndarray, u: np.ndarray, C: np.ndarray, Cm: np.ndarray,
@@ -78,13 +87,19 @@ def solve_arrays(dyn: Any, x0: np.ndarray, u: np.ndarray, C: np.ndarray, Cm: np.
     kkt = np.empty(N)
     iters = np.zeros(N, np.int64)
     flags = np.zeros((N, 3), np.bool_)
-    kernel = _ddp_kernels.solve_kernel_threaded if N > 1 and numba.get_num_threads() > 1 \
-        else _ddp_kernels.solve_kernel
     use_dec = decrease_tol is not None
-    kernel(dyn.step, dyn.step_jac, x0, U, *(np.ascontiguousarray(a, f64) for a in
-                                             (C, Cm, c, Cf, cf)),
-           lo, hi, int(max_iter), float(tol), use_dec, float(decrease_tol) if use_dec else 0.0,
-           X, J, kkt, iters, flags)
+    args = (x0, U, *(np.ascontiguousarray(a, f64) for a in (C, Cm, c, Cf, cf)), lo, hi,
+            int(max_iter), float(tol), use_dec, float(decrease_tol) if use_dec else 0.0, X, J,
+            kkt, iters, flags)
+    threads = min(N, numba.get_num_threads())
+    if threads <= 1:
+        _ddp_kernels.solve_kernel(dyn.step, dyn.step_jac, np.arange(N), *args)
+    else:  # rows dealt round-robin (their costs differ): each thread its own rows
+        pool = _pool()
+        jobs = [pool.submit(_ddp_kernels.solve_kernel, dyn.step, dyn.step_jac,
+                            np.arange(k, N, threads), *args) for k in range(threads)]
+        for job in jobs:
+            job.result()
     return {"x": X, "u": U, "cost": J, "kkt_residual": kkt, "iterations": iters,
             "converged": flags[:, 0].copy(), "stuck": flags[:, 1].copy(),
             "diverged": flags[:, 2].copy()}
