@@ -39,6 +39,8 @@ certified as they are (0 iterations) and how far the cost moves; (b) under today
 (with :data:`kcpo_gym.experts.mpc.DECREASE_TOL`): how many pass as they are; and (c) every
 episode start (``t == 0``, solved from zeros by the generator) solved again from zeros under
 (a): how many plans come back bit for bit, the largest control and relative cost differences.
+It also solves every label of the T=10 boxddp sets again from zeros with the file's T-step
+certificate (what the T-step expert did) and compares the same way.
 """
 
 from __future__ import annotations
@@ -395,7 +397,32 @@ def recertify() -> dict:
         row["seconds"] = time.perf_counter() - t0
         print(json.dumps(row), flush=True)
         out.append(row)
-    return {"recertify": out}
+    boxddp = []
+    for did in ("pendulum/boxddp-T10-v0", "cartpole-swingup/boxddp-T10-v0",
+                "reacher/boxddp-T10-v0", "differential-drive/boxddp-T10-v0",
+                "differential-drive-v1/boxddp-T10-v0"):
+        # the T-step expert: every label solved from zeros, no retry; so is ours
+        ds = kd.load(did)
+        p = ds.metadata["expert"]["parameters"]
+        row = {"id": did, "labels": 0, "certified_both": 0, "bitwise": 0,
+               "same_iterations": 0, "max_du": 0.0, "max_rel_cost": 0.0}
+        for split in ("train", "val", "test", "val_ood", "test_ood"):
+            s = ds[split]
+            x, lo, hi, u, J, cv, it = (s[k][:] for k in ("x_init", "u_lower", "u_upper", "u",
+                                                        "cost", "converged", "iterations"))
+            goal = s["goal"][:] if "goal" in s else None
+            r = label(x, (lo, hi), goal, env_id=ds.env_id, horizon=int(p["horizon"]),
+                      tol=p["tol"], max_iter=p["max_iter"], decrease_tol=0.0, retry=False)
+            row["labels"] += x.shape[0]
+            row["certified_both"] += int((r.converged & cv).sum())
+            row["bitwise"] += int((r.u == u).all(axis=(1, 2)).sum())
+            row["same_iterations"] += int((r.iterations == it).sum())
+            row["max_du"] = max(row["max_du"], float(np.abs(r.u - u).max()))
+            row["max_rel_cost"] = max(row["max_rel_cost"], float(
+                (np.abs(r.cost - J) / np.maximum(1.0, np.abs(J))).max()))
+        print(json.dumps(row), flush=True)
+        boxddp.append(row)
+    return {"recertify": out, "boxddp_cold": boxddp}
 
 
 def main() -> None:
@@ -430,6 +457,14 @@ def main() -> None:
                          f"{r['starts_bitwise']}/{r['starts']} | "
                          f"{r['starts_same_iterations']}/{r['starts']} | "
                          f"{r['starts_max_du']:.1e} | {r['starts_max_rel_cost']:.1e} |")
+        lines += ["", "The T=10 boxddp sets (every label solved from zeros by the T-step "
+                  "expert, its tol and max_iter, no retry), solved again from zeros:", "",
+                  "| id | labels | certified (both) | bit for bit | same iterations | "
+                  "max abs du | max rel. cost |", "|---|---|---|---|---|---|---|"]
+        for r in res["boxddp_cold"]:
+            lines.append(f"| {r['id']} | {r['labels']} | {r['certified_both']} | "
+                         f"{r['bitwise']} | {r['same_iterations']} | {r['max_du']:.1e} | "
+                         f"{r['max_rel_cost']:.1e} |")
         write_results("expert_step_recertify", {"note": args.note, **res},
                       "\n".join(lines) + "\n")
         return
