@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: demo test docs lint bench venv clean
+.PHONY: demo test test-slow docs lint bench venv clean
 
 $(STAMP): setup.cfg pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -26,10 +26,14 @@ demo: $(STAMP)
 	SDL_VIDEODRIVER=dummy $(BIN)/kcpo-gym demo
 
 # -n auto --dist loadfile: one worker per core, each test file on one worker (its module
-# fixtures built once); the suite builds the docs too, so it installs their extra.
+# fixtures built once); the suite builds the docs too, so it installs their extra. The tests
+# marked slow (every published dataset verified, beyond one per family) run in test-slow.
 test: $(DOCS_STAMP)
 	$(BIN)/ruff check kcpo_gym tests benchmarks
-	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile --durations=15
+	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile --durations=15 -m "not slow"
+
+test-slow: $(STAMP)
+	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile -m slow
 
 # -E: a fresh environment every time (autodoc does not notice a changed docstring otherwise).
 docs: $(DOCS_STAMP)

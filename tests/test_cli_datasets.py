@@ -57,7 +57,7 @@ def test_generate_seed_and_verify_through_the_cli(small_protocol, capsys):
         assert ds.dataset_id == "pendulum/boxddp-T10-seed4-v0" and ds.metadata["seed"] == 4
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
         ["manifest.json", path.name]
-    assert main(["datasets", "verify", str(path), "--no-progress"]) == 0
+    assert main(["datasets", "verify", str(path), "--regenerate", "--no-progress"]) == 0
     assert "regenerate: OK" in capsys.readouterr().out
 
 

@@ -101,7 +101,7 @@ def test_verify_id_and_path(env, capsys):
     assert cli.main(["datasets", "verify", ID]) == 0
     out = capsys.readouterr().out
     assert "sha256: OK" in out and "format: OK" in out and "verify: OK" in out
-    assert "regenerate: skipped" in out
+    assert "labels: not checked" in out and "regenerate" not in out  # no generator, no flag
     assert cli.main(["datasets", "verify", str(env.file), "--no-regenerate"]) == 0
     out = capsys.readouterr().out
     assert "sha256: OK" in out and "regenerate" not in out
@@ -142,13 +142,13 @@ def test_verify_regenerate(env, capsys):
     assert cli.main(["datasets", "verify", ID, "--regenerate"]) == 2  # no generator
     _one_line_error(capsys.readouterr().err, "verify")
     kd.set_generator(_gen(seed=1))
-    assert cli.main(["datasets", "verify", ID]) == 0
+    assert cli.main(["datasets", "verify", ID, "--regenerate"]) == 0
     out = capsys.readouterr().out
-    assert "regenerate: OK" in out and "verify: OK" in out
+    assert "regenerate: OK (bit for bit" in out and "verify: OK" in out
     kd.set_generator(_gen(seed=1, perturb=1e-3))
-    assert cli.main(["datasets", "verify", ID]) == 1
+    assert cli.main(["datasets", "verify", ID, "--regenerate"]) == 1
     out = capsys.readouterr().out
-    assert "regenerate: FAILED train/x" in out and "verify: FAILED" in out
+    assert "FAILED regenerate: train/x" in out and "verify: FAILED" in out
 
 
 def test_compare_tolerances(env, tmp_path):

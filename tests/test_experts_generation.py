@@ -285,6 +285,6 @@ def test_load_generates_any_horizon_and_seed(small_registry):
 def test_verify_regenerates_with_the_seed_of_the_file(small_registry, capsys):
     path = generate_dataset("pendulum/boxddp-T10-seed3-v0", small_registry / "s.h5",
                             progress=False)
-    assert cli.main(["datasets", "verify", str(path), "--no-progress"]) == 0
+    assert cli.main(["datasets", "verify", str(path), "--regenerate", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "regenerate: OK" in out and "verify: OK" in out, out

@@ -183,9 +183,9 @@ def test_generation_is_deterministic_loads_and_verifies(small, capsys):
                 np.testing.assert_array_equal(ds[split][field], ref[split][field])
     cmp = regenerate_and_compare(a)
     assert cmp.ok, cmp.problems
-    assert cli.main(["datasets", "verify", str(a), "--no-progress"]) == 0
+    assert cli.main(["datasets", "verify", str(a), "--regenerate", "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "regenerate: OK" in out and "verify: OK" in out, out
+    assert "regenerate: OK (bit for bit" in out and "verify: OK" in out, out
 
 
 def test_first_use_generation_writes_the_published_bytes(small, monkeypatch):

@@ -196,35 +196,28 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--regenerate",
         dest="regenerate",
-        action="store_const",
-        const="always",
-        help="regenerate and compare (fails when no generator is available)",
+        action="store_true",
+        help="also regenerate from the file's recorded recipe and compare (bit for bit where "
+        "the bytes are the same; minutes for an mpc set; fails when no generator is available)",
     )
     g.add_argument(
         "--no-regenerate",
         dest="regenerate",
-        action="store_const",
-        const="never",
-        help="only check format and sha256",
+        action="store_false",
+        help="do not regenerate (the default)",
     )
-    p.set_defaults(regenerate="auto")
+    p.set_defaults(regenerate=False)
+    p.add_argument("--json", action="store_true", help="print the reports as JSON")
     p.add_argument("--no-progress", action="store_true", help="hide the regeneration's progress")
 
 
-def _print_report(label: str, report: object) -> None:
-    for line in getattr(report, "checks", []):
-        print(f"{label}: {line}")
-    for line in getattr(report, "problems", []):
-        print(f"{label}: FAILED {line}")
-
-
 def run_verify(args: argparse.Namespace) -> int:
-    """Verify a dataset file or the local copies of an id: format, sha256, and (when a generator is
-    available, or with ``--regenerate``) regeneration within the tolerances of
-    :mod:`kcpo_gym.data.verify`."""
-    from .dataset import open_dataset
+    """Verify a dataset file or the local copies of an id, one line per check: format, sha256,
+    labels (re-certified at their stored plans under the recorded certificate), replay (every
+    stored step through the env's dynamics) and, with ``--regenerate``, regeneration from the
+    recorded recipe (see :mod:`kcpo_gym.data.verify`). Exit 1 when a check fails."""
     from .registry import dataset_file, get_generator, local_copies
-    from .verify import regenerate_and_compare, verify_file
+    from .verify import verify_file
 
     target = args.target
     is_path = os.path.exists(target) or target.endswith((".h5", ".hdf5"))
@@ -246,34 +239,33 @@ def run_verify(args: argparse.Namespace) -> int:
                 f"(kcpo-gym datasets generate {target})"
             )
     failed = False
-    first_good: Path | None = None
+    regenerated = False
+    reports = []
     for label, path, checksum in files:
-        report = verify_file(path, checksum=checksum)
-        _print_report(label, report)
-        failed |= not report.ok
-        if report.ok and first_good is None:
-            first_good = path
-    if args.regenerate != "never" and first_good is not None:
-        with open_dataset(first_good) as ds:
-            dataset_id = ds.dataset_id
-        try:
-            get_generator(dataset_id)
-        except GeneratorUnavailableError as exc:
-            if args.regenerate == "always":
+        # one regeneration per command: of the first copy that opens
+        regenerate = args.regenerate and not regenerated
+        if regenerate:
+            from .dataset import open_dataset
+
+            try:
+                with open_dataset(path) as ds:
+                    get_generator(ds.dataset_id)
+            except GeneratorUnavailableError as exc:
                 raise UserError(str(exc)) from None
-            print(f"regenerate: skipped ({exc})")
-        else:
-            cmp = regenerate_and_compare(first_good, progress=_progress(args))
-            worst = max(cmp.max_abs_diff.values(), default=0.0)
-            if cmp.ok:
-                print(
-                    f"regenerate: OK ({first_good}; max |diff| {worst:.3g}; "
-                    f"{cmp.iterations_differ} iteration count(s) differ)"
-                )
-            for line in cmp.problems:
-                print(f"regenerate: FAILED {line}")
-            failed |= not cmp.ok
-    print("verify: FAILED" if failed else "verify: OK")
+            except (OSError, DatasetFormatError):
+                regenerate = False  # the format check reports it
+        report = verify_file(path, checksum=checksum, regenerate=regenerate,
+                             progress=_progress(args))
+        regenerated |= regenerate
+        reports.append(report)
+        if not args.json:
+            for check in report.results:
+                print(f"{label}: {check.line()}")
+        failed |= not report.ok
+    if args.json:
+        print(json.dumps([r.to_dict() for r in reports], indent=1))
+    else:
+        print("verify: FAILED" if failed else "verify: OK")
     return EXIT_FAILED if failed else EXIT_OK
 
 

@@ -16,6 +16,13 @@ Plugging in: the kcpo-gym distribution declares :func:`generate_dataset` as the 
 ``kcpo_gym.dataset_policies``); :mod:`kcpo_gym.data.registry` finds them there, so the data layer
 never imports this package.
 
+Recipe: a file records it in its ``expert`` parameters (the solver, the certificate's ``tol``,
+``max_iter`` and ``decrease_tol``, the split counts), and :func:`generate_dataset` reads it from
+there (:func:`expert_from_parameters`): a published id is generated from its manifest entry's
+parameters (:func:`published_parameters`), written back unchanged, so that it regenerates as it
+was made. A key that an older file lacks means the version that wrote it
+(:data:`ABSENT_PARAMETERS`); new files record every key.
+
 Resuming and concurrency: plans are solved in chunks (elements are independent, so chunking does
 not change any number) and each finished chunk is written atomically (fsynced, renamed; see
 :mod:`kcpo_gym.core.files`) under ``<path>.parts/<key>/``, keyed by a hash of the generation
@@ -32,6 +39,7 @@ import hashlib
 import json
 import os
 import shutil
+import warnings
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -46,15 +54,60 @@ from kcpo_gym.data.schema import format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
-__all__ = ["DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "dataset_id_for",
-           "default_dataset_ids", "draw_initial_states", "generate_dataset",
-           "generate_splits", "generation_metadata", "resolve_dataset_id", "write_verified"]
+__all__ = ["ABSENT_PARAMETERS", "DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "SOLVER",
+           "certify_labels", "dataset_id_for", "default_dataset_ids", "draw_initial_states",
+           "expert_from_parameters", "generate_dataset", "generate_splits",
+           "generation_metadata", "published_parameters", "resolve_dataset_id",
+           "write_verified"]
 
 #: The ``-v<k>`` of the ids this generator writes, and the expert part of their name.
 DATASET_VERSION = 0
 EXPERT_NAME = "boxddp"
 DEFAULT_COUNTS = {"train": 1000, "val": 100, "test": 100}
 _CHUNK_FIELDS = ("x", "u", "cost", "converged", "iterations")
+#: The solver of every published file so far (recorded as ``solver`` in new files).
+SOLVER = "kcpo_gym.control.box_ddp"
+#: What a key that a recorded file's ``expert`` parameters lack means: the value of the version
+#: that wrote it. ``decrease_tol`` absent: None, the residual-only certificate (every published
+#: boxddp and oodcurve-T file); ``solver`` absent: :data:`SOLVER`; ``counts`` absent: the
+#: protocol's 1000/100/100 (a frozen copy: :data:`DEFAULT_COUNTS` itself may be changed).
+ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "solver": SOLVER,
+                                     "counts": dict(DEFAULT_COUNTS)}
+
+
+def published_parameters(dataset_id: str) -> dict[str, Any] | None:
+    """The ``expert`` parameters of ``dataset_id``'s published file (its manifest entry has a
+    sha256), or None: the generators make a published id from its own recorded recipe."""
+    from kcpo_gym.data import get_entry
+
+    try:
+        entry = get_entry(dataset_id)
+    except (ValueError, OSError):
+        return None
+    if not entry.published or "parameters" not in entry.expert:
+        return None
+    return dict(entry.expert["parameters"])
+
+
+def expert_from_parameters(env_id: str, horizon: int, parameters: dict[str, Any]
+                           ) -> BoxDDPExpert:
+    """The Box-DDP expert that a file's recorded ``expert`` parameters describe (``tol``,
+    ``max_iter``, ``decrease_tol``; absent keys by :data:`ABSENT_PARAMETERS`). ``ValueError``
+    naming ``parameters`` for another solver, horizon or a missing key."""
+    if not isinstance(parameters, dict):
+        raise TypeError(f"parameters must be a dict, got {type(parameters).__name__}")
+    missing = [k for k in ("tol", "max_iter") if k not in parameters]
+    if missing:
+        raise ValueError(f"parameters: the Box-DDP recipe needs {missing}")
+    solver = parameters.get("solver", ABSENT_PARAMETERS["solver"])
+    if solver != SOLVER:
+        raise ValueError(f"parameters: solver {solver!r} is not one this generator runs "
+                         f"({SOLVER!r})")
+    if parameters.get("horizon", horizon) != horizon:
+        raise ValueError(f"parameters: horizon {parameters['horizon']!r} is not {horizon}")
+    dec = parameters.get("decrease_tol", ABSENT_PARAMETERS["decrease_tol"])
+    return BoxDDPExpert(env_id, horizon=horizon, tol=parameters["tol"],
+                        max_iter=parameters["max_iter"], decrease_tol=dec)
 
 
 def dataset_id_for(env_id: str, horizon: int = 10, seed: int = 0) -> str:
@@ -198,25 +251,39 @@ def generation_metadata(dataset_id: str, expert: BoxDDPExpert, seed: int) -> dic
 
 
 def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
-                     counts: dict[str, int] | None = None, progress: bool | None = True,
+                     counts: dict[str, int] | None = None,
+                     parameters: dict[str, Any] | None = None, progress: bool | None = True,
                      created: str | None = None) -> Path:
     """The registry's generator: write ``dataset_id`` (env, horizon and seed from the id) at
     ``path``; returns ``path``.
 
     Atomic (the file appears complete or not at all), resumable and safe for concurrent calls
-    on one path (see the module docstring). ``counts``: the in-dist split sizes (default
-    :data:`DEFAULT_COUNTS`); ``created``: the time stamp to record (default now, or
-    ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal).
+    on one path (see the module docstring). ``parameters``: the recipe as a file records it
+    (module docstring), written back unchanged; default the published file's, else today's
+    (the env's expert, :data:`DEFAULT_COUNTS`). ``counts``: the in-dist split sizes (default
+    the recipe's; other ones are recorded); ``created``: the time stamp to record (default now,
+    or ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal).
     """
     env_id, horizon, seed = resolve_dataset_id(dataset_id)
     path = Path(path)
     parts_dir = path.with_name(path.name + ".parts")
-    expert = BoxDDPExpert(env_id, horizon=horizon)
+    params = parameters if parameters is not None else published_parameters(dataset_id)
+    if params is None:
+        expert = BoxDDPExpert(env_id, horizon=horizon)
+        params = {**expert.parameters, "solver": SOLVER,
+                  "counts": dict(DEFAULT_COUNTS if counts is None else counts)}
+    else:
+        expert = expert_from_parameters(env_id, horizon, params)
+        params = dict(params)
+    recorded = params.get("counts", ABSENT_PARAMETERS["counts"])
+    if counts is not None and dict(counts) != recorded:
+        params["counts"] = recorded = dict(counts)
+    meta = {**generation_metadata(dataset_id, expert, seed),
+            "expert": {"name": expert.name, "parameters": params}}
     with file_lock(parts_dir):
-        splits = generate_splits(env_id, horizon, seed, counts, expert=expert,
+        splits = generate_splits(env_id, horizon, seed, dict(recorded), expert=expert,
                                  parts_dir=parts_dir, progress=progress)
-        write_verified(path, splits, generation_metadata(dataset_id, expert, seed),
-                       parts_dir, created)
+        write_verified(path, splits, meta, parts_dir, created)
     return path
 
 
@@ -233,3 +300,23 @@ def write_verified(path: Path, splits: dict[str, dict[str, np.ndarray]], meta: d
     write_dataset(path, splits, meta)
     open_dataset(path).load_all().close()  # verifies what was written
     shutil.rmtree(parts_dir, ignore_errors=True)
+
+
+def certify_labels(metadata: dict[str, Any], split: dict[str, np.ndarray]
+                   ) -> dict[str, np.ndarray]:
+    """The re-solve of a Box-DDP file's stored labels (the ``certify`` hook of
+    :mod:`kcpo_gym.data.verify`): each plan ``u [N, T, m]`` of ``split`` (x_init, u_lower,
+    u_upper, goal) warm-started from itself, by the expert its recorded parameters describe
+    (:func:`expert_from_parameters`); ``{"cost", "converged", "iterations"}`` ([N] each; zero
+    iterations where the certificate holds at the stored plan)."""
+    expert = expert_from_parameters(metadata["env_id"], int(metadata["horizon"]),
+                                    metadata["expert"]["parameters"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # counted by the caller
+        sol = expert.plan(split["x_init"], split["u_lower"], split["u_upper"], split.get("goal"),
+                          u_init=split["u"])
+    return {"cost": sol.cost.detach().numpy(), "converged": sol.converged.numpy().astype(bool),
+            "iterations": sol.iterations.numpy()}
+
+
+generate_dataset.certify = certify_labels  # type: ignore[attr-defined]

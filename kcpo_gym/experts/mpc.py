@@ -51,10 +51,20 @@ the state part of c at x_H), ``converged``/``iterations`` of that H-step solve, 
 episode's number in its split and ``t`` its step. The root attributes add ``plan_horizon`` = H,
 ``unconverged_plans`` and ``retried_plans`` (counted over every planned step, kept or not).
 
-Generation is deterministic for its id (``kcpo-gym datasets verify`` regenerates and compares)
-and resumable: the run checkpoints its batch state atomically under ``<path>.parts/<key>/``
-after every kept step (under :func:`kcpo_gym.core.files.file_lock`, as the default protocol), and
-a killed run started again continues from there bit for bit.
+Recipe
+------
+A file records its whole recipe in its ``expert`` parameters (:func:`mpc_parameters`: the solver,
+the certificate's ``tol``, ``max_iter`` and ``decrease_tol``, the re-solves, episodes, steps,
+kept steps, noise, seed), and the generator reads it from there (:func:`recipe_from_parameters`
+-> :class:`MPCRecipe`): a published id is generated from its manifest entry's parameters, so a v0
+file regenerates as v0, whatever the module's constants are today. A key that an older file lacks
+means the version that wrote it, mapped explicitly by :data:`ABSENT_PARAMETERS`. New files record
+every key.
+
+Generation is deterministic for its recipe (``kcpo-gym datasets verify --regenerate``
+regenerates and compares) and resumable: the run checkpoints its batch state atomically under
+``<path>.parts/<key>/`` after every kept step (under :func:`kcpo_gym.core.files.file_lock`, as
+the default protocol), and a killed run started again continues from there bit for bit.
 """
 
 from __future__ import annotations
@@ -64,6 +74,7 @@ import json
 import os
 import warnings
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -74,13 +85,15 @@ from kcpo_gym.core.files import atomic_path, file_lock
 from kcpo_gym.data.schema import OOD_SPLITS, SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
-from kcpo_gym.experts.generation import write_verified
+from kcpo_gym.experts.generation import SOLVER, published_parameters, write_verified
 
-__all__ = ["DATASET_VERSION", "DECREASE_TOL", "DENSE_VERSION", "EPISODES", "EXPERT_NAME", "KEEP",
-           "MPC_HORIZONS", "NOISE", "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "certified_plans",
-           "generate_mpc_dataset", "mpc_dataset_id", "mpc_dataset_ids", "mpc_experts",
-           "mpc_parameters", "mpc_settings", "noise_draw", "resolve_mpc_dataset_id",
-           "run_mpc_episodes", "split_starts", "version_keep"]
+__all__ = ["ABSENT_CURVE_PARAMETERS", "ABSENT_PARAMETERS", "DATASET_VERSION", "DECREASE_TOL",
+           "DENSE_VERSION", "EPISODES", "EXPERT_NAME", "KEEP", "MPCRecipe", "MPC_HORIZONS",
+           "NOISE", "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "certified_plans", "certify_labels",
+           "current_recipe", "executed_controls", "generate_mpc_dataset", "mpc_dataset_id",
+           "mpc_dataset_ids", "mpc_experts", "mpc_parameters", "mpc_settings", "noise_draw",
+           "recipe_from_parameters", "resolve_mpc_dataset_id", "run_mpc_episodes",
+           "split_starts", "version_keep"]
 
 EXPERT_NAME = "mpc"
 DATASET_VERSION = 0
@@ -111,6 +124,44 @@ _DEFAULT_SETTINGS = (1e-5, 1000)
 #: The certificate's second test: one more full Box-DDP step may predict a decrease of at most
 #: this (cost units), a thousandth of the contract's 1e-4·max(1, |J|) (module docstring).
 DECREASE_TOL = 1e-7
+#: What a key that a recorded file's ``expert`` parameters lack means: the value of the version
+#: that wrote it (:func:`recipe_from_parameters`).
+#:
+#: * ``decrease_tol`` absent: ``None``, the residual-only certificate (the published mpc v0 sets,
+#:   written before the decrease test; ``pendulum/mpc-H40-T10-v0`` fails the newer one: a label at
+#:   J = 0.0326 goes down by 1.1e-3 under it).
+#: * ``retry_continuations`` absent in a dataset (``keep`` recorded): 0, the cold re-solve alone
+#:   (the cartpole-swingup, reacher and differential-drive-v1 v0 sets, written before the warm
+#:   continuations, say so in their ``warm_start``; they retried no plan). In an OOD curve
+#:   (``states`` recorded): :data:`RETRY_CONTINUATIONS`, which :func:`certified_plans` had
+#:   before the curves were written (they did not record it).
+#: * ``solver`` absent: :data:`kcpo_gym.experts.generation.SOLVER`, the only one
+#:   before it was recorded.
+ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "retry_continuations": 0,
+                                     "solver": SOLVER}
+#: The same for an OOD curve of the family (its ``retry_continuations``: see above).
+ABSENT_CURVE_PARAMETERS: dict[str, Any] = {**ABSENT_PARAMETERS,
+                                           "retry_continuations": RETRY_CONTINUATIONS}
+
+
+@dataclass(frozen=True)
+class MPCRecipe:
+    """How the family's files are made: the solver and its certificate (``tol``, ``max_iter``,
+    ``decrease_tol``: None for the residual alone), the re-solve of uncertified plans
+    (``retry_max_iter``, ``retry_continuations``) and the protocol (``episodes`` per split,
+    ``steps`` per episode, ``keep``, ``noise``; None: the module's constants, read at call time).
+    """
+
+    tol: float
+    max_iter: int
+    decrease_tol: float | None
+    retry_max_iter: int
+    retry_continuations: int
+    solver: str = SOLVER
+    episodes: dict[str, int] | None = None
+    steps: int | None = None
+    keep: int | None = None
+    noise: float | None = None
 
 
 def mpc_settings(env_id: str) -> tuple[float, int]:
@@ -119,15 +170,55 @@ def mpc_settings(env_id: str) -> tuple[float, int]:
     return _SETTINGS.get(system(env_id).short_name, _DEFAULT_SETTINGS)
 
 
-def mpc_experts(env_id: str, plan_horizon: int) -> tuple[BoxDDPExpert, BoxDDPExpert]:
-    """The family's H-step planners of ``env_id``: ``(expert, retry)``, the warm-started one
-    (:func:`mpc_settings`) and the one that re-solves its uncertified plans (iteration cap
-    :data:`RETRY_MAX_ITER`); both certify with :data:`DECREASE_TOL`."""
+def current_recipe(env_id: str) -> MPCRecipe:
+    """Today's recipe of ``env_id``'s new files (the module's constants, read now)."""
     tol, max_iter = mpc_settings(env_id)
-    return (BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=max_iter,
-                         decrease_tol=DECREASE_TOL),
-            BoxDDPExpert(env_id, horizon=plan_horizon, tol=tol, max_iter=RETRY_MAX_ITER,
-                         decrease_tol=DECREASE_TOL))
+    return MPCRecipe(tol=tol, max_iter=max_iter, decrease_tol=DECREASE_TOL,
+                     retry_max_iter=RETRY_MAX_ITER, retry_continuations=RETRY_CONTINUATIONS,
+                     episodes=dict(EPISODES), steps=STEPS, keep=KEEP, noise=NOISE)
+
+
+def recipe_from_parameters(parameters: dict[str, Any]) -> MPCRecipe:
+    """The recipe recorded in a file's ``expert`` parameters (of a dataset of this family or of
+    its OOD curve), absent keys mapped by :data:`ABSENT_PARAMETERS` (a curve's, recording
+    ``states``, by :data:`ABSENT_CURVE_PARAMETERS`). ``ValueError`` naming
+    ``parameters`` when a needed key is missing or the solver is not
+    :data:`kcpo_gym.experts.generation.SOLVER`."""
+    if not isinstance(parameters, dict):
+        raise TypeError(f"parameters must be a dict, got {type(parameters).__name__}")
+    missing = [k for k in ("tol", "max_iter", "retry_max_iter") if k not in parameters]
+    if missing:
+        raise ValueError(f"parameters: the mpc recipe needs {missing}")
+    absent = ABSENT_CURVE_PARAMETERS if "states" in parameters and "keep" not in parameters \
+        else ABSENT_PARAMETERS
+    solver = parameters.get("solver", absent["solver"])
+    if solver != SOLVER:
+        raise ValueError(f"parameters: solver {solver!r} is not one this generator runs "
+                         f"({SOLVER!r})")
+    cont = parameters.get("retry_continuations", absent["retry_continuations"])
+    dec = parameters.get("decrease_tol", absent["decrease_tol"])
+    episodes = parameters.get("episodes")
+    return MPCRecipe(tol=float(parameters["tol"]), max_iter=int(parameters["max_iter"]),
+                     decrease_tol=None if dec is None else float(dec),
+                     retry_max_iter=int(parameters["retry_max_iter"]),
+                     retry_continuations=int(cont), solver=solver,
+                     episodes=None if episodes is None else {k: int(v) for k, v in
+                                                             episodes.items()},
+                     steps=parameters.get("steps"), keep=parameters.get("keep"),
+                     noise=parameters.get("noise"))
+
+
+def mpc_experts(env_id: str, plan_horizon: int, recipe: MPCRecipe | None = None
+                ) -> tuple[BoxDDPExpert, BoxDDPExpert]:
+    """The family's H-step planners of ``env_id``: ``(expert, retry)``, the warm-started one
+    (``recipe``'s ``tol``, ``max_iter``; default :func:`current_recipe`) and the one that
+    re-solves its uncertified plans (iteration cap ``retry_max_iter``); both certify with the
+    recipe's ``decrease_tol``."""
+    r = current_recipe(env_id) if recipe is None else recipe
+    return (BoxDDPExpert(env_id, horizon=plan_horizon, tol=r.tol, max_iter=r.max_iter,
+                         decrease_tol=r.decrease_tol),
+            BoxDDPExpert(env_id, horizon=plan_horizon, tol=r.tol, max_iter=r.retry_max_iter,
+                         decrease_tol=r.decrease_tol))
 
 
 def version_keep(version: int) -> int:
@@ -197,7 +288,8 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
     ``keep`` default :data:`KEEP`, the v0 files')."""
     expert, _ = mpc_experts(env_id, plan_horizon)
     steps = system(env_id).max_episode_steps if STEPS is None else STEPS
-    return {**expert.parameters, "horizon": plan_horizon, "label_horizon": horizon,
+    return {**expert.parameters, "solver": SOLVER, "horizon": plan_horizon,
+            "label_horizon": horizon,
             "seed": seed, "retry_max_iter": RETRY_MAX_ITER,
             "episodes": dict(EPISODES), "steps": steps, "keep": KEEP if keep is None else keep,
             "keep_rule": "steps t with t % keep == 0 (t = 0 always kept)",
@@ -214,15 +306,16 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
 
 
 def _replan_cold(retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 goal: np.ndarray | None, sol: dict[str, np.ndarray]) -> int:
+                 goal: np.ndarray | None, sol: dict[str, np.ndarray],
+                 continuations: int = RETRY_CONTINUATIONS) -> int:
     """Re-solve the uncertified rows of ``sol`` (in place): from zeros, then up to
-    :data:`RETRY_CONTINUATIONS` times warm-started from the row's best plan so far (a slowly
+    ``continuations`` times warm-started from the row's best plan so far (a slowly
     converging solve certifies when it goes on from where it stopped); returns the number of
     rows retried."""
     bad = np.flatnonzero(~sol["converged"])
     if bad.size == 0:
         return 0
-    for attempt in range(1 + RETRY_CONTINUATIONS):
+    for attempt in range(1 + continuations):
         rows_left = np.flatnonzero(~sol["converged"])
         if rows_left.size == 0:
             break
@@ -266,12 +359,14 @@ def _load_checkpoint(path: Path, B: int, n: int, m: int, H: int) -> dict[str, An
 def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0, *,
                      episodes: dict[str, int] | None = None, steps: int | None = None,
                      keep: int | None = None, noise: float | None = None,
-                     checkpoint: str | os.PathLike | None = None, progress: bool | None = True
+                     checkpoint: str | os.PathLike | None = None, progress: bool | None = True,
+                     recipe: MPCRecipe | None = None
                      ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, int]]:
     """Run the protocol's closed-loop episodes; returns ``({split: {field: array}}, counts)``.
 
-    ``episodes``, ``steps``, ``keep``, ``noise`` default to the module's protocol
-    (:data:`EPISODES`, the env's episode length, :data:`KEEP`, :data:`NOISE`). Split arrays
+    ``recipe``: the solver, certificate and protocol (default :func:`current_recipe`);
+    ``episodes``, ``steps``, ``keep``, ``noise`` override it (its None ones: the module's
+    :data:`EPISODES`, the env's episode length, :data:`KEEP`, :data:`NOISE`). Split arrays
     hold the schema's fields (``x_init [N, n]``, ``u_lower``/``u_upper [N, m]``, ``goal``,
     ``x [N, T+1, n]``, ``u [N, T, m]``, ``u_plan [N, H, m]``, ``cost``, ``converged``,
     ``iterations``, ``episode``, ``t [N]``), samples ordered by kept step, then episode.
@@ -282,11 +377,13 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
     n, m, H, T = env_system.n_state, env_system.n_ctrl, plan_horizon, horizon
     if H < T:
         raise ValueError(f"plan_horizon H={H} must be at least the horizon T={T}")
-    episodes = dict(EPISODES if episodes is None else episodes)
-    steps = (env_system.max_episode_steps if STEPS is None else STEPS) if steps is None else steps
-    keep = KEEP if keep is None else keep
-    noise = NOISE if noise is None else noise
-    expert, retry = mpc_experts(env_id, H)
+    rc = current_recipe(env_id) if recipe is None else recipe
+    episodes = dict(next(v for v in (episodes, rc.episodes, EPISODES) if v is not None))
+    steps = next((v for v in (steps, rc.steps, STEPS) if v is not None),
+                 env_system.max_episode_steps)
+    keep = next(v for v in (keep, rc.keep, KEEP) if v is not None)
+    noise = next(v for v in (noise, rc.noise, NOISE) if v is not None)
+    expert, retry = mpc_experts(env_id, H, rc)
 
     starts = split_starts(env_id, seed, episodes)
     names = list(starts)
@@ -329,7 +426,8 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
               leave=False) as bar:
         for t in range(t0, last + 1):
             sol = _plan(expert, x, lo, hi, goal, warm)
-            counts["retried_plans"] += _replan_cold(retry, x, lo, hi, goal, sol)
+            counts["retried_plans"] += _replan_cold(retry, x, lo, hi, goal, sol,
+                                                    rc.retry_continuations)
             counts["unconverged_plans"] += int((~sol["converged"]).sum())
             u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])  # remove float round-off
             if t % keep == 0:
@@ -375,24 +473,36 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
 
 
 def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
+                         parameters: dict[str, Any] | None = None,
                          progress: bool | None = True, created: str | None = None) -> Path:
     """The registry's ``mpc`` generator: write ``dataset_id`` (``<env>/mpc-H<H>-T<T>[-seed<k>]
-    -v0``; env, H, T and seed from the id) at ``path``; returns ``path``.
+    -v<k>``; env, H, T and seed from the id) at ``path``; returns ``path``.
 
-    Atomic, deterministic for the id, resumable and safe for concurrent calls on one path (see
-    the module docstring). ``created``: the time stamp to record (default now, or
-    ``$SOURCE_DATE_EPOCH``); ``progress``: a bar (None: on a terminal). ``ValueError`` for an id
-    of another family or an H below 2T.
+    ``parameters``: the recipe, as a file records it in its ``expert`` parameters (module
+    docstring, *Recipe*), written back unchanged; default the published file's
+    (:func:`~kcpo_gym.experts.generation.published_parameters`), else today's
+    (:func:`mpc_parameters`). Atomic,
+    deterministic for the recipe, resumable and safe for concurrent calls on one path.
+    ``created``: the time stamp to record (default now, or ``$SOURCE_DATE_EPOCH``);
+    ``progress``: a bar (None: on a terminal). ``ValueError`` for an id of another family, an H
+    below 2T, or ``parameters`` of another horizon, seed or kept-step interval.
     """
     env_id, H, T, seed = resolve_mpc_dataset_id(dataset_id)
     keep = version_keep(parse_dataset_id(dataset_id).version)
     path = Path(path)
-    params = mpc_parameters(env_id, H, T, seed, keep=keep)
+    params = parameters if parameters is not None else published_parameters(dataset_id)
+    if params is None:
+        params = mpc_parameters(env_id, H, T, seed, keep=keep)
+    for name, want in (("horizon", H), ("seed", seed), ("keep", keep)):
+        if params.get(name, want) != want:
+            raise ValueError(f"parameters: {name} {params.get(name)!r} is not {dataset_id!r}'s "
+                             f"({want})")
+    recipe = recipe_from_parameters(params)
     parts_dir = path.with_name(path.name + ".parts")
     key = hashlib.sha256(json.dumps({"id": dataset_id, "expert": params}, sort_keys=True)
                          .encode()).hexdigest()[:16]
     with file_lock(parts_dir):
-        splits, counts = run_mpc_episodes(env_id, H, T, seed, keep=keep,
+        splits, counts = run_mpc_episodes(env_id, H, T, seed, keep=keep, recipe=recipe,
                                           checkpoint=parts_dir / key / "state.npz",
                                           progress=progress)
         meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": system(env_id).env_id,
@@ -404,12 +514,58 @@ def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
 
 def certified_plans(env_id: str, plan_horizon: int, x: np.ndarray, lo: np.ndarray,
                     hi: np.ndarray, goal: np.ndarray | None = None,
-                    warm: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], int]:
+                    warm: np.ndarray | None = None, recipe: MPCRecipe | None = None
+                    ) -> tuple[dict[str, np.ndarray], int]:
     """The MPC's certified H-step plans from states ``x [B, n]`` under boxes ``lo``/``hi [B,
     m]`` (goals ``[B, n]``), warm-started from ``warm [B, H, m]`` (None: zeros), uncertified
-    plans re-solved as in :func:`run_mpc_episodes`: ``({"x" [B, H+1, n], "u" [B, H, m],
-    "cost", "converged", "iterations" [B]}, rows retried)``. The OOD curve of the family
-    (:mod:`kcpo_gym.experts.ood_curve`) labels its boxes with it."""
-    expert, retry = mpc_experts(env_id, plan_horizon)
+    plans re-solved as in :func:`run_mpc_episodes`, under ``recipe``'s certificate (default
+    :func:`current_recipe`): ``({"x" [B, H+1, n], "u" [B, H, m], "cost", "converged",
+    "iterations" [B]}, rows retried)``. The OOD curve of the family
+    (:mod:`kcpo_gym.experts.ood_curve`) labels its boxes with it, and
+    :mod:`kcpo_gym.data.verify` re-certifies the stored labels with it."""
+    rc = current_recipe(env_id) if recipe is None else recipe
+    expert, retry = mpc_experts(env_id, plan_horizon, rc)
     sol = _plan(expert, x, lo, hi, goal, warm)
-    return sol, _replan_cold(retry, x, lo, hi, goal, sol)
+    return sol, _replan_cold(retry, x, lo, hi, goal, sol, rc.retry_continuations)
+
+
+def certify_labels(metadata: dict[str, Any], split: dict[str, np.ndarray]
+                   ) -> dict[str, np.ndarray]:
+    """The re-solve of an mpc file's stored labels (the ``certify`` hook of
+    :mod:`kcpo_gym.data.verify`; a dataset of this family or its OOD curve): each H-step plan
+    ``u_plan [N, H, m]`` of ``split`` warm-started from itself by :func:`certified_plans` under
+    the recorded recipe (:func:`recipe_from_parameters`); ``{"cost", "converged",
+    "iterations"}`` ([N] each; zero iterations where the certificate holds at the stored
+    plan)."""
+    recipe = recipe_from_parameters(metadata["expert"]["parameters"])
+    sol, _ = certified_plans(metadata["env_id"], int(metadata["plan_horizon"]),
+                             np.array(split["x_init"]), np.array(split["u_lower"]),
+                             np.array(split["u_upper"]),
+                             None if "goal" not in split else np.array(split["goal"]),
+                             np.array(split["u_plan"]), recipe=recipe)
+    return {k: sol[k] for k in ("cost", "converged", "iterations")}
+
+
+def executed_controls(metadata: dict[str, Any], split_name: str, split: dict[str, np.ndarray]
+                      ) -> np.ndarray:
+    """The control ``u_exec [N, m]`` that each stored state's episode executed (the
+    ``executed_controls`` hook of :mod:`kcpo_gym.data.verify`): ``clip(u_plan[:, 0] +
+    noise·(hi − lo)·z, lo, hi)`` with ``z`` the sample's row of :func:`noise_draw` at its step
+    ``t``, rebuilt from the recorded seed, noise and episodes; the next state of its episode is
+    ``dynamics(x_init, u_exec)``."""
+    recipe = recipe_from_parameters(metadata["expert"]["parameters"])
+    episodes = EPISODES if recipe.episodes is None else recipe.episodes
+    noise = NOISE if recipe.noise is None else recipe.noise
+    count, m = episodes[split_name], split["u_plan"].shape[-1]
+    ep, steps = np.asarray(split["episode"]), np.asarray(split["t"])
+    z = np.empty((ep.shape[0], m))
+    for t in np.unique(steps):
+        rows = steps == t
+        z[rows] = noise_draw(int(metadata["seed"]), split_name, int(t), count, m)[ep[rows]]
+    lo, hi = np.asarray(split["u_lower"]), np.asarray(split["u_upper"])
+    sigma = noise * (hi - lo)
+    return np.clip(np.asarray(split["u_plan"])[:, 0] + sigma * z, lo, hi)
+
+
+generate_mpc_dataset.certify = certify_labels  # type: ignore[attr-defined]
+generate_mpc_dataset.executed_controls = executed_controls  # type: ignore[attr-defined]

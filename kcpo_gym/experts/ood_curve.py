@@ -22,6 +22,12 @@ re-solved as the MPC re-solves its own (:func:`kcpo_gym.experts.mpc.certified_pl
 the plan's first T controls and ``u_plan`` the whole plan, so that at scale 1 the curve's labels
 are the dataset's own (re-solved only where a v0 label fails today's certificate) and its MSE
 is of the size of the run's ``mse_test``.
+
+**Recipe.** A curve records its solver and certificate in its ``expert`` parameters, and
+:func:`generate_ood_curve_dataset` reads them from there: a published id is made from its
+manifest entry's parameters (written back unchanged); absent keys mean the version that wrote
+the file (:data:`kcpo_gym.experts.generation.ABSENT_PARAMETERS`,
+:data:`kcpo_gym.experts.mpc.ABSENT_CURVE_PARAMETERS`).
 """
 
 from __future__ import annotations
@@ -35,10 +41,17 @@ import numpy as np
 from kcpo_gym.data.schema import format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
-from kcpo_gym.experts.generation import DEFAULT_COUNTS, draw_initial_states
+from kcpo_gym.experts.generation import (
+    DEFAULT_COUNTS,
+    SOLVER,
+    draw_initial_states,
+    expert_from_parameters,
+    published_parameters,
+)
 
-__all__ = ["CURVE_SCALES", "EXPERT_NAME", "closed_loop_curve_boxes", "family_ood_curve_id",
-           "generate_ood_curve_dataset", "ood_curve_boxes", "ood_curve_dataset_id"]
+__all__ = ["CURVE_SCALES", "EXPERT_NAME", "certify_labels", "closed_loop_curve_boxes",
+           "family_ood_curve_id", "generate_ood_curve_dataset", "ood_curve_boxes",
+           "ood_curve_dataset_id"]
 
 EXPERT_NAME = "oodcurve"
 CURVE_SCALES = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3)
@@ -93,12 +106,18 @@ def _boxed(boxes: list[dict[str, Any]], N: int) -> tuple[np.ndarray, np.ndarray]
 
 
 def _mpc_curve_split(env_id: str, plan_horizon: int, horizon: int, seed: int, version: int,
-                     boxes: list[dict[str, Any]], progress: bool | None
+                     boxes: list[dict[str, Any]], progress: bool | None,
+                     recorded: dict[str, Any] | None = None
                      ) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
     """The curve split of the mpc family (module docstring): ``(split, expert parameters,
-    source dataset id)``."""
+    source dataset id)``; ``recorded``: the recipe's parameters (None: today's)."""
     from kcpo_gym.data import load
-    from kcpo_gym.experts.mpc import certified_plans, mpc_dataset_id, mpc_parameters
+    from kcpo_gym.experts.mpc import (
+        certified_plans,
+        mpc_dataset_id,
+        mpc_parameters,
+        recipe_from_parameters,
+    )
 
     source = mpc_dataset_id(env_id, plan_horizon, horizon, seed, version=version)
     test = load(source, generate=True, progress=progress)["test"]
@@ -109,7 +128,19 @@ def _mpc_curve_split(env_id: str, plan_horizon: int, horizon: int, seed: int, ve
     goals = np.tile(np.array(src["goal"]), (len(boxes), 1)) if "goal" in src else None
     warm = np.tile(np.array(src["u_plan"]), (len(boxes), 1, 1))
     warm = np.clip(warm, lo[:, None], hi[:, None])
-    sol, _ = certified_plans(env_id, plan_horizon, xs, lo, hi, goals, warm)
+    if recorded is None:
+        mpc = mpc_parameters(env_id, plan_horizon, horizon, seed)
+        recorded = {"horizon": plan_horizon, "label_horizon": horizon,
+                    **{k: mpc[k] for k in ("tol", "max_iter", "decrease_tol", "certificate",
+                                           "retry_max_iter", "retry_continuations", "solver")
+                       if k in mpc},
+                    "warm_start": "the state's certified plan in the source dataset, clipped "
+                                  "into the box; uncertified plans re-solved as the MPC's own"}
+    elif recorded.get("horizon", plan_horizon) != plan_horizon:
+        raise ValueError(f"parameters: horizon {recorded['horizon']!r} is not {plan_horizon}")
+    sol, _ = certified_plans(env_id, plan_horizon, xs, lo, hi, goals, warm,
+                             # "states": a curve's absent keys (ABSENT_CURVE_PARAMETERS)
+                             recipe=recipe_from_parameters({**recorded, "states": source}))
     u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])
     split = {"x_init": xs, "u_lower": lo, "u_upper": hi, "x": sol["x"][:, :horizon + 1],
              "u": np.ascontiguousarray(u_plan[:, :horizon]), "u_plan": u_plan,
@@ -119,22 +150,19 @@ def _mpc_curve_split(env_id: str, plan_horizon: int, horizon: int, seed: int, ve
              "t": np.tile(np.array(src["t"]), len(boxes))}
     if goals is not None:
         split["goal"] = goals
-    mpc = mpc_parameters(env_id, plan_horizon, horizon, seed)
-    params = {"horizon": plan_horizon, "label_horizon": horizon,
-              **{k: mpc[k] for k in ("tol", "max_iter", "decrease_tol", "certificate",
-                                     "retry_max_iter") if k in mpc},
-              "warm_start": "the state's certified plan in the source dataset, clipped into "
-                            "the box; uncertified plans re-solved as the MPC's own"}
-    return split, params, source
+    return split, dict(recorded), source
 
 
 def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
+                               parameters: dict[str, Any] | None = None,
                                progress: bool | None = True, created: str | None = None
                                ) -> Path:
     """Write the OOD-curve dataset ``dataset_id`` at ``path`` (``progress`` is accepted for the
-    generator interface; one batched plan has nothing to show). Atomic: concurrent writers
-    each write the same complete file; :func:`kcpo_gym.data.load` also serialises them under
-    its lock on the target); returns ``path``."""
+    generator interface; one batched plan has nothing to show). ``parameters``: the recipe as
+    a curve records it (module docstring), written back unchanged; default the published
+    file's, else today's. Atomic: concurrent writers each write the same complete file;
+    :func:`kcpo_gym.data.load` also serialises them under its lock on the target); returns
+    ``path``."""
     from kcpo_gym.data import open_dataset, write_dataset
 
     name = parse_dataset_id(dataset_id)
@@ -148,9 +176,11 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
     path = Path(path)
     meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": env_id,
                             "horizon": name.horizon, "seed": name.seed}
+    recorded = parameters if parameters is not None else published_parameters(dataset_id)
     if name.plan_horizon is not None:
         split, params, source = _mpc_curve_split(env_id, name.plan_horizon, name.horizon,
-                                                 name.seed, name.version, boxes, progress)
+                                                 name.seed, name.version, boxes, progress,
+                                                 recorded)
         meta["plan_horizon"] = name.plan_horizon
         expert_name = "mpc"
     else:
@@ -158,7 +188,8 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
         lo, hi = _boxed(boxes, x0.shape[0])
         xs = np.tile(x0, (len(boxes), 1))
         goals = None if goal is None else np.tile(goal, (len(boxes), 1))
-        expert = BoxDDPExpert(env_id, horizon=name.horizon)
+        expert = BoxDDPExpert(env_id, horizon=name.horizon) if recorded is None else \
+            expert_from_parameters(env_id, name.horizon, recorded)
         sol = expert.plan(xs, lo, hi, goals)
         split = {"x_init": xs, "u_lower": lo, "u_upper": hi,
                  "x": sol.x.numpy(), "u": np.clip(sol.u.numpy(), lo[:, None], hi[:, None]),
@@ -167,11 +198,31 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
         if goals is not None:
             split["goal"] = goals
         source = format_dataset_id(name.env, name.horizon, name.seed)
-        params, expert_name = dict(expert.parameters), expert.name
-    params.update(boxes=[b["label"] for b in boxes], states=f"the test split of {source}")
+        params = {**expert.parameters, "solver": SOLVER} if recorded is None else dict(recorded)
+        expert_name = expert.name
+    if recorded is None:
+        params.update(boxes=[b["label"] for b in boxes], states=f"the test split of {source}")
     meta["expert"] = {"name": expert_name, "parameters": params}
     if created is not None:
         meta["created"] = created
     write_dataset(path, {"test": split}, meta)
     open_dataset(path).load_all().close()
     return path
+
+
+def certify_labels(metadata: dict[str, Any], split: dict[str, np.ndarray]
+                   ) -> dict[str, np.ndarray]:
+    """The re-solve of a curve's stored labels (the ``certify`` hook of
+    :mod:`kcpo_gym.data.verify`), by the expert that made them: the MPC's for an
+    ``oodcurve-H<H>`` curve (:func:`kcpo_gym.experts.mpc.certify_labels`), else the Box-DDP
+    expert's (:func:`kcpo_gym.experts.generation.certify_labels`)."""
+    if metadata.get("plan_horizon") is not None:
+        from kcpo_gym.experts.mpc import certify_labels as certify_mpc
+
+        return certify_mpc(metadata, split)
+    from kcpo_gym.experts.generation import certify_labels as certify_boxddp
+
+    return certify_boxddp(metadata, split)
+
+
+generate_ood_curve_dataset.certify = certify_labels  # type: ignore[attr-defined]
