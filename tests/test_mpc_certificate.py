@@ -94,9 +94,9 @@ def test_the_cold_retry_certifies_what_the_warm_start_cannot(monkeypatch):
     calls = []
     replan = mpc._replan_cold
 
-    def spy(retry, x, lo, hi, goal, sol):
+    def spy(retry, x, lo, hi, goal, sol, *continuations):
         calls.append(int((~sol["converged"]).sum()))
-        return replan(retry, x, lo, hi, goal, sol)
+        return replan(retry, x, lo, hi, goal, sol, *continuations)
 
     monkeypatch.setattr(mpc, "_replan_cold", spy)
     with warnings.catch_warnings():

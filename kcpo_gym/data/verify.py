@@ -40,7 +40,8 @@ generator (:func:`kcpo_gym.data.registry.get_generator`, never importing the exp
 generator callable's attribute ``certify(metadata, split) -> {"cost", "converged",
 "iterations"}`` ([N] each: the re-solve of the ``split``'s stored plans, a dict of its arrays,
 under the recorded recipe) and, for closed-loop data, ``executed_controls(metadata, split_name,
-split) -> u_exec [N, m]``. A file whose generator has no hook is reported "not checked" there.
+split) -> u_exec [N, m]``. A file whose generator has no ``certify`` hook (a generator from
+elsewhere, whose plans need not follow an env's dynamics) is reported "not checked" there.
 """
 
 from __future__ import annotations
@@ -307,11 +308,14 @@ def replay_steps(ds: Dataset) -> Check:
     controls in their boxes, and consecutive closed-loop steps under the executed controls."""
     from kcpo_gym.envs import system  # the env layer sits below data
 
+    known, why = _hook(ds, "certify")  # a generator kcpo-gym knows: its plans are the env's
+    if known is None:
+        return Check("replay", "not checked", why)
     try:
         env_system = system(ds.env_id)
     except ValueError as exc:
         return Check("replay", "not checked", str(exc))
-    hook, why = _hook(ds, "executed_controls")
+    hook, _ = _hook(ds, "executed_controls")
     T = ds.horizon
     worst_plan = worst_episode = 0.0
     plan_steps = episode_steps = 0

@@ -50,7 +50,7 @@ from tqdm import tqdm
 
 from kcpo_gym.core.files import atomic_path, file_lock
 from kcpo_gym.data.registry import default_dataset_ids as _registry_default_ids
-from kcpo_gym.data.schema import format_dataset_id, parse_dataset_id
+from kcpo_gym.data.schema import SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
@@ -69,10 +69,9 @@ _CHUNK_FIELDS = ("x", "u", "cost", "converged", "iterations")
 SOLVER = "kcpo_gym.control.box_ddp"
 #: What a key that a recorded file's ``expert`` parameters lack means: the value of the version
 #: that wrote it. ``decrease_tol`` absent: None, the residual-only certificate (every published
-#: boxddp and oodcurve-T file); ``solver`` absent: :data:`SOLVER`; ``counts`` absent: the
-#: protocol's 1000/100/100 (a frozen copy: :data:`DEFAULT_COUNTS` itself may be changed).
-ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "solver": SOLVER,
-                                     "counts": dict(DEFAULT_COUNTS)}
+#: boxddp and oodcurve-T file); ``solver`` absent: :data:`SOLVER`. (``counts`` absent: the
+#: protocol's :data:`DEFAULT_COUNTS`, 1000/100/100 in every published file.)
+ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "solver": SOLVER}
 
 
 def published_parameters(dataset_id: str) -> dict[str, Any] | None:
@@ -87,6 +86,11 @@ def published_parameters(dataset_id: str) -> dict[str, Any] | None:
     if not entry.published or "parameters" not in entry.expert:
         return None
     return dict(entry.expert["parameters"])
+
+
+def _protocol_order(counts: dict[str, int]) -> dict[str, int]:
+    """``counts`` in the protocol's draw order (train, val, test; a recorded JSON sorts them)."""
+    return {k: int(counts[k]) for k in SPLITS if k in counts}
 
 
 def expert_from_parameters(env_id: str, horizon: int, parameters: dict[str, Any]
@@ -275,9 +279,9 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
     else:
         expert = expert_from_parameters(env_id, horizon, params)
         params = dict(params)
-    recorded = params.get("counts", ABSENT_PARAMETERS["counts"])
-    if counts is not None and dict(counts) != recorded:
-        params["counts"] = recorded = dict(counts)
+    recorded = _protocol_order(params.get("counts", DEFAULT_COUNTS))
+    if counts is not None and _protocol_order(counts) != recorded:
+        params["counts"] = recorded = _protocol_order(counts)
     meta = {**generation_metadata(dataset_id, expert, seed),
             "expert": {"name": expert.name, "parameters": params}}
     with file_lock(parts_dir):

@@ -202,8 +202,9 @@ def recipe_from_parameters(parameters: dict[str, Any]) -> MPCRecipe:
                      decrease_tol=None if dec is None else float(dec),
                      retry_max_iter=int(parameters["retry_max_iter"]),
                      retry_continuations=int(cont), solver=solver,
-                     episodes=None if episodes is None else {k: int(v) for k, v in
-                                                             episodes.items()},
+                     # in the protocol's order (the batch's; a recorded JSON sorts them)
+                     episodes=None if episodes is None else {
+                         k: int(episodes[k]) for k in SPLITS if k in episodes},
                      steps=parameters.get("steps"), keep=parameters.get("keep"),
                      noise=parameters.get("noise"))
 
