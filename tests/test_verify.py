@@ -10,6 +10,7 @@ boxddp and mpc OOD curves, mpc v0, the dense mpc v1); the rest are marked ``slow
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -76,6 +77,12 @@ def test_the_finding_v0_mpc_verifies_through_the_cli(capsys):
                                                             "replay"]
     assert "decrease_tol None" in lines[2] and "1800 of 1800" in lines[2]
     assert lines[-1] == "verify: OK"
+    assert cli.main(["datasets", "verify", "pendulum/boxddp-T10-v0", "--json"]) == 0
+    (report,) = json.loads(capsys.readouterr().out)
+    assert report["ok"] and report["dataset_id"] == "pendulum/boxddp-T10-v0"
+    assert [(c["name"], c["status"]) for c in report["checks"]] == [
+        ("format", "ok"), ("sha256", "ok"), ("labels", "ok"), ("replay", "ok")]
+    assert report["checks"][2]["data"]["labels"] == 1400
 
 
 # -- files that must fail ----------------------------------------------------------------------

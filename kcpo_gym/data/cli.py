@@ -504,7 +504,8 @@ COMMANDS: dict[str, Command] = {
         ),
         Command(
             "verify",
-            "check a dataset's format and sha256 (and regenerate it when possible)",
+            "check what a dataset file claims: format, sha256, its labels' certificate, "
+            "its steps' replay (--regenerate: bit for bit)",
             _configure_verify,
             run_verify,
         ),
