@@ -228,3 +228,40 @@ def test_v0_file_regenerates_with_its_own_certificate(tmp_path, monkeypatch):
         moved = (recorded["cost"] - b["test_ood"]["cost"]) / np.maximum(1, recorded["cost"])
         assert moved[19] > 10 * LABEL_RTOL and np.abs(recorded["cost"][19] - 0.0326) < 1e-4
         assert b.metadata["expert"]["parameters"]["decrease_tol"] == mpc.DECREASE_TOL
+
+
+class _Stop(Exception):
+    """Raised by a stand-in for the generation's run, with the recipe it was given."""
+
+
+def test_a_published_id_generates_from_its_manifest_recipe(tmp_path, monkeypatch):
+    """Without ``parameters``, a published id's generator runs the recipe its manifest entry
+    records (v0: no decrease test, no warm continuations for cartpole), an unpublished id
+    today's."""
+    def stop(*args, recipe=None, **kwargs):
+        raise _Stop(recipe)
+
+    monkeypatch.setattr(mpc, "run_mpc_episodes", stop)
+    seen = {}
+    for dataset_id in (V0_ID, "cartpole-swingup/mpc-H40-T10-v0", "pendulum/mpc-H40-T10-v1",
+                       "pendulum/mpc-H40-T10-seed1-v0"):
+        with pytest.raises(_Stop) as info:
+            mpc.generate_mpc_dataset(dataset_id, tmp_path / "x.h5", progress=False)
+        seen[dataset_id] = info.value.args[0]
+    assert seen[V0_ID].decrease_tol is None and seen[V0_ID].retry_continuations == 3
+    assert seen["cartpole-swingup/mpc-H40-T10-v0"].retry_continuations == 0
+    assert seen["pendulum/mpc-H40-T10-v1"].decrease_tol == 1e-7
+    assert seen["pendulum/mpc-H40-T10-seed1-v0"] == dataclasses.replace(
+        mpc.current_recipe("pendulum"), steps=system("pendulum").max_episode_steps)
+    with pytest.raises(ValueError, match="keep 10"):  # a v0 recipe for the dense id
+        mpc.generate_mpc_dataset("pendulum/mpc-H40-T10-v1", tmp_path / "x.h5",
+                                 parameters=kd.get_entry(V0_ID).expert["parameters"])
+    # the boxddp generator: the recorded parameters are written back unchanged
+    path = generation.generate_dataset("pendulum/boxddp-T10-v0", tmp_path / "b.h5",
+                                       counts={"train": 2, "val": 1, "test": 1},
+                                       progress=False)
+    with kd.open_dataset(path) as ds:
+        params = ds.metadata["expert"]["parameters"]
+    published = kd.get_entry("pendulum/boxddp-T10-v0").expert["parameters"]
+    assert params == {**published, "counts": {"train": 2, "val": 1, "test": 1}}
+    assert "solver" not in params and "decrease_tol" not in params
