@@ -369,7 +369,9 @@ def replay_steps(ds: Dataset) -> Check:
     elif hook is None:
         episodes = ""
     else:
-        episodes = "; no consecutive closed-loop steps stored"
+        keep = ds.metadata.get("expert", {}).get("parameters", {}).get("keep")
+        episodes = "; no consecutive closed-loop steps stored" + (
+            f" (every {keep}th step kept)" if keep else "")
     return Check("replay", "ok", f"{plan_steps} plan states x_(t+1) = f(x_t, u_t), max "
                  f"|Δx|/max(1, |x|) {worst_plan:.2g} (tolerance {REPLAY_TOL:g}){episodes}", data)
 
