@@ -26,11 +26,12 @@ demo: $(STAMP)
 	SDL_VIDEODRIVER=dummy $(BIN)/kcpo-gym demo
 
 # -n auto --dist loadfile: one worker per core, each test file on one worker (its module
-# fixtures built once); the suite builds the docs too, so it installs their extra. The tests
-# marked slow (every published dataset verified, beyond one per family) run in test-slow.
+# fixtures built once); the suite builds the docs too, so it installs their extra. It runs the
+# tests marked slow too (every published dataset verified, not only one per family: about 30 s
+# more on 2 cores); test-slow runs only those.
 test: $(DOCS_STAMP)
 	$(BIN)/ruff check kcpo_gym tests benchmarks
-	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile --durations=15 -m "not slow"
+	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile --durations=15
 
 test-slow: $(STAMP)
 	SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -n auto --dist loadfile -m slow
