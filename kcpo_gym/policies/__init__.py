@@ -20,8 +20,10 @@ Acting protocol:
 Learned policies:
 - :class:`Policy` — the base (``plan``, ``loss``, ``save``, ``config``, ``horizon``).
 - :class:`KCPOPolicy`, :class:`RNNPolicy`, :class:`ReflexNetPolicy`, :class:`RiccatiNetPolicy`.
+- :class:`ReflexNetBoxPolicy`, :class:`RNNBoxPolicy`, :class:`RiccatiNetBoxPolicy` — the rows
+  that read the box (``reflexnet+box``, ``rnn+box``, ``riccatinet+box``: ``bounds_input=True``).
 - :func:`list_policies`, :func:`make`, :func:`policy_class` — the registry (entry-point group
-  ``kcpo_gym.policies`` for plug-ins).
+  ``kcpo_gym.policies`` for plug-ins; :data:`BOX_READING_ROWS`).
 - :func:`fit` — imitation training; :func:`load` — checkpoints; :func:`load_pretrained`,
   :func:`list_pretrained` — the zoo; :func:`resolve` — any policy from a string.
 """
@@ -35,10 +37,16 @@ from kcpo_gym.policies.reference import (
     RandomPolicy,
     ZeroPolicy,
 )
-from kcpo_gym.policies.reflexnet import ReflexNetPolicy
-from kcpo_gym.policies.registry import ENTRY_POINT_GROUP, list_policies, make, policy_class
-from kcpo_gym.policies.riccatinet import RiccatiNetPolicy
-from kcpo_gym.policies.rnn import RNNPolicy
+from kcpo_gym.policies.reflexnet import ReflexNetBoxPolicy, ReflexNetPolicy
+from kcpo_gym.policies.registry import (
+    BOX_READING_ROWS,
+    ENTRY_POINT_GROUP,
+    list_policies,
+    make,
+    policy_class,
+)
+from kcpo_gym.policies.riccatinet import RiccatiNetBoxPolicy, RiccatiNetPolicy
+from kcpo_gym.policies.rnn import RNNBoxPolicy, RNNPolicy
 from kcpo_gym.policies.training import fit
 from kcpo_gym.policies.zoo import ZooError, list_pretrained, load_pretrained, resolve
 
@@ -48,8 +56,9 @@ __all__ = [
     "FeedbackController", "RandomPolicy", "ZeroPolicy", "ExpertPolicy",
     # learned policies
     "Policy", "KCPOPolicy", "RNNPolicy", "ReflexNetPolicy", "RiccatiNetPolicy",
+    "RNNBoxPolicy", "ReflexNetBoxPolicy", "RiccatiNetBoxPolicy",
     # registry, training, checkpoints
-    "ENTRY_POINT_GROUP", "list_policies", "make", "policy_class", "fit",
+    "BOX_READING_ROWS", "ENTRY_POINT_GROUP", "list_policies", "make", "policy_class", "fit",
     "load", "read_metadata", "CheckpointError",
     # zoo
     "load_pretrained", "list_pretrained", "resolve", "ZooError",

@@ -8,7 +8,7 @@ from torch import nn
 from kcpo_gym.policies.base import Policy, squash_into_box
 from kcpo_gym.policies.networks import mlp
 
-__all__ = ["ReflexNetPolicy"]
+__all__ = ["ReflexNetBoxPolicy", "ReflexNetPolicy"]
 
 
 class ReflexNetPolicy(Policy):
@@ -49,3 +49,19 @@ class ReflexNetPolicy(Policy):
             features = torch.cat([features, u_lower, u_upper], -1)
         y = self.net(features).view(-1, self.horizon, self.n_ctrl)
         return squash_into_box(y, u_lower, u_upper)
+
+
+class ReflexNetBoxPolicy(ReflexNetPolicy):
+    """``reflexnet+box``: :class:`ReflexNetPolicy` with ``bounds_input=True``, a
+    leaderboard row of its own: the box ``(u_lower, u_upper) [B, m]`` is an input of the
+    network, the output still squashed into it. ``bounds_input`` other than True is a
+    ``ValueError``."""
+
+    name = "reflexnet+box"
+
+    def __init__(self, env_id: str, horizon: int = 10, hidden_dim: int = 256,
+                 bounds_input: bool = True):
+        from kcpo_gym.policies.registry import require_box_input
+
+        super().__init__(env_id, horizon, hidden_dim=hidden_dim,
+                         bounds_input=require_box_input(self.name, bounds_input))

@@ -27,7 +27,8 @@ from kcpo_gym.core.validation import check_int
 from kcpo_gym.envs import canonical_env_id
 from kcpo_gym.policies.base import Policy
 
-__all__ = ["BUILTIN_POLICIES", "ENTRY_POINT_GROUP", "list_policies", "make", "policy_class"]
+__all__ = ["BOX_READING_ROWS", "BUILTIN_POLICIES", "ENTRY_POINT_GROUP", "list_policies", "make",
+           "policy_class", "require_box_input"]
 
 ENTRY_POINT_GROUP = "kcpo_gym.policies"
 
@@ -39,11 +40,30 @@ BUILTIN_POLICIES: dict[str, str] = {
     "rnn": "kcpo_gym.policies.rnn:RNNPolicy",
 }
 
+#: name -> "module:Class" of the rows that read the box: each blind baseline with
+#: ``bounds_input=True``, a row of its own (SPEC §6 "Rows that read the box"). Not in
+#: :func:`list_policies`'s default answer (every preset sweeps that list); resolvable by
+#: :func:`make`, :func:`policy_class`, checkpoints and the sweep by name.
+BOX_READING_ROWS: dict[str, str] = {
+    "reflexnet+box": "kcpo_gym.policies.reflexnet:ReflexNetBoxPolicy",
+    "riccatinet+box": "kcpo_gym.policies.riccatinet:RiccatiNetBoxPolicy",
+    "rnn+box": "kcpo_gym.policies.rnn:RNNBoxPolicy",
+}
+
+
+def require_box_input(row: str, bounds_input: Any) -> bool:
+    """``True``, the only ``bounds_input`` of the box-reading row ``row``; ``ValueError``
+    naming ``bounds_input`` otherwise (the blind network is the row without ``+box``)."""
+    if bounds_input is not True:
+        raise ValueError(f"bounds_input: {row} reads the box (True), got {bounds_input!r}; the "
+                         f"blind network is {row.removesuffix('+box')!r}")
+    return True
+
 
 def _plugins() -> dict[str, metadata.EntryPoint]:
     found: dict[str, metadata.EntryPoint] = {}
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in BUILTIN_POLICIES:
+        if ep.name in BUILTIN_POLICIES or ep.name in BOX_READING_ROWS:
             warnings.warn(f"policy plug-in {ep.name!r} ({ep.value}) is shadowed by the built-in "
                           f"policy of that name", RuntimeWarning, stacklevel=3)
             continue
@@ -51,21 +71,24 @@ def _plugins() -> dict[str, metadata.EntryPoint]:
     return found
 
 
-def list_policies() -> list[str]:
-    """The names of the learned policies: the built-ins and the installed plug-ins, sorted."""
-    return sorted(set(BUILTIN_POLICIES) | set(_plugins()))
+def list_policies(variants: bool = False) -> list[str]:
+    """The names of the learned policies: the built-ins and the installed plug-ins, sorted;
+    with ``variants``, also the rows that read the box (:data:`BOX_READING_ROWS`)."""
+    names = set(BUILTIN_POLICIES) | set(_plugins())
+    return sorted(names | set(BOX_READING_ROWS) if variants else names)
 
 
 def policy_class(name: str) -> type[Policy]:
     """The class registered as ``name``; ``ValueError`` listing the known names."""
     if not isinstance(name, str):
         raise TypeError(f"name must be a str, got {type(name).__name__}")
-    if name in BUILTIN_POLICIES:
-        module, attr = BUILTIN_POLICIES[name].split(":")
+    if name in BUILTIN_POLICIES or name in BOX_READING_ROWS:
+        module, attr = {**BUILTIN_POLICIES, **BOX_READING_ROWS}[name].split(":")
         return getattr(importlib.import_module(module), attr)
     plugins = _plugins()
     if name not in plugins:
-        raise ValueError(f"unknown policy {name!r}; known: {', '.join(list_policies())}")
+        raise ValueError(f"unknown policy {name!r}; known: "
+                         f"{', '.join(list_policies(variants=True))}")
     cls = plugins[name].load()
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise TypeError(f"policy plug-in {name!r} ({plugins[name].value}) is not a subclass of "

@@ -106,3 +106,23 @@ class RiccatiNetPolicy(AutoencoderLoss, Policy):
         v = finite_horizon_lqr(p.z0, p.A, p.B, p.C, p.c, self.horizon, *final)
         return squash_into_box(v, u_lower, u_upper)
 
+
+
+class RiccatiNetBoxPolicy(RiccatiNetPolicy):
+    """``riccatinet+box``: :class:`RiccatiNetPolicy` with ``bounds_input=True``, a
+    leaderboard row of its own: the box ``(u_lower, u_upper) [B, m]`` is an input of the
+    network, the output still squashed into it. ``bounds_input`` other than True is a
+    ``ValueError``."""
+
+    name = "riccatinet+box"
+
+    def __init__(self, env_id: str, horizon: int = 10, latent_dim: int | None = None,
+                 hidden_dim: int = 80, aux_hidden_dim: int = 170, cost_floor: float = 1e-4,
+                 terminal_cost: bool = True, max_log_growth: float = 0.5,
+                 bounds_input: bool = True):
+        from kcpo_gym.policies.registry import require_box_input
+
+        super().__init__(env_id, horizon, latent_dim=latent_dim, hidden_dim=hidden_dim,
+                         aux_hidden_dim=aux_hidden_dim, cost_floor=cost_floor,
+                         terminal_cost=terminal_cost, max_log_growth=max_log_growth,
+                         bounds_input=require_box_input(self.name, bounds_input))

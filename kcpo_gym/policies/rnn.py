@@ -8,7 +8,7 @@ from torch import nn
 from kcpo_gym.policies.base import Policy, squash_into_box
 from kcpo_gym.policies.networks import mlp
 
-__all__ = ["RNNPolicy"]
+__all__ = ["RNNBoxPolicy", "RNNPolicy"]
 
 
 class RNNPolicy(Policy):
@@ -58,3 +58,19 @@ class RNNPolicy(Policy):
             controls.append(u)
             y = self.embed_control(u)
         return torch.stack(controls, 1)
+
+
+class RNNBoxPolicy(RNNPolicy):
+    """``rnn+box``: :class:`RNNPolicy` with ``bounds_input=True``, a
+    leaderboard row of its own: the box ``(u_lower, u_upper) [B, m]`` is an input of the
+    network, the output still squashed into it. ``bounds_input`` other than True is a
+    ``ValueError``."""
+
+    name = "rnn+box"
+
+    def __init__(self, env_id: str, horizon: int = 10, hidden_dim: int = 256,
+                 bounds_input: bool = True):
+        from kcpo_gym.policies.registry import require_box_input
+
+        super().__init__(env_id, horizon, hidden_dim=hidden_dim,
+                         bounds_input=require_box_input(self.name, bounds_input))
