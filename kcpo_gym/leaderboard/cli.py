@@ -36,10 +36,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
              "horizon": args.horizon, "data": args.data, "episodes": args.episodes,
              "batch_size": args.batch_size}
     protocol = sweep_protocol(args.preset, args.baseline, **given)
+    from kcpo_gym.leaderboard.presets import preset_policies
+
     try:
-        board = run(protocol, args.policies, args.out, args.executor, args.workers,
-                    args.address, progress=not args.no_progress, figures=not args.no_figures,
-                    html=not args.no_html, baseline=args.baseline,
+        board = run(protocol, args.policies or preset_policies(args.preset), args.out,
+                    args.executor, args.workers, args.address, progress=not args.no_progress,
+                    figures=not args.no_figures, html=not args.no_html, baseline=args.baseline,
                     run_missing=not args.no_run)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
@@ -189,11 +191,16 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                    help="smoke (1 seed, 2 epochs), quick (3 seeds, 30 epochs), paper (10 "
                         "seeds, 250 epochs; the default), mpc (the mpc data family, 5 seeds) or "
                         "mpc-dense (its every-step data, 10 seeds, the closed-loop OOD curve "
-                        "and the data budget); explicit options override it")
+                        "and the data budget) or mpc-boxes (the box board: box-randomized data, "
+                        "KCPO and the box-reading rows x 10 seeds, the blind baselines x 3 as a "
+                        "control, every box family, 20 epochs = 1,600 updates at batch 250); "
+                        "explicit options override it")
     p.add_argument("--envs", nargs="+", default=None, metavar="ENV",
                    help="env ids or short names (default: every env with a published dataset)")
     p.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
-                   help="registered policies (default: all, plug-ins included)")
+                   help="registered policies (default: the preset's, else all, plug-ins "
+                        "included; the rows that read the box by name: reflexnet+box, "
+                        "rnn+box, riccatinet+box)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="K",
                    help="seeds (default: the preset's)")
     p.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")

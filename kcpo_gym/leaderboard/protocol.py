@@ -49,6 +49,9 @@ PROTOCOL_OPTIONS: dict[str, str] = {
     "envs": "--envs", "seeds": "--seeds", "epochs": "--epochs", "horizon": "--horizon",
     "data": "--data", "tracks": "tracks", "batch_size": "--batch-size",
     "episodes": "--episodes", "budget": "budget", "budget_seeds": "budget seeds",
+    "families": "--families", "family_episodes": "--family-episodes",
+    "family_seed": "--family-seed", "curve_scales": "--curve-scales",
+    "control": "--control", "control_seeds": "--control-seeds",
 }
 
 
@@ -65,7 +68,13 @@ class Protocol:
     budget K of this board: train on the first K train episodes; None: all), ``budget`` (the
     data-budget sub-boards ``budget/K<k>/`` run after the main sweep, each on
     ``budget_seeds``), ``source`` (``trained``, or ``zoo``: the shipped checkpoints scored
-    as they are).
+    as they are), ``families`` (the box families of the ``closed_loop_families`` track,
+    :data:`~kcpo_gym.envs.box_families.FAMILIES`; naming any adds the track), each scored on
+    ``family_episodes`` episodes from the test starts with boxes drawn from ``family_seed``,
+    ``curve_scales`` (the symmetric scales of the ``closed_loop_curve`` track; None: the
+    closed-loop OOD curve's boxes of :func:`~kcpo_gym.experts.ood_curve.closed_loop_curve_boxes`),
+    ``control`` (policies run beside the sweep's on ``control_seeds`` only: the box board's
+    blind baselines, a control on the same data).
     """
 
     envs: tuple[str, ...]
@@ -79,6 +88,12 @@ class Protocol:
     budget: tuple[int, ...] = ()
     budget_seeds: tuple[int, ...] = (0, 1, 2)
     source: str = "trained"
+    families: tuple[str, ...] = ()
+    family_episodes: int = 40
+    family_seed: int = 0
+    curve_scales: tuple[float, ...] | None = None
+    control: tuple[str, ...] = ()
+    control_seeds: tuple[int, ...] = (0, 1, 2)
 
     def __post_init__(self) -> None:
         from kcpo_gym.core.validation import check_int
@@ -116,6 +131,51 @@ class Protocol:
                              "--data mpc or mpc-dense)")
         if self.source not in ("trained", "zoo"):
             raise ValueError(f"source: expected 'trained' or 'zoo', got {self.source!r}")
+        self._box_families(ints)
+
+    def _box_families(self, ints: Any) -> None:
+        """Normalise the box families, the curve's scales and the control (in place, once)."""
+        from kcpo_gym.core.validation import check_int
+        from kcpo_gym.envs.box_families import FAMILIES
+
+        set_ = object.__setattr__
+        if isinstance(self.families, str):
+            raise TypeError(f"families: expected a sequence of names, got {self.families!r}")
+        set_(self, "families", tuple(dict.fromkeys(self.families)))
+        for name in self.families:
+            if name not in FAMILIES:
+                raise ValueError(f"families: unknown box family {name!r}; known: "
+                                 f"{', '.join(FAMILIES)}")
+        if self.families:
+            set_(self, "family_episodes", check_int("family_episodes", self.family_episodes,
+                                                    minimum=1))
+            set_(self, "family_seed", check_int("family_seed", self.family_seed, minimum=0))
+            if "closed_loop_families" not in self.tracks:
+                set_(self, "tracks", (*self.tracks, "closed_loop_families"))
+        else:  # no families: their episodes and seed are no part of the value
+            if "closed_loop_families" in self.tracks:
+                raise ValueError("tracks: closed_loop_families needs the box families "
+                                 "(--families)")
+            set_(self, "family_episodes", 40)
+            set_(self, "family_seed", 0)
+        if self.curve_scales is not None:
+            if isinstance(self.curve_scales, (str, bytes)) or not hasattr(self.curve_scales,
+                                                                           "__iter__"):
+                raise TypeError(f"curve_scales: expected a sequence of numbers, got "
+                                f"{self.curve_scales!r}")
+            scales = tuple(float(v) for v in self.curve_scales)
+            if not scales or not all(v > 0 and v == v and v != float("inf") for v in scales):
+                raise ValueError(f"curve_scales: expected positive finite scales, got "
+                                 f"{self.curve_scales!r}")
+            set_(self, "curve_scales", scales)
+        if isinstance(self.control, str):
+            raise TypeError(f"control: expected a sequence of policy names, got "
+                            f"{self.control!r}")
+        set_(self, "control", tuple(dict.fromkeys(self.control)))
+        set_(self, "control_seeds", ints("control_seeds", self.control_seeds, 0)
+             if self.control else (0, 1, 2))
+        if self.control and not self.control_seeds:
+            raise ValueError("control_seeds: name at least one seed")
 
     def dataset_id(self, env_id: str) -> str:
         """The dataset the runs on ``env_id`` train on (the data family's at T)."""
@@ -130,16 +190,20 @@ class Protocol:
         policy; a broken plug-in fails here, before any run."""
         from kcpo_gym.policies import list_policies, policy_class
 
-        known = list_policies()
-        for name in policies:
+        known = list_policies(variants=True)
+        control = [p for p in self.control if p not in policies]
+        for name in [*policies, *control]:
             if name not in known:
                 raise ValueError(f"unknown policy {name!r}; known: {', '.join(known)}")
             policy_class(name)
+        seeds = {**{p: self.seeds for p in policies}, **{p: self.control_seeds for p in control}}
         return [RunSpec(env_id=e, policy=p, seed=s, epochs=self.epochs, horizon=self.horizon,
                         dataset_id=self.dataset_id(e), tracks=self.tracks,
                         config=dict((config or {}).get(p, {})), source=self.source,
-                        train_episodes=self.episodes, batch_size=self.batch_size)
-                for e in self.envs for p in policies for s in self.seeds]
+                        train_episodes=self.episodes, batch_size=self.batch_size,
+                        families=self.families, family_episodes=self.family_episodes,
+                        family_seed=self.family_seed, curve_scales=self.curve_scales)
+                for e in self.envs for p in [*policies, *control] for s in seeds[p]]
 
     def budget_board(self, k: int, available: int) -> Protocol:
         """The protocol of the data-budget sub-board ``budget/K<k>/``: the same sweep on the
@@ -160,6 +224,13 @@ class Protocol:
                              "dirs": [f"budget/K{k}" for k in self.budget]}
         if self.source != "trained":
             out["source"] = self.source
+        if self.families:
+            out["families"] = {"names": list(self.families), "episodes": self.family_episodes,
+                               "seed": self.family_seed}
+        if self.curve_scales is not None:
+            out["curve_scales"] = list(self.curve_scales)
+        if self.control:
+            out["control"] = {"policies": list(self.control), "seeds": list(self.control_seeds)}
         return out
 
     @classmethod
@@ -172,6 +243,9 @@ class Protocol:
                 raise ValueError(f"{where}: its protocol has no {name}; not a board this "
                                  "version can extend")
         budget = record.get("budget") or {}
+        families = record.get("families") or {}
+        control = record.get("control") or {}
+        scales = record.get("curve_scales")
         try:
             return cls(envs=tuple(record["envs"]), seeds=tuple(record["seeds"]),
                        epochs=record["epochs"], horizon=record["horizon"],
@@ -180,7 +254,13 @@ class Protocol:
                        episodes=record.get("episodes"),
                        budget=tuple(budget.get("episodes", ())),
                        budget_seeds=tuple(budget.get("seeds", (0, 1, 2))),
-                       source=record.get("source", "trained"))
+                       source=record.get("source", "trained"),
+                       families=tuple(families.get("names", ())),
+                       family_episodes=families.get("episodes", 40),
+                       family_seed=families.get("seed", 0),
+                       curve_scales=None if scales is None else tuple(scales),
+                       control=tuple(control.get("policies", ())),
+                       control_seeds=tuple(control.get("seeds", (0, 1, 2))))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{where}: its protocol: {exc}") from None
 
@@ -196,7 +276,7 @@ class Protocol:
             mine = value
             if name == "envs":
                 mine = tuple(canonical_env_id(e) for e in value)
-            if isinstance(ours, tuple):
+            if isinstance(ours, tuple) and mine is not None:
                 mine = tuple(mine)
             if mine != ours:
                 shown = " ".join(map(str, mine)) if isinstance(mine, tuple) else mine
@@ -219,7 +299,10 @@ def build_protocol(preset: str | None = None, *, envs: Any = None, seeds: Any = 
                    data: str | None = None, tracks: Any = None,
                    batch_size: int | None = None, episodes: int | None = None,
                    budget: Any = None, budget_seeds: Any = None,
-                   source: str = "trained") -> Protocol:
+                   source: str = "trained", families: Any = None,
+                   family_episodes: int | None = None, family_seed: int | None = None,
+                   curve_scales: Any = None, control: Any = None,
+                   control_seeds: Any = None) -> Protocol:
     """The :class:`Protocol` of a preset (default ``paper``) with every explicit field in
     place of the preset's (None: the preset's). The default envs are the data family's with a
     published dataset at T (:func:`~.presets.default_envs`)."""
@@ -253,7 +336,15 @@ def build_protocol(preset: str | None = None, *, envs: Any = None, seeds: Any = 
         batch_size=base.get("batch_size", 100) if batch_size is None else batch_size,
         episodes=episodes, budget=tuple(base.get("budget", ()) if budget is None else budget),
         budget_seeds=tuple(BUDGET_SEEDS if budget_seeds is None else budget_seeds),
-        source=source)
+        source=source,
+        families=tuple(base.get("families", ()) if families is None else families),
+        family_episodes=base.get("family_episodes", 40) if family_episodes is None
+        else family_episodes,
+        family_seed=base.get("family_seed", 0) if family_seed is None else family_seed,
+        curve_scales=base.get("curve_scales") if curve_scales is None else tuple(curve_scales),
+        control=tuple(base.get("control", ()) if control is None else control),
+        control_seeds=tuple(base.get("control_seeds", BUDGET_SEEDS) if control_seeds is None
+                            else control_seeds))
 
 
 @dataclass(frozen=True)
@@ -284,6 +375,13 @@ class RunSpec:
     #: driver, None when the sweep runs no ``ood_curve`` track
     ood_curve_dataset_id: str | None = None
     ood_curve_sha256: str | None = None
+    #: the box families of the ``closed_loop_families`` track, their episodes and draw seed,
+    #: and the closed-loop curve's scales (None: the default boxes); in the identity only
+    #: when set, so a run stored before they existed is a run with none
+    families: tuple[str, ...] = ()
+    family_episodes: int = 40
+    family_seed: int = 0
+    curve_scales: tuple[float, ...] | None = None
 
     @property
     def name(self) -> str:
@@ -301,7 +399,19 @@ class RunSpec:
                 "ood_curve_dataset_id": self.ood_curve_dataset_id,
                 "ood_curve_sha256": self.ood_curve_sha256,
                 "tracks": list(self.tracks), "metrics_version": METRICS_VERSION,
-                "source": self.source}
+                "source": self.source, **self.box_identity()}
+
+    def box_identity(self) -> dict[str, Any]:
+        """The box families' and curve scales' part of the identity: ``families``,
+        ``family_episodes``, ``family_seed`` (with families) and ``curve_scales`` (when not
+        the default), absent otherwise (a stored run without them has none)."""
+        out: dict[str, Any] = {}
+        if self.families:
+            out.update(families=list(self.families), family_episodes=self.family_episodes,
+                       family_seed=self.family_seed)
+        if self.curve_scales is not None:
+            out["curve_scales"] = list(self.curve_scales)
+        return out
 
 
 def bytes_read(dataset: Any, curve: Any = None) -> dict[str, Any]:
@@ -385,7 +495,9 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
                                    progress=False, train_episodes=spec.train_episodes,
                                    batch_size=spec.batch_size)
         train_s = time.perf_counter() - start
-        context = EvalContext(spec.env_id, spec.horizon, dataset, ood_curve=curve)
+        context = EvalContext(spec.env_id, spec.horizon, dataset, ood_curve=curve,
+                              families=spec.families, family_episodes=spec.family_episodes,
+                              family_seed=spec.family_seed, curve_scales=spec.curve_scales)
         metrics: dict[str, Any] = {}
         for name in spec.tracks:
             track = TRACKS[name]
@@ -396,10 +508,10 @@ def _execute(spec: RunSpec) -> tuple[dict[str, Any], bytes]:
         if "imitation" in spec.tracks and "ood_curve_max_violation" in metrics:
             metrics["max_violation"] = max(metrics["max_violation"],
                                            metrics.pop("ood_curve_max_violation"))
-        if "closed_loop_max_violation" in metrics and "closed_loop_curve_max_violation" in metrics:
-            metrics["closed_loop_max_violation"] = max(
-                metrics["closed_loop_max_violation"],
-                metrics.pop("closed_loop_curve_max_violation"))
+        for other in ("closed_loop_curve_max_violation", "families_max_violation"):
+            if "closed_loop_max_violation" in metrics and other in metrics:
+                metrics["closed_loop_max_violation"] = max(
+                    metrics["closed_loop_max_violation"], metrics.pop(other))
         with tempfile.TemporaryDirectory(prefix="kcpo-gym-run-") as tmp:
             path = policy.save(Path(tmp) / "checkpoint.safetensors")
             checkpoint = path.read_bytes()

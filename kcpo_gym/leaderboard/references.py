@@ -28,6 +28,15 @@ it): the 100 mark. The short-horizon expert alone can be no better than random i
 so it cannot be the 100 mark by itself. :func:`closed_loop_score` is the one definition of the
 score on these marks.
 
+**Box families and curve scales** (:func:`box_references`, the box board's): the data's expert
+under each named family's boxes (:func:`~kcpo_gym.envs.box_families.draw_boxes` from a seed,
+recorded with the entry) and under the symmetric ``s ×`` boxes of a board's own curve scales,
+from the test starts (:func:`cycled_starts`), per episode; a family or scale where it succeeds
+in under :data:`EXPERT_FAILS_BELOW` of the episodes is marked ``expert_fails`` (relative cost is
+then not scored there). One entry per (dataset, family, episodes, seed) and per (dataset, scale,
+episodes), resolved like the others: published, then cached
+(``$KCPO_GYM_HOME/references/<file>__boxes.json``), then computed once and cached.
+
 Resolution of :func:`references`: the published file ``references.json`` beside the shipped
 datasets (a fresh clone never recomputes the default ones), then the cache
 (``$KCPO_GYM_HOME/references/<file>.json``), then computed once and cached.
@@ -44,15 +53,21 @@ import numpy as np
 
 from kcpo_gym.core.files import file_lock, write_json
 
-__all__ = ["MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT", "REFERENCES_VERSION", "closed_loop_score",
-           "compute_references", "episode_record", "expert_policy", "publish_references",
-           "references", "success", "vs_expert"]
+__all__ = ["CURVE_EPISODES", "EXPERT_FAILS_BELOW", "MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT",
+           "REFERENCES_VERSION", "box_references", "closed_loop_score", "compute_references",
+           "curve_boxes", "cycled_starts", "episode_record", "expert_policy", "family_boxes",
+           "publish_references", "references", "success", "vs_expert"]
 
 REFERENCES_FORMAT, REFERENCES_VERSION = "kcpo-gym-references", 1
 BOXES = ("test", "test_ood")
 REFERENCE_POLICIES = ("random", "zero", "expert", "mpc", "controller")
 #: The score is undefined (null) when the marks are closer than this share of |J_0|.
 MIN_REFERENCE_SPREAD = 0.05
+#: "The expert fails" at a box scale or family where its success is under this share:
+#: relative cost against it is not scored there.
+EXPERT_FAILS_BELOW = 0.5
+#: The fewest episodes per scale of a board's own curve scales (the starts are cycled).
+CURVE_EPISODES = 20
 
 
 def closed_loop_score(J: float | None, entry: dict[str, Any]) -> tuple[float | None, str | None]:
@@ -332,3 +347,149 @@ are added; ``policies`` recomputes only those). Several processes may publish in
             write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
                               "references": dict(sorted(data.items()))})
     return path
+
+
+def cycled_starts(split: Any, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """``n`` closed-loop starts from a test split's episode starts
+    (:func:`~.metrics.episode_starts`), cycling through them when fewer: ``(x0 [n, n_x],
+    goal [n, n_x] or None)``; start ``i`` is the split's start ``i mod B``."""
+    from kcpo_gym.leaderboard.metrics import episode_starts
+
+    x0, _, _, goal = episode_starts(split)
+    rows = np.arange(int(n)) % x0.shape[0]
+    return x0[rows], None if goal is None else goal[rows]
+
+
+def family_boxes(env_id: str, family: str, episodes: int, seed: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The boxes of a family's episodes: :func:`~kcpo_gym.envs.box_families.draw_boxes`
+    ``(lower [n, m], upper [n, m])``, the one draw the track and the references share."""
+    from kcpo_gym.envs.box_families import draw_boxes
+
+    return draw_boxes(env_id, family, int(episodes), seed=int(seed))
+
+
+def curve_boxes(env_id: str, scales: tuple[float, ...] | None) -> list[dict[str, Any]]:
+    """The closed-loop curve's boxes ``{"label", "scale", "lower" [m], "upper" [m]}``: those of
+    :func:`~kcpo_gym.experts.ood_curve.closed_loop_curve_boxes` (``scales`` None), else the
+    symmetric :func:`~kcpo_gym.envs.box_families.scaled_box` of each scale."""
+    from kcpo_gym.envs.box_families import scaled_box
+    from kcpo_gym.experts.ood_curve import closed_loop_curve_boxes
+
+    if scales is None:
+        return closed_loop_curve_boxes(env_id)
+    out = []
+    for s in scales:
+        lower, upper = scaled_box(env_id, float(s))
+        out.append({"label": f"{float(s):g}x", "scale": float(s), "lower": lower.tolist(),
+                    "upper": upper.tolist()})
+    return out
+
+
+def curve_episodes(split: Any, scales: tuple[float, ...] | None) -> int:
+    """The episodes per scale of the closed-loop curve: every test start; with a board's own
+    ``scales``, at least :data:`CURVE_EPISODES` (the starts cycled)."""
+    from kcpo_gym.leaderboard.metrics import episode_starts
+
+    B = int(episode_starts(split)[0].shape[0])
+    return B if scales is None else max(B, CURVE_EPISODES)
+
+
+def _family_key(family: str, episodes: int, seed: int) -> str:
+    return f"family={family};episodes={int(episodes)};seed={int(seed)}"
+
+
+def _scale_key(scale: float) -> str:
+    return f"scale={float(scale):g}"  # its episodes: the dataset's test starts, cycled
+
+
+def _expert_entry(ds: Any, env_id: str, x0: np.ndarray, goal: np.ndarray | None,
+                  lower: np.ndarray, upper: np.ndarray) -> dict[str, Any]:
+    """The data's expert from ``x0 [n]`` under the boxes ``lower``/``upper [n, m]``, per
+    episode: ``{"episode_cost": {"expert": [n]}, "episode_success": {"expert": [n]},
+    "success": {"expert": share}, "expert_fails"}``."""
+    from kcpo_gym.leaderboard.metrics import closed_loop
+
+    with warnings.catch_warnings():  # a few unconverged MPC steps are fine for a reference
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = closed_loop(expert_policy(ds, env_id), env_id, x0, lower, upper, goal)
+    record = episode_record(result, env_id)
+    share = float(np.mean(record["success"]))
+    return {"episode_cost": {"expert": record["cost"]},
+            "episode_success": {"expert": record["success"]},
+            "success": {"expert": share}, "expert_fails": share < EXPERT_FAILS_BELOW}
+
+
+def compute_box_references(dataset: Any, families: tuple[str, ...] = (), episodes: int = 40,
+                           seed: int = 0, curve_scales: tuple[float, ...] | None = None,
+                           progress: bool = False) -> dict[str, Any]:
+    """The data's expert under each family's boxes and each of ``curve_scales``' boxes, from
+    the test starts of ``dataset`` (an id or a loaded dataset): ``{"families": {family:
+    {"family", "episodes", "seed", "lower" [n][m], "upper" [n][m], "episode_cost",
+    "episode_success", "success", "expert_fails"}}, "curve": [{"label", "scale", "box",
+    "episode_cost", "episode_success", "success", "expert_fails"}] (None without
+    ``curve_scales``)}``. Computed here, uncached (:func:`box_references` caches)."""
+    from tqdm.auto import tqdm
+
+    from kcpo_gym.data import load
+
+    ds = load(dataset) if isinstance(dataset, str) else dataset
+    env_id = ds.env_id
+    out: dict[str, Any] = {"families": {}, "curve": None}
+    jobs = [("family", f) for f in families] + [("scale", s) for s in (curve_scales or ())]
+    n_curve = curve_episodes(ds["test"], curve_scales)
+    for kind, what in tqdm(jobs, desc=f"box references {ds.dataset_id}", disable=not progress,
+                           leave=False):
+        if kind == "family":
+            x0, goal = cycled_starts(ds["test"], episodes)
+            lower, upper = family_boxes(env_id, what, episodes, seed)
+            out["families"][what] = {"family": what, "episodes": int(episodes),
+                                     "seed": int(seed), "lower": lower.tolist(),
+                                     "upper": upper.tolist(),
+                                     **_expert_entry(ds, env_id, x0, goal, lower, upper)}
+        else:
+            box = curve_boxes(env_id, (what,))[0]
+            x0, goal = cycled_starts(ds["test"], n_curve)
+            lower, upper = (np.tile(box[k], (n_curve, 1)) for k in ("lower", "upper"))
+            out["curve"] = out["curve"] or []
+            out["curve"].append({"label": box["label"], "scale": box["scale"],
+                                 "box": {"lower": box["lower"], "upper": box["upper"]},
+                                 "episodes": n_curve,
+                                 **_expert_entry(ds, env_id, x0, goal, lower, upper)})
+    return out
+
+
+def box_references(dataset_id: str, families: tuple[str, ...] = (), episodes: int = 40,
+                   seed: int = 0, curve_scales: tuple[float, ...] | None = None,
+                   progress: bool = False) -> dict[str, Any]:
+    """:func:`compute_box_references` of ``dataset_id``, each family's and scale's entry
+    published → cached → computed (and cached); only the entries missing are computed (a
+    loaded dataset is needed only then)."""
+    from kcpo_gym.data.registry import home_dir
+
+    key = reference_key(dataset_id)
+    published = _published().get(f"{key}#boxes", {})
+    path = home_dir() / "references" / _file_name(f"{key}__boxes")
+    wanted_f = {f: _family_key(f, episodes, seed) for f in families}
+    wanted_s = {s: _scale_key(s) for s in (curve_scales or ())}
+
+    def have(store: dict[str, Any]) -> dict[str, Any]:
+        return {**store, **published}
+
+    with file_lock(path):
+        cached = _read(path).get(f"{key}#boxes", {}) if path.is_file() else {}
+        store = have(cached)
+        missing_f = tuple(f for f, k in wanted_f.items() if k not in store)
+        missing_s = tuple(s for s, k in wanted_s.items() if k not in store)
+        if missing_f or missing_s:
+            value = compute_box_references(dataset_id, missing_f, episodes, seed,
+                                           missing_s or None, progress)
+            for f, entry in value["families"].items():
+                cached[wanted_f[f]] = entry
+            for point in value["curve"] or []:
+                cached[wanted_s[point["scale"]]] = point
+            write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
+                              "references": {f"{key}#boxes": dict(sorted(cached.items()))}})
+            store = have(cached)
+    return {"families": {f: store[k] for f, k in wanted_f.items()},
+            "curve": None if curve_scales is None else [store[k] for k in wanted_s.values()]}

@@ -12,7 +12,9 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 3)::
     {"format", "format_version", "status": "ok" | "failed", "error": str (failed runs),
      "env_id", "policy", "config", "horizon", "epochs", "seed", "dataset_id", "dataset_sha256",
      "train_episodes": K or null, "batch_size", "ood_curve_dataset_id", "ood_curve_sha256"
-     (null: no track), "tracks": [track names], "metrics_version", "source"
+     (null: no track), "tracks": [track names], "metrics_version", "source",
+     "families", "family_episodes", "family_seed", "curve_scales" (only when set: the box
+     families and the closed-loop curve's own scales)
                                                      <- the run identity (IDENTITY_FIELDS)
      "published": whether the bytes read (dataset_sha256, ood_curve_sha256: the files the run
                   loaded) are the published files (runs before this field: not recorded),
@@ -20,7 +22,9 @@ A run file (``format`` ``"kcpo-gym-run"``, ``format_version`` 3)::
      "metrics": {name: number or null, name + "_reason": str, ...,
                  "ood_curve": [{"box", "label", "scale", "mse"}],
                  "closed_loop_episodes_{test,ood}": {"cost": [B], "success": [B]} (per episode),
-                 "closed_loop_curve": [{"box", "label", "scale", "cost": [B], "success": [B]}]},
+                 "closed_loop_curve": [{"box", "label", "scale", "cost": [B], "success": [B]}],
+                 "closed_loop_families": [{"family", "lower": [n][m], "upper": [n][m],
+                                           "cost": [n], "success": [n]}] (the box families)},
      "curves": {"epoch": [...], "train_loss": [...], "val_mse": [...], "val_ood_mse": [...]},
      "checkpoint": "checkpoints/<name>.safetensors" (relative to the output directory; null for
                    a failed run), "reused_from": the baseline board it was copied from (if any)}
@@ -33,7 +37,10 @@ a generated copy that differs from the published bytes is other data), the data 
 file read (the curve of the data's own expert), the
 track set, :data:`METRICS_VERSION` (bumped
 whenever a metric's definition changes; 2: the closed-loop score's zero became
-min(J_random, J_zero)) and the source (:data:`SOURCES`: trained here, or the zoo's checkpoint).
+min(J_random, J_zero)), the source (:data:`SOURCES`: trained here, or the zoo's checkpoint),
+and the box families (names, episodes, draw seed) and the closed-loop curve's scales where a
+board sets them (:data:`OPTIONAL_IDENTITY_FIELDS`: absent from a run without them, which is
+then a run with none: a run scored under other families is another run).
 
 ``leaderboard.json`` (``format`` ``"kcpo-gym-leaderboard"``, ``format_version`` 1)::
 
@@ -59,7 +66,8 @@ from typing import Any
 from kcpo_gym.core.files import write_json
 from kcpo_gym.envs import system
 
-__all__ = ["BOARD_FORMAT", "BOARD_VERSION", "IDENTITY_FIELDS", "METRICS_VERSION", "RUN_FORMAT",
+__all__ = ["BOARD_FORMAT", "BOARD_VERSION", "IDENTITY_FIELDS", "METRICS_VERSION",
+           "OPTIONAL_IDENTITY_FIELDS", "RUN_FORMAT",
            "RUN_VERSION", "SCALAR_METRICS", "checkpoint_relpath", "identity_mismatch",
            "read_board", "read_run", "run_name", "run_path", "validate_board", "validate_run",
            "write_run"]
@@ -72,7 +80,12 @@ METRICS_VERSION = 2
 IDENTITY_FIELDS: tuple[str, ...] = ("env_id", "policy", "config", "horizon", "epochs", "seed",
                                     "dataset_id", "dataset_sha256", "train_episodes",
                                     "batch_size", "ood_curve_dataset_id", "ood_curve_sha256",
-                                    "tracks", "metrics_version", "source")
+                                    "tracks", "metrics_version", "source", "families",
+                                    "family_episodes", "family_seed", "curve_scales")
+#: The identity fields a run file holds only when set (the box families and the curve's
+#: scales): a run stored without them is a run with none, so no format bump.
+OPTIONAL_IDENTITY_FIELDS: tuple[str, ...] = ("families", "family_episodes", "family_seed",
+                                             "curve_scales")
 #: ``trained``: trained by the sweep; ``zoo``: the shipped pretrained checkpoint, scored as is.
 SOURCES = ("trained", "zoo")
 
@@ -89,8 +102,9 @@ SCALAR_METRICS: tuple[str, ...] = (
     "inference_ms", "step_ms", "train_s",
 )
 _CURVE_KEYS = ("epoch", "train_loss", "val_mse", "val_ood_mse")
-_REQUIRED = ("format", "format_version", "status", *IDENTITY_FIELDS, "versions", "platform",
-             "metrics", "curves", "checkpoint")
+_REQUIRED = ("format", "format_version", "status",
+             *(k for k in IDENTITY_FIELDS if k not in OPTIONAL_IDENTITY_FIELDS), "versions",
+             "platform", "metrics", "curves", "checkpoint")
 STATUSES = ("ok", "failed")
 
 
@@ -178,6 +192,20 @@ def validate_run(run: Any, expect: dict[str, Any] | None = None) -> dict[str, An
                     raise ValueError(f"metrics.closed_loop_curve[{i}]: expected box, label, "
                                      "scale, cost and success")
                 _episodes(point, f"metrics.closed_loop_curve[{i}]")
+        elif key == "closed_loop_families":
+            if not isinstance(value, list):
+                raise ValueError("metrics.closed_loop_families: expected a list")
+            for i, point in enumerate(value):
+                where = f"metrics.closed_loop_families[{i}]"
+                if not isinstance(point, dict) or {"family", "lower", "upper"} - set(point) \
+                        or not isinstance(point["family"], str):
+                    raise ValueError(f"{where}: expected family, lower, upper, cost and "
+                                     "success")
+                _episodes(point, where)
+                for side in ("lower", "upper"):
+                    if not isinstance(point[side], list) or \
+                            len(point[side]) != len(point["cost"]):
+                        raise ValueError(f"{where}.{side}: expected one box side per episode")
         elif key == "ood_curve":
             if not isinstance(value, list):
                 raise ValueError("metrics.ood_curve: expected a list")

@@ -117,7 +117,9 @@ def run(protocol: Protocol | None = None, policies: Sequence[str] | None = None,
             given as keywords (``envs=``, ``seeds=``, ``epochs=``, ``horizon=``, ``data=``,
             ``tracks=``, ``batch_size=``, ``episodes=``, ``budget=``; see
             :func:`~.protocol.build_protocol`), or taken whole from ``baseline``.
-        policies: registered policy names (default all: built-ins and plug-ins).
+        policies: registered policy names (default the preset's, else all: built-ins and
+            plug-ins; the rows that read the box, ``reflexnet+box``, ..., by name). The
+            protocol's ``control`` policies run beside them on its ``control_seeds``.
         out_dir: the results directory (layout in :mod:`~.schema`).
         executor, workers, address: where the runs execute (:mod:`~.executors`).
         progress: show a progress bar over runs.
@@ -148,9 +150,10 @@ def run(protocol: Protocol | None = None, policies: Sequence[str] | None = None,
     protocol, base_dir, base_board = _the_protocol(protocol, preset, baseline, pretrained,
                                                    fields)
     if policies is None:
+        from kcpo_gym.leaderboard.presets import preset_policies
         from kcpo_gym.policies import list_policies
 
-        policies = list_policies()
+        policies = preset_policies(preset) or list_policies()
     policies = list(policies)
     if base_board is not None:
         policies = list(dict.fromkeys([*base_board["protocol"]["policies"], *policies]))

@@ -20,6 +20,15 @@ policy. Tracks are registered in :data:`TRACKS` by name; a sweep names the track
 * ``closed_loop_curve`` — :class:`ClosedLoopCurveTrack`: the closed-loop OOD curve, episodes
   from the test starts under ``s × (in-dist box)`` for every scale of the OOD curve, stored per
   episode; success and relative cost per scale against the data's expert there.
+  With the protocol's ``curve_scales``, the boxes are the symmetric ``s ×`` boxes of those
+  scales (:func:`~.references.curve_boxes`), at least 20 episodes each.
+* ``closed_loop_families`` — :class:`ClosedLoopFamiliesTrack`: closed-loop episodes under each
+  of the protocol's box families (:mod:`kcpo_gym.envs.box_families`), ``family_episodes``
+  episodes from the test starts (cycled), boxes drawn from ``family_seed`` and recorded
+  (``closed_loop_families``: ``[{"family", "lower" [n][m], "upper" [n][m], "cost" [n],
+  "success" [n]}]``); ``success_family_<f>``, ``rel_cost_{median,iqm}_family_<f>`` (``<f>``:
+  :func:`family_tag`) against the data's expert on the same starts and boxes
+  (:func:`~.references.box_references`; null with the reason where the expert fails).
 * ``timing`` — :class:`TimingTrack`: ``inference_ms``, the median time of one ``plan`` on the
   whole test split; ``step_ms``, the median time of one closed-loop control step at batch
   1; and ``expert_step_ms``, the same for the data's expert, measured in the same process right
@@ -43,26 +52,38 @@ import torch
 
 from kcpo_gym.leaderboard import metrics
 from kcpo_gym.leaderboard.references import (
+    box_references,
     closed_loop_score,
+    curve_boxes,
+    curve_episodes,
+    cycled_starts,
     episode_record,
     expert_policy,
+    family_boxes,
     references,
     vs_expert,
 )
 
-__all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopTrack", "EvalContext", "ImitationTrack",
-           "MismatchTrack", "OODCurveTrack", "TimingTrack", "Track", "closed_loop_scores"]
+__all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopFamiliesTrack", "ClosedLoopTrack",
+           "EvalContext", "ImitationTrack", "MismatchTrack", "OODCurveTrack", "TimingTrack",
+           "Track", "closed_loop_scores", "family_relative_costs", "family_tag"]
+
 
 @dataclass
 class EvalContext:
     """What a track may read: the run's env, horizon and dataset (loaded), and the OOD-curve
     dataset of its data family (loaded by the run, whose identity records its bytes; None:
-    loaded by the track)."""
+    loaded by the track), and the protocol's box families (their episodes and draw seed) and
+    closed-loop curve scales (None: the default boxes)."""
 
     env_id: str
     horizon: int
     dataset: Any
     ood_curve: Any = None
+    families: tuple[str, ...] = ()
+    family_episodes: int = 40
+    family_seed: int = 0
+    curve_scales: tuple[float, ...] | None = None
 
 
 class Track(ABC):
@@ -180,11 +201,10 @@ class ClosedLoopCurveTrack(Track):
     name: str = "closed_loop_curve"
 
     def evaluate(self, policy, context):
-        from kcpo_gym.experts.ood_curve import closed_loop_curve_boxes
-
-        x0, lo, _, goal = metrics.episode_starts(context.dataset["test"])
+        split = context.dataset["test"]
+        x0, goal = cycled_starts(split, curve_episodes(split, context.curve_scales))
         points, worst = [], 0.0
-        for box in closed_loop_curve_boxes(context.env_id):
+        for box in curve_boxes(context.env_id, context.curve_scales):
             B = x0.shape[0]
             r = metrics.closed_loop(policy, context.env_id, x0,
                                     np.tile(box["lower"], (B, 1)), np.tile(box["upper"], (B, 1)),
@@ -194,6 +214,66 @@ class ClosedLoopCurveTrack(Track):
                            **episode_record(r, context.env_id)})
             worst = max(worst, r.violation)
         return {"closed_loop_curve": points, "closed_loop_curve_max_violation": worst}
+
+
+def family_tag(family: str) -> str:
+    """The metric-name tag of a box family: ``"paper-ood"`` -> ``"family_paper_ood"``."""
+    return "family_" + family.replace("-", "_")
+
+
+def family_relative_costs(costs: list[Any], reference: dict[str, Any]
+                          ) -> tuple[np.ndarray | None, str | None]:
+    """The per-episode relative costs ``[n]`` of one family's (or curve scale's) episodes
+    against the data's expert's entry there (:func:`~.references.box_references`), or
+    ``(None, reason)`` where the expert fails there (under 50% success) or diverged."""
+    from kcpo_gym.leaderboard.references import EXPERT_FAILS_BELOW
+
+    share = reference["success"]["expert"]
+    if share < EXPERT_FAILS_BELOW:
+        return None, (f"the data's expert succeeds in {share:.0%} of the episodes here (under "
+                      f"{EXPERT_FAILS_BELOW:.0%}): relative cost against a failing expert is "
+                      "not scored")
+    expert = reference["episode_cost"]["expert"]
+    if any(c is None for c in expert):
+        return None, "an episode of the data's expert diverged here"
+    return metrics.relative_costs(costs, expert), None
+
+
+@dataclass(frozen=True)
+class ClosedLoopFamiliesTrack(Track):
+    """Closed-loop episodes under the protocol's named box families (module docstring)."""
+
+    name: str = "closed_loop_families"
+
+    def evaluate(self, policy, context):
+        if not context.families:
+            raise ValueError("closed_loop_families: the protocol names no box families")
+        n, env_id = context.family_episodes, context.env_id
+        x0, goal = cycled_starts(context.dataset["test"], n)
+        refs = box_references(context.dataset.dataset_id, context.families, n,
+                              context.family_seed)["families"]
+        out: dict[str, Any] = {}
+        records, worst = [], 0.0
+        for family in context.families:
+            lower, upper = family_boxes(env_id, family, n, context.family_seed)
+            r = metrics.closed_loop(policy, env_id, x0, lower, upper, goal)
+            record = episode_record(r, env_id)
+            records.append({"family": family, "lower": lower.tolist(), "upper": upper.tolist(),
+                            **record})
+            tag = family_tag(family)
+            out[f"success_{tag}"] = float(np.mean(record["success"]))
+            rel, reason = family_relative_costs(record["cost"], refs[family])
+            for stat, fn in (("median", np.median), ("iqm", metrics.iqm)):
+                key = f"rel_cost_{stat}_{tag}"
+                value = None if rel is None else float(fn(rel))
+                out[key] = value if value is not None and np.isfinite(value) else None
+                if out[key] is None:
+                    out[f"{key}_reason"] = reason or (
+                        f"{int(np.sum(~np.isfinite(rel)))} of {rel.size} episodes diverged")
+            worst = max(worst, r.violation)
+        out["closed_loop_families"] = records
+        out["families_max_violation"] = worst
+        return out
 
 
 #: (process id, dataset id, env id, threads) -> the expert's step_ms timed in this process
@@ -272,4 +352,5 @@ class MismatchTrack(Track):
 #: name -> track (the protocol runs the tracks a sweep names, in this order).
 TRACKS: dict[str, Track] = {t.name: t for t in (ImitationTrack(), OODCurveTrack(),
                                                 ClosedLoopTrack(), ClosedLoopCurveTrack(),
-                                                TimingTrack(), MismatchTrack())}
+                                                ClosedLoopFamiliesTrack(), TimingTrack(),
+                                                MismatchTrack())}

@@ -1,0 +1,147 @@
+"""The box board's leaderboard side (SPEC §6 "Box families", "The generalization gap", "The
+closed-loop OOD curve"): the protocol's families and curve scales, their run identity, the
+``closed_loop_families`` track, the data's MPC under each family's recorded boxes, and the
+board's family tables, gap and figures.
+
+The mpc protocol is shrunk for speed as in ``test_family_curves.py`` (a few pendulum episodes
+of 21 steps, H = 20); families are scored on 3 episodes (the 2 test starts, cycled)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import kcpo_gym.data as kd
+from kcpo_gym import leaderboard
+from kcpo_gym.envs.box_families import draw_boxes
+from kcpo_gym.experts import mpc
+from kcpo_gym.leaderboard import references as refs_module
+from kcpo_gym.leaderboard.metrics import closed_loop
+from kcpo_gym.leaderboard.protocol import Protocol, RunSpec, execute_run
+from kcpo_gym.leaderboard.references import (
+    box_references,
+    cycled_starts,
+    episode_record,
+    expert_policy,
+)
+from kcpo_gym.leaderboard.schema import IDENTITY_FIELDS, identity_mismatch, validate_run
+from kcpo_gym.leaderboard.sweep import _ensure_datasets, _resolved
+
+SMALL_ID = "pendulum/mpc-H20-T10-v0"
+SMALL_EPISODES = {"train": 3, "val": 2, "test": 2, "val_ood": 2, "test_ood": 2}
+FAMILIES = ("train", "skewed")
+
+
+@pytest.fixture
+def small(generating_home, monkeypatch):
+    """The real generators on a shrunk mpc protocol, an empty home and no manifest; the
+    curve's fewest episodes per scale shrunk to 3."""
+    monkeypatch.setattr(mpc, "EPISODES", SMALL_EPISODES)
+    monkeypatch.setattr(mpc, "STEPS", 21)
+    monkeypatch.setattr(refs_module, "CURVE_EPISODES", 3)
+    return generating_home
+
+
+def test_the_protocol_records_families_only_when_set():
+    base = Protocol(envs=("pendulum",), seeds=(0,), epochs=1, data="mpc")
+    assert base.record() == {"envs": ["KCPO/Pendulum-v0"], "seeds": [0], "epochs": 1,
+                             "horizon": 10, "tracks": [], "data": "mpc", "episodes": None,
+                             "batch_size": 100}
+    assert RunSpec(env_id="KCPO/Pendulum-v0", policy="kcpo", seed=0, epochs=1, horizon=10,
+                   dataset_id=SMALL_ID, tracks=()).box_identity() == {}
+    boxes = dataclasses.replace(base, families=("train", "grown", "train"), family_episodes=5,
+                                curve_scales=(1.6, 0.25), control=("rnn",),
+                                control_seeds=(0, 1))
+    assert boxes.families == ("train", "grown") and "closed_loop_families" in boxes.tracks
+    record = boxes.record()
+    assert record["families"] == {"names": ["train", "grown"], "episodes": 5, "seed": 0}
+    assert record["curve_scales"] == [1.6, 0.25]
+    assert record["control"] == {"policies": ["rnn"], "seeds": [0, 1]}
+    assert Protocol.from_record(record) == boxes
+    specs = boxes.specs(["kcpo", "rnn+box"])
+    assert [(s.policy, s.seed) for s in specs] == [("kcpo", 0), ("rnn+box", 0), ("rnn", 0),
+                                                   ("rnn", 1)]
+    assert specs[0].identity()["families"] == ["train", "grown"]
+    assert specs[0].identity()["curve_scales"] == [1.6, 0.25]
+    with pytest.raises(ValueError, match="families: unknown box family 'wide'"):
+        dataclasses.replace(base, families=("wide",))
+    with pytest.raises(ValueError, match="closed_loop_families needs the box families"):
+        dataclasses.replace(base, tracks=("closed_loop_families",))
+    with pytest.raises(ValueError, match="curve_scales"):
+        dataclasses.replace(base, curve_scales=(1.0, -0.5))
+    assert boxes.contradiction({"families": ("train",)}).startswith("--families train")
+    box_preset = leaderboard.presets.PRESETS["mpc-boxes"]
+    assert box_preset["epochs"] * 200 * 100 // box_preset["batch_size"] == 1600
+    assert leaderboard.presets.preset_policies("mpc-boxes") == [
+        "kcpo", "reflexnet+box", "riccatinet+box", "rnn+box"]
+
+
+def test_the_identity_refuses_a_run_scored_under_other_families():
+    assert {"families", "family_episodes", "family_seed", "curve_scales"} <= set(IDENTITY_FIELDS)
+    spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="kcpo", seed=0, epochs=1, horizon=10,
+                   dataset_id=SMALL_ID, tracks=("closed_loop_families",), families=FAMILIES,
+                   family_episodes=3)
+    run = dict(spec.identity())
+    assert identity_mismatch(run, spec.identity()) is None
+    other = dataclasses.replace(spec, families=("train", "grown"))
+    assert identity_mismatch(run, other.identity()).startswith("families: the run has "
+                                                               "['train', 'skewed']")
+    more = dataclasses.replace(spec, family_episodes=40)
+    assert identity_mismatch(run, more.identity()).startswith("family_episodes")
+    # a stored run from before the families (no field) is a run with none
+    old = {k: v for k, v in run.items() if k not in ("families", "family_episodes",
+                                                     "family_seed")}
+    old["tracks"] = []
+    blind = dataclasses.replace(spec, families=(), tracks=())
+    assert identity_mismatch(old, blind.identity()) is None
+    assert identity_mismatch(old, dataclasses.replace(spec, tracks=()).identity()) \
+        .startswith("families: the run has None")
+
+
+def test_families_track_and_references_recompute_from_the_recorded_boxes(small):
+    """A run under two families records each family's boxes (the seeded draw), its costs and
+    successes; the data's MPC under those boxes is in the references, recomputes from the
+    boxes recorded there, and the run's relative costs are against it episode by episode."""
+    ds = kd.load(SMALL_ID, generate=True, progress=False)
+    refs = box_references(SMALL_ID, FAMILIES, 3, 0)["families"]
+    x0, goal = cycled_starts(ds["test"], 3)
+    np.testing.assert_array_equal(x0[2], x0[0])  # 2 starts, cycled to 3 episodes
+    for family in FAMILIES:
+        entry = refs[family]
+        lower, upper = draw_boxes("KCPO/Pendulum-v0", family, 3, seed=0)
+        assert entry["lower"] == lower.tolist() and entry["upper"] == upper.tolist()
+        again = closed_loop(expert_policy(ds), "KCPO/Pendulum-v0", x0,
+                            np.array(entry["lower"]), np.array(entry["upper"]), goal)
+        assert episode_record(again, "KCPO/Pendulum-v0")["cost"] == \
+            entry["episode_cost"]["expert"]
+        assert entry["expert_fails"] == (entry["success"]["expert"] < 0.5)
+    cached = list((small / "home" / "references").glob("*__boxes.json"))
+    assert len(cached) == 1
+    assert box_references(SMALL_ID, FAMILIES[:1], 3, 0)["families"]["train"] == refs["train"]
+
+    spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet+box", seed=0, epochs=1,
+                   horizon=10, dataset_id=SMALL_ID, tracks=("closed_loop_families",),
+                   families=FAMILIES, family_episodes=3)
+    spec = _resolved(spec, _ensure_datasets([spec]))
+    run, _ = execute_run(spec)
+    assert run["status"] == "ok", run.get("error")
+    validate_run(run, expect=spec.identity())
+    m = run["metrics"]
+    assert [r["family"] for r in m["closed_loop_families"]] == list(FAMILIES)
+    for record in m["closed_loop_families"]:
+        family, tag = record["family"], "family_" + record["family"].replace("-", "_")
+        assert record["lower"] == refs[family]["lower"]
+        assert m[f"success_{tag}"] == np.mean(record["success"])
+        if refs[family]["expert_fails"]:
+            assert m[f"rel_cost_median_{tag}"] is None
+            continue
+        expert = refs[family]["episode_cost"]["expert"]
+        rel = [(np.inf if c is None else c) / e - 1 for c, e in zip(record["cost"], expert)]
+        assert m[f"rel_cost_median_{tag}"] == pytest.approx(float(np.median(rel)), rel=1e-12)
+    broken = json.loads(json.dumps(run))
+    broken["metrics"]["closed_loop_families"][0]["lower"].pop()
+    with pytest.raises(ValueError, match=r"closed_loop_families\[0\].lower"):
+        validate_run(broken)
