@@ -145,3 +145,77 @@ def test_families_track_and_references_recompute_from_the_recorded_boxes(small):
     broken["metrics"]["closed_loop_families"][0]["lower"].pop()
     with pytest.raises(ValueError, match=r"closed_loop_families\[0\].lower"):
         validate_run(broken)
+
+
+def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
+    """A sweep with families, its own curve scales and a control row: the row's family cells
+    with stratified intervals and marks, the gap with its interval (recomputed here by hand
+    from the run files), the MPC's marks on the curve, the aggregate across envs, the
+    figures; the board is rewritten from its stored runs byte for byte (--no-run), and a
+    resumed sweep under other families is refused."""
+    monkeypatch.setattr(Protocol, "dataset_id", lambda self, env_id: SMALL_ID)
+    protocol = Protocol(envs=("pendulum",), seeds=(0, 1), epochs=1, data="mpc",
+                        tracks=("closed_loop_curve",), families=FAMILIES, family_episodes=3,
+                        curve_scales=(1.0, 0.3), control=("reflexnet",), control_seeds=(0,))
+    out = small / "board"
+    board = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local", progress=False,
+                            html=True)
+    assert not board.failed
+    b = board.board
+    assert b["protocol"]["families"] == {"names": list(FAMILIES), "episodes": 3, "seed": 0}
+    assert b["protocol"]["control"] == {"policies": ["reflexnet"], "seeds": [0]}
+    rows = {r["policy"]: r for r in b["rows"]}
+    assert rows["reflexnet+box"]["n_seeds"] == 2 and rows["reflexnet"]["n_seeds"] == 1
+    row = rows["reflexnet+box"]
+    assert [f["family"] for f in row["families"]] == list(FAMILIES)
+    runs = sorted((r for r in board.runs if r["policy"] == "reflexnet+box"),
+                  key=lambda r: r["seed"])
+    for family in FAMILIES:
+        tag = "family_" + family
+        iv = row["metrics"][f"success_{tag}"]["interval"]
+        pooled = [s for r in runs for p in r["metrics"]["closed_loop_families"]
+                  if p["family"] == family for s in p["success"]]
+        assert iv["estimate"] == pytest.approx(np.mean(pooled))
+        assert iv["seeds"] == 2 and iv["resamples"] >= 2000
+    gap = row["metrics"]["gap_family_skewed"]["interval"]
+    by = {(r["seed"], p["family"]): np.array(p["success"], float) for r in runs
+          for p in r["metrics"]["closed_loop_families"]}
+    from kcpo_gym.leaderboard.statistics import stratified_gap
+
+    again = stratified_gap([by[(s, "train")] for s in (0, 1)],
+                           [by[(s, "skewed")] for s in (0, 1)])
+    assert gap["estimate"] == pytest.approx(again.estimate)
+    assert gap["ci95"] == [pytest.approx(again.lo), pytest.approx(again.hi)]
+    assert again.lo <= again.estimate <= again.hi
+    curve = row["closed_loop_curve"]
+    assert [p["scale"] for p in curve] == [1.0, 0.3]
+    assert all(isinstance(p["expert_fails"], bool) for p in curve)
+    for p in curve:
+        if p["expert_fails"]:
+            assert p["rel_cost_median"]["estimate"] is None
+            assert "not scored" in p["rel_cost_median"]["reason"]
+    agg = {(e["policy"], e["family"]): e for e in b["families_aggregate"]}
+    assert set(agg) == {(p, f) for p in ("reflexnet", "reflexnet+box") for f in FAMILIES}
+    md = (out / "leaderboard.md").read_text()
+    assert "Box families" in md and "gap (train − family)" in md
+    assert md.count("| KCPO/Pendulum-v0 | skewed |") == 2
+    names = {p.name for p in (out / "figures").glob("*.png")}
+    assert {"families.png", "families_aggregate.png", "pendulum_closed_loop_curve.png"} <= names
+    assert "<h2>Box families</h2>" in (out / "leaderboard.html").read_text()
+
+    before = (out / "leaderboard.json").read_text()
+    monkeypatch.setattr(kd, "load", lambda *a, **k: pytest.fail("a dataset was read"))
+    again_board = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local",
+                                  progress=False, figures=False, html=False, run_missing=False)
+    assert json.loads(before)["rows"] == again_board.board["rows"]
+    other = dataclasses.replace(protocol, families=("train", "grown"))
+    with pytest.raises(ValueError, match="families: the run has"):
+        leaderboard.run(other, ["reflexnet+box"], out, executor="local", progress=False,
+                        figures=False, html=False, run_missing=False)
+
+
+def test_boards_without_families_have_no_family_keys():
+    from kcpo_gym.leaderboard.report import aggregate, families_table
+
+    board = aggregate([], {"envs": ["KCPO/Pendulum-v0"], "tracks": []})
+    assert "families_aggregate" not in board and families_table(board) == ""

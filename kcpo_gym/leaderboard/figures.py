@@ -12,7 +12,13 @@ bars), ``closed_loop_aggregate.png`` (per policy, the IQM over envs × seeds × 
 per-episode normalized score with its interval, stratified by env; and the performance
 profile, the fraction of episodes with relative cost ≤ τ against τ, pooled over envs and
 seeds), and ``budget.png`` (with ``board_dir`` holding data-budget sub-boards: success and
-median relative cost against the number of train episodes K, per env and policy).
+median relative cost against the number of train episodes K, per env and policy). A board
+with box families adds ``families.png`` (per env, success and median relative cost per family
+and policy with their stratified intervals, the data's MPC's success as black marks, the
+families where it fails hatched and their relative cost left out) and
+``families_aggregate.png`` (per family, the IQM across envs of the relative cost per policy
+with its interval, and per family the performance profile P(relative cost ≤ τ), pooled over
+envs, seeds and episodes).
 """
 
 from __future__ import annotations
@@ -181,6 +187,14 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
             written.append(_save(fig, fig_dir / "closed_loop_aggregate.png"))
             plt.close(fig)
 
+    # 6b. the box families, per env and across envs
+    if any("families" in r for r in board["rows"]):
+        for name, fig in (("families.png", _families_figure(plt, board)),
+                          ("families_aggregate.png", _families_aggregate_figure(plt, board,
+                                                                                runs))):
+            written.append(_save(fig, fig_dir / name))
+            plt.close(fig)
+
     # 7. the data budget
     if board_dir is not None and any(Path(board_dir).glob("budget/K*/leaderboard.json")):
         from kcpo_gym.leaderboard.report import budget_summary
@@ -289,6 +303,97 @@ def _aggregate_figure(plt: Any, board: dict[str, Any], runs: list[dict[str, Any]
     axes[1].set_ylim(-0.02, 1.02)
     axes[1].set_title("performance profile, pooled over envs and seeds", fontsize=8)
     axes[1].legend(fontsize=6)
+    return fig
+
+
+def _families_figure(plt: Any, board: dict[str, Any]) -> Any:
+    """Per env (rows): success and median relative cost per family (groups) and policy (bars)
+    with their stratified intervals; the data's MPC's success as a black mark; a family
+    where the MPC fails is hatched, its relative cost not scored."""
+    from kcpo_gym.leaderboard.tracks import family_tag
+
+    by_env: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in board["rows"]:
+        if "families" in row:
+            by_env[row["env_id"]].append(row)
+    fig, axes = plt.subplots(len(by_env), 2, figsize=(11, 2.9 * len(by_env)), squeeze=False)
+    for (env_id, rows), (ax_s, ax_r) in zip(by_env.items(), axes):
+        meta = rows[0]["families"]
+        x = np.arange(len(meta))
+        width = 0.8 / len(rows)
+        for i, row in enumerate(rows):
+            for ax, base in ((ax_s, "success"), (ax_r, "rel_cost_median")):
+                est, lo, hi = (np.array(v) for v in zip(*(
+                    _shown(row["metrics"].get(f"{base}_{family_tag(m['family'])}", {})
+                           .get("interval") or {}) for m in meta)))
+                err = np.vstack([np.clip(est - lo, 0, None), np.clip(hi - est, 0, None)])
+                ax.bar(x + (i - (len(rows) - 1) / 2) * width, est, width, yerr=err,
+                       capsize=2, color=f"C{i}", label=row["policy"])
+        ax_s.scatter(x, [m["expert_success"] for m in meta], marker="_", s=400, color="k",
+                     zorder=5, label="the data's MPC")
+        for j, m in enumerate(meta):
+            if m["expert_fails"]:
+                for ax in (ax_s, ax_r):
+                    ax.axvspan(j - 0.45, j + 0.45, color="0.85", hatch="//", zorder=0)
+        labels = [m["family"] + (" (MPC fails)" if m["expert_fails"] else "") for m in meta]
+        for ax, title in ((ax_s, "success"), (ax_r, "median relative cost J/J_MPC − 1")):
+            ax.set_xticks(x, labels, fontsize=7)
+            ax.set_title(f"{system(env_id).short_name}: {title} per box family (95% "
+                         "stratified intervals)", fontsize=8)
+        ax_s.set_ylim(-0.03, 1.03)
+        ax_r.axhline(0.0, color="k", lw=0.6, ls=":")
+        ax_s.legend(fontsize=6)
+    return fig
+
+
+def _families_aggregate_figure(plt: Any, board: dict[str, Any], runs: list[dict[str, Any]]
+                               ) -> Any:
+    """Top: per family, the IQM across envs × seeds × episodes of the relative cost per
+    policy (``board["families_aggregate"]``, stratified by env). Bottom: per family, the
+    performance profile P(relative cost ≤ τ) per policy, pooled over envs, seeds and
+    episodes (envs where the MPC fails under the family left out)."""
+    from kcpo_gym.leaderboard.report import _box_lookup, _family_values, _with_families
+
+    agg = board.get("families_aggregate") or []
+    families = list(dict.fromkeys(e["family"] for e in agg))
+    policies = list(dict.fromkeys(e["policy"] for e in agg))
+    fig = plt.figure(figsize=(max(10, 2.6 * len(families)), 7))
+    top = fig.add_subplot(2, 1, 1)
+    width = 0.8 / max(len(policies), 1)
+    for i, policy in enumerate(policies):
+        at = {e["family"]: e for e in agg if e["policy"] == policy}
+        est, lo, hi = (np.array(v) for v in zip(*(
+            _shown(at[f]["rel_cost_iqm"]) if f in at else (np.nan,) * 3 for f in families)))
+        err = np.vstack([np.clip(est - lo, 0, None), np.clip(hi - est, 0, None)])
+        top.bar(np.arange(len(families)) + (i - (len(policies) - 1) / 2) * width, est, width,
+                yerr=err, capsize=2, color=f"C{i}", label=policy)
+    top.set_xticks(range(len(families)), families)
+    top.axhline(0.0, color="k", lw=0.6, ls=":")
+    top.set_ylabel("IQM of relative cost", fontsize=7)
+    top.set_title("per box family across envs × seeds × episodes (95% intervals stratified by "
+                  "env)", fontsize=8)
+    top.legend(fontsize=6)
+    lookup = _box_lookup()
+    pooled: dict[tuple[str, str], list[np.ndarray]] = defaultdict(list)
+    scored = {(e["policy"], e["family"]): set(e["rel_cost_envs"]) for e in agg}
+    for run in _with_families(runs):
+        for family, v in _family_values(run, lookup).items():
+            if run["env_id"] in scored.get((run["policy"], family), ()):
+                pooled[(run["policy"], family)].append(v["rel_cost"][0])
+    tau = np.concatenate([np.linspace(-0.5, 0.0, 11)[:-1], np.logspace(-3, 1, 81)])
+    for k, family in enumerate(families):
+        ax = fig.add_subplot(2, len(families), len(families) + k + 1)
+        for i, policy in enumerate(policies):
+            values = pooled.get((policy, family))
+            if values:
+                x = np.concatenate(values)
+                ax.plot(tau, [(x <= t).mean() for t in tau], color=f"C{i}",
+                        drawstyle="steps-post", label=policy)
+        ax.set_xscale("symlog", linthresh=1e-2)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{family}: P(rel. cost ≤ τ)", fontsize=8)
+        ax.set_xlabel("τ", fontsize=7)
+    fig.tight_layout()
     return fig
 
 

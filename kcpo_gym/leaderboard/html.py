@@ -453,6 +453,8 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
             + "".join(f"<th>{_e(k)}</th>" for k in keys)
             + f'</tr></thead><tbody>{"".join(lines)}</tbody></table>')
 
+    families_html = _families_html(board)
+
     # -- figures -----------------------------------------------------------------------------
     def fig_html(names: list[str]) -> str:
         return '<div class="figs">' + "".join(
@@ -524,11 +526,48 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
         "for a row's details.</p>",
         table,
         expert_html,
+        *([families_html] if families_html else []),
         reference,
         figures_html,
         f"<script>{_JS}</script>",
         "</body></html>",
         ""])
+
+
+def _families_html(board: dict[str, Any]) -> str:
+    """The box families' tables (:func:`~.report.families_table`, the same cells and marks) as
+    HTML; ``""`` for a board without families."""
+    import re
+
+    from kcpo_gym.leaderboard.report import families_table
+
+    text = families_table(board)
+    if not text:
+        return ""
+    out, rows, head = ["<h2>Box families</h2>"], [], None
+
+    def flush() -> None:
+        nonlocal rows, head
+        if head is not None:
+            out.append("<table><thead><tr>" + "".join(f"<th>{_e(c)}</th>" for c in head)
+                       + "</tr></thead><tbody>" + "".join(
+                           "<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>"
+                           for r in rows) + "</tbody></table>")
+        rows, head = [], None
+
+    for line in text.splitlines():
+        if not line.startswith("|"):
+            flush()
+            if line.strip():
+                out.append(f'<p class="note">{_e(line)}</p>')
+            continue
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if head is None:
+            head = cells
+        elif not all(set(c) <= {"-"} for c in cells):
+            rows.append([re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", _e(c)) for c in cells])
+    flush()
+    return "".join(out)
 
 
 def _read_json(path: Path) -> Any:

@@ -17,6 +17,18 @@ interval with that reason, and its tables fall back to mean ± std. A row with t
 relative cost with intervals, the data's expert's success there and ``expert_fails`` (under
 :data:`EXPERT_FAILS_BELOW`: relative cost not scored, null with its reason).
 
+**Box families** (a board whose protocol names them, the ``closed_loop_families`` track): per
+row and family ``<f>`` (tag :func:`~.tracks.family_tag`), ``success_family_<f>``,
+``rel_cost_{median,iqm}_family_<f>`` (against the data's MPC on the same start and box,
+:func:`~.references.box_references`; not scored where the MPC fails) and ``gap_family_<f>``,
+the generalization gap: success on ``train`` minus success on the family, its interval by
+:func:`~.statistics.stratified_gap` (seeds, then each family's episodes within each seed);
+each a metric of the row with its stratified interval, so the marks are the dense board's.
+``row["families"]`` lists the MPC's success per family; ``board["families_aggregate"]`` per
+policy and family across envs: the IQM of the relative cost over envs × seeds × episodes and
+the success, stratified by env (:func:`families_aggregate`). :func:`families_table` prints
+them under the main table. A board without families has none of these keys.
+
 The tables lead with the closed-loop columns (success, median relative cost, score), print
 every cell by :func:`cell_text` as ``value [lo, hi]`` (the stratified interval, else the mean
 and its ci95 over seeds: the interval its mark is decided on; every number by
@@ -47,20 +59,24 @@ from typing import Any
 import numpy as np
 
 from kcpo_gym.leaderboard.presets import BUDGET_SEEDS
+from kcpo_gym.leaderboard.references import EXPERT_FAILS_BELOW
 from kcpo_gym.leaderboard.schema import BOARD_FORMAT, BOARD_VERSION, SCALAR_METRICS
 from kcpo_gym.leaderboard.statistics import (
     RESAMPLES,
     interval_record,
     record_values,
     stratified_bootstraps,
+    stratified_bootstraps_across,
+    stratified_gap,
 )
 
 __all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "MARKS_LEGEND", "PAPER_REFERENCE",
            "SEED_RESAMPLES", "aggregate", "bootstrap_ci95", "budget_paragraph", "budget_runs",
            "budget_summary", "budget_table", "budget_words", "cell_interval", "cell_text",
            "closed_loop_table", "column_marks", "column_words", "comparison_table",
-           "dense_board_words", "episode_scores", "episode_values", "experts", "format_number",
-           "markdown_table", "paper_reference", "summarise", "to_csv"]
+           "dense_board_words", "episode_scores", "episode_values", "experts", "families_aggregate",
+           "families_table", "format_number", "markdown_table", "paper_reference", "summarise",
+           "to_csv"]
 
 #: The paper's published numbers: final-epoch test imitation MSE over 10 seeds, in-dist / OOD
 #: (its data and dynamics differ from ours, so they are a reference, not a target).
@@ -105,9 +121,6 @@ CLOSED_LOOP_METRICS = ("success_test", "success_ood", "rel_cost_median_test",
 #: The columns of the markdown table.
 TABLE_METRICS = (*CLOSED_LOOP_METRICS, "mse_test", "mse_test_ood", "max_violation",
                  "inference_ms", "step_ms", "train_s")
-#: The closed-loop OOD curve: the data's expert "fails" at a scale where it succeeds in fewer
-#: than this share of the episodes; relative cost is not scored there.
-EXPERT_FAILS_BELOW = 0.5
 #: The boxes of a run's closed-loop record: references box -> metric tag.
 _BOXES = (("test", "test"), ("test_ood", "ood"))
 
@@ -148,6 +161,7 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
         groups[(run["env_id"], run["policy"], run["horizon"])].append(run)
     rows = []
     lookup = _reference_lookup()
+    box_lookup = _box_lookup()
     for (env_id, policy, horizon), members in sorted(groups.items()):
         members.sort(key=lambda r: r["seed"])
         failed = [r["seed"] for r in members if r.get("status", "ok") == "failed"]
@@ -170,15 +184,21 @@ def aggregate(runs: Iterable[dict[str, Any]], protocol: dict[str, Any]) -> dict[
                 {"label": p["label"], "scale": p["scale"], "box": p["box"],
                  "mse": summarise(c[i]["mse"] for c in curves)}
                 for i, p in enumerate(curves[0])]
-        closed_loop_curve = _closed_loop_curve(members, lookup)
+        closed_loop_curve = _closed_loop_curve(members, lookup, box_lookup)
         if closed_loop_curve is not None:
             row["closed_loop_curve"] = closed_loop_curve
+        families = _family_cells(members, box_lookup)
+        if families is not None:
+            row["metrics"].update(families[0])
+            row["families"] = families[1]
         rows.append(row)
     runs = [r for g in groups.values() for r in g]
     board = {"format": BOARD_FORMAT, "format_version": BOARD_VERSION, "protocol": protocol,
              "rows": rows, "reference": paper_reference(protocol)}
     if "closed_loop" in protocol.get("tracks", ()):
         board["experts"] = experts(runs)
+    if any("families" in row for row in rows):
+        board["families_aggregate"] = families_aggregate(runs, box_lookup)
     return board
 
 
@@ -318,7 +338,7 @@ def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
     else ``"tie"`` on the leader and on every row whose interval overlaps the leader's; None
     on the rest. A column with a single value marks nothing (there is nothing to be separated
     from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
-    higher = metric in HIGHER_IS_BETTER
+    higher = _higher_is_better(metric)
     shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
     ranked = sorted((i for i, s in enumerate(shown) if s is not None),
                     key=lambda i: -shown[i][0] if higher else shown[i][0])
@@ -423,6 +443,9 @@ def markdown_table(board: dict[str, Any]) -> str:
                   "from the same start (a diverged episode counts as the worst, ∞)."
                   + (" The paper's columns are its published test MSEs (other data and "
                      "dynamics: a reference, not a target)." if paper else ""), ""]
+    families = families_table(board)
+    if families:
+        lines += [families]
     return "\n".join(lines)
 
 
@@ -545,6 +568,182 @@ def _reference_lookup() -> Any:
     return lookup
 
 
+def _box_lookup() -> Any:
+    """``lookup(dataset_id, families, episodes, seed, curve_scales)`` ->
+    :func:`~.references.box_references` (memoised for one call)."""
+    from kcpo_gym.leaderboard.references import box_references
+
+    memo: dict[tuple[Any, ...], dict[str, Any]] = {}
+
+    def lookup(dataset_id: str, families: Any = (), episodes: int = 40, seed: int = 0,
+               curve_scales: Any = None) -> dict[str, Any]:
+        key = (dataset_id, tuple(families), int(episodes), int(seed),
+               None if curve_scales is None else tuple(curve_scales))
+        if key not in memo:
+            memo[key] = box_references(*key)
+        return memo[key]
+
+    return lookup
+
+
+def _higher_is_better(metric: str) -> bool:
+    """Whether a higher value of ``metric`` is better (:data:`HIGHER_IS_BETTER`, and every
+    family's success; a family's relative cost and generalization gap: lower)."""
+    return metric in HIGHER_IS_BETTER or metric.startswith("success_family_")
+
+
+def _family_values(run: dict[str, Any], box_lookup: Any
+                   ) -> dict[str, dict[str, tuple[np.ndarray | None, str | None]]]:
+    """One run's per-episode values per family: ``{family: {"success": ([n] 0/1, None),
+    "rel_cost": ([n], None) or (None, reason)}}`` against the data's MPC on the run's own
+    families' boxes (:func:`~.tracks.family_relative_costs`)."""
+    from kcpo_gym.leaderboard.tracks import family_relative_costs
+
+    refs = box_lookup(run["dataset_id"], run["families"], run["family_episodes"],
+                      run["family_seed"])["families"]
+    return {p["family"]: {"success": (np.asarray(p["success"], dtype=np.float64), None),
+                          "rel_cost": family_relative_costs(p["cost"], refs[p["family"]])}
+            for p in run["metrics"]["closed_loop_families"]}
+
+
+def _with_families(members: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [r for r in members if r.get("status", "ok") == "ok"
+            and r["metrics"].get("closed_loop_families")]
+
+
+def _family_cells(members: list[dict[str, Any]], box_lookup: Any
+                  ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]] | None:
+    """A row's family cells (module docstring) and its families' MPC record ``[{"family",
+    "episodes", "seed", "expert_success", "expert_fails"}]``; None when no run has them."""
+    from kcpo_gym.leaderboard.tracks import family_tag
+
+    have = _with_families(members)
+    if not have:
+        return None
+    values = [_family_values(r, box_lookup) for r in have]
+    order = [p["family"] for p in have[0]["metrics"]["closed_loop_families"]]
+    cells: dict[str, dict[str, Any]] = {}
+    meta = []
+    for family in order:
+        tag = family_tag(family)
+        per_seed = [v[family] for v in values if family in v]
+        found = _intervals(per_seed, {f"success_{tag}": ("success", "mean"),
+                                      f"rel_cost_median_{tag}": ("rel_cost", "median"),
+                                      f"rel_cost_iqm_{tag}": ("rel_cost", "iqm")})
+        for name, record in found.items():
+            cells[name] = summarise(r["metrics"].get(name) for r in members)
+            cells[name]["interval"] = record
+        ref = box_lookup(have[0]["dataset_id"], have[0]["families"], have[0]["family_episodes"],
+                         have[0]["family_seed"])["families"][family]
+        meta.append({"family": family, "episodes": have[0]["family_episodes"],
+                     "seed": have[0]["family_seed"],
+                     "expert_success": float(ref["success"]["expert"]),
+                     "expert_fails": bool(ref["expert_fails"])})
+    if "train" in order:
+        for family in order:
+            if family == "train":
+                continue
+            tag = family_tag(family)
+            both = [v for v in values if "train" in v and family in v]
+            gap = stratified_gap([v["train"]["success"][0] for v in both],
+                                 [v[family]["success"][0] for v in both])
+            name = f"gap_{tag}"
+
+            def one(r: dict[str, Any], tag: str = tag) -> float | None:
+                a = r["metrics"].get("success_family_train")
+                b = r["metrics"].get(f"success_{tag}")
+                return None if a is None or b is None else a - b
+
+            cells[name] = summarise(one(r) for r in members)
+            cells[name]["interval"] = interval_record(gap)
+    return cells, meta
+
+
+def families_aggregate(runs: Iterable[dict[str, Any]], box_lookup: Any = None
+                       ) -> list[dict[str, Any]]:
+    """Per policy and family, across envs: ``{"policy", "family", "envs": [env ids],
+    "success": interval record (mean), "rel_cost_iqm": interval record (IQM over envs × seeds
+    × episodes, stratified by env: :func:`~.statistics.stratified_bootstraps_across`; the
+    envs where the MPC fails under the family are left out, ``rel_cost_envs`` names the
+    others)}``."""
+    box_lookup = box_lookup or _box_lookup()
+    by: dict[tuple[str, str], dict[str, list[Any]]] = defaultdict(lambda: defaultdict(list))
+    policies: list[str] = []
+    families: list[str] = []
+    for run in sorted(_with_families(list(runs)), key=lambda r: (r["env_id"], r["seed"])):
+        policies.append(run["policy"])
+        for family, v in _family_values(run, box_lookup).items():
+            families.append(family)
+            by[(run["policy"], family)][run["env_id"]].append(v)
+    out = []
+    for policy in dict.fromkeys(policies):
+        for family in dict.fromkeys(families):
+            envs = by.get((policy, family), {})
+            if not envs:
+                continue
+            success = stratified_bootstraps_across(
+                [[v["success"][0] for v in seeds] for seeds in envs.values()], ["mean"])["mean"]
+            scored = {e: [v["rel_cost"][0] for v in seeds] for e, seeds in envs.items()
+                      if all(v["rel_cost"][0] is not None for v in seeds)}
+            rel = (interval_record(stratified_bootstraps_across(list(scored.values()),
+                                                                ["iqm"])["iqm"])
+                   if scored else interval_record(None, "the data's MPC fails under this "
+                                                        "family in every env"))
+            out.append({"policy": policy, "family": family, "envs": sorted(envs),
+                        "success": interval_record(success), "rel_cost_iqm": rel,
+                        "rel_cost_envs": sorted(scored)})
+    return out
+
+
+def families_table(board: dict[str, Any]) -> str:
+    """The box families in markdown (``""`` for a board without them): per env, family and
+    row, success, the median relative cost against the data's MPC on the same start and box
+    (not scored where the MPC fails there) and the generalization gap (success on ``train``
+    minus success on the family), each cell by :func:`cell_text` with the marks of
+    :func:`column_marks` (per env and column; the gap: lower is better); then the aggregate
+    across envs (:func:`families_aggregate`)."""
+    from kcpo_gym.leaderboard.tracks import family_tag
+
+    by_env = {e: [r for r in rows if "families" in r] for e, rows in _rows_by_env(board).items()}
+    by_env = {e: rows for e, rows in by_env.items() if rows}
+    if not by_env:
+        return ""
+    head = ["env", "family", "MPC success", "policy", "seeds", "success",
+            "rel. cost (median)", "gap (train − family)"]
+    lines = ["Box families: closed-loop episodes under named families of boxes from the test "
+             "starts (the boxes drawn from a seed and recorded in the run files).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for env_id, rows in by_env.items():
+        for meta in rows[0]["families"]:
+            family, tag = meta["family"], family_tag(meta["family"])
+            cols = [f"success_{tag}", f"rel_cost_median_{tag}", f"gap_{tag}"]
+            marks = {m: column_marks(rows, m) for m in cols}
+            mpc = f"{meta['expert_success']:.0%}" + (" (fails)" if meta["expert_fails"] else "")
+            for i, row in enumerate(rows):
+                cells = [env_id, family, mpc, row["policy"], str(row["n_seeds"])]
+                for m in cols:
+                    if m not in row["metrics"]:
+                        cells.append("–")
+                    elif m.startswith("rel_cost") and meta["expert_fails"]:
+                        cells.append("not scored (MPC fails)")
+                    else:
+                        cells.append(_marked(cell_text(row["metrics"][m], row["n_seeds"]),
+                                             marks[m][i]))
+                lines.append("| " + " | ".join(cells) + " |")
+    agg = board.get("families_aggregate") or []
+    if agg:
+        lines += ["", "Across envs (stratified by env): success, and the IQM of the relative "
+                      "cost over envs × seeds × episodes (envs where the MPC fails left out).",
+                  "", "| family | policy | envs | success | rel. cost (IQM) |",
+                  "|---|---|---|---|---|"]
+        for e in sorted(agg, key=lambda e: (e["family"], e["policy"])):
+            cells = [e["family"], e["policy"], str(len(e["envs"]))]
+            for key in ("success", "rel_cost_iqm"):
+                cells.append(cell_text({"interval": e[key]}, 0))
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _twin_env(env_id: str) -> str | None:
     """The env the ``mismatch`` track scores ``env_id``'s runs in (its engine twin)."""
     from kcpo_gym.leaderboard.tracks import TRACKS
@@ -636,7 +835,7 @@ def _closed_loop_cells(members: list[dict[str, Any]], lookup: Any) -> dict[str, 
     return out
 
 
-def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any
+def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any, box_lookup: Any = None
                        ) -> list[dict[str, Any]] | None:
     """A row's closed-loop OOD curve over its seeds: per scale ``{"label", "scale", "box",
     "success": interval record (mean), "rel_cost_median": interval record (median),
@@ -655,7 +854,12 @@ def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any
         per_run = []
         for r in have:
             match = [q for q in r["metrics"]["closed_loop_curve"] if q["label"] == label]
-            ref = {q["label"]: q for q in lookup(r["dataset_id"]).get("curve", [])}.get(label)
+            if r.get("curve_scales") is not None:  # a board's own scales: the box references
+                curve = (box_lookup or _box_lookup())(
+                    r["dataset_id"], curve_scales=r["curve_scales"])["curve"]
+            else:
+                curve = lookup(r["dataset_id"]).get("curve", [])
+            ref = {q["label"]: q for q in curve}.get(label)
             if match:
                 per_run.append((match[0], ref))
         ref0 = per_run[0][1]

@@ -25,7 +25,8 @@ curve format 2 scored every run against (``<env>/oodcurve-T<T>-v0``, the T-step 
 expert's, whatever the run's data family) and its sha256 from the manifest — so a sweep of
 the mpc family, whose curve is now its own MPC's, never reuses such a run. The relative costs
 (``rel_cost_{median,iqm}_*``) are recomputed from the per-episode costs where the run stores
-them.
+them, those of the box families against the data's MPC under each family's boxes
+(:func:`~kcpo_gym.leaderboard.references.box_references`).
 """
 
 from __future__ import annotations
@@ -101,6 +102,17 @@ def rescore_run(run: dict[str, Any], dataset_sha256: str | None = None,
                 metrics.update(relative_cost_summary(
                     episodes["cost"], refs["boxes"][box].get("episode_cost", {}).get("expert"),
                     f"{prefix}rel_cost", tag))
+    if metrics.get("closed_loop_families"):  # the box families: against the MPC there
+        from kcpo_gym.leaderboard.references import box_references
+        from kcpo_gym.leaderboard.tracks import family_summary, family_tag
+
+        refs = box_references(run["dataset_id"], tuple(run["families"]),
+                              run["family_episodes"], run["family_seed"])["families"]
+        for record in metrics["closed_loop_families"]:
+            tag = family_tag(record["family"])
+            for stat in ("median", "iqm"):
+                metrics.pop(f"rel_cost_{stat}_{tag}_reason", None)
+            metrics.update(family_summary(record["family"], record, refs[record["family"]]))
     run["metrics_version"] = METRICS_VERSION
     return validate_run(run)
 

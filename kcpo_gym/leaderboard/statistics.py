@@ -47,7 +47,7 @@ import numpy as np
 __all__ = ["CONFIDENCE", "METHOD", "RESAMPLES", "SEED", "STATISTICS", "Interval",
            "interval_record", "percentile", "record_values", "resample_indices", "statistic",
            "stratified_bootstrap", "stratified_bootstraps",
-           "stratified_bootstraps_across"]
+           "stratified_bootstraps_across", "stratified_gap"]
 
 #: Resamples per interval (at least 2000, seeded).
 RESAMPLES = 2000
@@ -222,6 +222,48 @@ def stratified_bootstraps_across(strata: Sequence[Sequence[Any]], names: Sequenc
                            percentile(stats[name], 100.0 - alpha), n_seeds, per_seed,
                            int(resamples))
             for name in names}
+
+
+def stratified_gap(first: Sequence[Any], second: Sequence[Any], resamples: int = RESAMPLES,
+                   confidence: float = CONFIDENCE, seed: int = SEED) -> Interval:
+    """The difference of means ``mean(first) − mean(second)`` of one row's episodes under two
+    conditions (the generalization gap: success on ``train`` minus success on a family), with
+    its percentile interval: ``first[s]``, ``second[s]`` are seed ``s``'s ``[B₁]`` and ``[B₂]``
+    per-episode values. Each resample draws S seeds with replacement (the same seeds for both
+    conditions: a seed's network is scored under both), then within each drawn seed its
+    episodes of each condition on their own; the draws are, in this order, from
+    ``np.random.default_rng(seed)``: ``integers(0, S, (R, S))``, ``integers(0, B₁, (R, S,
+    B₁))``, ``integers(0, B₂, (R, S, B₂))``. Finite values only (success is 0/1)."""
+    if isinstance(resamples, bool) or not isinstance(resamples, (int, np.integer)) \
+            or resamples < RESAMPLES:
+        raise ValueError(f"resamples: expected an integer >= {RESAMPLES}, got {resamples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence: expected a level in (0, 1), got {confidence!r}")
+    data = []
+    for name, groups in (("first", first), ("second", second)):
+        arrays = [np.asarray(g, dtype=np.float64) for g in groups]
+        if not arrays or len({a.shape for a in arrays}) != 1 or arrays[0].ndim != 1 \
+                or arrays[0].size == 0:
+            raise ValueError(f"{name}: expected one non-empty [B] array per seed, all of one "
+                             "length")
+        stacked = np.stack(arrays)
+        if not np.isfinite(stacked).all():
+            raise ValueError(f"{name}: expected finite per-episode values")
+        data.append(stacked)
+    a, b = data
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(f"second: {b.shape[0]} seeds for the first's {a.shape[0]}")
+    S = a.shape[0]
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, S, size=(resamples, S))
+    ea = rng.integers(0, a.shape[1], size=(resamples, S, a.shape[1]))
+    eb = rng.integers(0, b.shape[1], size=(resamples, S, b.shape[1]))
+    gaps = (a[seeds[..., None], ea].mean(axis=(1, 2))
+            - b[seeds[..., None], eb].mean(axis=(1, 2)))
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    return Interval("mean", float(a.mean() - b.mean()), percentile(gaps, alpha),
+                    percentile(gaps, 100.0 - alpha), S, int(a.shape[1] + b.shape[1]),
+                    int(resamples))
 
 
 def _finite(x: float) -> float | None:

@@ -66,7 +66,8 @@ from kcpo_gym.leaderboard.references import (
 
 __all__ = ["TRACKS", "ClosedLoopCurveTrack", "ClosedLoopFamiliesTrack", "ClosedLoopTrack",
            "EvalContext", "ImitationTrack", "MismatchTrack", "OODCurveTrack", "TimingTrack",
-           "Track", "closed_loop_scores", "family_relative_costs", "family_tag"]
+           "Track", "closed_loop_scores", "family_relative_costs", "family_summary",
+           "family_tag"]
 
 
 @dataclass
@@ -239,6 +240,25 @@ def family_relative_costs(costs: list[Any], reference: dict[str, Any]
     return metrics.relative_costs(costs, expert), None
 
 
+def family_summary(family: str, record: dict[str, Any], reference: dict[str, Any]
+                   ) -> dict[str, Any]:
+    """A family's scalar metrics from its per-episode ``record`` (``{"cost" [n], "success"
+    [n]}``) and the data's expert's ``reference`` there: ``success_<tag>``,
+    ``rel_cost_{median,iqm}_<tag>`` (:func:`family_tag`; null with a ``_reason`` where not
+    scored or infinite). The track and ``rescore`` both derive them so."""
+    tag = family_tag(family)
+    out: dict[str, Any] = {f"success_{tag}": float(np.mean(record["success"]))}
+    rel, reason = family_relative_costs(record["cost"], reference)
+    for stat, fn in (("median", np.median), ("iqm", metrics.iqm)):
+        key = f"rel_cost_{stat}_{tag}"
+        value = None if rel is None else float(fn(rel))
+        out[key] = value if value is not None and np.isfinite(value) else None
+        if out[key] is None:
+            out[f"{key}_reason"] = reason or (
+                f"{int(np.sum(~np.isfinite(rel)))} of {rel.size} episodes diverged")
+    return out
+
+
 @dataclass(frozen=True)
 class ClosedLoopFamiliesTrack(Track):
     """Closed-loop episodes under the protocol's named box families (module docstring)."""
@@ -260,16 +280,7 @@ class ClosedLoopFamiliesTrack(Track):
             record = episode_record(r, env_id)
             records.append({"family": family, "lower": lower.tolist(), "upper": upper.tolist(),
                             **record})
-            tag = family_tag(family)
-            out[f"success_{tag}"] = float(np.mean(record["success"]))
-            rel, reason = family_relative_costs(record["cost"], refs[family])
-            for stat, fn in (("median", np.median), ("iqm", metrics.iqm)):
-                key = f"rel_cost_{stat}_{tag}"
-                value = None if rel is None else float(fn(rel))
-                out[key] = value if value is not None and np.isfinite(value) else None
-                if out[key] is None:
-                    out[f"{key}_reason"] = reason or (
-                        f"{int(np.sum(~np.isfinite(rel)))} of {rel.size} episodes diverged")
+            out.update(family_summary(family, record, refs[family]))
             worst = max(worst, r.violation)
         out["closed_loop_families"] = records
         out["families_max_violation"] = worst
