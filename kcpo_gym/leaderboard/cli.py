@@ -34,7 +34,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserError("--address is only for --executor ray")
     given = {"envs": args.envs, "seeds": args.seeds, "epochs": args.epochs,
              "horizon": args.horizon, "data": args.data, "episodes": args.episodes,
-             "batch_size": args.batch_size}
+             "batch_size": args.batch_size, "families": args.families,
+             "family_episodes": args.family_episodes, "family_seed": args.family_seed,
+             "curve_scales": args.curve_scales, "control": args.control,
+             "control_seeds": args.control_seeds}
     protocol = sweep_protocol(args.preset, args.baseline, **given)
     from kcpo_gym.leaderboard.presets import preset_policies
 
@@ -221,6 +224,24 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=None, metavar="B",
                    help="fit's minibatch size (part of the run identity; default the preset's, "
                         "else 100)")
+    from kcpo_gym.envs.box_families import FAMILIES
+
+    p.add_argument("--families", nargs="+", choices=tuple(FAMILIES), default=None,
+                   metavar="FAMILY",
+                   help="closed-loop box families to score (part of the run identity): "
+                        f"{', '.join(FAMILIES)} (default: the preset's; mpc-boxes: all)")
+    p.add_argument("--family-episodes", type=int, default=None, metavar="N",
+                   help="episodes per box family from the test starts (default 40)")
+    p.add_argument("--family-seed", type=int, default=None, metavar="K",
+                   help="the seed the families' boxes are drawn from (default 0)")
+    p.add_argument("--curve-scales", nargs="+", type=float, default=None, metavar="S",
+                   help="the closed-loop OOD curve's symmetric box scales (default: the "
+                        "preset's; mpc-boxes: 1.6 1.3 1.0 0.75 0.5 0.4 0.3 0.25)")
+    p.add_argument("--control", nargs="+", default=None, metavar="POLICY",
+                   help="control rows run beside the policies on --control-seeds (mpc-boxes: "
+                        "the blind reflexnet, riccatinet, rnn)")
+    p.add_argument("--control-seeds", nargs="+", type=int, default=None, metavar="K",
+                   help="the control rows' seeds (default 0 1 2)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a published board (e.g. leaderboards/paper-T10): its protocol and "
                         "runs are reused; only what it lacks (your policies) is run")

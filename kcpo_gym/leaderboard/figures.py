@@ -356,7 +356,7 @@ def _families_aggregate_figure(plt: Any, board: dict[str, Any], runs: list[dict[
 
     agg = board.get("families_aggregate") or []
     families = list(dict.fromkeys(e["family"] for e in agg))
-    policies = list(dict.fromkeys(e["policy"] for e in agg))
+    policies = list(dict.fromkeys(r["policy"] for r in board["rows"] if "families" in r))
     fig = plt.figure(figsize=(max(10, 2.6 * len(families)), 7))
     top = fig.add_subplot(2, 1, 1)
     width = 0.8 / max(len(policies), 1)
