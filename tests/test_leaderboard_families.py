@@ -16,10 +16,11 @@ import pytest
 
 import kcpo_gym.data as kd
 from kcpo_gym import leaderboard
+from kcpo_gym.envs.box_families import FAMILIES as ALL_FAMILIES
 from kcpo_gym.envs.box_families import draw_boxes
 from kcpo_gym.experts import mpc
+from kcpo_gym.leaderboard import metrics as lb_metrics
 from kcpo_gym.leaderboard import references as refs_module
-from kcpo_gym.leaderboard.metrics import closed_loop
 from kcpo_gym.leaderboard.protocol import Protocol, RunSpec, execute_run
 from kcpo_gym.leaderboard.references import (
     box_references,
@@ -33,15 +34,23 @@ from kcpo_gym.leaderboard.sweep import _ensure_datasets, _resolved
 SMALL_ID = "pendulum/mpc-H20-T10-v0"
 SMALL_EPISODES = {"train": 3, "val": 2, "test": 2, "val_ood": 2, "test_ood": 2}
 FAMILIES = ("train", "skewed")
+STEPS = 5
 
 
 @pytest.fixture
 def small(generating_home, monkeypatch):
     """The real generators on a shrunk mpc protocol, an empty home and no manifest; the
-    curve's fewest episodes per scale shrunk to 3."""
+    curve's fewest episodes per scale shrunk to 3, every closed-loop episode to STEPS steps
+    (the policies', the references' and the recomputation's alike)."""
     monkeypatch.setattr(mpc, "EPISODES", SMALL_EPISODES)
     monkeypatch.setattr(mpc, "STEPS", 21)
     monkeypatch.setattr(refs_module, "CURVE_EPISODES", 3)
+    full = lb_metrics.closed_loop
+
+    def short(policy, env_id, x0, u_lower, u_upper, goal=None, steps=None):
+        return full(policy, env_id, x0, u_lower, u_upper, goal, STEPS if steps is None else steps)
+
+    monkeypatch.setattr(lb_metrics, "closed_loop", short)  # every closed loop: STEPS steps
     return generating_home
 
 
@@ -101,19 +110,19 @@ def test_the_identity_refuses_a_run_scored_under_other_families():
         .startswith("families: the run has None")
 
 
-def test_families_track_and_references_recompute_from_the_recorded_boxes(small):
+def test_families_track_and_references_recompute_from_the_recorded_boxes(small, monkeypatch):
     """A run under two families records each family's boxes (the seeded draw), its costs and
     successes; the data's MPC under those boxes is in the references, recomputes from the
     boxes recorded there, and the run's relative costs are against it episode by episode."""
     ds = kd.load(SMALL_ID, generate=True, progress=False)
-    refs = box_references(SMALL_ID, FAMILIES, 3, 0)["families"]
+    refs = box_references(SMALL_ID, tuple(ALL_FAMILIES), 3, 0)["families"]
     x0, goal = cycled_starts(ds["test"], 3)
     np.testing.assert_array_equal(x0[2], x0[0])  # 2 starts, cycled to 3 episodes
-    for family in FAMILIES:
+    for family in ALL_FAMILIES:  # every family: the MPC again on the boxes recorded
         entry = refs[family]
         lower, upper = draw_boxes("KCPO/Pendulum-v0", family, 3, seed=0)
         assert entry["lower"] == lower.tolist() and entry["upper"] == upper.tolist()
-        again = closed_loop(expert_policy(ds), "KCPO/Pendulum-v0", x0,
+        again = lb_metrics.closed_loop(expert_policy(ds), "KCPO/Pendulum-v0", x0,
                             np.array(entry["lower"]), np.array(entry["upper"]), goal)
         assert episode_record(again, "KCPO/Pendulum-v0")["cost"] == \
             entry["episode_cost"]["expert"]
@@ -121,7 +130,11 @@ def test_families_track_and_references_recompute_from_the_recorded_boxes(small):
     cached = list((small / "home" / "references").glob("*__boxes.json"))
     assert len(cached) == 1
     assert box_references(SMALL_ID, FAMILIES[:1], 3, 0)["families"]["train"] == refs["train"]
+    assert box_references(SMALL_ID, FAMILIES[:1], 3, 1)["families"]["train"]["lower"] != \
+        refs["train"]["lower"]  # another draw seed: other boxes, its own entry
 
+    # 5-step episodes: the MPC may "fail" everywhere; score relative costs whatever it does
+    monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 0.0)
     spec = RunSpec(env_id="KCPO/Pendulum-v0", policy="reflexnet+box", seed=0, epochs=1,
                    horizon=10, dataset_id=SMALL_ID, tracks=("closed_loop_families",),
                    families=FAMILIES, family_episodes=3)
@@ -135,9 +148,6 @@ def test_families_track_and_references_recompute_from_the_recorded_boxes(small):
         family, tag = record["family"], "family_" + record["family"].replace("-", "_")
         assert record["lower"] == refs[family]["lower"]
         assert m[f"success_{tag}"] == np.mean(record["success"])
-        if refs[family]["expert_fails"]:
-            assert m[f"rel_cost_median_{tag}"] is None
-            continue
         expert = refs[family]["episode_cost"]["expert"]
         rel = [(np.inf if c is None else c) / e - 1 for c, e in zip(record["cost"], expert)]
         assert m[f"rel_cost_median_{tag}"] == pytest.approx(float(np.median(rel)), rel=1e-12)
@@ -154,6 +164,7 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
     figures; the board is rewritten from its stored runs byte for byte (--no-run), and a
     resumed sweep under other families is refused."""
     monkeypatch.setattr(Protocol, "dataset_id", lambda self, env_id: SMALL_ID)
+    monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 0.0)  # 5-step episodes: all scored
     protocol = Protocol(envs=("pendulum",), seeds=(0, 1), epochs=1, data="mpc",
                         tracks=("closed_loop_curve",), families=FAMILIES, family_episodes=3,
                         curve_scales=(1.0, 0.3), control=("reflexnet",), control_seeds=(0,))
@@ -189,13 +200,18 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
     assert again.lo <= again.estimate <= again.hi
     curve = row["closed_loop_curve"]
     assert [p["scale"] for p in curve] == [1.0, 0.3]
-    assert all(isinstance(p["expert_fails"], bool) for p in curve)
-    for p in curve:
-        if p["expert_fails"]:
-            assert p["rel_cost_median"]["estimate"] is None
-            assert "not scored" in p["rel_cost_median"]["reason"]
+    curve_refs = box_references(SMALL_ID, curve_scales=(1.0, 0.3))["curve"]
+    for p, ref in zip(curve, curve_refs):
+        assert p["expert_success"] == ref["success"]["expert"]
+        assert p["rel_cost_median"]["estimate"] is not None  # scored: the MPC does not fail
     agg = {(e["policy"], e["family"]): e for e in b["families_aggregate"]}
     assert set(agg) == {(p, f) for p in ("reflexnet", "reflexnet+box") for f in FAMILIES}
+    pooled = np.concatenate([
+        lb_metrics.relative_costs(p["cost"], refs_module.box_references(
+            SMALL_ID, FAMILIES, 3, 0)["families"]["train"]["episode_cost"]["expert"])
+        for r in runs for p in r["metrics"]["closed_loop_families"] if p["family"] == "train"])
+    assert agg[("reflexnet+box", "train")]["rel_cost_iqm"]["estimate"] == \
+        pytest.approx(lb_metrics.iqm(pooled))
     md = (out / "leaderboard.md").read_text()
     assert "Box families" in md and "gap (train − family)" in md
     assert md.count("| KCPO/Pendulum-v0 | skewed |") == 2
@@ -208,6 +224,18 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
     again_board = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local",
                                   progress=False, figures=False, html=False, run_missing=False)
     assert json.loads(before)["rows"] == again_board.board["rows"]
+    # where the MPC fails (here: every family, the threshold raised) relative cost is not
+    # scored, and the tables and the curve say so
+    monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 1.01)
+    failing = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local",
+                              progress=False, figures=False, html=False, run_missing=False)
+    row = {r["policy"]: r for r in failing.board["rows"]}["reflexnet+box"]
+    assert all(f["expert_fails"] for f in row["families"])
+    assert row["metrics"]["rel_cost_median_family_train"]["interval"]["estimate"] is None
+    assert "not scored" in row["metrics"]["rel_cost_median_family_train"]["interval"]["reason"]
+    assert all(p["expert_fails"] and p["rel_cost_median"]["estimate"] is None
+               for p in row["closed_loop_curve"])
+    assert "not scored (MPC fails)" in failing.markdown
     other = dataclasses.replace(protocol, families=("train", "grown"))
     with pytest.raises(ValueError, match="families: the run has"):
         leaderboard.run(other, ["reflexnet+box"], out, executor="local", progress=False,

@@ -638,7 +638,7 @@ def _family_cells(members: list[dict[str, Any]], box_lookup: Any
         meta.append({"family": family, "episodes": have[0]["family_episodes"],
                      "seed": have[0]["family_seed"],
                      "expert_success": float(ref["success"]["expert"]),
-                     "expert_fails": bool(ref["expert_fails"])})
+                     "expert_fails": _expert_fails(ref["success"]["expert"])})
     if "train" in order:
         for family in order:
             if family == "train":
@@ -657,6 +657,15 @@ def _family_cells(members: list[dict[str, Any]], box_lookup: Any
             cells[name] = summarise(one(r) for r in members)
             cells[name]["interval"] = interval_record(gap)
     return cells, meta
+
+
+def _expert_fails(share: float) -> bool:
+    """Whether the data's expert fails at a family or scale where it succeeds in ``share`` of
+    the episodes (:data:`~.references.EXPERT_FAILS_BELOW`, read at call time: the one
+    threshold of the track, the references and the board)."""
+    from kcpo_gym.leaderboard import references
+
+    return bool(share < references.EXPERT_FAILS_BELOW)
 
 
 def families_aggregate(runs: Iterable[dict[str, Any]], box_lookup: Any = None
@@ -842,7 +851,7 @@ def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any, box_lookup: A
     "expert_success": the data's expert's share there (None: the references hold no curve),
     "expert_fails": whether it is under :data:`EXPERT_FAILS_BELOW` (then relative cost is
     null, with the reason)}``; None when no run has the curve."""
-    from kcpo_gym.leaderboard.metrics import relative_costs
+    from kcpo_gym.leaderboard.tracks import family_relative_costs
 
     have = [r for r in members if r.get("status", "ok") == "ok"
             and r["metrics"].get("closed_loop_curve")]
@@ -864,18 +873,14 @@ def _closed_loop_curve(members: list[dict[str, Any]], lookup: Any, box_lookup: A
                 per_run.append((match[0], ref))
         ref0 = per_run[0][1]
         expert_success = None if ref0 is None else float(ref0["success"]["expert"])
-        fails = None if expert_success is None else expert_success < EXPERT_FAILS_BELOW
+        fails = None if expert_success is None else _expert_fails(expert_success)
         values = []
         for point, ref in per_run:
             success = np.asarray(point["success"], dtype=np.float64)
             if ref is None:
                 rel = (None, "the references hold no closed-loop curve of the data's expert")
-            elif fails:
-                rel = (None, f"the data's expert succeeds in {expert_success:.0%} of the "
-                             f"episodes here (under {EXPERT_FAILS_BELOW:.0%}): relative cost "
-                             "against a failing expert is not scored")
-            else:
-                rel = (relative_costs(point["cost"], ref["episode_cost"]["expert"]), None)
+            else:  # not scored where the expert fails (the families' rule, one definition)
+                rel = family_relative_costs(point["cost"], ref)
             values.append({"success": (success, None), "rel_cost": rel})
         found = _intervals(values, {"success": ("success", "mean"),
                                     "rel_cost_median": ("rel_cost", "median")})

@@ -227,13 +227,12 @@ def family_relative_costs(costs: list[Any], reference: dict[str, Any]
     """The per-episode relative costs ``[n]`` of one family's (or curve scale's) episodes
     against the data's expert's entry there (:func:`~.references.box_references`), or
     ``(None, reason)`` where the expert fails there (under 50% success) or diverged."""
-    from kcpo_gym.leaderboard.references import EXPERT_FAILS_BELOW
+    from kcpo_gym.leaderboard import references
 
-    share = reference["success"]["expert"]
-    if share < EXPERT_FAILS_BELOW:
+    share, below = reference["success"]["expert"], references.EXPERT_FAILS_BELOW
+    if share < below:
         return None, (f"the data's expert succeeds in {share:.0%} of the episodes here (under "
-                      f"{EXPERT_FAILS_BELOW:.0%}): relative cost against a failing expert is "
-                      "not scored")
+                      f"{below:.0%}): relative cost against a failing expert is not scored")
     expert = reference["episode_cost"]["expert"]
     if any(c is None for c in expert):
         return None, "an episode of the data's expert diverged here"
