@@ -132,6 +132,15 @@ def test_families_track_and_references_recompute_from_the_recorded_boxes(small, 
     assert box_references(SMALL_ID, FAMILIES[:1], 3, 0)["families"]["train"] == refs["train"]
     assert box_references(SMALL_ID, FAMILIES[:1], 3, 1)["families"]["train"]["lower"] != \
         refs["train"]["lower"]  # another draw seed: other boxes, its own entry
+    published = refs_module.publish_box_references([SMALL_ID], small / "shipped", FAMILIES, 3)
+    for path in cached:
+        path.unlink()  # only the published file is left: read, not recomputed
+    with monkeypatch.context() as mp:
+        mp.setattr(kd.registry, "shipped_dirs", lambda: [published.parent])
+        mp.setattr(refs_module, "compute_box_references",
+                   lambda *a, **k: pytest.fail("recomputed a published entry"))
+        assert box_references(SMALL_ID, FAMILIES, 3, 0)["families"] == \
+            {f: refs[f] for f in FAMILIES}
 
     # 5-step episodes: the MPC may "fail" everywhere; score relative costs whatever it does
     monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 0.0)
@@ -224,6 +233,16 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
     again_board = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local",
                                   progress=False, figures=False, html=False, run_missing=False)
     assert json.loads(before)["rows"] == again_board.board["rows"]
+    from kcpo_gym.leaderboard.rescore import rescore
+
+    stored = {p.name: json.loads(p.read_text()) for p in (out / "runs").glob("*.json")}
+    rescored = rescore(out, figures=False, html=False)  # the family metrics from stored costs
+    assert {r["policy"]: r for r in rescored.board["rows"]} == \
+        {r["policy"]: r for r in again_board.board["rows"]}
+    for p in (out / "runs").glob("*.json"):
+        new = json.loads(p.read_text())["metrics"]
+        assert {k: v for k, v in new.items() if "family" in k} == \
+            {k: v for k, v in stored[p.name]["metrics"].items() if "family" in k}
     # where the MPC fails (here: every family, the threshold raised) relative cost is not
     # scored, and the tables and the curve say so
     monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 1.01)

@@ -43,7 +43,8 @@ def _copy_baseline_runs(baseline: Path, board: dict[str, Any], specs: list[Any],
     computed on another platform. Returns the names of the runs copied."""
     from kcpo_gym.leaderboard.schema import identity_mismatch, run_path
 
-    theirs = set(board["protocol"]["policies"])
+    theirs = set(board["protocol"]["policies"]) | set(
+        (board["protocol"].get("control") or {}).get("policies", ()))  # its control rows too
     copies: list[tuple[Any, dict[str, Any], bytes | None]] = []
     for spec in specs:
         if spec.policy not in theirs:

@@ -208,9 +208,10 @@ class Protocol:
     def budget_board(self, k: int, available: int) -> Protocol:
         """The protocol of the data-budget sub-board ``budget/K<k>/``: the same sweep on the
         first ``k`` of the ``available`` train episodes, on :attr:`budget_seeds`, with as many
-        gradient updates as the main runs (:func:`budget_epochs`) and no budget of its own."""
+        gradient updates as the main runs (:func:`budget_epochs`), no budget and no control
+        rows of its own."""
         return dataclasses.replace(self, seeds=self.budget_seeds, episodes=k, budget=(),
-                                   epochs=budget_epochs(self.epochs, available, k))
+                                   epochs=budget_epochs(self.epochs, available, k), control=())
 
     def record(self) -> dict[str, Any]:
         """The protocol as a board records it (``leaderboard.json``'s ``protocol``, less what

@@ -34,7 +34,8 @@ recorded with the entry) and under the symmetric ``s ×`` boxes of a board's own
 from the test starts (:func:`cycled_starts`), per episode; a family or scale where it succeeds
 in under :data:`EXPERT_FAILS_BELOW` of the episodes is marked ``expert_fails`` (relative cost is
 then not scored there). One entry per (dataset, family, episodes, seed) and per (dataset, scale,
-episodes), resolved like the others: published, then cached
+episodes), resolved like the others: published (``box_references.json`` beside the shipped
+datasets, written by :func:`publish_box_references`), then cached
 (``$KCPO_GYM_HOME/references/<file>__boxes.json``), then computed once and cached.
 
 Resolution of :func:`references`: the published file ``references.json`` beside the shipped
@@ -56,7 +57,8 @@ from kcpo_gym.core.files import file_lock, write_json
 __all__ = ["CURVE_EPISODES", "EXPERT_FAILS_BELOW", "MIN_REFERENCE_SPREAD", "REFERENCES_FORMAT",
            "REFERENCES_VERSION", "box_references", "closed_loop_score", "compute_references",
            "curve_boxes", "cycled_starts", "episode_record", "expert_policy", "family_boxes",
-           "publish_references", "references", "success", "vs_expert"]
+           "publish_box_references", "publish_references", "references", "success",
+           "vs_expert"]
 
 REFERENCES_FORMAT, REFERENCES_VERSION = "kcpo-gym-references", 1
 BOXES = ("test", "test_ood")
@@ -468,7 +470,7 @@ def box_references(dataset_id: str, families: tuple[str, ...] = (), episodes: in
     from kcpo_gym.data.registry import home_dir
 
     key = reference_key(dataset_id)
-    published = _published().get(f"{key}#boxes", {})
+    published = _published_boxes().get(f"{key}#boxes", {})
     path = home_dir() / "references" / _file_name(f"{key}__boxes")
     wanted_f = {f: _family_key(f, episodes, seed) for f in families}
     wanted_s = {s: _scale_key(s) for s in (curve_scales or ())}
@@ -493,3 +495,37 @@ def box_references(dataset_id: str, families: tuple[str, ...] = (), episodes: in
             store = have(cached)
     return {"families": {f: store[k] for f, k in wanted_f.items()},
             "curve": None if curve_scales is None else [store[k] for k in wanted_s.values()]}
+
+
+def _published_boxes() -> dict[str, Any]:
+    from kcpo_gym.data.registry import shipped_dirs
+
+    for directory in shipped_dirs():
+        path = Path(directory) / "box_references.json"
+        if path.is_file():
+            return _read(path)
+    return {}
+
+
+def publish_box_references(dataset_ids: list[str], directory: str | Path,
+                           families: tuple[str, ...] = (), episodes: int = 40, seed: int = 0,
+                           curve_scales: tuple[float, ...] | None = None,
+                           progress: bool = True) -> Path:
+    """Add the box references (:func:`box_references`: each family's and scale's entry) of
+    each dataset to ``<directory>/box_references.json`` (maintainers: ``directory`` = the
+    repository's ``datasets/``, beside ``references.json``), one dataset at a time; entries
+    already there are kept. Several processes may publish into one file."""
+    path = Path(directory) / "box_references.json"
+    for dataset_id in dataset_ids:
+        value = box_references(dataset_id, families, episodes, seed, curve_scales, progress)
+        key = f"{reference_key(dataset_id)}#boxes"
+        with file_lock(path):
+            data = _read(path) if path.is_file() else {}
+            entry = dict(data.get(key, {}))
+            entry.update({_family_key(f, episodes, seed): value["families"][f]
+                          for f in families})
+            entry.update({_scale_key(p["scale"]): p for p in value["curve"] or []})
+            data[key] = dict(sorted(entry.items()))
+            write_json(path, {"format": REFERENCES_FORMAT, "format_version": REFERENCES_VERSION,
+                              "references": dict(sorted(data.items()))})
+    return path

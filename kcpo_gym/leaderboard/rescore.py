@@ -152,9 +152,13 @@ def _rescored_runs(out: Path, protocol: dict[str, Any], platform_note: str | Non
 
     out_runs = []
     sha: dict[str, str] = {}
+    control = protocol.get("control") or {}  # the control rows, on their own seeds
+    seeds_of = {p: protocol["seeds"] for p in protocol["policies"]}
+    for p in control.get("policies", ()):
+        seeds_of.setdefault(p, control["seeds"])
     for env_id in protocol["envs"]:
-        for policy in protocol["policies"]:
-            for seed in protocol["seeds"]:
+        for policy in seeds_of:
+            for seed in seeds_of[policy]:
                 name = run_name(env_id, policy, protocol["horizon"], seed)
                 path = run_path(out, name)
                 if protocol.get("partial") and not path.exists():
