@@ -243,6 +243,13 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
         new = json.loads(p.read_text())["metrics"]
         assert {k: v for k, v in new.items() if "family" in k} == \
             {k: v for k, v in stored[p.name]["metrics"].items() if "family" in k}
+    # --baseline carries the whole protocol, the families and the control rows with it
+    joined = leaderboard.run(policies=["reflexnet+box"], out_dir=small / "joined",
+                             baseline=str(out), executor="local", progress=False,
+                             figures=False, html=False)
+    assert joined.board["protocol"]["families"] == b["protocol"]["families"]
+    assert sorted(r["policy"] for r in joined.board["rows"]) == ["reflexnet", "reflexnet+box"]
+    assert all(r.get("reused_from") for r in joined.runs)
     # where the MPC fails (here: every family, the threshold raised) relative cost is not
     # scored, and the tables and the curve say so
     monkeypatch.setattr(refs_module, "EXPERT_FAILS_BELOW", 1.01)
