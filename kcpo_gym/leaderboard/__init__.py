@@ -12,13 +12,16 @@ print(leaderboard.show("results/leaderboard"))                 # the markdown ta
 
 - :func:`run` — train and score a sweep (resumable; local, process or Ray executor).
 - :class:`Protocol` — what every run of a sweep is asked (envs, seeds, epochs, horizon, data
-  family, tracks, batch size, data budget), one frozen value; :func:`build_protocol` — a
+  family, tracks, batch size, data budget, box families, curve scales, control rows), one
+  frozen value; :func:`build_protocol` — a
   preset's, with explicit fields in place of its own.
 - :func:`show` — the markdown table of a finished sweep.
 - :data:`PRESETS` — ``smoke`` (1 seed, 2 epochs), ``quick`` (3 seeds, 30 epochs), ``paper``
   (10 seeds, 250 epochs), ``mpc`` (the receding-horizon data, 5 seeds, 225 epochs),
   ``mpc-dense`` (its every-step v1, 10 seeds, 40 epochs at batch 250, with the data budget);
-  all envs of the data family and all registered policies.
+  all envs of the data family and all registered policies; ``mpc-boxes`` (the box board: the
+  box-randomized data, KCPO and the rows that read the box × 10 seeds, the blind baselines × 3
+  as a control, every box family, 20 epochs at batch 250).
 - :mod:`~kcpo_gym.leaderboard.tracks` — what is measured; :mod:`~.metrics` — the metric
   definitions; :mod:`~.references` — the closed-loop 0 and 100 marks; :mod:`~.schema` — the
   results layout; :mod:`~.protocol`, :mod:`~.executors`, :mod:`~.report`, :mod:`~.figures`.
