@@ -228,6 +228,17 @@ def test_a_box_board_scores_families_gap_curve_and_control(small, monkeypatch):
     assert {"families.png", "families_aggregate.png", "pendulum_closed_loop_curve.png"} <= names
     assert "<h2>Box families</h2>" in (out / "leaderboard.html").read_text()
 
+    from kcpo_gym.leaderboard.schema import validate_board
+
+    validate_board(json.loads((out / "leaderboard.json").read_text()))
+    for key, broken in (("families", [{"family": "train"}]), ("families_aggregate", [{}])):
+        bad = json.loads((out / "leaderboard.json").read_text())
+        if key == "families":
+            bad["rows"][0]["families"] = broken
+        else:
+            bad[key] = broken
+        with pytest.raises(ValueError, match=key):
+            validate_board(bad)
     before = (out / "leaderboard.json").read_text()
     monkeypatch.setattr(kd, "load", lambda *a, **k: pytest.fail("a dataset was read"))
     again_board = leaderboard.run(protocol, ["reflexnet+box"], out, executor="local",

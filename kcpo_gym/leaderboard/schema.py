@@ -387,6 +387,19 @@ def validate_board(board: Any, where: str = "leaderboard.json") -> dict[str, Any
             if "scale" in point:
                 _finite_or_null(point["scale"], f"{where}: {w}.ood_curve[{j}].scale")
             _summary(point.get("mse"), f"{where}: {w}.ood_curve[{j}].mse")
+        for j, family in enumerate(row.get("families", [])):
+            w_f = f"{w}.families[{j}]"
+            if not isinstance(family, dict) or not isinstance(family.get("family"), str) or \
+                    not isinstance(family.get("expert_fails"), bool):
+                raise bad(w_f, "expected an object with family and expert_fails")
+            _finite_or_null(family.get("expert_success"), f"{where}: {w_f}.expert_success")
+    for i, entry in enumerate(board.get("families_aggregate", [])):
+        w = f"families_aggregate[{i}]"
+        if not isinstance(entry, dict) or not all(isinstance(entry.get(k), str)
+                                                  for k in ("policy", "family")) or \
+                not all(isinstance(entry.get(k), dict) for k in ("success", "rel_cost_iqm")):
+            raise bad(w, "expected policy, family, success and rel_cost_iqm")
+        _strings(entry.get("envs"), f"{where}: {w}.envs")
     for key, text in (("reference", ("env_id", "policy")),
                       ("experts", ("env_id", "dataset_id", "expert"))):
         entries = board.get(key, [])
