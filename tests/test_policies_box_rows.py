@@ -76,3 +76,16 @@ def test_a_row_whose_input_ignores_the_box_fails_the_check(monkeypatch):
 
     monkeypatch.setattr(p, "_plan", blind_plan)
     assert not reads_the_box(p)
+
+
+def test_kcpo_gym_train_takes_a_row_that_reads_the_box(tmp_path, monkeypatch, capsys):
+    from kcpo_gym.cli import main
+    from kcpo_gym.policies import load
+
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    out = tmp_path / "rnn-box.safetensors"
+    assert main(["train", "rnn+box", "pendulum", "--epochs", "1",
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    policy = load(out)
+    assert policy.name == "rnn+box" and policy.config["bounds_input"] is True

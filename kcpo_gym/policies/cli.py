@@ -30,8 +30,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from kcpo_gym.policies.registry import list_policies, make
     from kcpo_gym.policies.training import fit
 
-    if args.policy not in list_policies():
-        raise UserError(f"unknown policy {args.policy!r}; known: {', '.join(list_policies())}")
+    known = list_policies(variants=True)  # the rows that read the box train too
+    if args.policy not in known:
+        raise UserError(f"unknown policy {args.policy!r}; known: {', '.join(known)}")
     env_id = canonical_env_id(args.env)
     short = system(env_id).short_name
     epochs = _positive("--epochs", args.epochs)  # 0 would write an untrained checkpoint
