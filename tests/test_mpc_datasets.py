@@ -7,6 +7,7 @@ are checked against arithmetic written here: the H-step cost rolled out with the
 dynamics and stage cost, an independent bounded descent (L-BFGS-B inside the box), the noise
 draw re-done from its documented seed."""
 
+import importlib
 import subprocess
 import sys
 
@@ -20,7 +21,7 @@ from kcpo_gym.data import cli
 from kcpo_gym.data.schema import SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.data.verify import regenerate_and_compare
 from kcpo_gym.envs import system
-from kcpo_gym.experts import BoxDDPExpert, mpc
+from kcpo_gym.experts import mpc
 from kcpo_gym.policies import ExpertPolicy
 
 SMALL_ID = "pendulum/mpc-H20-T10-v0"
@@ -57,7 +58,7 @@ def descent_gain(env_system, x0, lo, hi, u_plan, goal=None):
 # -- ids ---------------------------------------------------------------------------------------
 def test_ids_name_H_and_T_and_H_below_2T_is_refused():
     assert parse_dataset_id("cartpole-swingup/mpc-H40-T10-v0") == \
-        ("cartpole-swingup", "mpc", 10, 0, 0, 40)
+        ("cartpole-swingup", "mpc", 10, 0, 0, 40, None)
     assert parse_dataset_id("differential-drive-v1/mpc-H40-T10-seed2-v0").plan_horizon == 40
     assert parse_dataset_id("pendulum/boxddp-T10-v0").plan_horizon is None
     assert format_dataset_id("reacher", 10, expert="mpc", plan_horizon=60) == \
@@ -233,17 +234,18 @@ def test_killed_generation_resumes_bit_for_bit(small, monkeypatch):
         pass
 
     calls = []
-    real_plan = BoxDDPExpert.plan
+    label_module = importlib.import_module("kcpo_gym.experts.label")
+    real_label = label_module.label
 
-    def plan(self, *args, **kw):
+    def plan(*args, **kw):  # the compiled solver of a new id's recipe: one call per step
         calls.append(1)
         if len(calls) == 15:  # after the checkpoint of kept step 10
             raise Killed
-        return real_plan(self, *args, **kw)
+        return real_label(*args, **kw)
 
     target = small / "r.h5"
     with monkeypatch.context() as patch:
-        patch.setattr(BoxDDPExpert, "plan", plan)
+        patch.setattr(label_module, "label", plan)
         with pytest.raises(Killed):
             mpc.generate_mpc_dataset(SMALL_ID, target, progress=False, created=CREATED)
         assert not target.exists()

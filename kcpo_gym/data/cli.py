@@ -303,7 +303,8 @@ def _with_seed(dataset_id: str, seed: int | None) -> str:
     if name.seed not in (0, seed):
         raise UserError(f"{dataset_id!r} names seed {name.seed}, but --seed is {seed}")
     return format_dataset_id(name.env, name.horizon, seed, expert=name.expert,
-                             version=name.version)
+                             version=name.version, plan_horizon=name.plan_horizon,
+                             variant=name.variant)
 
 
 def _publish(out_dir: Path, path: Path, dataset_id: str, summary: dict) -> None:

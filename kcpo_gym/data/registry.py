@@ -240,15 +240,17 @@ def default_dataset_ids(horizons: Sequence[int] = DEFAULT_HORIZONS) -> list[str]
 #: Box-DDP plans of T-step problems at random states; ``mpc``, the H-step MPC's plans at the
 #: states its closed loop visits (``<env>/mpc-H<H>-T<T>-v0``, H per env as published, every
 #: tenth step); ``mpc-dense``, the same episodes with every step kept (``-v1``).
-DATA_FAMILIES = ("boxddp", "mpc", "mpc-dense")
-_MPC_FAMILY_VERSIONS = {"mpc": 0, "mpc-dense": 1}
+DATA_FAMILIES = ("boxddp", "mpc", "mpc-dense", "mpc-boxes")
+#: family -> the end of its published mpc ids after ``-T<T>``.
+_MPC_FAMILY_SUFFIXES = {"mpc": "-v0", "mpc-dense": "-v1", "mpc-boxes": "-boxes-v0"}
 
 
 def family_dataset_id(env_id: str, horizon: int = 10, family: str = "boxddp",
                       manifest: Manifest | str | os.PathLike[str] | None = None) -> str:
     """The dataset of ``family`` that trains policies for ``env_id`` at horizon T: for
     ``boxddp`` ``<env>/boxddp-T<T>-v0``; for ``mpc`` the published ``<env>/mpc-H<H>-T<T>-v0``,
-    for ``mpc-dense`` its ``-v1`` (``ValueError`` when none, or several, is published)."""
+    for ``mpc-dense`` its ``-v1``, for ``mpc-boxes`` the box-randomized
+    ``<env>/mpc-H<H>-T<T>-boxes-v0`` (``ValueError`` when none, or several, is published)."""
     from kcpo_gym.envs import system
 
     if family not in DATA_FAMILIES:
@@ -256,7 +258,7 @@ def family_dataset_id(env_id: str, horizon: int = 10, family: str = "boxddp",
     short = system(env_id).short_name
     if family == "boxddp":
         return format_dataset_id(short, horizon, expert=DEFAULT_EXPERT)
-    suffix = f"-T{horizon}-v{_MPC_FAMILY_VERSIONS[family]}"
+    suffix = f"-T{horizon}{_MPC_FAMILY_SUFFIXES[family]}"
     found = [i for i in list_datasets(manifest)
              if i.startswith(f"{short}/mpc-H") and i.endswith(suffix)]
     if len(found) != 1:

@@ -67,13 +67,19 @@ generator can (re)produce -- follow one grammar, written and read only by
     <env>/<expert>-H<H>-T<horizon>[-seed<seed>]-v<version>
                                                       a plan horizon H, e.g.
                                                       cartpole-swingup/mpc-H40-T10-v0
+    <env>/<expert>[-H<H>]-T<horizon>[-seed<seed>]-<variant>-v<version>
+                                                      a variant of the protocol
+                                                      (:data:`DATASET_VARIANTS`), e.g. the
+                                                      box-randomized pendulum/mpc-H40-T10-boxes-v0
 
 ``<env>`` is the env's short name (versions after v0 carry it: ``differential-drive-v1``),
 ``<expert>`` names the generator that produces it (``boxddp``, ``oodcurve``, ``mpc``). ``H`` is the
 length of the labelling plans (``u_plan``), at least ``2T`` (:data:`MIN_PLAN_HORIZON_RATIO`; an id
-with a shorter H is a ``ValueError``). The file of an id is :func:`dataset_file_name`
-(``pendulum_boxddp-T10-v0.h5``). A file whose id follows the grammar must carry the same
-``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id names one.
+with a shorter H is a ``ValueError``). A ``<variant>`` is one of :data:`DATASET_VARIANTS`
+(``boxes``: every episode under its own box, SPEC §4c); a variant's versions count on their own
+(``...-boxes-v0`` is the first box-randomized version). The file of an id is
+:func:`dataset_file_name` (``pendulum_boxddp-T10-v0.h5``). A file whose id follows the grammar
+must carry the same ``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id names one.
 
 Validation
 ----------
@@ -102,6 +108,7 @@ __all__ = [
     "SPLITS",
     "IN_DIST_SPLITS",
     "OOD_SPLITS",
+    "DATASET_VARIANTS",
     "FIELDS",
     "ALL_FIELDS",
     "REQUIRED_FIELDS",
@@ -166,6 +173,9 @@ FLOAT_FIELDS: tuple[str, ...] = ("x_init", "u_lower", "u_upper", "goal", "x", "u
 INT_FIELDS: tuple[str, ...] = ("iterations", "episode", "t")
 #: An id's plan horizon H must be at least this many times its T.
 MIN_PLAN_HORIZON_RATIO = 2
+#: The protocol variants an expert-dataset id may name (``-<variant>`` before ``-v<k>``):
+#: ``boxes``, each episode under its own box drawn from the box families (SPEC §4c).
+DATASET_VARIANTS: tuple[str, ...] = ("boxes",)
 
 #: Root attributes every file carries (all of them required on read).
 ROOT_ATTRS: tuple[str, ...] = (
@@ -195,7 +205,9 @@ DATASET_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*/[A-Za-z0-9][A-Za-z0-9._-]
 #: dataset has exactly one id.
 EXPERT_ID_PATTERN = re.compile(
     r"^(?P<env>[a-z0-9][a-z0-9-]*)/(?P<expert>[a-z][a-z0-9]*)(?:-H(?P<plan_horizon>[1-9][0-9]*))?"
-    r"-T(?P<horizon>[1-9][0-9]*)(?:-seed(?P<seed>[1-9][0-9]*))?-v(?P<version>0|[1-9][0-9]*)\Z"
+    r"-T(?P<horizon>[1-9][0-9]*)(?:-seed(?P<seed>[1-9][0-9]*))?"
+    r"(?:-(?P<variant>" + "|".join(map(re.escape, DATASET_VARIANTS)) + r"))?"
+    r"-v(?P<version>0|[1-9][0-9]*)\Z"
 )
 
 _ISO8601 = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?(Z|[+-]00:00)")
@@ -268,6 +280,7 @@ class DatasetName(NamedTuple):
     seed: int  #: the protocol seed
     version: int  #: the dataset version (the ``-v<k>`` suffix)
     plan_horizon: int | None = None  #: H, the labelling plans' length (the ``-H<H>`` part)
+    variant: str | None = None  #: the protocol variant (:data:`DATASET_VARIANTS`), or None
 
 
 def _check_plan_horizon(dataset_id: str, plan_horizon: int | None, horizon: int) -> None:
@@ -279,10 +292,12 @@ def _check_plan_horizon(dataset_id: str, plan_horizon: int | None, horizon: int)
 
 
 def format_dataset_id(env: str, horizon: int, seed: int = 0, *, expert: str = "boxddp",
-                      version: int = 0, plan_horizon: int | None = None) -> str:
+                      version: int = 0, plan_horizon: int | None = None,
+                      variant: str | None = None) -> str:
     """The id of an expert dataset: ``("pendulum", 10)`` -> ``"pendulum/boxddp-T10-v0"``,
     ``("pendulum", 10, seed=3)`` -> ``"pendulum/boxddp-T10-seed3-v0"``, ``("pendulum", 10,
-    expert="mpc", plan_horizon=40)`` -> ``"pendulum/mpc-H40-T10-v0"`` (H >= 2T)."""
+    expert="mpc", plan_horizon=40)`` -> ``"pendulum/mpc-H40-T10-v0"`` (H >= 2T); with
+    ``variant="boxes"`` -> ``"pendulum/mpc-H40-T10-boxes-v0"``."""
     horizon = check_int("horizon", horizon, minimum=1)
     seed = check_int("seed", seed, minimum=0)
     version = check_int("version", version, minimum=0)
@@ -290,7 +305,11 @@ def format_dataset_id(env: str, horizon: int, seed: int = 0, *, expert: str = "b
     plan_part = ""
     if plan_horizon is not None:
         plan_part = f"-H{check_int('plan_horizon', plan_horizon, minimum=1)}"
-    dataset_id = f"{env}/{expert}{plan_part}-T{horizon}{seed_part}-v{version}"
+    if variant is not None and variant not in DATASET_VARIANTS:
+        raise ValueError(f"variant: expected None or one of {', '.join(DATASET_VARIANTS)}, "
+                         f"got {variant!r}")
+    variant_part = "" if variant is None else f"-{variant}"
+    dataset_id = f"{env}/{expert}{plan_part}-T{horizon}{seed_part}{variant_part}-v{version}"
     if not EXPERT_ID_PATTERN.fullmatch(dataset_id):
         raise ValueError(f"env {env!r} / expert {expert!r}: not valid in a dataset id "
                          "(lowercase letters, digits and '-'; the expert name without '-')")
@@ -310,13 +329,14 @@ def parse_dataset_id(dataset_id: Any) -> DatasetName:
             f"dataset_id {dataset_id!r} is not an expert dataset id "
             "('<env>/<expert>-T<horizon>-v<version>' or "
             "'<env>/<expert>-T<horizon>-seed<seed>-v<version>', optionally with a plan horizon "
-            "'<env>/<expert>-H<H>-T<horizon>...', e.g. 'pendulum/boxddp-T10-v0', "
-            "'pendulum/mpc-H40-T10-v0')"
+            "'<env>/<expert>-H<H>-T<horizon>...', and a variant '...-boxes-v<version>', "
+            "e.g. 'pendulum/boxddp-T10-v0', 'pendulum/mpc-H40-T10-v0', "
+            "'pendulum/mpc-H40-T10-boxes-v0')"
         )
     plan_horizon = int(m["plan_horizon"]) if m["plan_horizon"] else None
     _check_plan_horizon(dataset_id, plan_horizon, int(m["horizon"]))
     return DatasetName(m["env"], m["expert"], int(m["horizon"]), int(m["seed"] or 0),
-                       int(m["version"]), plan_horizon)
+                       int(m["version"]), plan_horizon, m["variant"])
 
 
 def dataset_file_name(dataset_id: str) -> str:

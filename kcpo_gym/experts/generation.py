@@ -125,7 +125,7 @@ def resolve_dataset_id(dataset_id: str) -> tuple[str, int, int]:
     """``"pendulum/boxddp-T10-seed3-v0"`` -> ``("KCPO/Pendulum-v0", 10, 3)`` (env id, horizon,
     seed). ``ValueError`` naming ``dataset_id`` for ids this generator does not write."""
     name = parse_dataset_id(dataset_id)
-    if name.expert != EXPERT_NAME or name.version != DATASET_VERSION:
+    if name.expert != EXPERT_NAME or name.version != DATASET_VERSION or name.variant:
         raise ValueError(f"dataset_id {dataset_id!r}: this generator writes "
                          f"'<env>/{EXPERT_NAME}-T<horizon>[-seed<k>]-v{DATASET_VERSION}' ids")
     try:

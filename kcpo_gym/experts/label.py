@@ -12,8 +12,10 @@ The solver is the compiled Box-DDP (:func:`kcpo_gym.control.compiled_ddp.solve_a
 algorithm and certificate of :func:`kcpo_gym.control.box_ddp`), so only analytic envs are
 served; every row's answer is its own, bit for bit, in any batch.
 
-The datasets are still written by :mod:`kcpo_gym.experts.mpc` with the torch ``box_ddp``; a
-label of this module agrees with theirs to the certificate's tolerance, not bit for bit.
+The mpc family's new files are labelled with it (their recipe's ``solver`` is
+:data:`~kcpo_gym.experts.mpc.COMPILED_SOLVER`); the published ones were written with the torch
+``box_ddp``, and a label of this module agrees with theirs to the certificate's tolerance, not
+bit for bit.
 """
 
 from __future__ import annotations
@@ -76,7 +78,9 @@ def _env_terms(env_id: str) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
 
 def label(states: Any, boxes: tuple[Any, Any], goal: Any = None, *, env_id: str, horizon: int,
           warm_start: Any = None, tol: float | None = None, max_iter: int | None = None,
-          decrease_tol: float | None = None, retry: bool = True) -> LabelResult:
+          decrease_tol: float | None = None, retry: bool = True,
+          retry_max_iter: int | None = None, retry_continuations: int | None = None
+          ) -> LabelResult:
     """Certified H-step plans of the mpc family's expert (module docstring).
 
     Args:
@@ -92,6 +96,10 @@ def label(states: Any, boxes: tuple[Any, Any], goal: Any = None, *, env_id: str,
             :data:`~kcpo_gym.experts.mpc.DECREASE_TOL`; ``decrease_tol=0`` switches the
             decrease test off, the v0 files' certificate).
         retry: re-solve uncertified rows (the family's rule); False: one solve per row.
+        retry_max_iter, retry_continuations: the re-solves' iteration cap and the number of
+            warm continuations after the cold one (defaults: the family's
+            :data:`~kcpo_gym.experts.mpc.RETRY_MAX_ITER`,
+            :data:`~kcpo_gym.experts.mpc.RETRY_CONTINUATIONS`; a file's recipe records its own).
 
     Returns:
         :class:`LabelResult`.
@@ -124,6 +132,10 @@ def label(states: Any, boxes: tuple[Any, Any], goal: Any = None, *, env_id: str,
     if not dec >= 0:
         raise ValueError(f"decrease_tol must be >= 0, got {decrease_tol!r}")
     dec = None if dec == 0 else dec
+    r_iter = check_int("retry_max_iter",
+                       mpc.RETRY_MAX_ITER if retry_max_iter is None else retry_max_iter, minimum=1)
+    r_cont = check_int("retry_continuations", mpc.RETRY_CONTINUATIONS
+                       if retry_continuations is None else retry_continuations, minimum=0)
     lo3 = np.ascontiguousarray(np.broadcast_to(lo[:, None], (B, H, m)))
     hi3 = np.ascontiguousarray(np.broadcast_to(hi[:, None], (B, H, m)))
     if warm_start is None:
@@ -156,12 +168,12 @@ def label(states: Any, boxes: tuple[Any, Any], goal: Any = None, *, env_id: str,
     if retry:
         bad = np.flatnonzero(~sol["converged"])
         retried = int(bad.size)
-        for attempt in range(1 + mpc.RETRY_CONTINUATIONS):
+        for attempt in range(1 + r_cont):
             rows_left = np.flatnonzero(~sol["converged"])
             if rows_left.size == 0:
                 break
             warm = np.zeros((rows_left.size, H, m)) if attempt == 0 else sol["u"][rows_left]
-            again = solve(rows_left, warm, mpc.RETRY_MAX_ITER)
+            again = solve(rows_left, warm, r_iter)
             solves += int(rows_left.size)
             ok = again["converged"] | (again["cost"] < sol["cost"][rows_left])
             rows = rows_left[ok]

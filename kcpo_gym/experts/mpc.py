@@ -84,16 +84,18 @@ from tqdm import tqdm
 from kcpo_gym.core.files import atomic_path, file_lock
 from kcpo_gym.data.schema import OOD_SPLITS, SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
+from kcpo_gym.envs.box_families import draw_boxes
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 from kcpo_gym.experts.generation import SOLVER, published_parameters, write_verified
 
-__all__ = ["ABSENT_CURVE_PARAMETERS", "ABSENT_PARAMETERS", "DATASET_VERSION", "DECREASE_TOL",
+__all__ = ["ABSENT_CURVE_PARAMETERS", "ABSENT_PARAMETERS", "BOXES_EPISODES", "BOXES_VARIANT",
+           "BOX_FAMILIES", "COMPILED_SOLVER", "DATASET_VERSION", "DECREASE_TOL",
            "DENSE_VERSION", "EPISODES", "EXPERT_NAME", "KEEP", "MPCRecipe", "MPC_HORIZONS",
-           "NOISE", "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "certified_plans", "certify_labels",
-           "current_recipe", "executed_controls", "generate_mpc_dataset", "mpc_dataset_id",
-           "mpc_dataset_ids", "mpc_experts", "mpc_parameters", "mpc_settings", "noise_draw",
-           "recipe_from_parameters", "resolve_mpc_dataset_id", "run_mpc_episodes",
-           "split_starts", "version_keep"]
+           "NOISE", "RETRY_CONTINUATIONS", "RETRY_MAX_ITER", "SOLVERS", "certified_plans",
+           "certify_labels", "current_recipe", "episode_boxes", "executed_controls",
+           "generate_mpc_dataset", "mpc_dataset_id", "mpc_dataset_ids", "mpc_experts",
+           "mpc_parameters", "mpc_settings", "noise_draw", "recipe_from_parameters",
+           "resolve_mpc_dataset_id", "run_mpc_episodes", "split_starts", "version_keep"]
 
 EXPERT_NAME = "mpc"
 DATASET_VERSION = 0
@@ -102,6 +104,20 @@ DATASET_VERSION = 0
 DENSE_VERSION = 1
 #: Episodes per split (each split its own).
 EPISODES: dict[str, int] = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
+#: The solver of the new files: the compiled Box-DDP (:func:`kcpo_gym.experts.label.label`,
+#: :func:`kcpo_gym.control.compiled_box_ddp`; the algorithm and certificate of
+#: :data:`kcpo_gym.experts.generation.SOLVER`, the torch ``box_ddp`` of every published file).
+COMPILED_SOLVER = "kcpo_gym.control.compiled_box_ddp"
+#: The solvers a recipe may name.
+SOLVERS: tuple[str, ...] = (SOLVER, COMPILED_SOLVER)
+#: The box-randomized variant (``<env>/mpc-H<H>-T<T>-boxes-v0``, SPEC §4c): its id part.
+BOXES_VARIANT = "boxes"
+#: Its episodes per split; the first ``EPISODES[split]`` of each start as the v1 sets' do.
+BOXES_EPISODES: dict[str, int] = {"train": 200, "val": 40, "test": 40, "val_ood": 40,
+                                  "test_ood": 40}
+#: Its box family per split (:func:`kcpo_gym.envs.box_families.draw_boxes`).
+BOX_FAMILIES: dict[str, str] = {"train": "train", "val": "train", "test": "train",
+                                "val_ood": "shrunk", "test_ood": "shrunk"}
 #: Every KEEP-th step of an episode is kept (t = 0 always).
 KEEP = 10
 #: DART noise: σ as a fraction of the box width, per control.
@@ -137,8 +153,11 @@ DECREASE_TOL = 1e-7
 #:   before the curves were written (they did not record it).
 #: * ``solver`` absent: :data:`kcpo_gym.experts.generation.SOLVER`, the only one
 #:   before it was recorded.
+#: * ``box_families`` absent: None, the protocol's two boxes (in-dist, OOD); ``start_episodes``
+#:   absent: None, each split's starts one draw of its episode count.
 ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "retry_continuations": 0,
-                                     "solver": SOLVER}
+                                     "solver": SOLVER, "box_families": None,
+                                     "start_episodes": None}
 #: The same for an OOD curve of the family (its ``retry_continuations``: see above).
 ABSENT_CURVE_PARAMETERS: dict[str, Any] = {**ABSENT_PARAMETERS,
                                            "retry_continuations": RETRY_CONTINUATIONS}
@@ -149,7 +168,11 @@ class MPCRecipe:
     """How the family's files are made: the solver and its certificate (``tol``, ``max_iter``,
     ``decrease_tol``: None for the residual alone), the re-solve of uncertified plans
     (``retry_max_iter``, ``retry_continuations``) and the protocol (``episodes`` per split,
-    ``steps`` per episode, ``keep``, ``noise``; None: the module's constants, read at call time).
+    ``steps`` per episode, ``keep``, ``noise``; None: the module's constants, read at call time;
+    ``box_families``: split -> box family, each episode its own box, None: the protocol's
+    in-dist and OOD boxes; ``start_episodes``: split -> how many of its starts are the plain
+    protocol's draw, the rest drawn on their own stream, None: all of them, :func:`split_starts`).
+    ``solver``: one of :data:`SOLVERS`.
     """
 
     tol: float
@@ -162,6 +185,8 @@ class MPCRecipe:
     steps: int | None = None
     keep: int | None = None
     noise: float | None = None
+    box_families: dict[str, str] | None = None
+    start_episodes: dict[str, int] | None = None
 
 
 def mpc_settings(env_id: str) -> tuple[float, int]:
@@ -170,20 +195,30 @@ def mpc_settings(env_id: str) -> tuple[float, int]:
     return _SETTINGS.get(system(env_id).short_name, _DEFAULT_SETTINGS)
 
 
-def current_recipe(env_id: str) -> MPCRecipe:
-    """Today's recipe of ``env_id``'s new files (the module's constants, read now)."""
+def current_recipe(env_id: str, variant: str | None = None) -> MPCRecipe:
+    """Today's recipe of ``env_id``'s new files (the module's constants, read now; the solver
+    :data:`COMPILED_SOLVER`); ``variant`` :data:`BOXES_VARIANT`: the box-randomized one
+    (:data:`BOXES_EPISODES`, every step kept, :data:`BOX_FAMILIES`, the first
+    :data:`EPISODES` starts of each split the plain protocol's)."""
     tol, max_iter = mpc_settings(env_id)
+    if variant not in (None, BOXES_VARIANT):
+        raise ValueError(f"variant: expected None or {BOXES_VARIANT!r}, got {variant!r}")
+    boxes = variant == BOXES_VARIANT
     return MPCRecipe(tol=tol, max_iter=max_iter, decrease_tol=DECREASE_TOL,
                      retry_max_iter=RETRY_MAX_ITER, retry_continuations=RETRY_CONTINUATIONS,
-                     episodes=dict(EPISODES), steps=STEPS, keep=KEEP, noise=NOISE)
+                     solver=COMPILED_SOLVER,
+                     episodes=dict(BOXES_EPISODES if boxes else EPISODES), steps=STEPS,
+                     keep=1 if boxes else KEEP, noise=NOISE,
+                     box_families=dict(BOX_FAMILIES) if boxes else None,
+                     start_episodes=dict(EPISODES) if boxes else None)
 
 
 def recipe_from_parameters(parameters: dict[str, Any]) -> MPCRecipe:
     """The recipe recorded in a file's ``expert`` parameters (of a dataset of this family or of
     its OOD curve), absent keys mapped by :data:`ABSENT_PARAMETERS` (a curve's, recording
     ``states``, by :data:`ABSENT_CURVE_PARAMETERS`). ``ValueError`` naming
-    ``parameters`` when a needed key is missing or the solver is not
-    :data:`kcpo_gym.experts.generation.SOLVER`."""
+    ``parameters`` when a needed key is missing or the solver is not one of
+    :data:`SOLVERS`."""
     if not isinstance(parameters, dict):
         raise TypeError(f"parameters must be a dict, got {type(parameters).__name__}")
     missing = [k for k in ("tol", "max_iter", "retry_max_iter") if k not in parameters]
@@ -192,10 +227,12 @@ def recipe_from_parameters(parameters: dict[str, Any]) -> MPCRecipe:
     absent = ABSENT_CURVE_PARAMETERS if "states" in parameters and "keep" not in parameters \
         else ABSENT_PARAMETERS
     solver = parameters.get("solver", absent["solver"])
-    if solver != SOLVER:
+    if solver not in SOLVERS:
         raise ValueError(f"parameters: solver {solver!r} is not one this generator runs "
-                         f"({SOLVER!r})")
+                         f"({', '.join(map(repr, SOLVERS))})")
     cont = parameters.get("retry_continuations", absent["retry_continuations"])
+    families = parameters.get("box_families", absent["box_families"])
+    base = parameters.get("start_episodes", absent["start_episodes"])
     dec = parameters.get("decrease_tol", absent["decrease_tol"])
     episodes = parameters.get("episodes")
     return MPCRecipe(tol=float(parameters["tol"]), max_iter=int(parameters["max_iter"]),
@@ -206,7 +243,11 @@ def recipe_from_parameters(parameters: dict[str, Any]) -> MPCRecipe:
                      episodes=None if episodes is None else {
                          k: int(episodes[k]) for k in SPLITS if k in episodes},
                      steps=parameters.get("steps"), keep=parameters.get("keep"),
-                     noise=parameters.get("noise"))
+                     noise=parameters.get("noise"),
+                     box_families=None if families is None else {
+                         k: str(families[k]) for k in SPLITS if k in families},
+                     start_episodes=None if base is None else {
+                         k: int(base[k]) for k in SPLITS if k in base})
 
 
 def mpc_experts(env_id: str, plan_horizon: int, recipe: MPCRecipe | None = None
@@ -214,7 +255,9 @@ def mpc_experts(env_id: str, plan_horizon: int, recipe: MPCRecipe | None = None
     """The family's H-step planners of ``env_id``: ``(expert, retry)``, the warm-started one
     (``recipe``'s ``tol``, ``max_iter``; default :func:`current_recipe`) and the one that
     re-solves its uncertified plans (iteration cap ``retry_max_iter``); both certify with the
-    recipe's ``decrease_tol``."""
+    recipe's ``decrease_tol``. These are the torch planners (:data:`SOLVER`); a recipe naming
+    :data:`COMPILED_SOLVER` plans through :func:`kcpo_gym.experts.label.label` instead
+    (:func:`certified_plans`)."""
     r = current_recipe(env_id) if recipe is None else recipe
     return (BoxDDPExpert(env_id, horizon=plan_horizon, tol=r.tol, max_iter=r.max_iter,
                          decrease_tol=r.decrease_tol),
@@ -232,18 +275,25 @@ def version_keep(version: int) -> int:
 
 
 def mpc_dataset_id(env_id: str, plan_horizon: int, horizon: int = 10, seed: int = 0,
-                   version: int = DATASET_VERSION) -> str:
+                   version: int = DATASET_VERSION, variant: str | None = None) -> str:
     """``("KCPO/Pendulum-v0", 40)`` -> ``"pendulum/mpc-H40-T10-v0"`` (``version=1``: the dense
-    ``"pendulum/mpc-H40-T10-v1"``)."""
-    version_keep(version)
+    ``"pendulum/mpc-H40-T10-v1"``; ``variant="boxes"``: the box-randomized
+    ``"pendulum/mpc-H40-T10-boxes-v0"``, version 0 only)."""
+    if variant is None:
+        version_keep(version)
+    elif variant != BOXES_VARIANT or version != 0:
+        raise ValueError(f"variant: this generator writes {BOXES_VARIANT!r} v0, got "
+                         f"{variant!r} v{version}")
     return format_dataset_id(system(env_id).short_name, horizon, seed, expert=EXPERT_NAME,
-                             version=version, plan_horizon=plan_horizon)
+                             version=version, plan_horizon=plan_horizon, variant=variant)
 
 
-def mpc_dataset_ids(horizon: int = 10, version: int = DATASET_VERSION) -> list[str]:
+def mpc_dataset_ids(horizon: int = 10, version: int = DATASET_VERSION,
+                    variant: str | None = None) -> list[str]:
     """The published ids: each env of :data:`MPC_HORIZONS` at its H and ``horizon`` T (of
-    ``version``: 0, or the dense 1)."""
-    return [mpc_dataset_id(env, H, horizon, version=version) for env, H in MPC_HORIZONS.items()]
+    ``version``: 0, or the dense 1; ``variant="boxes"``: the box-randomized v0)."""
+    return [mpc_dataset_id(env, H, horizon, version=version, variant=variant)
+            for env, H in MPC_HORIZONS.items()]
 
 
 def resolve_mpc_dataset_id(dataset_id: str) -> tuple[str, int, int, int]:
@@ -251,11 +301,13 @@ def resolve_mpc_dataset_id(dataset_id: str) -> tuple[str, int, int, int]:
     seed; the version's kept steps: :func:`version_keep`). ``ValueError`` naming the id for ids
     this generator does not write (an H below 2T fails in the grammar)."""
     name = parse_dataset_id(dataset_id)
-    if name.expert != EXPERT_NAME or name.version not in (DATASET_VERSION, DENSE_VERSION) \
-            or name.plan_horizon is None:
+    versions = (DATASET_VERSION, DENSE_VERSION) if name.variant is None else (0,)
+    if name.expert != EXPERT_NAME or name.version not in versions \
+            or name.plan_horizon is None or name.variant not in (None, BOXES_VARIANT):
         raise ValueError(f"dataset_id {dataset_id!r}: this generator writes "
-                         f"'<env>/{EXPERT_NAME}-H<H>-T<T>[-seed<k>]-v{DATASET_VERSION}' ids "
-                         f"and their dense -v{DENSE_VERSION} (H >= 2T)")
+                         f"'<env>/{EXPERT_NAME}-H<H>-T<T>[-seed<k>]-v{DATASET_VERSION}' ids, "
+                         f"their dense -v{DENSE_VERSION} and the box-randomized "
+                         f"-{BOXES_VARIANT}-v0 (H >= 2T)")
     try:
         env_id = canonical_env_id(name.env)
     except ValueError as exc:
@@ -263,16 +315,47 @@ def resolve_mpc_dataset_id(dataset_id: str) -> tuple[str, int, int, int]:
     return env_id, name.plan_horizon, name.horizon, name.seed
 
 
-def split_starts(env_id: str, seed: int, episodes: dict[str, int] | None = None
+def split_starts(env_id: str, seed: int, episodes: dict[str, int] | None = None,
+                 base: dict[str, int] | None = None
                  ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """split -> (x0 [B_k, n], goal [B_k, n] or None): split ``k`` of :data:`SPLITS` draws its
-    episodes' starts with ``default_rng([seed, k, 0])``."""
+    episodes' starts with ``default_rng([seed, k, 0])``. ``base`` (split -> count): only the
+    first ``base[split]`` starts come from that draw (so they are the plain protocol's with
+    that many episodes: the samplers draw per coordinate, so a longer draw is not an
+    extension), the rest from ``default_rng([seed, k, 0, 1])``."""
     env_system = system(env_id)
     out = {}
     for split, count in (EPISODES if episodes is None else episodes).items():
-        rng = np.random.default_rng([seed, SPLITS.index(split), 0])
-        drawn = env_system.sample_initial_states(count, rng)
-        out[split] = (drawn[0], drawn[1]) if env_system.goal_conditioned else (drawn, None)
+        k = SPLITS.index(split)
+        first = count if base is None else min(count, base.get(split, count))
+        parts = [env_system.sample_initial_states(first, np.random.default_rng([seed, k, 0]))]
+        if count > first:
+            parts.append(env_system.sample_initial_states(
+                count - first, np.random.default_rng([seed, k, 0, 1])))
+        if env_system.goal_conditioned:
+            out[split] = (np.concatenate([p[0] for p in parts]),
+                          np.concatenate([p[1] for p in parts]))
+        else:
+            out[split] = (np.concatenate(parts), None)
+    return out
+
+
+def episode_boxes(env_id: str, seed: int, episodes: dict[str, int],
+                  families: dict[str, str] | None = None
+                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """split -> ``(lo, hi)`` ``[B_k, m]``, each episode's box: ``families`` None, the protocol's
+    (in-dist for train/val/test, OOD for val_ood/test_ood); else split ``k``'s ``B_k`` boxes
+    are :func:`kcpo_gym.envs.box_families.draw_boxes` ``(env_id, families[split], B_k,
+    seed=len(SPLITS)·seed + k)`` (each split its own draw)."""
+    env_system = system(env_id)
+    out = {}
+    for split, count in episodes.items():
+        if families is None:
+            box = env_system.bounds_ood if split in OOD_SPLITS else env_system.bounds_in_dist
+            out[split] = env_system.check_box(*box, shape=(count,))
+        else:
+            out[split] = draw_boxes(env_id, families[split], count,
+                                    seed=len(SPLITS) * seed + SPLITS.index(split))
     return out
 
 
@@ -284,15 +367,34 @@ def noise_draw(seed: int, split: str, t: int, count: int, n_ctrl: int) -> np.nda
 
 
 def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
-                   keep: int | None = None) -> dict[str, Any]:
-    """The ``expert`` parameters recorded in a file of this family (JSON-serialisable;
-    ``keep`` default :data:`KEEP`, the v0 files')."""
-    expert, _ = mpc_experts(env_id, plan_horizon)
+                   keep: int | None = None, variant: str | None = None,
+                   solver: str = COMPILED_SOLVER) -> dict[str, Any]:
+    """The ``expert`` parameters recorded in a new file of this family (JSON-serialisable;
+    :func:`current_recipe` of ``variant``; ``keep`` default the recipe's, :data:`KEEP` for the
+    plain v0; ``solver`` one of :data:`SOLVERS`, default :data:`COMPILED_SOLVER`)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
+    rc = current_recipe(env_id, variant)
+    expert, _ = mpc_experts(env_id, plan_horizon, rc)
     steps = system(env_id).max_episode_steps if STEPS is None else STEPS
-    return {**expert.parameters, "solver": SOLVER, "horizon": plan_horizon,
+    lin = {} if solver == SOLVER else {
+        "linearization": "first-order (Jacobians generated symbolically from the env's step_fn, "
+                         "kcpo_gym.envs.compiled)"}
+    boxes: dict[str, Any] = {}
+    if rc.box_families is not None:
+        boxes = {"box_families": dict(rc.box_families),
+                 "boxes": "each episode its own box: kcpo_gym.envs.box_families.draw_boxes(env, "
+                          "box_families[split], episodes[split], seed=5*seed + split index), "
+                          "stored per sample",
+                 "start_episodes": dict(rc.start_episodes or {}),
+                 "starts": "env sampler: the first start_episodes[split] from numpy "
+                           "default_rng([seed, split index, 0]) (the v1 sets' starts), the "
+                           "rest from default_rng([seed, split index, 0, 1])"}
+    return {**expert.parameters, **lin, "solver": solver, "horizon": plan_horizon,
             "label_horizon": horizon,
             "seed": seed, "retry_max_iter": RETRY_MAX_ITER,
-            "episodes": dict(EPISODES), "steps": steps, "keep": KEEP if keep is None else keep,
+            "episodes": dict(rc.episodes or EPISODES), "steps": steps,
+            "keep": rc.keep if keep is None else keep,
             "keep_rule": "steps t with t % keep == 0 (t = 0 always kept)",
             "noise": NOISE,
             "noise_model": "executed u = clip(u_plan[0] + noise*(hi - lo)*z, lo, hi), z ~ N(0, 1) "
@@ -303,7 +405,8 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
                           "left uncertified is re-solved from zeros with retry_max_iter, then "
                           "continued from its best plan up to retry_continuations times",
             "retry_continuations": RETRY_CONTINUATIONS,
-            "boxes": "train, val, test: the in-dist box; val_ood, test_ood: the OOD box"}
+            "boxes": "train, val, test: the in-dist box; val_ood, test_ood: the OOD box",
+            **boxes}
 
 
 def _replan_cold(retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -345,6 +448,31 @@ def _plan(expert: BoxDDPExpert, x, lo, hi, goal, warm) -> dict[str, np.ndarray]:
             "iterations": sol.iterations.numpy().astype(np.int64).copy()}
 
 
+def _planner(env_id: str, plan_horizon: int, recipe: MPCRecipe):
+    """``plan(x, lo, hi, goal, warm) -> (sol, rows retried)``: the recipe's solver with its
+    certificate and re-solve rule (``sol``: ``{"x" [B, H+1, n], "u" [B, H, m], "cost",
+    "converged", "iterations" [B]}``)."""
+    if recipe.solver == SOLVER:
+        expert, retry = mpc_experts(env_id, plan_horizon, recipe)
+
+        def plan_torch(x, lo, hi, goal, warm):
+            sol = _plan(expert, x, lo, hi, goal, warm)
+            return sol, _replan_cold(retry, x, lo, hi, goal, sol, recipe.retry_continuations)
+        return plan_torch
+    from kcpo_gym.experts.label import label
+
+    def plan_compiled(x, lo, hi, goal, warm):
+        res = label(x, (lo, hi), goal, env_id=env_id, horizon=plan_horizon, warm_start=warm,
+                    tol=recipe.tol, max_iter=recipe.max_iter,
+                    decrease_tol=0.0 if recipe.decrease_tol is None else recipe.decrease_tol,
+                    retry_max_iter=recipe.retry_max_iter,
+                    retry_continuations=recipe.retry_continuations)
+        return ({"x": res.x, "u": res.u, "cost": res.cost,
+                 "converged": res.converged.astype(bool),
+                 "iterations": res.iterations.astype(np.int64)}, res.retried)
+    return plan_compiled
+
+
 def _load_checkpoint(path: Path, B: int, n: int, m: int, H: int) -> dict[str, Any] | None:
     try:
         with np.load(path) as z:
@@ -384,20 +512,17 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
                  env_system.max_episode_steps)
     keep = next(v for v in (keep, rc.keep, KEEP) if v is not None)
     noise = next(v for v in (noise, rc.noise, NOISE) if v is not None)
-    expert, retry = mpc_experts(env_id, H, rc)
+    planner = _planner(env_id, H, rc)
 
-    starts = split_starts(env_id, seed, episodes)
+    starts = split_starts(env_id, seed, episodes, rc.start_episodes)
     names = list(starts)
     sizes = [starts[s][0].shape[0] for s in names]
     x = np.concatenate([starts[s][0] for s in names])
     goal = None if not env_system.goal_conditioned else \
         np.concatenate([starts[s][1] for s in names])
-    boxes = []
-    for s in names:
-        box = env_system.bounds_ood if s in OOD_SPLITS else env_system.bounds_in_dist
-        boxes.append(env_system.check_box(*box, shape=(starts[s][0].shape[0],)))
-    lo = np.concatenate([b[0] for b in boxes])
-    hi = np.concatenate([b[1] for b in boxes])
+    boxes = episode_boxes(env_id, seed, episodes, rc.box_families)
+    lo = np.concatenate([boxes[s][0] for s in names])
+    hi = np.concatenate([boxes[s][1] for s in names])
     sigma = noise * (hi - lo)
     B = x.shape[0]
     kept_steps = list(range(0, steps, keep))
@@ -426,9 +551,8 @@ def run_mpc_episodes(env_id: str, plan_horizon: int, horizon: int, seed: int = 0
               unit="step", disable=None if progress is None else not progress,
               leave=False) as bar:
         for t in range(t0, last + 1):
-            sol = _plan(expert, x, lo, hi, goal, warm)
-            counts["retried_plans"] += _replan_cold(retry, x, lo, hi, goal, sol,
-                                                    rc.retry_continuations)
+            sol, retried = planner(x, lo, hi, goal, warm)
+            counts["retried_plans"] += retried
             counts["unconverged_plans"] += int((~sol["converged"]).sum())
             u_plan = np.clip(sol["u"], lo[:, None], hi[:, None])  # remove float round-off
             if t % keep == 0:
@@ -489,16 +613,20 @@ def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
     below 2T, or ``parameters`` of another horizon, seed or kept-step interval.
     """
     env_id, H, T, seed = resolve_mpc_dataset_id(dataset_id)
-    keep = version_keep(parse_dataset_id(dataset_id).version)
+    variant = parse_dataset_id(dataset_id).variant
+    keep = 1 if variant is not None else version_keep(parse_dataset_id(dataset_id).version)
     path = Path(path)
     params = parameters if parameters is not None else published_parameters(dataset_id)
     if params is None:
-        params = mpc_parameters(env_id, H, T, seed, keep=keep)
+        params = mpc_parameters(env_id, H, T, seed, keep=keep, variant=variant)
     for name, want in (("horizon", H), ("seed", seed), ("keep", keep)):
         if params.get(name, want) != want:
             raise ValueError(f"parameters: {name} {params.get(name)!r} is not {dataset_id!r}'s "
                              f"({want})")
     recipe = recipe_from_parameters(params)
+    if (recipe.box_families is None) != (variant is None):
+        raise ValueError(f"parameters: {dataset_id!r} needs "
+                         f"{'no ' if variant is None else ''}box_families")
     parts_dir = path.with_name(path.name + ".parts")
     key = hashlib.sha256(json.dumps({"id": dataset_id, "expert": params}, sort_keys=True)
                          .encode()).hexdigest()[:16]
@@ -519,15 +647,13 @@ def certified_plans(env_id: str, plan_horizon: int, x: np.ndarray, lo: np.ndarra
                     ) -> tuple[dict[str, np.ndarray], int]:
     """The MPC's certified H-step plans from states ``x [B, n]`` under boxes ``lo``/``hi [B,
     m]`` (goals ``[B, n]``), warm-started from ``warm [B, H, m]`` (None: zeros), uncertified
-    plans re-solved as in :func:`run_mpc_episodes`, under ``recipe``'s certificate (default
-    :func:`current_recipe`): ``({"x" [B, H+1, n], "u" [B, H, m], "cost", "converged",
+    plans re-solved as in :func:`run_mpc_episodes`, under ``recipe``'s solver and certificate
+    (default :func:`current_recipe`): ``({"x" [B, H+1, n], "u" [B, H, m], "cost", "converged",
     "iterations" [B]}, rows retried)``. The OOD curve of the family
     (:mod:`kcpo_gym.experts.ood_curve`) labels its boxes with it, and
     :mod:`kcpo_gym.data.verify` re-certifies the stored labels with it."""
     rc = current_recipe(env_id) if recipe is None else recipe
-    expert, retry = mpc_experts(env_id, plan_horizon, rc)
-    sol = _plan(expert, x, lo, hi, goal, warm)
-    return sol, _replan_cold(retry, x, lo, hi, goal, sol, rc.retry_continuations)
+    return _planner(env_id, plan_horizon, rc)(x, lo, hi, goal, warm)
 
 
 def certify_labels(metadata: dict[str, Any], split: dict[str, np.ndarray]

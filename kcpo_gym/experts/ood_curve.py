@@ -86,13 +86,17 @@ def ood_curve_dataset_id(env_id: str, horizon: int = 10) -> str:
 def family_ood_curve_id(dataset_id: str) -> str:
     """The OOD-curve dataset that scores a run trained on ``dataset_id``, labelled by the expert
     that made it: ``"pendulum/boxddp-T10-v0"`` -> ``"pendulum/oodcurve-T10-v0"``,
-    ``"pendulum/mpc-H40-T10-v1"`` -> ``"pendulum/oodcurve-H40-T10-v1"``."""
+    ``"pendulum/mpc-H40-T10-v1"`` -> ``"pendulum/oodcurve-H40-T10-v1"``; the box-randomized
+    ``"pendulum/mpc-H40-T10-boxes-v0"`` (the MPC, noise and starts of the dense set) -> the dense
+    set's curve ``"pendulum/oodcurve-H40-T10-v1"``."""
+    from kcpo_gym.experts.mpc import DENSE_VERSION
     from kcpo_gym.experts.mpc import EXPERT_NAME as MPC_NAME
 
     name = parse_dataset_id(dataset_id)
     if name.expert == MPC_NAME:
+        version = DENSE_VERSION if name.variant is not None else name.version
         return format_dataset_id(name.env, name.horizon, name.seed, expert=EXPERT_NAME,
-                                 version=name.version, plan_horizon=name.plan_horizon)
+                                 version=version, plan_horizon=name.plan_horizon)
     if name.expert == EXPERT_NAME:
         raise ValueError(f"dataset_id {dataset_id!r} is itself an OOD-curve dataset")
     return format_dataset_id(name.env, name.horizon, expert=EXPERT_NAME)
@@ -166,8 +170,8 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
     from kcpo_gym.data import open_dataset, write_dataset
 
     name = parse_dataset_id(dataset_id)
-    if name.expert != EXPERT_NAME or name.version not in ((0,) if name.plan_horizon is None
-                                                          else (0, 1)):
+    if name.expert != EXPERT_NAME or name.variant is not None or \
+            name.version not in ((0,) if name.plan_horizon is None else (0, 1)):
         raise ValueError(f"dataset_id {dataset_id!r} is not an OOD-curve dataset id "
                          f"('<env>/{EXPERT_NAME}-T<T>-v0', '<env>/{EXPERT_NAME}-H<H>-T<T>-v0' "
                          "or its dense -v1)")

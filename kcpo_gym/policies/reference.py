@@ -56,25 +56,41 @@ class ExpertPolicy(BasePolicy):
     Args:
         env_id: the env.
         horizon: planning horizon T (10 is the datasets' default).
+        solver: the Box-DDP that plans: ``"kcpo_gym.control.box_ddp"`` (the torch one, the
+            default) or ``"kcpo_gym.control.compiled_box_ddp"`` (the compiled one, analytic
+            envs only: :func:`kcpo_gym.experts.label.label` without its re-solves, one
+            warm-started solve per step as the torch one). The same algorithm and certificate.
         **expert_kwargs: passed to :class:`kcpo_gym.experts.BoxDDPExpert` (``tol``,
             ``max_iter``, ``decrease_tol``).
     """
 
     name = "expert"
 
-    def __init__(self, env_id: str, horizon: int = 10, **expert_kwargs: Any):
+    def __init__(self, env_id: str, horizon: int = 10, solver: str | None = None,
+                 **expert_kwargs: Any):
         super().__init__(env_id)
         from kcpo_gym.experts import BoxDDPExpert
+        from kcpo_gym.experts.generation import SOLVER
+        from kcpo_gym.experts.mpc import COMPILED_SOLVER
 
+        self.solver = SOLVER if solver is None else solver
+        if self.solver not in (SOLVER, COMPILED_SOLVER):
+            raise ValueError(f"solver: expected {SOLVER!r} or {COMPILED_SOLVER!r}, got "
+                             f"{solver!r}")
         self.expert = BoxDDPExpert(self.env_id, horizon=horizon, **expert_kwargs)
+        if self.solver == COMPILED_SOLVER and not self.system.differentiable:
+            raise ValueError(f"solver: {COMPILED_SOLVER} serves the analytic envs, not "
+                             f"{self.env_id}")
+        self._compiled = self.solver == COMPILED_SOLVER
         self.horizon = self.expert.horizon
         self._warm: np.ndarray | None = None
         self.last_plan = None  #: the Box-DDP result of the latest step (diagnostics)
 
     @classmethod
     def from_dataset_metadata(cls, metadata: dict[str, Any]) -> ExpertPolicy:
-        """The closed-loop expert of a dataset: its env, horizon, tolerance and iteration cap
-        (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`). For a Box-DDP dataset the
+        """The closed-loop expert of a dataset: its env, horizon, tolerance, iteration cap and
+        solver (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`; a recipe without
+        ``solver`` was made by the torch ``box_ddp``). For a Box-DDP dataset the
         horizon is the dataset's T; for a receding-horizon dataset (expert ``"mpc"``, ids
         ``<env>/mpc-H<H>-T<T>-v0``) it is the MPC's H (``parameters["horizon"]``), so this is
         the H-step MPC that labelled it. The ``BoxDDPExpert`` entry point of the
@@ -82,8 +98,9 @@ class ExpertPolicy(BasePolicy):
         expert = metadata["expert"]
         params = expert["parameters"]
         horizon = params["horizon"] if expert.get("name") == "mpc" else metadata["horizon"]
-        return cls(metadata["env_id"], horizon=int(horizon), tol=params.get("tol"),
-                   max_iter=params.get("max_iter"), decrease_tol=params.get("decrease_tol"))
+        return cls(metadata["env_id"], horizon=int(horizon), solver=params.get("solver"),
+                   tol=params.get("tol"), max_iter=params.get("max_iter"),
+                   decrease_tol=params.get("decrease_tol"))
 
     def reset(self) -> None:
         self._warm = None
@@ -94,7 +111,18 @@ class ExpertPolicy(BasePolicy):
             warm = np.concatenate([warm[:, 1:], warm[:, -1:]], axis=1)
         else:
             warm = None
-        sol = self.expert.plan(state, u_lower, u_upper, goal, u_init=warm)
+        if not self._compiled:
+            sol = self.expert.plan(state, u_lower, u_upper, goal, u_init=warm)
+            self._warm = sol.u.detach().numpy()
+        else:
+            from kcpo_gym.experts.label import label
+
+            e = self.expert
+            sol = label(state, (u_lower, u_upper), goal, env_id=self.env_id,
+                        horizon=self.horizon, warm_start=warm, tol=e.tol, max_iter=e.max_iter,
+                        decrease_tol=0.0 if e.decrease_tol is None else e.decrease_tol,
+                        retry=False)
+            self._warm = np.array(sol.u)
         self.last_plan = sol
-        self._warm = sol.u.detach().numpy()
         return self._warm[:, 0]
+
