@@ -32,9 +32,12 @@ Parts, all in one run (results in ``results/expert_step.*`` with the machine):
   ours/crocoddyl compares our differential-drive-v1 step (H=20) with (a) and with (b).
 
 ``--recertify`` (results in ``results/expert_step_recertify.*``) instead checks the published
-``<env>/mpc-H<H>-T10-v0`` labels under the compiled solver (:func:`kcpo_gym.experts.label`):
+``<env>/mpc-H<H>-T10-v0`` labels and those of the dense ``-v1`` sets (read from the loopback Hub
+fixture, ``tests/hub/datasets/kcpo-gym/kcpo-gym-datasets/``, where they are staged) under the
+compiled solver (:func:`kcpo_gym.experts.label`):
 every label warm-started from its stored ``u_plan`` at its stored state and box, (a) under the
-certificate the file records (its ``tol``, ``max_iter``; no decrease test in v0): how many are
+certificate the file records (its ``tol``, ``max_iter``; no decrease test in v0, v1's
+``decrease_tol``): how many are
 certified as they are (0 iterations) and how far the cost moves; (b) under today's certificate
 (with :data:`kcpo_gym.experts.mpc.DECREASE_TOL`): how many pass as they are; and (c) every
 episode start (``t == 0``, solved from zeros by the generator) solved again from zeros under
@@ -349,15 +352,27 @@ def run_crocoddyl(python: str, steps: int, ours_dd: dict) -> dict | None:
     return out
 
 
+#: The loopback Hub's dataset repo folder (the staged published files that do not ship).
+HUB_FIXTURE = Path(__file__).resolve().parents[1] / "tests" / "hub" / "datasets" / "kcpo-gym" / \
+    "kcpo-gym-datasets"
+
+
 def recertify() -> dict:
-    """The ``--recertify`` check (module docstring) on the shipped mpc v0 sets."""
+    """The ``--recertify`` check (module docstring) on the shipped mpc v0 sets and the dense
+    v1 sets of the Hub fixture."""
     import kcpo_gym.data as kd
+    from kcpo_gym.core.files import sha256_file
     from kcpo_gym.experts import label
-    from kcpo_gym.experts.mpc import mpc_dataset_ids
+    from kcpo_gym.experts.mpc import DENSE_VERSION, mpc_dataset_ids
 
     out = []
-    for did in mpc_dataset_ids():
-        ds = kd.load(did)
+    sources = [(did, None) for did in mpc_dataset_ids()] + [
+        (did, HUB_FIXTURE / kd.get_entry(did).hub.path)
+        for did in mpc_dataset_ids(version=DENSE_VERSION)]
+    for did, path in sources:
+        ds = kd.load(did) if path is None else kd.open_dataset(path)
+        if path is not None and kd.get_entry(did).sha256 != sha256_file(path):
+            raise RuntimeError(f"{path}: not the published bytes of {did}")
         p = ds.metadata["expert"]["parameters"]
         H = int(p["horizon"])
         row = {"id": did, "labels": 0, "v0_as_is": 0, "v0_certified": 0, "now_as_is": 0,
@@ -445,7 +460,12 @@ def main() -> None:
 
     if args.recertify:
         res = recertify()
-        lines = ["# Published mpc v0 labels under the compiled Box-DDP", "", args.note, "",
+        lines = ["# Published mpc labels (v0 and the dense v1) under the compiled Box-DDP", "",
+                 args.note, "",
+                 "Columns: labels re-solved from their stored plan under the file's own "
+                 "certificate (as is = 0 iterations; max rel. cost move = "
+                 "|ΔJ|/max(1, |J|)), under today's (with the decrease test), and every "
+                 "episode start solved again from zeros (the generator's first solve).", "",
                  "| id | labels | v0 cert. as is | v0 certified | max rel. cost move | "
                  "today's cert. as is | today's certified | max rel. drop | starts bit for "
                  "bit | starts same iterations | starts max abs du | starts max rel. cost |",
