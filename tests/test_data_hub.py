@@ -42,10 +42,12 @@ def _cache_names(tmp_path: Path) -> list[str]:
 def test_the_fixture_is_the_published_bytes():
     """Every published id that does not ship is in the staged Hub folder with its sha256."""
     unshipped = sorted(set(kd.list_datasets()) - set(kd.shipped_datasets()))
-    # the T=20 sets, the dense mpc sets and the mpc families' OOD curves
-    assert unshipped and all("-T20-" in i or "/mpc-" in i and i.endswith("-v1") or
-                             "/oodcurve-H" in i for i in unshipped)
+    # the T=20 sets, the dense mpc sets, the box-randomized ones and the mpc families' OOD
+    # curves
+    assert unshipped and all("-T20-" in i or "/mpc-" in i and i.endswith(("-v1", "-boxes-v0"))
+                             or "/oodcurve-H" in i for i in unshipped)
     assert sum("-T20-" in i for i in unshipped) == 5
+    assert sum(i.endswith("-boxes-v0") for i in unshipped) == 4
     for dataset_id in unshipped:
         e = reg.get_entry(dataset_id)
         assert e.hub.repo == DATASET_REPO and e.hub.commit is None  # not uploaded yet
