@@ -61,8 +61,9 @@ def test_published_dataset_verifies(dataset_id, hub):
     assert labels["max_cost_gap"] <= LABEL_RTOL
     assert replay["plan_steps"] == sum(ds.counts.values()) * (ds.horizon + 1)
     assert replay["max_plan_error"] <= REPLAY_TOL
-    if dataset_id.endswith("-v1") and "/mpc-" in dataset_id:  # dense: every step stored
-        episodes = ds.metadata["expert"]["parameters"]["episodes"]
+    params = ds.metadata["expert"]["parameters"]
+    if "/mpc-" in dataset_id and params["keep"] == 1:  # dense, boxes: every step stored
+        episodes = params["episodes"]
         assert replay["episode_steps"] == 99 * sum(episodes.values())
         assert replay["max_episode_error"] <= REPLAY_TOL
     else:
