@@ -1,4 +1,5 @@
-"""Receding-horizon (MPC) expert datasets: ``<env>/mpc-H<H>-T<T>[-seed<k>]-v0``.
+"""Receding-horizon (MPC) expert datasets: ``<env>/mpc-H<H>-T<T>[-seed<k>]-v0``, the dense
+``-v1`` and the box-randomized ``-boxes-v0``.
 
 The default protocol (:mod:`kcpo_gym.experts.generation`) labels each initial state with the
 T-step plan of a T-step problem, a myopic planner. This family labels the states that a
@@ -43,6 +44,26 @@ Protocol
   run up to their last kept step.
 * **Batch**: all episodes of all splits are stepped together as one batch (the solver's elements
   are independent: each has its own box, scales and stopping test).
+
+Solver
+------
+The recipe's ``solver`` (:data:`SOLVERS`) plans every step: :data:`SOLVER`, the torch
+:func:`kcpo_gym.control.box_ddp` through :class:`BoxDDPExpert` (every published v0 and v1 file;
+their recipes predate the key, and an absent ``solver`` means it), or :data:`COMPILED_SOLVER`, the
+compiled Box-DDP through :func:`kcpo_gym.experts.label.label` (:func:`current_recipe`: every new
+file). Both run the same algorithm, certificate and re-solve rule; their plans agree to
+round-off, not bit for bit, so a published id keeps generating with the solver it records.
+
+Box-randomized variant (``-boxes-v0``, SPEC §4c)
+------------------------------------------------
+The protocol above with :data:`BOXES_EPISODES` (train 200, the others 40 each), every step kept
+and each episode under its own box (:func:`episode_boxes`): split ``k``'s boxes are
+:func:`kcpo_gym.envs.box_families.draw_boxes` ``(env, BOX_FAMILIES[split], B_k,
+seed=len(SPLITS)·seed + k)``, the ``train`` family (s ~ U[0.5, 1.0] per side and control) for
+train, val and test, ``shrunk`` (s ~ U[0.3, 0.45]) for val_ood and test_ood. The starts: the
+first :data:`EPISODES` of each split are the plain protocol's (``start_episodes``; the v1 sets'
+starts), the rest drawn from ``default_rng([seed, k, 0, 1])`` (:func:`split_starts`). The DART σ
+is a fraction of each episode's own box width; the solver the compiled one.
 
 Labels (the schema of :mod:`kcpo_gym.data.schema` with the plan fields): ``x_init`` the visited
 state, ``u_plan [N, H, m]`` the certified H-step plan, ``u = u_plan[:, :T]``, ``x [N, T+1, n]``
