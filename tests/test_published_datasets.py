@@ -10,8 +10,9 @@ from stored_numbers import CROSS_CPU_RTOL
 import kcpo_gym.data as kd
 from kcpo_gym.control import box_lq
 from kcpo_gym.envs import env_ids, system
+from kcpo_gym.envs.box_families import draw_boxes
 from kcpo_gym.experts import BoxDDPExpert, dataset_id_for, default_dataset_ids
-from kcpo_gym.experts.mpc import DENSE_VERSION, mpc_dataset_ids
+from kcpo_gym.experts.mpc import BOX_FAMILIES, COMPILED_SOLVER, DENSE_VERSION, mpc_dataset_ids
 from kcpo_gym.experts.ood_curve import family_ood_curve_id, ood_curve_boxes, ood_curve_dataset_id
 
 IDS = default_dataset_ids()
@@ -29,7 +30,10 @@ DENSE_CURVE_IDS = [family_ood_curve_id(i) for i in DENSE_IDS]
 #: Hub on loopback (tests/hub_server.py).
 #: The mpc v0 sets' OOD curves (their MPC's labels), published and not shipped either.
 MPC_CURVE_IDS = [family_ood_curve_id(i) for i in MPC_IDS]
-REMOTE_IDS = [i for i in IDS if "-T20-" in i] + DENSE_IDS + DENSE_CURVE_IDS + MPC_CURVE_IDS
+#: The box-randomized mpc datasets (SPEC §4c), published and not shipped.
+BOXES_IDS = mpc_dataset_ids(variant="boxes")
+REMOTE_IDS = [i for i in IDS if "-T20-" in i] + DENSE_IDS + DENSE_CURVE_IDS + MPC_CURVE_IDS + \
+    BOXES_IDS
 REMOTE = DATASETS_FIXTURE
 
 
@@ -46,7 +50,8 @@ def offline(monkeypatch, tmp_path):
 
 def test_manifest_lists_all_default_ids():
     assert sorted(kd.list_datasets()) == sorted(IDS + ENGINE_IDS + CURVE_IDS + MPC_IDS +
-                                                MPC_CURVE_IDS + DENSE_IDS + DENSE_CURVE_IDS)
+                                                MPC_CURVE_IDS + DENSE_IDS + DENSE_CURVE_IDS +
+                                                BOXES_IDS)
 
 
 def test_every_published_id_but_t20_ships_and_t20_is_on_the_remote(monkeypatch):
@@ -85,6 +90,31 @@ def test_dense_mpc_set_from_the_hub(dataset_id):
     np.testing.assert_array_equal(c["x_init"][:N], test["x_init"])
     # at scale 1 the labels are the data's own certified plans
     np.testing.assert_allclose(c["u"][:N], test["u"], atol=1e-9)
+
+
+@pytest.mark.parametrize("dataset_id", BOXES_IDS)
+def test_box_randomized_set_from_the_hub(dataset_id):
+    """200 train and 40 episodes per other split, every step, each label certified by the
+    compiled solver; each episode's box the family draw, the first starts the dense set's."""
+    ds = kd.load(dataset_id, progress=False)
+    assert ds.source == "remote" and ds.path.stat().st_size == kd.get_entry(dataset_id).size
+    params = ds.metadata["expert"]["parameters"]
+    episodes = {"train": 200, "val": 40, "test": 40, "val_ood": 40, "test_ood": 40}
+    assert ds.counts == {k: 100 * v for k, v in episodes.items()}
+    assert params["keep"] == 1 and params["solver"] == COMPILED_SOLVER
+    dense = kd.load(dataset_id.replace("-boxes-v0", "-v1"), progress=False)
+    for k, (split, count) in enumerate(episodes.items()):
+        s = ds[split]
+        assert s["converged"].all()
+        np.testing.assert_array_equal(np.sort(s["t"]), np.repeat(np.arange(100), count))
+        lo, hi = draw_boxes(ds.env_id, BOX_FAMILIES[split], count, seed=k)
+        np.testing.assert_array_equal(s["u_lower"], lo[s["episode"]])
+        np.testing.assert_array_equal(s["u_upper"], hi[s["episode"]])
+        at0 = s["t"] == 0
+        d0 = dense[split]["t"] == 0
+        first = dense[split]["x_init"][d0][np.argsort(dense[split]["episode"][d0])]
+        mine = s["x_init"][at0][np.argsort(s["episode"][at0])]
+        np.testing.assert_array_equal(mine[:first.shape[0]], first)
 
 
 @pytest.mark.parametrize("dataset_id", CURVE_IDS)
