@@ -466,7 +466,7 @@ def main() -> None:
                  "certificate (as is = 0 iterations; max rel. cost move = "
                  "|ΔJ|/max(1, |J|)), under today's (with the decrease test), and every "
                  "episode start solved again from zeros (the generator's first solve).", "",
-                 "| id | labels | v0 cert. as is | v0 certified | max rel. cost move | "
+                 "| id | labels | own cert. as is | own certified | max rel. cost move | "
                  "today's cert. as is | today's certified | max rel. drop | starts bit for "
                  "bit | starts same iterations | starts max abs du | starts max rel. cost |",
                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
