@@ -79,7 +79,8 @@ with a shorter H is a ``ValueError``). A ``<variant>`` is one of :data:`DATASET_
 (``boxes``: every episode under its own box, SPEC §4c); a variant's versions count on their own
 (``...-boxes-v0`` is the first box-randomized version). The file of an id is
 :func:`dataset_file_name` (``pendulum_boxddp-T10-v0.h5``). A file whose id follows the grammar
-must carry the same ``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id names one.
+must carry the same ``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id
+names one.
 
 Validation
 ----------
