@@ -77,6 +77,7 @@ def _board_files() -> dict[str, set[str]]:
     out = {}
     for board in sorted(p for p in (ROOT / "leaderboards").iterdir() if p.is_dir()):
         files = [*board.glob("leaderboard.*"), *board.glob("runs/*.json"),
+                 *board.glob("expert_timing.json"),
                  *board.glob("budget/K*/leaderboard.*"), *board.glob("budget/K*/runs/*.json")]
         out[board.name] = {f.relative_to(board.parent).as_posix() for f in files}
     return out

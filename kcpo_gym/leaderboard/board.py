@@ -57,6 +57,7 @@ def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
     from kcpo_gym.leaderboard.report import aggregate, markdown_table, to_csv
 
     board = aggregate(runs, protocol)
+    _attach_expert_timing(board, out)
     markdown = markdown_table(board)
     files = {"leaderboard.json": (json.dumps(board, indent=2, allow_nan=False) + "\n").encode(),
              "leaderboard.csv": to_csv(board).encode(),
@@ -77,6 +78,28 @@ def board_files(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],
 
         files[HTML_NAME] = render_html(board, runs, dict(sorted(pictures.items()))).encode()
     return board, markdown, files
+
+
+def _attach_expert_timing(board: dict[str, Any], out: Path) -> None:
+    """The compiled MPC's step time of the board's ``expert_timing.json`` (if any,
+    :mod:`~.compute`) as ``step_ms_compiled`` of each experts' row it timed, and its solver
+    and platform as ``board["expert_timing"]``."""
+    from kcpo_gym.leaderboard.compute import read_expert_timing
+
+    timing = read_expert_timing(out)
+    if timing is None:
+        return
+    timed = {(e["env_id"], e["dataset_id"]): e["step_ms"] for e in timing["entries"]}
+    for e in board.get("experts", []):
+        if (e["env_id"], e["dataset_id"]) in timed:
+            e["step_ms_compiled"] = timed[(e["env_id"], e["dataset_id"])]
+    platform = timing.get("platform") or {}
+    cpu = platform.get("cpu_model")
+    if cpu and platform.get("cpu_family"):
+        cpu += (f" (family {platform['cpu_family']}, model {platform.get('cpu_model_number')},"
+                f" {platform.get('cpu_count')} cores)")
+    board["expert_timing"] = {"solver": timing.get("solver"), "protocol": timing.get("protocol"),
+                              "cpu": cpu}
 
 
 def write_board(out: Path, runs: list[dict[str, Any]], protocol: dict[str, Any],

@@ -128,6 +128,24 @@ def _cmd_rescore(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_time_expert(args: argparse.Namespace) -> int:
+    from kcpo_gym.leaderboard.compute import time_experts
+    from kcpo_gym.leaderboard.protocol import Protocol
+    from kcpo_gym.leaderboard.schema import read_board
+    from kcpo_gym.leaderboard.sweep import run
+
+    board = read_board(args.dir)  # validates: one line and exit 2 if it is not a board
+    path = time_experts(args.dir)
+    for e in json.loads(path.read_text(encoding="utf-8"))["entries"]:
+        print(f"{e['env_id']} ({e['dataset_id']}): the data's MPC, compiled: "
+              f"{e['step_ms']:.3g} ms a step")
+    protocol = board["protocol"]
+    written = run(Protocol.from_record(protocol), protocol["policies"], args.dir,
+                  progress=False, figures=not args.no_figures, run_missing=False)
+    print(f"wrote {path} and the board in {written.out_dir}/ from its stored runs")
+    return EXIT_FAILED if written.failed else 0
+
+
 def _cmd_references(args: argparse.Namespace) -> int:
     from kcpo_gym.data.registry import family_dataset_id
     from kcpo_gym.envs import canonical_env_id
@@ -273,6 +291,15 @@ def add_subparsers(subparsers: argparse._SubParsersAction) -> None:
                    help="what is known of the machine, for runs that did not record it")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=_cmd_rescore)
+    p = sub.add_parser("time-expert", help="time the data's MPC on the compiled Box-DDP",
+                       description="Time the data's MPC of every env of a board on the "
+                                   "compiled Box-DDP, by the policies' step_ms protocol (batch "
+                                   "1, one thread), write DIR/expert_timing.json with the "
+                                   "platform, and rewrite the board from its stored runs (its "
+                                   "experts' rows gain the compiled MPC's ms per step).")
+    p.add_argument("dir", metavar="DIR", help="the board's directory")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=_cmd_time_expert)
     p = sub.add_parser("references", help="the closed-loop reference costs (0 and 100 marks)",
                        description="Compute (or show the published) closed-loop references of "
                                    "each env's dataset; --publish writes DIR/references.json "

@@ -172,6 +172,10 @@ def write_figures(board: dict[str, Any], runs: list[dict[str, Any]],
                     expert.get("closed_loop_score_test") is not None:
                 ax.scatter([expert["step_ms"]], [expert["closed_loop_score_test"]], marker="*",
                            s=120, color="k", label=f"the data's expert ({expert['expert']})")
+                if expert.get("step_ms_compiled") is not None:
+                    ax.scatter([expert["step_ms_compiled"]], [expert["closed_loop_score_test"]],
+                               marker="*", s=120, facecolors="none", edgecolors="k",
+                               label=f"the data's expert, compiled ({expert['expert']})")
             ax.set_xscale("log")
             ax.set_xlabel("ms per control step (batch 1, one thread)", fontsize=7)
             ax.set_ylabel("closed-loop score, in-dist box", fontsize=7)

@@ -440,10 +440,17 @@ def render_html(board: dict[str, Any], runs: list[dict[str, Any]] | None = None,
     expert_html = ""
     if board.get("experts"):
         keys = EXPERT_METRICS
-        lines = [f'<tr><th class="text">{_e(x.get("env_id"))}</th>'
-                 f'<td class="text">{_e(x.get("expert"))} ({_e(x.get("dataset_id"))})</td>'
-                 + "".join(f"<td>{_e(_fmt(x.get(k)))}</td>" for k in keys) + "</tr>"
-                 for x in board["experts"]]
+        lines = []
+        for x in board["experts"]:
+            lines.append(f'<tr><th class="text">{_e(x.get("env_id"))}</th>'
+                         f'<td class="text">{_e(x.get("expert"))} ({_e(x.get("dataset_id"))})'
+                         "</td>" + "".join(f"<td>{_e(_fmt(x.get(k)))}</td>" for k in keys)
+                         + "</tr>")
+            if x.get("step_ms_compiled") is not None:  # the same MPC, compiled (compute.py)
+                lines.append(f'<tr><th class="text">{_e(x.get("env_id"))}</th>'
+                             f'<td class="text">{_e(x.get("expert"))}, compiled</td>'
+                             + "<td>〃</td>" * (len(keys) - 1)
+                             + f"<td>{_e(_fmt(x['step_ms_compiled']))}</td></tr>")
         expert_html = (
             "<h2>The data's expert in the same closed loop</h2>"
             '<p class="note">The controller that made each env\'s data, scored like the '

@@ -432,6 +432,13 @@ def markdown_table(board: dict[str, Any]) -> str:
             lines.append("| " + " | ".join(
                 [e["env_id"], f"{e['expert']} ({e['dataset_id']})"]
                 + [format_number(e.get(k)) for k in EXPERT_METRICS]) + " |")
+            if e.get("step_ms_compiled") is not None:
+                lines.append(compiled_expert_row(e["env_id"], e, len(EXPERT_METRICS)))
+        if board.get("expert_timing"):
+            t = board["expert_timing"]
+            lines += ["", f"\"Compiled\": the same MPC on the compiled Box-DDP ({t['solver']}), "
+                      f"timed by {t['protocol']} on {t.get('cpu') or 'an unrecorded CPU'} "
+                      "(`expert_timing.json`); 〃: as the row above."]
     proto = board.get("protocol", {})
     lines += ["", f"Protocol: {proto.get('epochs')} epochs, horizon {proto.get('horizon')}, "
                   f"seeds {proto.get('seeds')}, tracks {', '.join(proto.get('tracks', []))}. "
@@ -513,7 +520,17 @@ def closed_loop_table(board: dict[str, Any]) -> str:
             lines.append("| " + " | ".join(
                 [env_id, f"*the data's {e['expert']}*"]
                 + [own.get(m) or format_number(e.get(m)) for m in metrics]) + " |")
+            if e.get("step_ms_compiled") is not None:
+                lines.append(compiled_expert_row(env_id, e, len(metrics)))
     return "\n".join(lines) + "\n"
+
+
+def compiled_expert_row(env_id: str, expert: dict[str, Any], columns: int) -> str:
+    """The table row of the data's MPC re-timed on the compiled Box-DDP (:mod:`~.compute`):
+    its ms per step in the last column, the rest as the row above (the same plans)."""
+    return "| " + " | ".join([env_id, f"*the data's {expert['expert']}, compiled*"]
+                             + ["〃"] * (columns - 1)
+                             + [format_number(expert["step_ms_compiled"])]) + " |"
 
 
 def to_csv(board: dict[str, Any]) -> str:
@@ -1092,10 +1109,56 @@ def dense_board_words(board_dir: str | os.PathLike[str]) -> str:
                          f"{_percent(ex.get('success_ood'))}")
         lines.append("- **The best learned success against the data's MPC** (in-dist, then "
                      "under the OOD box): " + "; ".join(parts) + ".")
+        compute = compute_words(board)
+        if compute:
+            lines.append(compute)
     budget = budget_words(board_dir)
     if budget:
         lines.append(f"- **The data budget** (the docs have its tables): {budget}")
     return "\n".join(_wrap(line) for line in lines) + "\n"
+
+
+def compute_words(board: dict[str, Any]) -> str:
+    """The board's compute axis in words (``""`` without step times): the learned policies'
+    ms per control step, the data's MPC's as the runs timed it, and, where the board has an
+    ``expert_timing.json`` (:mod:`~.compute`), the same MPC compiled, with the ratio of the
+    fastest learned policy to it per env, said whichever way it falls."""
+    learned = [r["metrics"]["step_ms"]["mean"] for r in board["rows"]
+               if (r["metrics"].get("step_ms") or {}).get("mean") is not None]
+    experts = [e for e in board.get("experts", []) if e.get("step_ms") is not None]
+    if not learned or not experts:
+        return ""
+
+    def short(x: float) -> str:  # two or three digits: what a timing supports
+        return f"{x:.0f}" if x >= 10 else f"{x:.1f}" if x >= 1 else f"{x:.2f}"
+
+    def span(values: list[float]) -> str:
+        lo, hi = short(min(values)), short(max(values))
+        return lo if lo == hi else f"{lo}–{hi}"
+
+    mpc = span([e["step_ms"] for e in experts])
+    text = (f"- **Per-step cost** (batch 1, one thread): the learned policies take "
+            f"{span(learned)} ms a control step, the data's MPC {mpc} ms as the runs timed it")
+    compiled = [e for e in experts if e.get("step_ms_compiled") is not None]
+    if not compiled:
+        return text + "."
+    ratios = []
+    for e in compiled:
+        fastest = min(r["metrics"]["step_ms"]["mean"] for r in board["rows"]
+                      if r["env_id"] == e["env_id"]
+                      and (r["metrics"].get("step_ms") or {}).get("mean") is not None)
+        ratios.append(fastest / e["step_ms_compiled"])
+    if min(ratios) >= 1:
+        verdict = ("on every env the compiled MPC is faster than every learned policy (the "
+                   f"fastest learned policy takes {span(ratios)}× as long)")
+    elif max(ratios) <= 1:
+        verdict = ("on every env the fastest learned policy is faster than the compiled MPC "
+                   f"(which takes {span([1 / r for r in ratios])}× as long)")
+    else:
+        verdict = ("the fastest learned policy takes "
+                   f"{span(ratios)}× as long as the compiled MPC, env by env")
+    return (text + f", and {span([e['step_ms_compiled'] for e in compiled])} ms on the compiled "
+            f"Box-DDP (the same MPC, `expert_timing.json`): {verdict}.")
 
 
 def _wrap(line: str, width: int = 100) -> str:
