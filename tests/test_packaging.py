@@ -52,11 +52,13 @@ def _expected_data() -> dict[str, dict]:
     every data file a distribution must carry, read from the checkout's manifests (every
     dataset of the manifest that ships: all but the T=20 sets, which the remote serves)."""
     out: dict[str, dict] = {"py.typed": {}, "_datasets/manifest.json": {},
-                            "_datasets/references.json": {}, "_zoo/manifest.json": {}}
+                            "_datasets/references.json": {},
+                            "_datasets/box_references.json": {}, "_zoo/manifest.json": {}}
     datasets = json.loads((PACKAGE / "_datasets" / "manifest.json").read_text())["datasets"]
     datasets = {i: e for i, e in datasets.items() if i in shipped_datasets()}
-    # the T=20 sets, the dense mpc sets and the mpc families' OOD curves stay out
-    assert len(datasets) == len(shipped_datasets()) == len(list_datasets()) - 17
+    # the T=20 sets (5), the dense mpc sets (4), the mpc families' OOD curves (8) and the
+    # box-randomized sets (4) stay out
+    assert len(datasets) == len(shipped_datasets()) == len(list_datasets()) - 21
     zoo = json.loads((PACKAGE / "_zoo" / "manifest.json").read_text())["policies"]
     for folder, entries in (("_datasets", datasets), ("_zoo", zoo)):
         for entry in entries.values():
