@@ -316,6 +316,38 @@ def test_traced_claims_name_their_script(monkeypatch):
     for fragment in expected:
         assert fragment in words, fragment
 
+    def pct_range(values: list[float]) -> str:
+        def one(x: float) -> str:
+            return f"{100 * x:.0f}" if 100 * x >= 10 else f"{100 * x:.1f}"
+
+        return f"{one(min(values))}–{one(max(values))}%"
+
+    goal = json.loads((ROOT / "benchmarks" / "results" / "traced_near_goal.json").read_text())
+    g = {r["policy"]: r for r in goal["rows"]}
+    states = goal["states"]
+    words = bullets["near-goal"]
+    for fragment in (f"({states['free']:,} of the 2,000 test states",
+                     f"by a median {pct_range([r['median_rel_error_free'] for r in g.values()])}",
+                     f"({states['binding']} states, a median "
+                     f"{states['median_distance_binding']:.1f} m away) by "
+                     f"{pct_range([r['median_rel_error_binding'] for r in g.values()])}",
+                     f"KCPO {g['kcpo']['median_final_distance_m']:.2f}",
+                     f"the RNN {g['rnn']['median_final_distance_m']:.2f}",
+                     f"succeed in {pct_range([r['success'] for r in g.values()])}"):
+        assert fragment in words, fragment
+    assert max(r["median_final_control_of_half_width"] for r in g.values()) <= 1e-5
+    top = json.loads((ROOT / "benchmarks" / "results" / "traced_near_top.json").read_text())
+    ric = [r for r in top["rows"] if r["policy"] == "riccatinet"]
+    ref = {r["seed"]: r for r in top["rows"] if r["policy"] == "reflexnet"}
+    ratios = [r["first_control_mse_near_top"] / ref[r["seed"]]["first_control_mse_near_top"]
+              for r in ric]
+    words = bullets["near-top"]
+    for fragment in (f"in {pct_range([r['reach_top'] for r in ric])} of the episodes but "
+                     f"succeeds in {pct_range([r['success'] for r in ric])}",
+                     f"{min(ratios):.1f}–{max(ratios):.1f}×",
+                     f"on the {top['states_near_top']:,} test states"):
+        assert fragment in words, fragment
+
 
 # -- the published boards' plain words ------------------------------------------------------------
 #: A number in the plain words: "−60", "0.0137", "61,990", "2.4e-3" (a range "139–153" is two).
