@@ -41,6 +41,16 @@ def test_the_committed_boards_are_found():
             "mpc-T10-v1/budget/K30"} <= names
 
 
+def _run_value(metrics: dict, name: str) -> float | None:
+    """A run's value of the row metric ``name``: stored, or for the generalization gap
+    ``gap_family_<f>``, success on ``train`` minus success on the family ``f``."""
+    if name.startswith("gap_family_"):
+        train, there = (metrics.get(f"success_family_{f}")
+                        for f in ("train", name.removeprefix("gap_family_")))
+        return None if train is None or there is None else train - there
+    return metrics.get(name)
+
+
 @pytest.mark.parametrize("path", BOARDS, ids=lambda p: p.parent.relative_to(
     ROOT / "leaderboards").as_posix())
 def test_a_committed_board_recomputes_from_its_run_files(path):
@@ -67,7 +77,7 @@ def test_a_committed_board_recomputes_from_its_run_files(path):
         assert row["n_failed"] == len(failed) and row["failed_seeds"] == failed, where
         assert row["metrics"], where
         for name, summary in row["metrics"].items():
-            values = [r["metrics"].get(name) for r in members]
+            values = [_run_value(r["metrics"], name) for r in members]
             assert all(v is None or isinstance(v, (int, float)) for v in values), (where, name)
             _check_summary(summary, values, f"{where} {name}")
         for i, point in enumerate(row.get("ood_curve", [])):
