@@ -76,7 +76,7 @@ generator can (re)produce -- follow one grammar, written and read only by
 ``<expert>`` names the generator that produces it (``boxddp``, ``oodcurve``, ``mpc``). ``H`` is the
 length of the labelling plans (``u_plan``), at least ``2T`` (:data:`MIN_PLAN_HORIZON_RATIO`; an id
 with a shorter H is a ``ValueError``). A ``<variant>`` is one of :data:`DATASET_VARIANTS`
-(``boxes``: every episode under its own box, SPEC §4c); a variant's versions count on their own
+(``boxes``: every episode under its own box); a variant's versions count on their own
 (``...-boxes-v0`` is the first box-randomized version). The file of an id is
 :func:`dataset_file_name` (``pendulum_boxddp-T10-v0.h5``). A file whose id follows the grammar
 must carry the same ``horizon`` and ``seed`` as its id, and ``plan_horizon`` = H when the id
@@ -175,7 +175,7 @@ INT_FIELDS: tuple[str, ...] = ("iterations", "episode", "t")
 #: An id's plan horizon H must be at least this many times its T.
 MIN_PLAN_HORIZON_RATIO = 2
 #: The protocol variants an expert-dataset id may name (``-<variant>`` before ``-v<k>``):
-#: ``boxes``, each episode under its own box drawn from the box families (SPEC §4c).
+#: ``boxes``, each episode under its own box drawn from the box families (docs/datasets.md).
 DATASET_VARIANTS: tuple[str, ...] = ("boxes",)
 
 #: Root attributes every file carries (all of them required on read).

@@ -11,7 +11,7 @@
   ``max_iter``, ``decrease_tol`` or its absence, ...: the generator's recipe). A label whose
   ``converged`` flag is set must pass the certificate at the stored plan as it stands (the solve
   stops there, zero iterations) and its ``cost`` must lie within ``LABEL_RTOL·max(1, |J|)``
-  (1e-4, SPEC §4) of that solve's. Labels stored as unconverged are counted, not re-solved. The
+  (1e-4) of that solve's. Labels stored as unconverged are counted, not re-solved. The
   re-solve is the generator's own (the ``certify`` hook below: the Box-DDP expert for boxddp
   sets, the MPC's :func:`~kcpo_gym.experts.mpc.certified_plans` for the mpc family);
 * **replay**: every stored step replays through the env's dynamics. Each plan's states are its
@@ -83,7 +83,7 @@ INPUT_ATOL = 1e-12
 PLAN_ATOL = 1e-6
 COST_ATOL = 1e-6
 COST_RTOL = 1e-6
-#: A certified label's cost lies within this · max(1, |J|) of its re-solve (SPEC §4).
+#: A certified label's cost lies within this · max(1, |J|) of its re-solve.
 LABEL_RTOL = 1e-4
 #: One replayed dynamics step agrees within this · max(1, |x|) per state component.
 REPLAY_TOL = 1e-9

@@ -1,6 +1,6 @@
 """Named families of control boxes: the one definition of how a box is drawn around an env's
-in-dist box, shared by the box-randomized datasets (SPEC §4c) and the leaderboard's box
-families (SPEC §6).
+in-dist box, shared by the box-randomized datasets (docs/datasets.md) and the leaderboard's box
+families (docs/leaderboard.md).
 
 A box is drawn per control and per side as a scale ``s`` of the in-dist box's half-width about
 its centre ``c``: ``lower = c − s_lo · (c − lo)``, ``upper = c + s_hi · (hi − c)``.

@@ -1,5 +1,6 @@
-"""``label``: certified H-step plans for any batch of states, boxes and goals (SPEC §3, "Box-DDP
-at full speed"): the primitive of data generation, references and the expert in the loop.
+"""``label``: certified H-step plans for any batch of states, boxes and goals, on the compiled
+Box-DDP (:func:`~kcpo_gym.control.compiled_box_ddp`): the primitive of data generation,
+references and the expert in the loop.
 
 The plans are those of the mpc family's expert (:mod:`kcpo_gym.experts.mpc`): the H-step
 Box-DDP on the env's true dynamics and cost (stage cost c(x, u), its state part at x_H), with

@@ -54,7 +54,7 @@ compiled Box-DDP through :func:`kcpo_gym.experts.label.label` (:func:`current_re
 file). Both run the same algorithm, certificate and re-solve rule; their plans agree to
 round-off, not bit for bit, so a published id keeps generating with the solver it records.
 
-Box-randomized variant (``-boxes-v0``, SPEC §4c)
+Box-randomized variant (``-boxes-v0``, docs/datasets.md)
 ------------------------------------------------
 The protocol above with :data:`BOXES_EPISODES` (train 200, the others 40 each), every step kept
 and each episode under its own box (:func:`episode_boxes`): split ``k``'s boxes are
@@ -131,7 +131,7 @@ EPISODES: dict[str, int] = {"train": 100, "val": 20, "test": 20, "val_ood": 20, 
 COMPILED_SOLVER = "kcpo_gym.control.compiled_box_ddp"
 #: The solvers a recipe may name.
 SOLVERS: tuple[str, ...] = (SOLVER, COMPILED_SOLVER)
-#: The box-randomized variant (``<env>/mpc-H<H>-T<T>-boxes-v0``, SPEC §4c): its id part.
+#: The box-randomized variant (``<env>/mpc-H<H>-T<T>-boxes-v0``, docs/datasets.md): its id part.
 BOXES_VARIANT = "boxes"
 #: Its episodes per split; the first ``EPISODES[split]`` of each start as the v1 sets' do.
 BOXES_EPISODES: dict[str, int] = {"train": 200, "val": 40, "test": 40, "val_ood": 40,

@@ -30,7 +30,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "tracks": ("imitation", "ood_curve", "closed_loop", "closed_loop_curve",
                              "timing"),
                   "budget": (10, 30)},
-    # the box board (leaderboards/mpc-boxes-T10-v0): the box-randomized dense sets (SPEC §4c),
+    # the box board (leaderboards/mpc-boxes-T10-v0): the box-randomized dense sets,
     # KCPO and the box-reading rows x 10 seeds, the blind baselines x 3 seeds as a control,
     # every box family and the closed-loop curve down to where the MPC fails. Epochs: the
     # dense board's 1,600 gradient updates at batch 250 (its 100 train episodes x 100 steps

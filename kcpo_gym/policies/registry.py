@@ -41,7 +41,7 @@ BUILTIN_POLICIES: dict[str, str] = {
 }
 
 #: name -> "module:Class" of the rows that read the box: each blind baseline with
-#: ``bounds_input=True``, a row of its own (SPEC §6 "Rows that read the box"). Not in
+#: ``bounds_input=True``, a row of its own (docs/leaderboard.md, "Box families"). Not in
 #: :func:`list_policies`'s default answer (every preset sweeps that list); resolvable by
 #: :func:`make`, :func:`policy_class`, checkpoints and the sweep by name.
 BOX_READING_ROWS: dict[str, str] = {
