@@ -63,3 +63,20 @@ def test_the_curve_scales_and_bad_input():
         draw_boxes("KCPO/Pendulum-v0", "train", 0)
     with pytest.raises(ValueError, match="scale"):
         scaled_box("KCPO/Pendulum-v0", 0)
+
+
+def test_outside_the_training_range_is_read_off_the_scales():
+    """shrunk, skewed and grown have a side scaled outside train's [0.5, 1.0]; paper-ood (0.5)
+    and train do not; a family drawn inside train's range would not be outside."""
+    from kcpo_gym.envs import box_families
+
+    assert [f for f in FAMILIES if box_families.outside_training(f)] == [
+        "shrunk", "skewed", "grown"]
+    with pytest.raises(ValueError, match="family"):
+        box_families.outside_training("nope")
+    inside = {**FAMILIES, "inner": ("uniform", (0.6, 0.9)), "edge": ("skewed", (1.0, 0.5))}
+    import unittest.mock as mock
+
+    with mock.patch.dict(box_families.FAMILIES, inside):
+        assert not box_families.outside_training("inner")
+        assert not box_families.outside_training("edge")

@@ -26,7 +26,8 @@ import numpy as np
 
 from kcpo_gym.envs import system
 
-__all__ = ["CURVE_SCALES", "FAMILIES", "draw_boxes", "family_scales", "scaled_box"]
+__all__ = ["CURVE_SCALES", "FAMILIES", "draw_boxes", "family_scales", "outside_training",
+           "scaled_box"]
 
 #: family -> (how it draws, parameters): ``uniform`` (low, high) per side and control;
 #: ``ood``: the env's published OOD box; ``skewed`` (kept side's scale, shrunk side's scale).
@@ -39,6 +40,20 @@ FAMILIES: dict[str, tuple[str, tuple[float, ...]]] = {
 }
 #: The symmetric scales of the box board's closed-loop OOD curve (down to where the MPC fails).
 CURVE_SCALES = (1.6, 1.3, 1.0, 0.75, 0.5, 0.4, 0.3, 0.25)
+
+
+def outside_training(family: str) -> bool:
+    """Whether some box of ``family`` has a side scaled outside ``train``'s range (``shrunk``,
+    ``skewed``, ``grown``; ``paper-ood``, at ``s = 0.5``, is on its edge, not outside)."""
+    if family not in FAMILIES:
+        raise ValueError(f"family: unknown box family {family!r}; known: {', '.join(FAMILIES)}")
+    low, high = FAMILIES["train"][1]
+    kind, params = FAMILIES[family]
+    if kind == "ood":
+        return False
+    if kind == "uniform":
+        return params[1] < low or params[0] > high
+    return any(s < low or s > high for s in params)
 
 
 def _in_dist(env_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

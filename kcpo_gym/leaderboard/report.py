@@ -71,7 +71,8 @@ from kcpo_gym.leaderboard.statistics import (
 )
 
 __all__ = ["CLOSED_LOOP_CELLS", "EXPERT_FAILS_BELOW", "MARKS_LEGEND", "PAPER_REFERENCE",
-           "SEED_RESAMPLES", "aggregate", "bootstrap_ci95", "budget_paragraph", "budget_runs",
+           "SEED_RESAMPLES", "aggregate", "bootstrap_ci95", "box_board_section", "box_board_words",
+           "box_headline_table", "budget_paragraph", "budget_runs",
            "budget_summary", "budget_table", "budget_words", "cell_interval", "cell_text",
            "closed_loop_table", "column_marks", "column_words", "comparison_table",
            "dense_board_words", "episode_scores", "episode_values", "experts", "families_aggregate",
@@ -1237,3 +1238,236 @@ def budget_words(board_dir: str | os.PathLike[str]) -> str:
 def budget_paragraph(board_dir: str | os.PathLike[str]) -> str:
     """:func:`budget_words` as the docs' paragraph (wrapped, between their markers)."""
     return _wrap("In words (generated from the sub-boards): " + budget_words(board_dir)) + "\n"
+
+
+# -- the box board's headline -----------------------------------------------------------------
+def _family_rows(board: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """env id -> the board's rows with box families (in board order), envs in the words'
+    order (:data:`ENV_NAMES`)."""
+    by_env = {e: [r for r in rows if r.get("families")] for e, rows in _rows_by_env(board).items()}
+    return {e: by_env[e] for e in sorted(by_env, key=lambda e: ENV_NAMES.get(e, e))
+            if by_env[e]}
+
+
+def _box_pairs(rows: list[dict[str, Any]]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """``(blind row, its box-reading row)`` of one env, for every box-reading row whose blind
+    network is on the board too (:func:`~kcpo_gym.policies.registry.blind_row`)."""
+    from kcpo_gym.policies.registry import blind_row
+
+    by_name = {r["policy"]: r for r in rows}
+    return [(by_name[blind_row(r["policy"])], r) for r in rows
+            if blind_row(r["policy"]) in by_name]
+
+
+def _leader(rows: list[dict[str, Any]], metric: str) -> int | None:
+    """The index of the row with the best value of ``metric`` (:func:`column_marks`' leader)."""
+    higher = _higher_is_better(metric)
+    have = [i for i, r in enumerate(rows) if cell_interval(r["metrics"].get(metric))]
+    if not have:
+        return None
+    return sorted(have, key=lambda i: (-1 if higher else 1)
+                  * cell_interval(rows[i]["metrics"][metric])[0])[0]
+
+
+def _best_reading(rows: list[dict[str, Any]], tag: str) -> dict[str, Any] | None:
+    """The box-reading row with the highest success under the family ``tag``."""
+    reading = [p[1] for p in _box_pairs(rows)]
+    i = _leader(reading, f"success_{tag}")
+    return None if i is None else reading[i]
+
+
+def box_headline_table(board: dict[str, Any], subject: str) -> str:
+    """The headline table (markdown) of a board with box families: per env and family, the
+    data's MPC's success, the leading row's success (bold or ≈ by :func:`column_marks` over
+    every row of the env, as in :func:`families_table`), ``subject``'s success and its
+    generalization gap (success on ``train`` minus success on the family), the gap of the
+    box-reading row with the highest success under the family, and each blind row's gap
+    beside its box-reading row's (``blind → reading``). ``""`` for a board without
+    families."""
+    from kcpo_gym.leaderboard.tracks import family_tag
+
+    by_env = _family_rows(board)
+    if not by_env:
+        return ""
+    pairs = list(dict.fromkeys(blind["policy"] for rows in by_env.values()
+                               for blind, _ in _box_pairs(rows)))
+    head = ["env", "family", "MPC", "leader: success", f"{subject}: success",
+            f"{subject}: gap", "best box-reading row: gap",
+            *(f"{p} gap: blind → {p}+box" for p in pairs)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for env_id, rows in by_env.items():
+        subj = next((i for i, r in enumerate(rows) if r["policy"] == subject), None)
+        for meta in rows[0]["families"]:
+            tag = family_tag(meta["family"])
+            ok, gap = f"success_{tag}", f"gap_{tag}"
+            marks = column_marks(rows, ok)
+
+            def cell(i: int | None, metric: str, mark: str | None = None,
+                     rows: list[dict[str, Any]] = rows) -> str:
+                if i is None or metric not in rows[i]["metrics"]:
+                    return "–"
+                return _marked(cell_text(rows[i]["metrics"][metric], rows[i]["n_seeds"]), mark)
+
+            lead = _leader(rows, ok)
+            mpc = _percent(meta["expert_success"]) + (" (fails)" if meta["expert_fails"] else "")
+            best = _best_reading(rows, tag)
+            cells = [ENV_NAMES.get(env_id, env_id), meta["family"], mpc,
+                     "–" if lead is None else f"{rows[lead]['policy']} "
+                                              f"{cell(lead, ok, marks[lead])}",
+                     cell(subj, ok, None if subj is None else marks[subj]), cell(subj, gap),
+                     "–" if best is None or gap not in best["metrics"] else
+                     f"{best['policy']} {cell(rows.index(best), gap)}"]
+            twins = {b["policy"]: (rows.index(b), rows.index(r)) for b, r in _box_pairs(rows)}
+            for p in pairs:
+                if p not in twins or gap not in rows[twins[p][0]]["metrics"]:
+                    cells.append("–")
+                else:
+                    cells.append(f"{cell(twins[p][0], gap)} → {cell(twins[p][1], gap)}")
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def box_board_words(board_dir: str | os.PathLike[str], subject: str) -> str:
+    """The README's plain words on a board with box families (a markdown list; ``""`` without
+    families), every number generated from its ``leaderboard.json``: outside the training
+    range (the families :func:`~kcpo_gym.envs.box_families.outside_training`), per family and
+    env, which row keeps its success (the leader, bold or the tie as in the table) and
+    ``subject``'s success where it is not among them; how often ``subject`` leads; by how
+    much reading the box changes each blind row's gap; and ``subject``'s gap against the
+    best box-reading row's, said whichever way they fall."""
+    from kcpo_gym.envs.box_families import outside_training
+    from kcpo_gym.leaderboard.schema import read_board
+    from kcpo_gym.leaderboard.tracks import family_tag
+
+    board = read_board(Path(board_dir))
+    by_env = _family_rows(board)
+    if not by_env:
+        return ""
+    seeds: dict[str, set[int]] = defaultdict(set)
+    for rows in by_env.values():
+        for r in rows:
+            seeds["blind" if any(r is b for b, _ in _box_pairs(rows)) else "main"].add(
+                r["n_seeds"])
+    span = {k: "/".join(map(str, sorted(v))) for k, v in seeds.items()}
+    partial = board["protocol"].get("partial")
+    lines = [f"In plain words (generated from the board: {len(by_env)} envs, {span['main']} "
+             f"seeds a main row" + (f", {span['blind']} a blind one" if "blind" in span else "")
+             + (f"; partial: {partial}" if partial else "") + "; bold: the leader's interval "
+             "is apart from every other row's; a tie: the leader and every row whose interval "
+             "overlaps the leader's; gap: success on `train` minus success on the family):", ""]
+    families = [m["family"] for m in next(iter(by_env.values()))[0]["families"]
+                if outside_training(m["family"])]
+
+    def pct(row: dict[str, Any], metric: str, interval: bool = True) -> str:
+        return _words_value(row["metrics"].get(metric), "success_test", interval)
+
+    def num(row: dict[str, Any], metric: str) -> str:
+        return _words_value(row["metrics"].get(metric), metric)
+
+    counts = {"best": [], "tie": [], "behind": []}
+    for family in families:
+        tag = family_tag(family)
+        parts = []
+        for env_id, rows in by_env.items():
+            metric = f"success_{tag}"
+            marks = column_marks(rows, metric)
+            lead = _leader(rows, metric)
+            if lead is None:
+                continue
+            where = f"{ENV_NAMES.get(env_id, env_id)} {family}"
+            subj = next((r for r in rows if r["policy"] == subject), None)
+            named = f"{rows[lead]['policy']} {pct(rows[lead], metric)}"
+            if marks[lead] == "best":
+                text = f"{named}, bold"
+            elif marks[lead] == "tie":
+                others = [r["policy"] for i, r in enumerate(rows)
+                          if marks[i] == "tie" and i != lead]
+                text = f"a tie led by {named} with {_join(others)}"
+            else:
+                text = f"{named} (the only row so far)"
+            compared = sum(cell_interval(r["metrics"].get(metric)) is not None for r in rows)
+            if subj is not None and metric in subj["metrics"] and compared > 1:
+                mark = marks[rows.index(subj)]
+                counts["best" if mark == "best" else "tie" if mark == "tie"
+                       else "behind"].append(where)
+                if mark is None:
+                    text += f" ({subject} {pct(subj, metric)})"
+            parts.append(f"{ENV_NAMES.get(env_id, env_id)}: {text}")
+        if parts:
+            lines.append(f"- **Success under `{family}`**: " + "; ".join(parts) + ".")
+    total = sum(len(v) for v in counts.values())
+    if total:
+        behind = f" (behind on {_join(counts['behind'])})" if counts["behind"] else ""
+        lines.append(f"- **Does {subject} lead outside the training range?** Of its {total} "
+                     f"(env, family) cells it is bold on {len(counts['best'])}, tied for the "
+                     f"lead on {len(counts['tie'])} and behind the leader on "
+                     f"{len(counts['behind'])}{behind}.")
+    pairs = defaultdict(list)
+    for rows in by_env.values():
+        for blind, reading in _box_pairs(rows):
+            for family in families:
+                gap = f"gap_{family_tag(family)}"
+                a, b = (cell_interval(r["metrics"].get(gap)) for r in (blind, reading))
+                if a is not None and b is not None:
+                    pairs[blind["policy"]].append((a, b))
+    said = []
+    for policy, cells in pairs.items():
+        narrower = sum(b[0] < a[0] for a, b in cells)
+        apart = sum(b[0] < a[0] and _disjoint(a, b) for a, b in cells)
+        wider = sum(b[0] > a[0] and _disjoint(a, b) for a, b in cells)
+        mean_a = sum(a[0] for a, _ in cells) / len(cells)
+        mean_b = sum(b[0] for _, b in cells) / len(cells)
+        said.append(f"{policy} on {narrower} of {len(cells)} (apart from the blind interval on "
+                    f"{apart}; larger and apart on {wider}; the mean gap {mean_a:.2f} → "
+                    f"{mean_b:.2f})")
+    if said:
+        lines.append("- **Reading the box** makes the gap outside the training range smaller, "
+                     "(env, family) cell by cell, for " + "; ".join(said) + ".")
+    versus = {"smaller": 0, "smaller, apart": 0, "larger": 0, "larger, apart": 0}
+    n_versus = 0
+    for rows in by_env.values():
+        subj = next((r for r in rows if r["policy"] == subject), None)
+        for family in families if subj is not None else []:
+            tag = family_tag(family)
+            best = _best_reading(rows, tag)
+            a = cell_interval(subj["metrics"].get(f"gap_{tag}"))
+            b = None if best is None else cell_interval(best["metrics"].get(f"gap_{tag}"))
+            if a is None or b is None:
+                continue
+            n_versus += 1
+            side = "smaller" if a[0] < b[0] else "larger"
+            versus[side] += 1
+            versus[f"{side}, apart"] += _disjoint(a, b)
+    if n_versus:
+        lines.append(f"- **{subject}'s gap against the best box-reading row's** (the one with "
+                     f"the highest success under the family): smaller on {versus['smaller']} of "
+                     f"{n_versus} cells outside the training range ({versus['smaller, apart']} "
+                     f"with the intervals apart), larger on {versus['larger']} "
+                     f"({versus['larger, apart']} apart).")
+    return "\n".join(_wrap(line) for line in lines) + "\n"
+
+
+#: The legend of :func:`box_board_section`'s table.
+BOX_LEGEND = """\
+Closed-loop success per env and box family (40 episodes a family from the test starts, the boxes
+drawn from a seed and recorded): value [95% interval], a stratified bootstrap over seeds, then
+episodes; bold: the leader, its interval apart from every other row's; ≈: tied with the leader.
+Gap: success on `train` minus success on the family (lower: kept more). MPC: the data's MPC on
+the same boxes.
+"""
+#: The marker lines around :func:`box_board_words` in :func:`box_board_section`.
+BOX_WORDS_MARKERS = ("<!-- box-words: start -->", "<!-- box-words: end -->")
+
+
+def box_board_section(board_dir: str | os.PathLike[str], subject: str) -> str:
+    """The README's section on a board with box families (markdown): its heading, the legend
+    (:data:`BOX_LEGEND`), :func:`box_headline_table` and :func:`box_board_words` between
+    :data:`BOX_WORDS_MARKERS`; all of it generated from the board in ``board_dir``."""
+    from kcpo_gym.leaderboard.schema import read_board
+
+    path = Path(board_dir)
+    board = read_board(path)
+    start, end = BOX_WORDS_MARKERS
+    return (f"## The box board (`leaderboards/{path.name}/`)\n\n{BOX_LEGEND}\n"
+            f"{box_headline_table(board, subject)}\n{start}\n"
+            f"{box_board_words(path, subject)}{end}\n")

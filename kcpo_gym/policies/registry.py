@@ -27,8 +27,8 @@ from kcpo_gym.core.validation import check_int
 from kcpo_gym.envs import canonical_env_id
 from kcpo_gym.policies.base import Policy
 
-__all__ = ["BOX_READING_ROWS", "BUILTIN_POLICIES", "ENTRY_POINT_GROUP", "list_policies", "make",
-           "policy_class", "require_box_input"]
+__all__ = ["BOX_READING_ROWS", "BOX_SUFFIX", "BUILTIN_POLICIES", "ENTRY_POINT_GROUP", "blind_row",
+           "list_policies", "make", "policy_class", "require_box_input"]
 
 ENTRY_POINT_GROUP = "kcpo_gym.policies"
 
@@ -51,12 +51,22 @@ BOX_READING_ROWS: dict[str, str] = {
 }
 
 
+#: The suffix of a row that reads the box: ``<blind row>+box``.
+BOX_SUFFIX = "+box"
+
+
+def blind_row(row: str) -> str | None:
+    """The blind network of a box-reading row (``"rnn+box"`` -> ``"rnn"``), None for another
+    name."""
+    return row.removesuffix(BOX_SUFFIX) if row.endswith(BOX_SUFFIX) else None
+
+
 def require_box_input(row: str, bounds_input: Any) -> bool:
     """``True``, the only ``bounds_input`` of the box-reading row ``row``; ``ValueError``
     naming ``bounds_input`` otherwise (the blind network is the row without ``+box``)."""
     if bounds_input is not True:
         raise ValueError(f"bounds_input: {row} reads the box (True), got {bounds_input!r}; the "
-                         f"blind network is {row.removesuffix('+box')!r}")
+                         f"blind network is {blind_row(row)!r}")
     return True
 
 
