@@ -1122,8 +1122,9 @@ def dense_board_words(board_dir: str | os.PathLike[str]) -> str:
 def compute_words(board: dict[str, Any]) -> str:
     """The board's compute axis in words (``""`` without step times): the learned policies'
     ms per control step, the data's MPC's as the runs timed it, and, where the board has an
-    ``expert_timing.json`` (:mod:`~.compute`), the same MPC compiled, with the ratio of the
-    fastest learned policy to it per env, said whichever way it falls."""
+    ``expert_timing.json`` (:mod:`~.compute`), the same MPC compiled; then the ratio of the
+    fastest learned policy to the compiled MPC (else to the MPC as the runs timed it) per env,
+    said whichever way it falls."""
     learned = [r["metrics"]["step_ms"]["mean"] for r in board["rows"]
                if (r["metrics"].get("step_ms") or {}).get("mean") is not None]
     experts = [e for e in board.get("experts", []) if e.get("step_ms") is not None]
@@ -1141,25 +1142,30 @@ def compute_words(board: dict[str, Any]) -> str:
     text = (f"- **Per-step cost** (batch 1, one thread): the learned policies take "
             f"{span(learned)} ms a control step, the data's MPC {mpc} ms as the runs timed it")
     compiled = [e for e in experts if e.get("step_ms_compiled") is not None]
-    if not compiled:
-        return text + "."
+    timed = [(e["env_id"], e["step_ms_compiled"]) for e in compiled] or \
+        [(e["env_id"], e["step_ms"]) for e in experts]
     ratios = []
-    for e in compiled:
-        fastest = min(r["metrics"]["step_ms"]["mean"] for r in board["rows"]
-                      if r["env_id"] == e["env_id"]
-                      and (r["metrics"].get("step_ms") or {}).get("mean") is not None)
-        ratios.append(fastest / e["step_ms_compiled"])
-    if min(ratios) >= 1:
-        verdict = ("on every env the compiled MPC is faster than every learned policy (the "
-                   f"fastest learned policy takes {span(ratios)}× as long)")
+    for env_id, mpc_ms in timed:
+        fastest = [r["metrics"]["step_ms"]["mean"] for r in board["rows"]
+                   if r["env_id"] == env_id
+                   and (r["metrics"].get("step_ms") or {}).get("mean") is not None]
+        if fastest:
+            ratios.append(min(fastest) / mpc_ms)
+    what = "the compiled MPC" if compiled else "the data's MPC"
+    if not ratios:
+        verdict = ""
+    elif min(ratios) >= 1:
+        verdict = (f"on every env {what} is faster than every learned policy (the fastest "
+                   f"learned policy takes {span(ratios)}× as long)")
     elif max(ratios) <= 1:
-        verdict = ("on every env the fastest learned policy is faster than the compiled MPC "
-                   f"(which takes {span([1 / r for r in ratios])}× as long)")
+        verdict = (f"on every env the fastest learned policy is faster than {what} (which "
+                   f"takes {span([1 / r for r in ratios])}× as long)")
     else:
-        verdict = ("the fastest learned policy takes "
-                   f"{span(ratios)}× as long as the compiled MPC, env by env")
-    return (text + f", and {span([e['step_ms_compiled'] for e in compiled])} ms on the compiled "
-            f"Box-DDP (the same MPC, `expert_timing.json`): {verdict}.")
+        verdict = f"the fastest learned policy takes {span(ratios)}× as long as {what}, env by env"
+    if compiled:
+        text += (f", and {span([e['step_ms_compiled'] for e in compiled])} ms on the compiled "
+                 f"Box-DDP (the same MPC, `expert_timing.json`)")
+    return text + (f": {verdict}." if verdict else ".")
 
 
 def _wrap(line: str, width: int = 100) -> str:
@@ -1444,6 +1450,9 @@ def box_board_words(board_dir: str | os.PathLike[str], subject: str) -> str:
                      f"{n_versus} cells outside the training range ({versus['smaller, apart']} "
                      f"with the intervals apart), larger on {versus['larger']} "
                      f"({versus['larger, apart']} apart).")
+    compute = compute_words(board)
+    if compute:
+        lines.append(compute)
     return "\n".join(_wrap(line) for line in lines) + "\n"
 
 
