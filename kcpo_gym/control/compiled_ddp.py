@@ -1,34 +1,41 @@
-"""``compiled_box_ddp``: the Box-DDP of :mod:`kcpo_gym.control.ddp`, compiled (numba, float64).
+"""``box_ddp``: the package's one Box-DDP, compiled (numba, float64), batched over problems.
 
-The same problem, arguments, algorithm and certificate as :func:`kcpo_gym.control.box_ddp`
-(that module's docstring is the specification: first-order linearisation, the certificate —
-the scaled projected-gradient residual ``≤ tol`` and, with ``decrease_tol``, one more full
-unregularised step predicting a decrease ``≤ decrease_tol`` — the Gauss–Newton backward pass
-with the exact per-step box QP, the parallel line search over ``α ∈ {1, ½, …, 2⁻⁹}`` with the
-Armijo test, the per-element Levenberg–Marquardt ``μ``, warm start, ``tol``/``max_iter`` and
-the stuck rule), run per element in compiled kernels (:mod:`kcpo_gym.control._ddp_kernels`)
-instead of batched torch operations, whose dispatch overhead dominated a small problem.
+The problem, arguments, algorithm and certificate are specified in :mod:`kcpo_gym.control.ddp`
+(its docstring: first-order linearisation, the certificate — the scaled projected-gradient
+residual ``≤ tol`` and, with ``decrease_tol``, one more full unregularised step predicting a
+decrease ``≤ decrease_tol`` — the Gauss–Newton backward pass with the exact per-step box QP,
+the parallel line search over ``α ∈ {1, ½, …, 2⁻⁹}`` with the Armijo test, the per-element
+Levenberg–Marquardt ``μ``, warm start, ``tol``/``max_iter`` and the stuck rule), run per element
+in compiled kernels (:mod:`kcpo_gym.control._ddp_kernels`).
 
-What differs: the dynamics are an analytic env's compiled ``step``/``step_jac``
-(:func:`kcpo_gym.envs.compiled.compiled_dynamics`, generated from the env's one ``step_fn``,
-Jacobians symbolic instead of autograd), and sums run in another order than torch's, so the
-answers agree with ``box_ddp`` to round-off on each iterate, not bit for bit; a plan that
-``box_ddp`` certifies after k steps is certified here after k steps too unless a test sits
-within round-off of its tolerance (``tests/test_control_ddp_compiled.py`` compares them).
-Physics-engine envs have no ``step_fn`` to compile and keep ``box_ddp`` with the engine's
-Jacobians.
+The dynamics reach the kernels as a :class:`~kcpo_gym.envs.compiled.CompiledDynamics`:
+
+* an analytic env (its id or short name): ``step``/``step_jac`` generated from the env's one
+  ``step_fn`` (Jacobians symbolic), compiled, the whole solve without the GIL;
+* a physics-engine env (MuJoCo, pymunk): callbacks into the engine's one-row step and its
+  finite-difference Jacobians (:func:`kcpo_gym.envs.compiled.engine_dynamics`);
+* any Python callable ``dynamics(x [K, n], u [K, m]) -> [K, n]`` (torch, row-independent):
+  callbacks that evaluate it on one row at a time, linearised by ``jacobians(x, u) -> (A, B)``
+  when given, else by torch autograd.
+
+Callback dynamics hold the GIL and run on one thread. An independent torch implementation of
+the same algorithm (the one the published files up to v1 were made with, retired from the
+package) lives in ``tests/torch_box_ddp.py`` as the tests' oracle; the answers agree to
+round-off on each iterate, not bit for bit (``tests/test_control_ddp_oracle.py``).
 
 Every element is solved on its own data with its own state: the answer of an element is the
 same bits alone or in any batch, on one thread or several (no fast-math: IEEE operations in
 their written order). With more than one element and more than one numba thread
-(``numba.set_num_threads``, ``NUMBA_NUM_THREADS``) the elements are dealt round-robin to that
-many Python threads, each running the compiled kernel on its rows without the GIL.
+(``numba.set_num_threads``, ``NUMBA_NUM_THREADS``) the elements of generated dynamics are dealt
+round-robin to that many Python threads, each running the compiled kernel on its rows without
+the GIL.
 """
 
 from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -39,18 +46,83 @@ import torch
 from kcpo_gym.control import _ddp_kernels
 from kcpo_gym.control.ddp import BoxDDPResult, parse_ddp_args
 
-__all__ = ["compiled_box_ddp", "solve_arrays"]
+__all__ = ["box_ddp", "compiled_box_ddp", "solve_arrays"]
 
 
-def _dynamics(dynamics: Any):
+def _torch_dynamics(dynamics: Callable[..., Any], jacobians: Callable[..., Any] | None,
+                    n: int, m: int, device: torch.device) -> Any:
+    """The callback :class:`~kcpo_gym.envs.compiled.CompiledDynamics` of a torch callable: one
+    row at a time (float64 on ``device``), Jacobians by ``jacobians`` or by autograd (one
+    forward and one backward pass on ``n`` stacked copies of the row: copy ``i`` carries output
+    ``i``)."""
+    from kcpo_gym.envs.compiled import callback_dynamics
+
+    f64 = torch.float64
+
+    def rows(x: np.ndarray, u: np.ndarray, k: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        xt = torch.from_numpy(np.array(x)).to(device, f64).reshape(1, n)
+        ut = torch.from_numpy(np.array(u)).to(device, f64).reshape(1, m)
+        return (xt, ut) if k == 1 else (xt.repeat(k, 1), ut.repeat(k, 1))
+
+    def check(y: Any, K: int) -> torch.Tensor:
+        if not isinstance(y, torch.Tensor):
+            raise TypeError(f"dynamics must return a torch.Tensor, got {type(y).__name__}")
+        if tuple(y.shape) != (K, n):
+            raise ValueError(f"dynamics must return shape [{K},{n}], got {list(y.shape)}")
+        return y
+
+    def numpy(t: torch.Tensor) -> np.ndarray:
+        return t.detach().to("cpu", f64).numpy()
+
+    def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return numpy(check(dynamics(*rows(x, u)), 1)[0])
+
+    def step_jac(x: np.ndarray, u: np.ndarray) -> tuple[Any, Any, Any]:
+        if jacobians is not None:
+            xt, ut = rows(x, u)
+            with torch.no_grad():
+                f = check(dynamics(xt, ut), 1)[0]
+                out = jacobians(xt, ut)
+            if not (isinstance(out, tuple) and len(out) == 2):
+                raise TypeError("jacobians must return a pair (A [K,n,n], B [K,n,m])")
+            A, B = (torch.as_tensor(a).to("cpu", f64) for a in out)
+            if tuple(A.shape) != (1, n, n) or tuple(B.shape) != (1, n, m):
+                raise ValueError(f"jacobians must return A [1,{n},{n}] and B [1,{n},{m}] for "
+                                 f"one row, got {list(A.shape)} and {list(B.shape)}")
+            if not (bool(torch.isfinite(A).all()) and bool(torch.isfinite(B).all())):
+                raise ValueError("jacobians returned NaN or inf")
+            return numpy(f), A[0].numpy(), B[0].numpy()
+        xr, ur = rows(x, u, n)
+        with torch.enable_grad():
+            xr.requires_grad_(True)
+            ur.requires_grad_(True)
+            y = check(dynamics(xr, ur), n)
+            gx, gu = torch.autograd.grad(y.diagonal().sum(), (xr, ur), allow_unused=True)
+        A = np.zeros((n, n)) if gx is None else numpy(gx)
+        B = np.zeros((n, m)) if gu is None else numpy(gu)
+        return numpy(y[0]), A, B
+
+    name = getattr(dynamics, "__qualname__", type(dynamics).__name__)
+    return callback_dynamics(step, step_jac, n, m, f"dynamics {name}")
+
+
+def _dynamics(dynamics: Any, jacobians: Any, n: int, m: int, device: torch.device) -> Any:
     from kcpo_gym.envs.compiled import CompiledDynamics, compiled_dynamics
 
-    if isinstance(dynamics, CompiledDynamics):
-        return dynamics
-    if isinstance(dynamics, str):
-        return compiled_dynamics(dynamics)
-    raise TypeError(f"dynamics must be an env id or a CompiledDynamics "
-                    f"(kcpo_gym.envs.compiled.compiled_dynamics), got {type(dynamics).__name__}")
+    if isinstance(dynamics, (CompiledDynamics, str)):
+        if jacobians is not None:
+            raise TypeError("jacobians: an env id or CompiledDynamics brings its own Jacobians")
+        dyn = compiled_dynamics(dynamics) if isinstance(dynamics, str) else dynamics
+        if (n, m) != (dyn.n_state, dyn.n_ctrl):
+            raise ValueError(f"x0/C: the problem has n={n}, m={m} but {dyn.env_id} has "
+                             f"n={dyn.n_state}, m={dyn.n_ctrl}")
+        return dyn
+    if callable(dynamics):
+        return _torch_dynamics(dynamics, jacobians, n, m, device)
+    raise TypeError(f"dynamics must be an env id, a CompiledDynamics "
+                    f"(kcpo_gym.envs.compiled.compiled_dynamics) or callable, got "
+                    f"{type(dynamics).__name__}")
 
 
 @functools.cache
@@ -65,7 +137,8 @@ def solve_arrays(dyn: Any, x0: np.ndarray, u: np.ndarray, C: np.ndarray, Cm: np.
                  ) -> dict[str, np.ndarray]:
     """The kernel on canonical numpy float64 arrays (no checks: the callers validate).
 
-    ``dyn`` a :class:`~kcpo_gym.envs.compiled.CompiledDynamics`; ``x0 [N, n]``; ``u [N, T, m]``
+    ``dyn`` a :class:`~kcpo_gym.envs.compiled.CompiledDynamics` (callback dynamics on one
+    thread; an exception a callback raised is raised again here); ``x0 [N, n]``; ``u [N, T, m]``
     the initial plan (snapped into the box here); ``C``/``Cm`` the symmetric stage cost and its
     regularised model (:func:`kcpo_gym.control.lq.prepare_cost`) ``[NB, TB, d, d]``; ``c [NB,
     TB, d]``; ``Cf [NB, n, n]``; ``cf [NB, n]``; ``lo, hi [N, T, m]`` (``NB ∈ {1, N}``, ``TB ∈
@@ -91,21 +164,22 @@ def solve_arrays(dyn: Any, x0: np.ndarray, u: np.ndarray, C: np.ndarray, Cm: np.
     args = (x0, U, *(np.ascontiguousarray(a, f64) for a in (C, Cm, c, Cf, cf)), lo, hi,
             int(max_iter), float(tol), use_dec, float(decrease_tol) if use_dec else 0.0, X, J,
             kkt, iters, flags)
-    threads = min(N, numba.get_num_threads())
-    if threads <= 1:
-        _ddp_kernels.solve_kernel(dyn.step, dyn.step_jac, np.arange(N), *args)
-    else:  # rows dealt round-robin (their costs differ): each thread its own rows
-        pool = _pool()
-        jobs = [pool.submit(_ddp_kernels.solve_kernel, dyn.step, dyn.step_jac,
-                            np.arange(k, N, threads), *args) for k in range(threads)]
-        for job in jobs:
-            job.result()
+    threads = 1 if dyn.python else min(N, numba.get_num_threads())
+    with dyn.bound():
+        if threads <= 1:
+            _ddp_kernels.solve_kernel(dyn.step, dyn.step_jac, np.arange(N), *args)
+        else:  # rows dealt round-robin (their costs differ): each thread its own rows
+            pool = _pool()
+            jobs = [pool.submit(_ddp_kernels.solve_kernel, dyn.step, dyn.step_jac,
+                                np.arange(k, N, threads), *args) for k in range(threads)]
+            for job in jobs:
+                job.result()
     return {"x": X, "u": U, "cost": J, "kkt_residual": kkt, "iterations": iters,
             "converged": flags[:, 0].copy(), "stuck": flags[:, 1].copy(),
             "diverged": flags[:, 2].copy()}
 
 
-def compiled_box_ddp(
+def box_ddp(
     dynamics: Any,
     x0: Any,
     C: Any,
@@ -118,31 +192,49 @@ def compiled_box_ddp(
     u_init: Any = None,
     max_iter: int = 500,
     tol: float = 1e-4,
+    jacobians: Callable[[torch.Tensor, torch.Tensor], tuple[Any, Any]] | None = None,
     decrease_tol: float | None = None,
 ) -> BoxDDPResult:
-    """:func:`kcpo_gym.control.box_ddp`, compiled (module docstring).
-
-    Every argument but ``dynamics`` is that of :func:`~kcpo_gym.control.box_ddp` (``x0 [N,
-    n]``, ``C [N, T, n+m, n+m]`` or shared, ``c [N, T, n+m]`` or shared, bounds up to ``[N, T,
-    m]``, ``u_init [N, T, m]``, ``max_iter``, ``tol``, ``decrease_tol``); there is no
-    ``jacobians``: they are generated with the dynamics.
+    """Batched Box-DDP on nonlinear dynamics (the method: :mod:`kcpo_gym.control.ddp`).
 
     Args:
-        dynamics: an analytic env id or short name (``"KCPO/Pendulum-v0"``, ``"pendulum"``),
-            or its :class:`~kcpo_gym.envs.compiled.CompiledDynamics`.
+        dynamics: an env id or short name (``"KCPO/Pendulum-v0"``, ``"pendulum"``, an engine
+            env too), its :class:`~kcpo_gym.envs.compiled.CompiledDynamics`, or a callable
+            ``f(x [K, n], u [K, m]) -> [K, n]`` (torch float64, row-independent; differentiable
+            unless ``jacobians`` is given), called back one row at a time.
+        x0: ``[N, n]`` (or ``[n]``) initial states.
+        C: ``[N, T, n+m, n+m]`` / ``[N, n+m, n+m]`` / ``[n+m, n+m]`` PSD stage cost, PD control
+            block; ``m = C.shape[-1] − n``.
+        c: ``[N, T, n+m]`` / ``[N, n+m]`` / ``[n+m]``.
+        u_lower, u_upper: scalar, ``[m]``, ``[N, m]`` or ``[N, T, m]``; ``lo < hi``.
+        horizon: ``T`` (needed unless an argument has a time dimension).
+        C_final, c_final: terminal cost ``[N, n, n]``/``[n, n]``, ``[N, n]``/``[n]`` (default 0).
+        u_init: warm start ``[N, T, m]`` / ``[T, m]`` (clipped into the box); default zeros
+            (clipped).
+        max_iter: cap on the steps per element (≥ 1).
+        tol: tolerance of the certificate (> 0): an element is converged when its scaled
+            projected-gradient residual is at most ``tol``.
+        jacobians: only with a callable ``dynamics``: ``(x [K, n], u [K, m]) -> (A [K, n, n],
+            B [K, n, m])``, its Jacobians, used instead of autograd (called with ``K = 1``).
+        decrease_tol: ``None`` (the residual alone certifies) or a positive bound, in cost
+            units, on the decrease that one more full Box-DDP step predicts at a certified plan.
 
     Returns:
         :class:`~kcpo_gym.control.ddp.BoxDDPResult` (``x [N, T+1, n]``, ``u [N, T, m]``,
         ``converged``, ``kkt_residual``, ``active [N, T, m]``, ``iterations``, ``cost``,
-        ``stuck``), torch tensors in the promoted dtype of the array inputs.
+        ``stuck``), torch tensors in the promoted dtype of the array inputs, on ``x0``'s device.
     """
-    dyn = _dynamics(dynamics)
+    from kcpo_gym.envs.compiled import CompiledDynamics
+
+    if not (callable(dynamics) or isinstance(dynamics, (str, CompiledDynamics))):
+        raise TypeError(f"dynamics must be an env id, a CompiledDynamics or callable, got "
+                        f"{type(dynamics).__name__}")
+    if jacobians is not None and not callable(jacobians):
+        raise TypeError(f"jacobians must be callable or None, got {type(jacobians).__name__}")
     a = parse_ddp_args(x0, C, c, u_lower, u_upper, horizon, C_final, c_final, u_init,
                        max_iter, tol, decrease_tol)
     n, m = a.x0.shape[1], a.u.shape[2]
-    if (n, m) != (dyn.n_state, dyn.n_ctrl):
-        raise ValueError(f"x0/C: the problem has n={n}, m={m} but {dyn.env_id} has "
-                         f"n={dyn.n_state}, m={dyn.n_ctrl}")
+    dyn = _dynamics(dynamics, jacobians, n, m, a.x0.device)
     np_ = {k: getattr(a, k).detach().cpu().numpy() for k in
            ("x0", "u", "C", "Cm", "c", "Cf", "cf", "lo", "hi")}
     out = solve_arrays(dyn, np_["x0"], np_["u"], np_["C"], np_["Cm"], np_["c"], np_["Cf"],
@@ -154,7 +246,7 @@ def compiled_box_ddp(
     n_bad = int((~conv).sum())
     if n_bad:
         warnings.warn(
-            f"compiled_box_ddp: {n_bad} of {N} elements are not certified converged "
+            f"box_ddp: {n_bad} of {N} elements are not certified converged "
             f"({int(stuck.sum())} stuck, {n_bad - int(stuck.sum())} at max_iter={max_iter}); "
             "they keep their lowest-cost plan and are flagged in `converged`",
             RuntimeWarning,
@@ -173,3 +265,8 @@ def compiled_box_ddp(
         iterations=torch.from_numpy(out["iterations"]).to(dev), cost=back(out["cost"]),
         stuck=torch.from_numpy(stuck).to(dev),
     )
+
+
+#: The name that the recipes of the files it made record (``"solver":
+#: "kcpo_gym.control.compiled_box_ddp"``): the same function as :func:`box_ddp`.
+compiled_box_ddp = box_ddp

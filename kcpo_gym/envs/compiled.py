@@ -20,20 +20,33 @@ torch evaluation of ``step_fn`` to round-off (the order of the floating operatio
 sympy folds constants and reorders sums), and ``A``, ``B`` with torch autograd likewise
 (``tests/test_control_ddp_compiled.py``).
 
+**Dynamics that only Python can evaluate** (:func:`callback_dynamics`): a physics engine
+(:func:`compile_system` of an :class:`~kcpo_gym.envs.engine.EngineSystem`: its one-row
+``step_one`` and its finite-difference ``jacobians``, :func:`engine_dynamics`) or any Python
+callable (:func:`kcpo_gym.control.box_ddp` given a function) gets a :class:`CompiledDynamics`
+too: ``step`` and ``step_jac`` are two C callables of the same signatures, compiled once per
+process, that call back into Python (``numba.objmode``, about 6 µs a call). Which Python
+functions they call is the calling thread's binding (:meth:`CompiledDynamics.bound`), so the
+cached solver kernels take them unchanged. Such dynamics hold the GIL (``python`` is True) and
+the solver runs them on one thread; an exception raised by a callback is kept (the kernel
+sees NaN) and raised again by the solver when the kernel returns.
+
 A ``step_fn`` with data-dependent Python control flow (``if x > 0``) cannot be traced by symbols
-and raises ``TypeError`` naming the env; so does a physics-engine system (``step_fn`` None):
-engines keep their own Jacobians and the torch :func:`kcpo_gym.control.box_ddp`.
+and raises ``TypeError`` naming the env.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any
 
+import numba
 import numpy as np
 import sympy
 from numba import cfunc, njit, types
@@ -41,8 +54,8 @@ from sympy.printing.pycode import PythonCodePrinter
 
 from kcpo_gym.envs.system import ControlSystem
 
-__all__ = ["CompiledDynamics", "JAC_SIGNATURE", "STEP_SIGNATURE", "SYMPY_MATH", "compile_system",
-           "compiled_dynamics", "symbolic_dynamics"]
+__all__ = ["CompiledDynamics", "JAC_SIGNATURE", "STEP_SIGNATURE", "SYMPY_MATH", "callback_dynamics",
+           "compile_system", "compiled_dynamics", "engine_dynamics", "symbolic_dynamics"]
 
 #: ``step(x [n], u [m], out [n])`` (float64, contiguous).
 STEP_SIGNATURE = types.void(types.float64[::1], types.float64[::1], types.float64[::1])
@@ -77,8 +90,8 @@ def symbolic_dynamics(system: ControlSystem) -> tuple[tuple[sympy.Symbol, ...],
     """``(x symbols [n], u symbols [m], f [n, 1], A [n, n], B [n, m])`` of ``system``'s
     ``step_fn`` (sympy). ``TypeError`` naming the env if it cannot be traced."""
     if system.step_fn is None or not system.differentiable:
-        raise TypeError(f"{system.env_id}: no analytic step_fn to compile (a physics engine "
-                        "keeps its own Jacobians and the torch box_ddp)")
+        raise TypeError(f"{system.env_id}: no analytic step_fn to trace (a physics engine: "
+                        "its compiled dynamics call back into the engine, engine_dynamics)")
     n, m = system.n_state, system.n_ctrl
     xs = sympy.symbols(f"x0:{n}", real=True)
     us = sympy.symbols(f"u0:{m}", real=True)
@@ -86,7 +99,8 @@ def symbolic_dynamics(system: ControlSystem) -> tuple[tuple[sympy.Symbol, ...],
         out = system.step_fn(SYMPY_MATH, xs, us)
     except (TypeError, AttributeError) as exc:
         raise TypeError(f"{system.env_id}: step_fn cannot be traced with sympy symbols "
-                        f"({exc}); use kcpo_gym.control.box_ddp") from exc
+                        f"({exc}); pass its dynamics to kcpo_gym.control.box_ddp as a "
+                        "Python callable") from exc
     if len(out) != n:
         raise TypeError(f"{system.env_id}: step_fn returned {len(out)} components, expected {n}")
     f = sympy.Matrix([sympy.sympify(e) for e in out])
@@ -160,15 +174,104 @@ def _eval_jac(step_jac, x, u, out, A, B):  # pragma: no cover - compiled
         step_jac(x[i], u[i], out[i], A[i], B[i])
 
 
+class Callbacks:
+    """The Python side of :func:`callback_dynamics`: ``step(x [n], u [m]) -> [n]`` and
+    ``step_jac(x [n], u [m]) -> (f [n], A [n, n], B [n, m])`` (numpy float64). The first
+    exception a callback raises is kept in ``error`` (NaN goes back to the kernel, and every
+    later call returns NaN at once) for the solver to raise again."""
+
+    def __init__(self, step: Callable[[np.ndarray, np.ndarray], Any],
+                 step_jac: Callable[[np.ndarray, np.ndarray], tuple[Any, Any, Any]]):
+        self.step_fn, self.step_jac_fn = step, step_jac
+        self.error: BaseException | None = None
+
+    def step(self, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+        if self.error is None:
+            try:
+                out[:] = self.step_fn(x, u)
+                return
+            except BaseException as exc:  # noqa: BLE001 - raised again by the solver
+                self.error = exc
+        out[:] = np.nan
+
+    def step_jac(self, x: np.ndarray, u: np.ndarray, out: np.ndarray, A: np.ndarray,
+                 B: np.ndarray) -> None:
+        if self.error is None:
+            try:
+                f, A[:, :], B[:, :] = self.step_jac_fn(x, u)
+                out[:] = f
+                return
+            except BaseException as exc:  # noqa: BLE001 - raised again by the solver
+                self.error = exc
+        out[:] = np.nan
+        A[:, :] = np.nan
+        B[:, :] = np.nan
+
+    def take_error(self) -> BaseException | None:
+        """The kept exception (and forget it)."""
+        err, self.error = self.error, None
+        return err
+
+
+_BOUND = threading.local()  # the calling thread's Callbacks (CompiledDynamics.bound)
+
+
+def _bound_step(x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    _BOUND.callbacks.step(x, u, out)
+
+
+def _bound_step_jac(x: np.ndarray, u: np.ndarray, out: np.ndarray, A: np.ndarray,
+                    B: np.ndarray) -> None:
+    _BOUND.callbacks.step_jac(x, u, out, A, B)
+
+
+#: The C side of every callback dynamics: cfuncs of the kernels' signatures that call the
+#: thread's bound Python callbacks (a cfunc cannot hold an ``objmode`` block itself: it calls an
+#: njit function that does).
+_CALLBACK_SOURCE = """\
+@njit(STEP_SIGNATURE)
+def _step_obj(x, u, out):
+    with objmode():
+        _bound_step(x, u, out)
+
+
+@njit(JAC_SIGNATURE)
+def _step_jac_obj(x, u, out, A, B):
+    with objmode():
+        _bound_step_jac(x, u, out, A, B)
+
+
+def step(x, u, out):
+    _step_obj(x, u, out)
+
+
+def step_jac(x, u, out, A, B):
+    _step_jac_obj(x, u, out, A, B)
+"""
+
+
+@functools.cache
+def _callback_cfuncs() -> tuple[Any, Any]:
+    """``(step, step_jac)``: the callback cfuncs, compiled once per process."""
+    namespace: dict[str, Any] = {"njit": njit, "objmode": numba.objmode,
+                                 "STEP_SIGNATURE": STEP_SIGNATURE, "JAC_SIGNATURE": JAC_SIGNATURE,
+                                 "_bound_step": _bound_step, "_bound_step_jac": _bound_step_jac}
+    exec(compile(_CALLBACK_SOURCE, "<kcpo_gym.envs.compiled callbacks>", "exec"), namespace)
+    return (cfunc(STEP_SIGNATURE)(namespace["step"]),
+            cfunc(JAC_SIGNATURE)(namespace["step_jac"]))
+
+
 @dataclass(frozen=True, eq=False)
 class CompiledDynamics:
-    """The compiled dynamics of one analytic env (:func:`compiled_dynamics`).
+    """The compiled dynamics of one system (:func:`compiled_dynamics`, :func:`callback_dynamics`).
 
     Attributes:
-        env_id, n_state, n_ctrl: the env and its dimensions.
+        env_id, n_state, n_ctrl: the system (for a Python callable: its name) and its dimensions.
         source: the generated Python source of ``step`` and ``step_jac``.
         step, step_jac: numba C callables (signatures :data:`STEP_SIGNATURE`,
             :data:`JAC_SIGNATURE`), the first-class function values the compiled kernels call.
+        callbacks: None for generated dynamics; else the :class:`Callbacks` that ``step`` and
+            ``step_jac`` call back into, while :meth:`bound`.
     """
 
     env_id: str
@@ -177,6 +280,30 @@ class CompiledDynamics:
     source: str = field(repr=False)
     step: Any = field(repr=False)
     step_jac: Any = field(repr=False)
+    callbacks: Callbacks | None = field(default=None, repr=False)
+
+    @property
+    def python(self) -> bool:
+        """Whether ``step``/``step_jac`` call back into Python (they hold the GIL: one thread)."""
+        return self.callbacks is not None
+
+    @contextlib.contextmanager
+    def bound(self) -> Iterator[None]:
+        """Bind this system's callbacks to the calling thread while the kernels run, and raise
+        again the first exception a callback raised (no-op for generated dynamics)."""
+        if self.callbacks is None:
+            yield
+            return
+        before = getattr(_BOUND, "callbacks", None)
+        self.callbacks.error = None
+        _BOUND.callbacks = self.callbacks
+        try:
+            yield
+        finally:
+            _BOUND.callbacks = before
+        err = self.callbacks.take_error()
+        if err is not None:
+            raise err
 
     def _xu(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         xa = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, self.n_state))
@@ -190,7 +317,8 @@ class CompiledDynamics:
         """``f(x [B, n], u [B, m]) -> [B, n]`` (numpy float64), through the compiled ``step``."""
         xa, ua = self._xu(x, u)
         out = np.empty_like(xa)
-        _eval_step(self.step, xa, ua, out)
+        with self.bound():
+            _eval_step(self.step, xa, ua, out)
         return out
 
     def jacobians(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -199,15 +327,59 @@ class CompiledDynamics:
         out = np.empty_like(xa)
         A = np.empty((xa.shape[0], self.n_state, self.n_state))
         B = np.empty((xa.shape[0], self.n_state, self.n_ctrl))
-        _eval_jac(self.step_jac, xa, ua, out, A, B)
+        with self.bound():
+            _eval_jac(self.step_jac, xa, ua, out, A, B)
         return A, B
 
 
+def callback_dynamics(step: Callable[[np.ndarray, np.ndarray], Any],
+                      step_jac: Callable[[np.ndarray, np.ndarray], tuple[Any, Any, Any]],
+                      n_state: int, n_ctrl: int, name: str) -> CompiledDynamics:
+    """A :class:`CompiledDynamics` whose ``step``/``step_jac`` call the Python functions
+    ``step(x [n], u [m]) -> x' [n]`` and ``step_jac(x [n], u [m]) -> (x' [n], A [n, n],
+    B [n, m])`` (numpy float64 in and out; module docstring). ``name`` names the system in
+    messages."""
+    if not (callable(step) and callable(step_jac)):
+        raise TypeError("step and step_jac must be callable")
+    c_step, c_step_jac = _callback_cfuncs()
+    return CompiledDynamics(name, int(n_state), int(n_ctrl), _CALLBACK_SOURCE, c_step,
+                            c_step_jac, Callbacks(step, step_jac))
+
+
+def engine_dynamics(sys_: Any) -> CompiledDynamics:
+    """The callback :class:`CompiledDynamics` of an :class:`~kcpo_gym.envs.engine.EngineSystem`:
+    ``step`` its one-row :meth:`~kcpo_gym.envs.engine.EngineSystem.step_one` (what ``env.step``
+    calls; a non-finite row gives NaN, as ``dynamics``), ``step_jac`` that and its engine's
+    finite-difference :meth:`~kcpo_gym.envs.engine.EngineSystem.jacobians` of the row."""
+    from kcpo_gym.envs.engine import EngineSystem
+
+    if not isinstance(sys_, EngineSystem):
+        raise TypeError(f"system must be an EngineSystem, got {type(sys_).__name__}")
+    n = sys_.n_state
+
+    def step(x: np.ndarray, u: np.ndarray) -> Any:
+        if not (np.isfinite(x).all() and np.isfinite(u).all()):
+            return np.nan
+        return sys_.step_one(tuple(x.tolist()), u.tolist())
+
+    def step_jac(x: np.ndarray, u: np.ndarray) -> tuple[Any, Any, Any]:
+        f = step(x, u)
+        A, B = sys_.jacobians(x.reshape(1, n), u.reshape(1, -1))
+        return f, A[0], B[0]
+
+    return callback_dynamics(step, step_jac, n, sys_.n_ctrl, sys_.env_id)
+
+
 def compile_system(sys_: ControlSystem) -> CompiledDynamics:
-    """Generate and compile the :class:`CompiledDynamics` of a :class:`ControlSystem` (uncached;
-    :func:`compiled_dynamics` caches per registered env id)."""
+    """The :class:`CompiledDynamics` of a :class:`ControlSystem` (uncached;
+    :func:`compiled_dynamics` caches per registered env id): generated from its ``step_fn``
+    and compiled, or, for a physics engine, :func:`engine_dynamics`."""
+    from kcpo_gym.envs.engine import EngineSystem
+
     if not isinstance(sys_, ControlSystem):
         raise TypeError(f"system must be a ControlSystem, got {type(sys_).__name__}")
+    if isinstance(sys_, EngineSystem):
+        return engine_dynamics(sys_)
     source = _generate_source(sys_)
     namespace: dict[str, Any] = {"math": math}
     exec(compile(source, f"<kcpo_gym.envs.compiled {sys_.env_id}>", "exec"), namespace)
@@ -224,8 +396,9 @@ def _compiled(env_id: str) -> CompiledDynamics:
 
 
 def compiled_dynamics(env_id: str) -> CompiledDynamics:
-    """The :class:`CompiledDynamics` of an analytic env id or short name (generated and compiled
-    once per process). ``TypeError`` for a physics-engine env or an untraceable ``step_fn``."""
+    """The :class:`CompiledDynamics` of an env id or short name (generated and compiled, or for
+    a physics engine its callbacks, once per process). ``TypeError`` for an untraceable
+    ``step_fn``."""
     from kcpo_gym.envs import canonical_env_id
 
     return _compiled(canonical_env_id(env_id))

@@ -1,10 +1,13 @@
-"""The compiled Box-DDP (``kcpo_gym.control.compiled_ddp``), its generated dynamics
-(``kcpo_gym.envs.compiled``) and the expert-in-the-loop primitive ``kcpo_gym.experts.label``.
+"""The package's one Box-DDP (``kcpo_gym.control.box_ddp``, compiled) against its oracle, its
+compiled dynamics (``kcpo_gym.envs.compiled``: generated, or callbacks into an engine or a Python
+callable) and the expert-in-the-loop primitive ``kcpo_gym.experts.label``.
 
-Checked: the generated f, A, B against the env's numpy dynamics and torch autograd; the solver
-against today's torch ``box_ddp`` (same flags, iterations, optimum) and against an independent
-reference (L-BFGS-B inside the box on the true cost, ``tests/mpc_support.py``); each element's
-answer the same bits alone and in a batch; ``label`` against the published pendulum mpc set.
+Checked: the generated f, A, B against the env's numpy dynamics and torch autograd, an engine's
+callbacks against its own batched dynamics and Jacobians; the solver against the retired torch
+Box-DDP kept as the oracle (``tests/torch_box_ddp.py``: same flags, iterations, optimum), on the
+analytic envs and through callbacks on both engine envs, and against an independent reference
+(L-BFGS-B inside the box on the true cost, ``tests/mpc_support.py``); each element's answer the
+same bits alone and in a batch (callbacks too); ``label`` against the published pendulum mpc set.
 """
 
 import dataclasses
@@ -14,10 +17,10 @@ import numpy as np
 import pytest
 import torch
 from mpc_support import CONTRACT, descent_gain
+from torch_box_ddp import torch_box_ddp
 
 import kcpo_gym.data as kd
-from kcpo_gym.control import box_ddp
-from kcpo_gym.control.compiled_ddp import compiled_box_ddp
+from kcpo_gym.control import box_ddp, compiled_box_ddp
 from kcpo_gym.envs import system
 from kcpo_gym.envs.compiled import compile_system, compiled_dynamics
 from kcpo_gym.experts import label, mpc
@@ -70,13 +73,102 @@ def test_generated_dynamics_match_numpy_and_autograd(env_id):
     assert "def step(" in dyn.source and "def step_jac(" in dyn.source
 
 
-def test_engine_envs_have_no_compiled_dynamics():
-    for env_id in ("KCPO/ReacherMujoco-v0", "KCPO/CartpoleSwingUpPymunk-v0"):
-        with pytest.raises(TypeError, match="physics engine"):
-            compiled_dynamics(env_id)
-    with pytest.raises(TypeError, match="dynamics"):
-        compiled_box_ddp(lambda x, u: x, torch.zeros(1, 3), torch.eye(4), torch.zeros(4),
-                         -1.0, 1.0, horizon=3)
+ENGINES = ["KCPO/ReacherMujoco-v0", "KCPO/CartpoleSwingUpPymunk-v0"]
+
+
+@pytest.mark.parametrize("env_id", ENGINES)
+def test_engine_callbacks_are_the_engines_own_numbers(env_id):
+    """An engine env's compiled dynamics call back into its one-row step and its finite
+    differences: the same bits as its batched ``dynamics`` and ``jacobians``; NaN for a
+    non-finite row, as ``dynamics``."""
+    s = system(env_id)
+    dyn = compiled_dynamics(env_id)
+    assert dyn.python and compiled_box_ddp is box_ddp
+    x, _ = _states(env_id, 6, 3)
+    u = np.random.default_rng(4).uniform(-1, 1, (6, s.n_ctrl)) * np.abs(s.bounds_in_dist[1])
+    assert np.array_equal(dyn.dynamics(x, u), s.dynamics(x, u))
+    A, B = dyn.jacobians(x, u)
+    A_e, B_e = s.jacobians(x, u)
+    assert np.array_equal(A, A_e) and np.array_equal(B, B_e)
+    x[2, 0] = np.nan
+    f = dyn.dynamics(x, u)
+    assert np.isnan(f[2]).all() and np.array_equal(f, s.dynamics(x, u), equal_nan=True)
+
+
+def test_callback_errors_are_raised_by_the_solver():
+    """An exception inside a Python dynamics (or its jacobians) reaches the caller of
+    ``box_ddp`` as itself, after the kernel returns; bad types and shapes name ``dynamics``."""
+    calls = []
+
+    def flaky(x, u):
+        calls.append(1)
+        if len(calls) > 5:
+            raise RuntimeError("engine lost")
+        return x + 0.1 * u
+
+    C, c = torch.eye(4, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)
+    x0 = torch.ones(2, 2, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="engine lost"):
+        box_ddp(flaky, x0, C, c, -1.0, 1.0, horizon=3)
+    with pytest.raises(TypeError, match="dynamics must return a torch.Tensor"):
+        box_ddp(lambda x, u: x.numpy(), x0, C, c, -1.0, 1.0, horizon=3)
+    with pytest.raises(ValueError, match="jacobians must return"):
+        box_ddp(lambda x, u: x + u, x0, C, c, -1.0, 1.0, horizon=3,
+                jacobians=lambda x, u: (x, u))
+    with pytest.raises(TypeError, match="jacobians"):
+        box_ddp("pendulum", torch.zeros(1, 3), torch.eye(4), torch.zeros(4), -1.0, 1.0,
+                horizon=3, jacobians=lambda x, u: (x, u))
+    # the callbacks recover: the next solve runs normally
+    sol = box_ddp(lambda x, u: x + 0.1 * u, x0, C, c, -1.0, 1.0,
+                  horizon=3, tol=1e-8)
+    assert bool(sol.converged.all())
+
+
+@pytest.mark.parametrize("env_id", ENGINES)
+def test_engine_envs_match_the_oracle(env_id):
+    """Through callbacks, the one solver gives the torch oracle's answers on an engine env (the
+    oracle batches the engine's own dynamics and finite differences), and each element's bits
+    do not depend on its batch mates or on the numba thread count."""
+    import numba
+
+    s = system(env_id)
+    p = _problem(env_id, 3, 10, seed=7)
+    kw = {"max_iter": 40, "tol": s.expert_tol}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = torch_box_ddp(s.dynamics, **p, jacobians=s.jacobians, **kw)
+        got = box_ddp(env_id, **p, **kw)
+        before = numba.get_num_threads()
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        try:
+            threads = box_ddp(env_id, **p, **kw)
+        finally:
+            numba.set_num_threads(before)
+        one = {k: (v[1:2] if k in ("x0", "c", "u_lower", "u_upper", "c_final") else v)
+               for k, v in p.items()}
+        alone = box_ddp(env_id, **one, **kw)
+    assert int(ref.iterations.min()) >= 2
+    for field in ("converged", "stuck", "iterations", "active"):
+        assert torch.equal(getattr(got, field), getattr(ref, field)), field
+    scale = 1.0 + torch.maximum(p["u_lower"].abs(), p["u_upper"].abs())
+    assert float(((got.u - ref.u).abs() / scale).max()) <= 1e-9
+    assert torch.allclose(got.cost, ref.cost, rtol=1e-10, atol=1e-10)
+    for field in ("x", "u", "cost", "iterations", "converged"):
+        assert torch.equal(getattr(threads, field), getattr(got, field)), field
+        assert torch.equal(getattr(alone, field)[0], getattr(got, field)[1]), field
+
+
+def test_a_python_callable_matches_the_env_id():
+    """A torch callable (autograd Jacobians, through callbacks) and the env's generated
+    dynamics (symbolic Jacobians) give the same plans to round-off."""
+    env_id = "KCPO/CartpoleSwingUp-v0"
+    s = system(env_id)
+    p = _problem(env_id, 2, 10, seed=3)
+    kw = {"max_iter": 100, "tol": 1e-6}
+    by_id = box_ddp(env_id, **p, **kw)
+    by_callable = box_ddp(s.dynamics, **p, **kw)
+    assert bool(by_id.converged.all()) and torch.equal(by_id.iterations, by_callable.iterations)
+    assert float((by_id.u - by_callable.u).abs().max()) <= 1e-9
 
 
 #: box scale per env for the comparison: a mix of free and saturated controls, several steps
@@ -86,14 +178,14 @@ SHRINK = {"KCPO/Pendulum-v0": 3.0, "KCPO/CartpoleSwingUp-v0": 1.0, "KCPO/Reacher
 
 
 @pytest.mark.parametrize("env_id", ANALYTIC)
-def test_same_answers_as_the_torch_box_ddp(env_id):
+def test_same_answers_as_the_oracle(env_id):
     s = system(env_id)
     p = _problem(env_id, 3, 12, seed=7, shrink=SHRINK[env_id])
     kw = {"max_iter": 60, "tol": 1e-6, "decrease_tol": 1e-7}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        ref = box_ddp(s.dynamics, **p, **kw)
-        got = compiled_box_ddp(env_id, **p, **kw)
+        ref = torch_box_ddp(s.dynamics, **p, **kw)
+        got = box_ddp(env_id, **p, **kw)
     assert int(ref.iterations.min()) >= 2
     assert torch.equal(got.converged, ref.converged)
     assert torch.equal(got.stuck, ref.stuck)
@@ -106,7 +198,7 @@ def test_same_answers_as_the_torch_box_ddp(env_id):
     assert torch.allclose(got.kkt_residual, ref.kkt_residual, rtol=1e-5, atol=1e-12)
 
 
-def test_the_general_box_qp_path_matches_the_torch_box_ddp():
+def test_the_general_box_qp_path_matches_the_oracle():
     # m = 3 (no closed form): a planar point with three thrusters, traced like any env
     def thrusters(xp, x, u):
         px, py, vx, vy = xp.unstack(x, axis=-1)
@@ -126,8 +218,8 @@ def test_the_general_box_qp_path_matches_the_torch_box_ddp():
           "decrease_tol": 1e-7}
     lo, hi = -0.3 * torch.ones(N, H, m, dtype=torch.float64), torch.ones(N, H, m,
                                                                         dtype=torch.float64)
-    ref = box_ddp(s.dynamics, x0, C, c, lo, hi, **kw)
-    got = compiled_box_ddp(dyn, x0, C, c, lo, hi, **kw)
+    ref = torch_box_ddp(s.dynamics, x0, C, c, lo, hi, **kw)
+    got = box_ddp(dyn, x0, C, c, lo, hi, **kw)
     assert bool(ref.converged.all()) and torch.equal(got.converged, ref.converged)
     assert bool(ref.active.any())  # the box binds: the QP of each step is a real box QP
     assert float((got.u - ref.u).abs().max()) <= 1e-8
@@ -140,7 +232,7 @@ def test_certified_plans_pass_the_independent_descent(env_id):
     H = 20
     p = _problem(env_id, 2, H, seed=11)
     tol, max_iter = mpc.mpc_settings(env_id)
-    sol = compiled_box_ddp(env_id, **p, max_iter=max_iter, tol=tol,
+    sol = box_ddp(env_id, **p, max_iter=max_iter, tol=tol,
                            decrease_tol=mpc.DECREASE_TOL)
     assert bool(sol.converged.all())
     for i in range(2):
@@ -159,12 +251,12 @@ def test_each_element_is_its_own_bit_for_bit():
     warm = torch.from_numpy(rng.uniform(-1, 1, (6, 15, 2)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        batch = compiled_box_ddp(env_id, **p, u_init=warm, **kw)
+        batch = box_ddp(env_id, **p, u_init=warm, **kw)
         assert bool(batch.active.any())
         for i in range(6):
             one = {k: (v[i:i + 1] if k in ("x0", "c", "u_lower", "u_upper", "c_final") else v)
                    for k, v in p.items()}
-            alone = compiled_box_ddp(env_id, **one, u_init=warm[i:i + 1], **kw)
+            alone = box_ddp(env_id, **one, u_init=warm[i:i + 1], **kw)
             for field in ("x", "u", "cost", "kkt_residual", "iterations", "converged",
                           "active", "stuck"):
                 assert torch.equal(getattr(alone, field)[0], getattr(batch, field)[i]), field
@@ -174,21 +266,21 @@ def test_each_element_is_its_own_bit_for_bit():
              for k, v in p.items()}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        again = compiled_box_ddp(env_id, **other, u_init=warm[perm], **kw)
+        again = box_ddp(env_id, **other, u_init=warm[perm], **kw)
     assert torch.equal(again.u, batch.u[perm]) and torch.equal(again.x, batch.x[perm])
 
 
 def test_unconverged_elements_are_flagged_and_counted():
     p = _problem("KCPO/CartpoleSwingUp-v0", 2, 30, seed=2)
     with pytest.warns(RuntimeWarning, match="not certified"):
-        sol = compiled_box_ddp("KCPO/CartpoleSwingUp-v0", **p, max_iter=1, tol=1e-12)
+        sol = box_ddp("KCPO/CartpoleSwingUp-v0", **p, max_iter=1, tol=1e-12)
     assert not bool(sol.converged.any())
     assert sol.iterations.tolist() == [1, 1]
     with pytest.raises(ValueError, match="n=3"):
-        compiled_box_ddp("pendulum", torch.zeros(1, 5), torch.eye(6), torch.zeros(6), -1.0,
+        box_ddp("pendulum", torch.zeros(1, 5), torch.eye(6), torch.zeros(6), -1.0,
                          1.0, horizon=4)
     with pytest.raises(ValueError, match="tol"):
-        compiled_box_ddp("pendulum", torch.zeros(1, 3), torch.eye(4), torch.zeros(4), -1.0,
+        box_ddp("pendulum", torch.zeros(1, 3), torch.eye(4), torch.zeros(4), -1.0,
                          1.0, horizon=4, tol=0.0)
 
 
