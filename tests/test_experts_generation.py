@@ -25,6 +25,15 @@ from kcpo_gym.experts.generation import (
 SMALL = {"train": 12, "val": 4, "test": 4}
 
 
+def _one(dataset_id):
+    """The published recipe of ``dataset_id`` run by the one solver (the recipe itself names
+    the retired torch solver, which is not run again)."""
+    return {**generation.published_parameters(dataset_id), "solver": generation.SOLVER}
+
+
+PEND = _one("pendulum/boxddp-T10-v0")
+
+
 def _leftovers(directory):
     """Everything in ``directory`` but datasets and lock files."""
     return sorted(p.name for p in directory.iterdir()
@@ -57,7 +66,7 @@ def test_protocol_draws_train_val_test_from_one_stream():
 
 def test_generate_writes_a_valid_dataset_with_ood_twins(tmp_path):
     path = generate_dataset("reacher/boxddp-T10-v0", tmp_path / "r.h5", counts=SMALL,
-                            progress=False)
+                            parameters=_one("reacher/boxddp-T10-v0"), progress=False)
     assert not (tmp_path / "r.h5.parts").exists() and _leftovers(tmp_path) == []
     env_system = system("KCPO/Reacher-v0")
     with kd.open_dataset(path) as ds:
@@ -108,14 +117,16 @@ def test_killed_generation_resumes_from_finished_chunks(tmp_path, monkeypatch):
                         lambda *a, **k: generate_splits(*a, **{**k, "chunk_size": 4}))
     target = tmp_path / "p.h5"
     with pytest.raises(Killed):
-        generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, progress=False)
+        generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, parameters=PEND,
+                         progress=False)
     assert not target.exists()
     parts = list((tmp_path / "p.h5.parts").rglob("*.npz"))
     assert len(parts) == 2
     assert not list((tmp_path / "p.h5.parts").rglob("*.tmp*"))  # checkpoints are complete
     calls.clear()
     kill_at[0] = None
-    generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, progress=False)
+    generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, parameters=PEND,
+                     progress=False)
     # 12 train (3 chunks of 4) + 4 val + 4 val_ood + 4 test + 4 test_ood = 7 chunks, 2 reused
     assert len(calls) == 5
     monkeypatch.undo()
@@ -127,7 +138,7 @@ def test_killed_generation_resumes_from_finished_chunks(tmp_path, monkeypatch):
 def test_registry_generate_hook(tmp_path, monkeypatch):
     shipped = tmp_path / "shipped"
     src = generate_dataset("pendulum/boxddp-T10-v0", tmp_path / "src.h5", counts=SMALL,
-                           progress=False)
+                           parameters=PEND, progress=False)
     key, entry = make_entry(src, published=False)
     entry["file"] = "pendulum_boxddp-T10-v0.h5"
     shipped.mkdir()
@@ -175,11 +186,13 @@ def test_failed_checkpoint_write_leaves_nothing_behind(tmp_path, monkeypatch):
                         lambda *a, **k: generate_splits(*a, **{**k, "chunk_size": 4}))
     target = tmp_path / "p.h5"
     with pytest.raises(OSError, match="simulated"):
-        generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, progress=False)
+        generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, parameters=PEND,
+                         progress=False)
     parts = tmp_path / "p.h5.parts"
     assert sorted(p.name for p in parts.rglob("*") if p.is_file()) == ["train-0000.npz"]
     monkeypatch.setattr(np, "savez", real_savez)
-    generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, progress=False)
+    generate_dataset("pendulum/boxddp-T10-v0", target, counts=SMALL, parameters=PEND,
+                     progress=False)
     assert not parts.exists() and _leftovers(tmp_path) == []
 
 
@@ -199,12 +212,12 @@ def test_unreadable_checkpoint_is_solved_again(tmp_path, monkeypatch):
     monkeypatch.setattr(BoxDDPExpert, "plan", killed_after_two)
     with pytest.raises(KeyboardInterrupt):
         generate_dataset("pendulum/boxddp-T10-v0", tmp_path / "p.h5", counts=SMALL,
-                         progress=False)
+                         parameters=PEND, progress=False)
     monkeypatch.setattr(BoxDDPExpert, "plan", real_plan)
     first = next(parts.rglob("train-0000.npz"))
     first.write_bytes(first.read_bytes()[:100])  # damaged on disk
     path = generate_dataset("pendulum/boxddp-T10-v0", tmp_path / "p.h5", counts=SMALL,
-                            progress=False)
+                            parameters=PEND, progress=False)
     fresh = generate_splits("KCPO/Pendulum-v0", counts=SMALL, progress=False)
     with kd.open_dataset(path) as ds:
         np.testing.assert_allclose(ds["train"]["u"], fresh["train"]["u"], atol=1e-12)
@@ -229,7 +242,9 @@ _CONCURRENT = textwrap.dedent("""
     ready.touch()
     while not go.exists():
         time.sleep(0.01)
-    generation.generate_dataset("pendulum/boxddp-T10-v0", target,
+    params = {**generation.published_parameters("pendulum/boxddp-T10-v0"),
+              "solver": generation.SOLVER}
+    generation.generate_dataset("pendulum/boxddp-T10-v0", target, parameters=params,
                                 counts={"train": 8, "val": 4, "test": 4}, progress=False)
     print("done")
 """)
@@ -288,3 +303,43 @@ def test_verify_regenerates_with_the_seed_of_the_file(small_registry, capsys):
     assert cli.main(["datasets", "verify", str(path), "--regenerate", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "regenerate: OK" in out and "verify: OK" in out, out
+
+
+def test_a_recipe_of_the_retired_solver_is_not_run_again(tmp_path, monkeypatch, capsys):
+    """The published boxddp files were made by the retired torch Box-DDP (their recipes record
+    no solver): their recipes are not run again, since the one solver would write other bits
+    under their ids. The generator, the registry's generate fallback and the CLI each refuse
+    in one line naming the command that fetches the file; a recipe naming the one solver runs,
+    and new files record it."""
+    monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("KCPO_GYM_REMOTE", raising=False)
+    published = generation.published_parameters("pendulum/boxddp-T20-v0")
+    assert "solver" not in published
+    for params in (None, published, {**published, "solver": generation.RETIRED_SOLVER}):
+        with pytest.raises(kd.GeneratorUnavailableError,
+                           match="retired torch Box-DDP.*kcpo-gym datasets download "
+                                 "pendulum/boxddp-T20-v0"):
+            generate_dataset("pendulum/boxddp-T20-v0", tmp_path / "x.h5", parameters=params,
+                             counts=SMALL, progress=False)
+    with pytest.warns(UserWarning, match="generating it"), \
+            pytest.raises(kd.GeneratorUnavailableError, match="datasets download"):
+        kd.load("pendulum/boxddp-T20-v0", remote=(tmp_path / "nowhere").as_uri(),
+                generate=True)
+    assert cli.main(["datasets", "generate", "pendulum/boxddp-T20-v0", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "kcpo-gym datasets download" in err, err
+    assert not (tmp_path / "x.h5").exists()
+    # verify re-certifies the shipped file and says why it does not regenerate it
+    assert cli.main(["datasets", "verify", "pendulum/boxddp-T10-v0", "--regenerate",
+                     "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "labels: OK" in out and "regenerate: not checked (pendulum/boxddp-T10-v0: its " \
+        "recipe names the retired torch Box-DDP" in out and "verify: OK" in out, out
+    path = generate_dataset("pendulum/boxddp-T20-v0", tmp_path / "x.h5", progress=False,
+                            parameters={**published, "solver": generation.SOLVER},
+                            counts={"train": 2, "val": 1, "test": 1})
+    new = generate_dataset("pendulum/boxddp-T20-seed1-v0", tmp_path / "s.h5", progress=False,
+                           counts={"train": 2, "val": 1, "test": 1})
+    for p in (path, new):
+        with kd.open_dataset(p) as ds:
+            assert ds.metadata["expert"]["parameters"]["solver"] == generation.SOLVER

@@ -19,7 +19,11 @@ from kcpo_gym.data.verify import verify_file
 from kcpo_gym.envs import system
 from kcpo_gym.envs.box_families import draw_boxes
 from kcpo_gym.experts import mpc
-from kcpo_gym.experts.generation import SOLVER, generate_dataset, published_parameters
+from kcpo_gym.experts.generation import (
+    RETIRED_SOLVER,
+    generate_dataset,
+    published_parameters,
+)
 from kcpo_gym.experts.label import label
 from kcpo_gym.policies import ExpertPolicy
 
@@ -102,11 +106,11 @@ def test_the_mpc_boxes_family_names_the_published_sets():
 
 
 # -- the recipe's solver -------------------------------------------------------------------------
-def test_published_recipes_keep_the_torch_solver_and_new_ones_name_the_compiled():
+def test_published_recipes_keep_the_retired_solver_and_new_ones_name_the_one_solver():
     for did in mpc.mpc_dataset_ids() + mpc.mpc_dataset_ids(version=mpc.DENSE_VERSION):
         params = published_parameters(did)
-        assert "solver" not in params  # written before it was recorded: today's box_ddp
-        assert mpc.recipe_from_parameters(params).solver == SOLVER
+        assert "solver" not in params  # written before it was recorded: the torch box_ddp
+        assert mpc.recipe_from_parameters(params).solver == RETIRED_SOLVER
     for did in mpc.mpc_dataset_ids(variant="boxes"):
         assert published_parameters(did)["solver"] == mpc.COMPILED_SOLVER
     assert mpc.current_recipe("pendulum").solver == mpc.COMPILED_SOLVER
@@ -118,13 +122,16 @@ def test_published_recipes_keep_the_torch_solver_and_new_ones_name_the_compiled(
 
 def test_a_published_file_re_certifies_under_the_compiled_solver():
     """Issue 30 item 3 on a shipped file's test split: every label certified at its stored
-    state and plan by the compiled Box-DDP, its cost within 1e-4·max(1, |J|)."""
+    state and plan by the one Box-DDP, its cost within 1e-4·max(1, |J|); the recipe's solver
+    name (absent: the retired torch one) does not change the re-solve."""
     ds = kd.load("pendulum/mpc-H40-T10-v0")
     meta = json.loads(json.dumps(ds.metadata))
     split = {k: np.array(v) for k, v in ds["test"].items()}
     torch_run = mpc.certify_labels(meta, split)
     meta["expert"]["parameters"]["solver"] = mpc.COMPILED_SOLVER
     compiled_run = mpc.certify_labels(meta, split)
+    for key in ("cost", "converged", "iterations"):
+        assert np.array_equal(torch_run[key], compiled_run[key]), key
     for run in (torch_run, compiled_run):
         assert run["converged"].all()
         gap = np.abs(run["cost"] - split["cost"]) / np.maximum(1.0, np.abs(split["cost"]))
@@ -263,4 +270,4 @@ def test_the_expert_policy_of_a_compiled_recipe_plans_with_it(tiny):
     torch_policy = ExpertPolicy.from_dataset_metadata(
         {**meta, "expert": {**meta["expert"], "parameters": {
             k: v for k, v in p.items() if k != "solver"}}})
-    assert torch_policy.solver == SOLVER
+    assert torch_policy.solver == RETIRED_SOLVER

@@ -7,7 +7,6 @@ the published pendulum set, and on the published label that the residual alone c
 (pendulum test_ood sample 19, t = 0). The cold-retry path of the generator is exercised with a
 warm start that cannot certify."""
 
-import dataclasses
 import warnings
 
 import numpy as np
@@ -19,7 +18,6 @@ import kcpo_gym.data as kd
 from kcpo_gym.data.schema import SPLITS
 from kcpo_gym.envs import system
 from kcpo_gym.experts import BoxDDPExpert, mpc
-from kcpo_gym.experts.generation import SOLVER
 
 PUBLISHED = "pendulum/mpc-H40-T10-v0"
 #: The published v0 labels above the contract (benchmarks/results/mpc_label_check.md); the
@@ -90,27 +88,17 @@ def test_published_pendulum_labels_meet_the_contract_but_the_known_one(split):
     assert above == {e for e in KNOWN_V0_EXCEPTIONS if e[0] == split}
 
 
-@pytest.mark.parametrize("solver", [SOLVER, mpc.COMPILED_SOLVER])
-def test_the_cold_retry_certifies_what_the_warm_start_cannot(monkeypatch, solver):
+def test_the_cold_retry_certifies_what_the_warm_start_cannot(monkeypatch):
     # a warm solve of 2 iterations certifies no swing-up plan: every one goes to the retry
-    # (the torch solver's through _replan_cold, the compiled one's inside label())
+    # (the re-solve rule inside label())
     monkeypatch.setattr(mpc, "mpc_settings", lambda env_id: (1e-5, 2))
-    calls = []
-    replan = mpc._replan_cold
-
-    def spy(retry, x, lo, hi, goal, sol, *continuations):
-        calls.append(int((~sol["converged"]).sum()))
-        return replan(retry, x, lo, hi, goal, sol, *continuations)
-
-    monkeypatch.setattr(mpc, "_replan_cold", spy)
-    recipe = dataclasses.replace(mpc.current_recipe("KCPO/Pendulum-v0"), solver=solver)
+    recipe = mpc.current_recipe("KCPO/Pendulum-v0")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         splits, counts = mpc.run_mpc_episodes("KCPO/Pendulum-v0", 20, 10,
                                               episodes={"train": 2, "test_ood": 2}, steps=11,
                                               keep=10, progress=False, recipe=recipe)
     assert counts["retried_plans"] >= 4  # the warm start certified none
-    assert calls[:1] == ([4] if solver == SOLVER else [])
     assert counts["unconverged_plans"] == 0
     for arrays in splits.values():
         assert arrays["converged"].all()

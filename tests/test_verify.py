@@ -205,8 +205,10 @@ def test_absent_keys_map_to_the_version_that_wrote_the_file():
 
 def test_v0_file_regenerates_with_its_own_certificate(tmp_path, monkeypatch):
     """The published v0 set's test_ood starts (t = 0), planned again by a tiny run of its own
-    recipe, give its recorded labels; today's certificate (``decrease_tol``) moves one of them
-    (test_ood episode 19, J = 0.0326) by more than the label contract."""
+    recipe's certificate under the one solver, give its recorded labels (the recipe as it
+    stands names the retired torch solver and is not run again); today's certificate
+    (``decrease_tol``) moves one of them (test_ood episode 19, J = 0.0326) by more than the
+    label contract."""
     monkeypatch.setenv("KCPO_GYM_HOME", str(tmp_path / "home"))
     with kd.load(V0_ID) as ds:
         published = dict(ds.metadata["expert"]["parameters"])
@@ -215,8 +217,12 @@ def test_v0_file_regenerates_with_its_own_certificate(tmp_path, monkeypatch):
         recorded = {k: np.asarray(s[k])[first] for k in ("x_init", "u_plan", "cost")}
     tiny = {"episodes": {"train": 1, "val": 1, "test": 1, "val_ood": 1, "test_ood": 20},
             "steps": 1}
+    with pytest.raises(kd.GeneratorUnavailableError, match=f"datasets download {V0_ID}"):
+        mpc.generate_mpc_dataset(V0_ID, tmp_path / "v0.h5", progress=False,
+                                 parameters={**published, **tiny})
     v0 = mpc.generate_mpc_dataset(V0_ID, tmp_path / "v0.h5", progress=False,
-                                  parameters={**published, **tiny})
+                                  parameters={**published, **tiny,
+                                              "solver": generation.SOLVER})
     today = mpc.generate_mpc_dataset(
         V0_ID, tmp_path / "today.h5", progress=False,
         parameters={**mpc.mpc_parameters("KCPO/Pendulum-v0", 40, 10, 0), **tiny})
@@ -237,32 +243,42 @@ class _Stop(Exception):
 
 def test_a_published_id_generates_from_its_manifest_recipe(tmp_path, monkeypatch):
     """Without ``parameters``, a published id's generator runs the recipe its manifest entry
-    records (v0: no decrease test, no warm continuations for cartpole), an unpublished id
-    today's."""
+    records (v0: no decrease test, no warm continuations for cartpole) under the one solver
+    when it names it (the boxes sets), and refuses it when it names the retired torch solver
+    (the v0 and v1 sets: their bits are not made again); an unpublished id runs today's."""
     def stop(*args, recipe=None, **kwargs):
         raise _Stop(recipe)
 
     monkeypatch.setattr(mpc, "run_mpc_episodes", stop)
     seen = {}
-    for dataset_id in (V0_ID, "cartpole-swingup/mpc-H40-T10-v0", "pendulum/mpc-H40-T10-v1",
-                       "pendulum/mpc-H40-T10-seed1-v0"):
+    for dataset_id in (V0_ID, "cartpole-swingup/mpc-H40-T10-v0", "pendulum/mpc-H40-T10-v1"):
+        with pytest.raises(kd.GeneratorUnavailableError, match="retired torch Box-DDP"):
+            mpc.generate_mpc_dataset(dataset_id, tmp_path / "x.h5", progress=False)
+        one = {**generation.published_parameters(dataset_id), "solver": generation.SOLVER}
+        with pytest.raises(_Stop) as info:
+            mpc.generate_mpc_dataset(dataset_id, tmp_path / "x.h5", progress=False,
+                                     parameters=one)
+        seen[dataset_id] = info.value.args[0]
+    for dataset_id in ("pendulum/mpc-H40-T10-seed1-v0", "pendulum/mpc-H40-T10-boxes-v0"):
         with pytest.raises(_Stop) as info:
             mpc.generate_mpc_dataset(dataset_id, tmp_path / "x.h5", progress=False)
         seen[dataset_id] = info.value.args[0]
     assert seen[V0_ID].decrease_tol is None and seen[V0_ID].retry_continuations == 3
     assert seen["cartpole-swingup/mpc-H40-T10-v0"].retry_continuations == 0
     assert seen["pendulum/mpc-H40-T10-v1"].decrease_tol == 1e-7
+    assert seen["pendulum/mpc-H40-T10-boxes-v0"].box_families == mpc.BOX_FAMILIES
     assert seen["pendulum/mpc-H40-T10-seed1-v0"] == dataclasses.replace(
         mpc.current_recipe("pendulum"), steps=system("pendulum").max_episode_steps)
     with pytest.raises(ValueError, match="keep 10"):  # a v0 recipe for the dense id
         mpc.generate_mpc_dataset("pendulum/mpc-H40-T10-v1", tmp_path / "x.h5",
                                  parameters=kd.get_entry(V0_ID).expert["parameters"])
-    # the boxddp generator: the recorded parameters are written back unchanged
+    # the boxddp generator: the given parameters are written back unchanged
+    published = kd.get_entry("pendulum/boxddp-T10-v0").expert["parameters"]
+    one = {**published, "solver": generation.SOLVER}
     path = generation.generate_dataset("pendulum/boxddp-T10-v0", tmp_path / "b.h5",
                                        counts={"train": 2, "val": 1, "test": 1},
-                                       progress=False)
+                                       parameters=one, progress=False)
     with kd.open_dataset(path) as ds:
         params = ds.metadata["expert"]["parameters"]
-    published = kd.get_entry("pendulum/boxddp-T10-v0").expert["parameters"]
-    assert params == {**published, "counts": {"train": 2, "val": 1, "test": 1}}
-    assert "solver" not in params and "decrease_tol" not in params
+    assert params == {**one, "counts": {"train": 2, "val": 1, "test": 1}}
+    assert "decrease_tol" not in params

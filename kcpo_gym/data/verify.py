@@ -291,8 +291,8 @@ def certify_labels(ds: Dataset) -> Check:
             "unconverged_not_checked": unconverged, "max_cost_gap": worst}
     params = ds.metadata.get("expert", {}).get("parameters", {})
     cert = f"tol {params.get('tol')}, decrease_tol {params.get('decrease_tol')}"
-    if "solver" in params:  # re-solved by the solver the file names (absent: the torch box_ddp)
-        cert += f"; solver {params['solver']}"
+    # the re-solve is the package's one Box-DDP, whichever solver the recipe names
+    cert += f"; made by {params.get('solver', 'the retired torch Box-DDP (no solver recorded)')}"
     if problems:
         return Check("labels", "failed", "; ".join(problems), data)
     extra = f"; {unconverged} stored as unconverged, not certified" if unconverged else ""

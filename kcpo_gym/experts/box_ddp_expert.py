@@ -1,8 +1,9 @@
 """Box-DDP experts: control-limited iLQR on an env's true dynamics.
 
-``BoxDDPExpert(env_id, horizon=10)`` plans with :func:`kcpo_gym.control.box_ddp` on the env's own
-dynamics (linearised by autograd, or by the system's own Jacobians for a physics engine) and its
-stage cost c(x, u) = ½ Σ wᵢ(xᵢ − gᵢ)² + ½ρ‖u‖², with the state part of c as the terminal cost.
+``BoxDDPExpert(env_id, horizon=10)`` plans with :func:`kcpo_gym.control.box_ddp` (the package's one
+Box-DDP, compiled) on the env's own dynamics (generated with their Jacobians from an analytic
+env's ``step_fn``; a physics engine's step and finite-difference Jacobians through callbacks) and
+its stage cost c(x, u) = ½ Σ wᵢ(xᵢ − gᵢ)² + ½ρ‖u‖², with the state part of c as the terminal cost.
 Its tolerance and iteration cap default to the env's (``system.expert_tol``,
 ``system.expert_max_iter``). ``plan`` solves a batch open-loop; the closed-loop use (receding
 horizon, warm-started) is :class:`kcpo_gym.policies.ExpertPolicy`.
@@ -19,6 +20,13 @@ from kcpo_gym.control import box_ddp
 from kcpo_gym.core.validation import check_finite, check_int
 from kcpo_gym.envs import system as get_system
 from kcpo_gym.envs.system import ControlSystem
+
+#: How the one Box-DDP linearises an analytic env's dynamics (recorded in new files' recipes; the
+#: files of the retired torch solver recorded "first-order (autograd)").
+LINEARIZATION = ("first-order (Jacobians generated symbolically from the env's step_fn, "
+                 "kcpo_gym.envs.compiled)")
+#: ... and a physics engine's.
+ENGINE_LINEARIZATION = "first-order (the engine's finite differences)"
 
 
 def _batch(name: str, value: Any, width: int, N: int | None) -> torch.Tensor:
@@ -64,8 +72,7 @@ class BoxDDPExpert:
     @property
     def parameters(self) -> dict[str, Any]:
         """JSON-serialisable description (stored in dataset metadata)."""
-        lin = "first-order (autograd)" if self.system.differentiable else \
-            "first-order (the engine's finite differences)"
+        lin = LINEARIZATION if self.system.differentiable else ENGINE_LINEARIZATION
         params = {"env_id": self.env_id, "horizon": self.horizon, "tol": self.tol,
                   "max_iter": self.max_iter, "linearization": lin,
                   "terminal_cost": "state part of the stage cost",
@@ -103,11 +110,10 @@ class BoxDDPExpert:
                 raise ValueError(f"u_init must have shape [{N}, {T}, {m}], "
                                  f"got {list(u_init.shape)}")
             u_init = torch.clamp(u_init.expand(N, T, m), lo[:, None], hi[:, None])
-        jacobians = None if system.differentiable else system.jacobians
-        sol = box_ddp(system.dynamics, x0, C, c, lo[:, None].expand(N, T, m),
+        sol = box_ddp(self.env_id, x0, C, c, lo[:, None].expand(N, T, m),
                       hi[:, None].expand(N, T, m), horizon=T, C_final=C[:n, :n],
                       c_final=c[:, :n], u_init=u_init, max_iter=self.max_iter, tol=self.tol,
-                      jacobians=jacobians, decrease_tol=self.decrease_tol)
+                      decrease_tol=self.decrease_tol)
         return sol._replace(cost=self.plan_cost(sol.x, sol.u, g))
 
     def plan_cost(self, x: torch.Tensor, u: torch.Tensor, goal: torch.Tensor | None = None

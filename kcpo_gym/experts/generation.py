@@ -21,7 +21,9 @@ Recipe: a file records it in its ``expert`` parameters (the solver, the certific
 there (:func:`expert_from_parameters`): a published id is generated from its manifest entry's
 parameters (:func:`published_parameters`), written back unchanged, so that it regenerates as it
 was made. A key that an older file lacks means the version that wrote it
-(:data:`ABSENT_PARAMETERS`); new files record every key.
+(:data:`ABSENT_PARAMETERS`); new files record every key. A recipe of the retired torch solver
+(:data:`RETIRED_SOLVER`: every published file of this generator) is not run again
+(:func:`check_regenerable`: download the published file; ``verify`` re-certifies it).
 
 Resuming and concurrency: plans are solved in chunks (elements are independent, so chunking does
 not change any number) and each finished chunk is written atomically (fsynced, renamed; see
@@ -54,8 +56,9 @@ from kcpo_gym.data.schema import SPLITS, format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 
-__all__ = ["ABSENT_PARAMETERS", "DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME", "SOLVER",
-           "certify_labels", "dataset_id_for", "default_dataset_ids", "draw_initial_states",
+__all__ = ["ABSENT_PARAMETERS", "DATASET_VERSION", "DEFAULT_COUNTS", "EXPERT_NAME",
+           "RETIRED_SOLVER", "SOLVER", "SOLVERS", "certify_labels", "check_regenerable",
+           "dataset_id_for", "default_dataset_ids", "draw_initial_states",
            "expert_from_parameters", "generate_dataset", "generate_splits",
            "generation_metadata", "published_parameters", "resolve_dataset_id",
            "write_verified"]
@@ -65,13 +68,38 @@ DATASET_VERSION = 0
 EXPERT_NAME = "boxddp"
 DEFAULT_COUNTS = {"train": 1000, "val": 100, "test": 100}
 _CHUNK_FIELDS = ("x", "u", "cost", "converged", "iterations")
-#: The solver of every published file so far (recorded as ``solver`` in new files).
-SOLVER = "kcpo_gym.control.box_ddp"
+#: The package's one Box-DDP as a recipe names it (:func:`kcpo_gym.control.compiled_box_ddp`,
+#: the same function as :func:`kcpo_gym.control.box_ddp`): what every new file records.
+SOLVER = "kcpo_gym.control.compiled_box_ddp"
+#: The retired torch Box-DDP as the recipes of the files it made name it (or by recording no
+#: ``solver``): every published boxddp, oodcurve and mpc v0/v1 file and the shipped boxddp files.
+#: It is no longer in the package (``tests/torch_box_ddp.py`` keeps it as the tests' oracle):
+#: such files are checked by re-certifying their labels under the one solver's certificate
+#: (``kcpo-gym datasets verify``), and their recipes are not run again
+#: (:func:`check_regenerable`): the one solver would write other bits under their ids.
+RETIRED_SOLVER = "kcpo_gym.control.box_ddp"
+#: The solvers a recorded recipe may name.
+SOLVERS: tuple[str, ...] = (RETIRED_SOLVER, SOLVER)
 #: What a key that a recorded file's ``expert`` parameters lack means: the value of the version
 #: that wrote it. ``decrease_tol`` absent: None, the residual-only certificate (every published
-#: boxddp and oodcurve-T file); ``solver`` absent: :data:`SOLVER`. (``counts`` absent: the
-#: protocol's :data:`DEFAULT_COUNTS`, 1000/100/100 in every published file.)
-ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "solver": SOLVER}
+#: boxddp and oodcurve-T file); ``solver`` absent: :data:`RETIRED_SOLVER`. (``counts`` absent:
+#: the protocol's :data:`DEFAULT_COUNTS`, 1000/100/100 in every published file.)
+ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "solver": RETIRED_SOLVER}
+
+
+def check_regenerable(dataset_id: str, solver: str) -> None:
+    """:class:`~kcpo_gym.data.GeneratorUnavailableError` (one line, naming the command that
+    fetches the published file) when a recipe's ``solver`` is :data:`RETIRED_SOLVER`: the
+    generators run only the one solver, and running an old recipe with it would give other
+    bits under the same id."""
+    if solver == RETIRED_SOLVER:
+        from kcpo_gym.data import GeneratorUnavailableError
+
+        raise GeneratorUnavailableError(
+            f"{dataset_id}: its recipe names the retired torch Box-DDP ({RETIRED_SOLVER}), "
+            "whose bits the one solver does not reproduce, so it is not generated again; "
+            f"fetch the published file: kcpo-gym datasets download {dataset_id} "
+            "(kcpo-gym datasets verify re-certifies its labels)")
 
 
 def published_parameters(dataset_id: str) -> dict[str, Any] | None:
@@ -96,17 +124,18 @@ def _protocol_order(counts: dict[str, int]) -> dict[str, int]:
 def expert_from_parameters(env_id: str, horizon: int, parameters: dict[str, Any]
                            ) -> BoxDDPExpert:
     """The Box-DDP expert that a file's recorded ``expert`` parameters describe (``tol``,
-    ``max_iter``, ``decrease_tol``; absent keys by :data:`ABSENT_PARAMETERS`). ``ValueError``
-    naming ``parameters`` for another solver, horizon or a missing key."""
+    ``max_iter``, ``decrease_tol``; absent keys by :data:`ABSENT_PARAMETERS`), planning with
+    the one solver whichever of :data:`SOLVERS` the recipe names (the certificate is the same).
+    ``ValueError`` naming ``parameters`` for another solver, horizon or a missing key."""
     if not isinstance(parameters, dict):
         raise TypeError(f"parameters must be a dict, got {type(parameters).__name__}")
     missing = [k for k in ("tol", "max_iter") if k not in parameters]
     if missing:
         raise ValueError(f"parameters: the Box-DDP recipe needs {missing}")
     solver = parameters.get("solver", ABSENT_PARAMETERS["solver"])
-    if solver != SOLVER:
-        raise ValueError(f"parameters: solver {solver!r} is not one this generator runs "
-                         f"({SOLVER!r})")
+    if solver not in SOLVERS:
+        raise ValueError(f"parameters: solver {solver!r} is not one this generator knows "
+                         f"({', '.join(map(repr, SOLVERS))})")
     if parameters.get("horizon", horizon) != horizon:
         raise ValueError(f"parameters: horizon {parameters['horizon']!r} is not {horizon}")
     dec = parameters.get("decrease_tol", ABSENT_PARAMETERS["decrease_tol"])
@@ -278,6 +307,7 @@ def generate_dataset(dataset_id: str, path: str | os.PathLike, *,
                   "counts": dict(DEFAULT_COUNTS if counts is None else counts)}
     else:
         expert = expert_from_parameters(env_id, horizon, params)
+        check_regenerable(dataset_id, params.get("solver", ABSENT_PARAMETERS["solver"]))
         params = dict(params)
     recorded = _protocol_order(params.get("counts", DEFAULT_COUNTS))
     if counts is not None and _protocol_order(counts) != recorded:

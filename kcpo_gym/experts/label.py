@@ -1,5 +1,5 @@
 """``label``: certified H-step plans for any batch of states, boxes and goals, on the compiled
-Box-DDP (:func:`~kcpo_gym.control.compiled_box_ddp`): the primitive of data generation,
+Box-DDP (:func:`~kcpo_gym.control.box_ddp`): the primitive of data generation,
 references and the expert in the loop.
 
 The plans are those of the mpc family's expert (:mod:`kcpo_gym.experts.mpc`): the H-step
@@ -9,14 +9,14 @@ cap, :data:`~kcpo_gym.experts.mpc.DECREASE_TOL`) and its retry rule: a plan left
 is solved again from zeros with :data:`~kcpo_gym.experts.mpc.RETRY_MAX_ITER` iterations, then
 continued from its best plan so far up to :data:`~kcpo_gym.experts.mpc.RETRY_CONTINUATIONS`
 times; the certified (else the cheapest) plan is kept and ``iterations`` counts every attempt.
-The solver is the compiled Box-DDP (:func:`kcpo_gym.control.compiled_ddp.solve_arrays`, the
-algorithm and certificate of :func:`kcpo_gym.control.box_ddp`), so only analytic envs are
-served; every row's answer is its own, bit for bit, in any batch.
+The solver is the package's one Box-DDP (:func:`kcpo_gym.control.compiled_ddp.solve_arrays`,
+:func:`kcpo_gym.control.box_ddp`) on the env's compiled dynamics (an engine env's through
+callbacks, on one thread); every row's answer is its own, bit for bit, in any batch.
 
 The mpc family's new files are labelled with it (their recipe's ``solver`` is
-:data:`~kcpo_gym.experts.mpc.COMPILED_SOLVER`); the published ones were written with the torch
-``box_ddp``, and a label of this module agrees with theirs to the certificate's tolerance, not
-bit for bit.
+:data:`~kcpo_gym.experts.mpc.COMPILED_SOLVER`); the published v0/v1 ones were written with the
+retired torch Box-DDP, and a label of this module agrees with theirs to the certificate's
+tolerance, not bit for bit.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def label(states: Any, boxes: tuple[Any, Any], goal: Any = None, *, env_id: str,
         states: ``[B, n]`` (or ``[n]``) states in the env's representation.
         boxes: ``(lo, hi)``, each ``[B, m]``, ``[m]`` or a scalar: each row's control box.
         goal: ``[B, n]``, ``[n]`` or None (the env's default goal).
-        env_id: an analytic env id or short name.
+        env_id: an env id or short name (a physics-engine env through callbacks).
         horizon: H (≥ 1).
         warm_start: ``[B, H, m]`` or None (zeros); clipped into each row's box.
         tol, max_iter, decrease_tol: the certificate's tolerance, the first solve's iteration

@@ -47,12 +47,14 @@ Protocol
 
 Solver
 ------
-The recipe's ``solver`` (:data:`SOLVERS`) plans every step: :data:`SOLVER`, the torch
-:func:`kcpo_gym.control.box_ddp` through :class:`BoxDDPExpert` (every published v0 and v1 file;
-their recipes predate the key, and an absent ``solver`` means it), or :data:`COMPILED_SOLVER`, the
-compiled Box-DDP through :func:`kcpo_gym.experts.label.label` (:func:`current_recipe`: every new
-file). Both run the same algorithm, certificate and re-solve rule; their plans agree to
-round-off, not bit for bit, so a published id keeps generating with the solver it records.
+Every step is planned by the package's one Box-DDP (compiled) through
+:func:`kcpo_gym.experts.label.label`; new files record it as :data:`COMPILED_SOLVER`. The
+published v0 and v1 files were made by the retired torch Box-DDP (their recipes predate the
+``solver`` key, and an absent ``solver`` means it,
+:data:`~kcpo_gym.experts.generation.RETIRED_SOLVER`): the same algorithm, certificate and
+re-solve rule, plans equal to round-off, not bit for bit. So their labels are re-certified under
+their recorded certificate by the one solver (:func:`certify_labels`), and their recipes are not
+run again (:func:`~kcpo_gym.experts.generation.check_regenerable`: download the published file).
 
 Box-randomized variant (``-boxes-v0``, docs/datasets.md)
 ------------------------------------------------
@@ -93,7 +95,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,7 +108,14 @@ from kcpo_gym.data.schema import OOD_SPLITS, SPLITS, format_dataset_id, parse_da
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.envs.box_families import draw_boxes
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
-from kcpo_gym.experts.generation import SOLVER, published_parameters, write_verified
+from kcpo_gym.experts.generation import (
+    RETIRED_SOLVER,
+    SOLVER,
+    SOLVERS,
+    check_regenerable,
+    published_parameters,
+    write_verified,
+)
 
 __all__ = ["ABSENT_CURVE_PARAMETERS", "ABSENT_PARAMETERS", "BOXES_EPISODES", "BOXES_VARIANT",
            "BOX_FAMILIES", "COMPILED_SOLVER", "DATASET_VERSION", "DECREASE_TOL",
@@ -125,12 +133,10 @@ DATASET_VERSION = 0
 DENSE_VERSION = 1
 #: Episodes per split (each split its own).
 EPISODES: dict[str, int] = {"train": 100, "val": 20, "test": 20, "val_ood": 20, "test_ood": 20}
-#: The solver of the new files: the compiled Box-DDP (:func:`kcpo_gym.experts.label.label`,
-#: :func:`kcpo_gym.control.compiled_box_ddp`; the algorithm and certificate of
-#: :data:`kcpo_gym.experts.generation.SOLVER`, the torch ``box_ddp`` of every published file).
-COMPILED_SOLVER = "kcpo_gym.control.compiled_box_ddp"
-#: The solvers a recipe may name.
-SOLVERS: tuple[str, ...] = (SOLVER, COMPILED_SOLVER)
+#: The solver of the new files, as their recipes name it: the one Box-DDP
+#: (:data:`kcpo_gym.experts.generation.SOLVER`; the published v0 and v1 files name the retired
+#: :data:`~kcpo_gym.experts.generation.RETIRED_SOLVER`, :data:`SOLVERS` both).
+COMPILED_SOLVER = SOLVER
 #: The box-randomized variant (``<env>/mpc-H<H>-T<T>-boxes-v0``, docs/datasets.md): its id part.
 BOXES_VARIANT = "boxes"
 #: Its episodes per split; the first ``EPISODES[split]`` of each start as the v1 sets' do.
@@ -172,12 +178,12 @@ DECREASE_TOL = 1e-7
 #:   continuations, say so in their ``warm_start``; they retried no plan). In an OOD curve
 #:   (``states`` recorded): :data:`RETRY_CONTINUATIONS`, which :func:`certified_plans` had
 #:   before the curves were written (they did not record it).
-#: * ``solver`` absent: :data:`kcpo_gym.experts.generation.SOLVER`, the only one
+#: * ``solver`` absent: :data:`kcpo_gym.experts.generation.RETIRED_SOLVER`, the only one
 #:   before it was recorded.
 #: * ``box_families`` absent: None, the protocol's two boxes (in-dist, OOD); ``start_episodes``
 #:   absent: None, each split's starts one draw of its episode count.
 ABSENT_PARAMETERS: dict[str, Any] = {"decrease_tol": None, "retry_continuations": 0,
-                                     "solver": SOLVER, "box_families": None,
+                                     "solver": RETIRED_SOLVER, "box_families": None,
                                      "start_episodes": None}
 #: The same for an OOD curve of the family (its ``retry_continuations``: see above).
 ABSENT_CURVE_PARAMETERS: dict[str, Any] = {**ABSENT_PARAMETERS,
@@ -201,7 +207,7 @@ class MPCRecipe:
     decrease_tol: float | None
     retry_max_iter: int
     retry_continuations: int
-    solver: str = SOLVER
+    solver: str = COMPILED_SOLVER
     episodes: dict[str, int] | None = None
     steps: int | None = None
     keep: int | None = None
@@ -276,9 +282,8 @@ def mpc_experts(env_id: str, plan_horizon: int, recipe: MPCRecipe | None = None
     """The family's H-step planners of ``env_id``: ``(expert, retry)``, the warm-started one
     (``recipe``'s ``tol``, ``max_iter``; default :func:`current_recipe`) and the one that
     re-solves its uncertified plans (iteration cap ``retry_max_iter``); both certify with the
-    recipe's ``decrease_tol``. These are the torch planners (:data:`SOLVER`); a recipe naming
-    :data:`COMPILED_SOLVER` plans through :func:`kcpo_gym.experts.label.label` instead
-    (:func:`certified_plans`)."""
+    recipe's ``decrease_tol``. (The family plans through :func:`kcpo_gym.experts.label.label`,
+    the same solver and rule: :func:`certified_plans`; these describe it in a recipe.)"""
     r = current_recipe(env_id) if recipe is None else recipe
     return (BoxDDPExpert(env_id, horizon=plan_horizon, tol=r.tol, max_iter=r.max_iter,
                          decrease_tol=r.decrease_tol),
@@ -388,19 +393,13 @@ def noise_draw(seed: int, split: str, t: int, count: int, n_ctrl: int) -> np.nda
 
 
 def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
-                   keep: int | None = None, variant: str | None = None,
-                   solver: str = COMPILED_SOLVER) -> dict[str, Any]:
+                   keep: int | None = None, variant: str | None = None) -> dict[str, Any]:
     """The ``expert`` parameters recorded in a new file of this family (JSON-serialisable;
     :func:`current_recipe` of ``variant``; ``keep`` default the recipe's, :data:`KEEP` for the
-    plain v0; ``solver`` one of :data:`SOLVERS`, default :data:`COMPILED_SOLVER`)."""
-    if solver not in SOLVERS:
-        raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
+    plain v0; the solver :data:`COMPILED_SOLVER`)."""
     rc = current_recipe(env_id, variant)
     expert, _ = mpc_experts(env_id, plan_horizon, rc)
     steps = system(env_id).max_episode_steps if STEPS is None else STEPS
-    lin = {} if solver == SOLVER else {
-        "linearization": "first-order (Jacobians generated symbolically from the env's step_fn, "
-                         "kcpo_gym.envs.compiled)"}
     boxes: dict[str, Any] = {}
     if rc.box_families is not None:
         boxes = {"box_families": dict(rc.box_families),
@@ -411,7 +410,7 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
                  "starts": "env sampler: the first start_episodes[split] from numpy "
                            "default_rng([seed, split index, 0]) (the v1 sets' starts), the "
                            "rest from default_rng([seed, split index, 0, 1])"}
-    return {**expert.parameters, **lin, "solver": solver, "horizon": plan_horizon,
+    return {**expert.parameters, "solver": COMPILED_SOLVER, "horizon": plan_horizon,
             "label_horizon": horizon,
             "seed": seed, "retry_max_iter": RETRY_MAX_ITER,
             "episodes": dict(rc.episodes or EPISODES), "steps": steps,
@@ -430,56 +429,10 @@ def mpc_parameters(env_id: str, plan_horizon: int, horizon: int, seed: int,
             **boxes}
 
 
-def _replan_cold(retry: BoxDDPExpert, x: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 goal: np.ndarray | None, sol: dict[str, np.ndarray],
-                 continuations: int = RETRY_CONTINUATIONS) -> int:
-    """Re-solve the uncertified rows of ``sol`` (in place): from zeros, then up to
-    ``continuations`` times warm-started from the row's best plan so far (a slowly
-    converging solve certifies when it goes on from where it stopped); returns the number of
-    rows retried."""
-    bad = np.flatnonzero(~sol["converged"])
-    if bad.size == 0:
-        return 0
-    for attempt in range(1 + continuations):
-        rows_left = np.flatnonzero(~sol["converged"])
-        if rows_left.size == 0:
-            break
-        warm = None if attempt == 0 else sol["u"][rows_left]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            again = retry.plan(x[rows_left], lo[rows_left], hi[rows_left],
-                               None if goal is None else goal[rows_left], u_init=warm)
-        ok = again.converged.numpy() | (again.cost.numpy() < sol["cost"][rows_left])
-        rows = rows_left[ok]
-        spent = sol["iterations"][rows_left].copy()
-        for key, value in (("x", again.x), ("u", again.u), ("cost", again.cost),
-                           ("converged", again.converged), ("iterations", again.iterations)):
-            sol[key][rows] = value.detach().numpy()[ok]
-        sol["iterations"][rows_left] = spent + again.iterations.numpy()
-    return int(bad.size)
-
-
-def _plan(expert: BoxDDPExpert, x, lo, hi, goal, warm) -> dict[str, np.ndarray]:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # counted and retried by the caller
-        sol = expert.plan(x, lo, hi, goal, u_init=warm)
-    return {"x": sol.x.detach().numpy().copy(), "u": sol.u.detach().numpy().copy(),
-            "cost": sol.cost.detach().numpy().copy(),
-            "converged": sol.converged.numpy().astype(bool).copy(),
-            "iterations": sol.iterations.numpy().astype(np.int64).copy()}
-
-
 def _planner(env_id: str, plan_horizon: int, recipe: MPCRecipe):
-    """``plan(x, lo, hi, goal, warm) -> (sol, rows retried)``: the recipe's solver with its
-    certificate and re-solve rule (``sol``: ``{"x" [B, H+1, n], "u" [B, H, m], "cost",
-    "converged", "iterations" [B]}``)."""
-    if recipe.solver == SOLVER:
-        expert, retry = mpc_experts(env_id, plan_horizon, recipe)
-
-        def plan_torch(x, lo, hi, goal, warm):
-            sol = _plan(expert, x, lo, hi, goal, warm)
-            return sol, _replan_cold(retry, x, lo, hi, goal, sol, recipe.retry_continuations)
-        return plan_torch
+    """``plan(x, lo, hi, goal, warm) -> (sol, rows retried)``: the one Box-DDP with the recipe's
+    certificate and re-solve rule, whichever of :data:`SOLVERS` it names (``sol``: ``{"x" [B,
+    H+1, n], "u" [B, H, m], "cost", "converged", "iterations" [B]}``)."""
     from kcpo_gym.experts.label import label
 
     def plan_compiled(x, lo, hi, goal, warm):
@@ -645,6 +598,7 @@ def generate_mpc_dataset(dataset_id: str, path: str | os.PathLike, *,
             raise ValueError(f"parameters: {name} {params.get(name)!r} is not {dataset_id!r}'s "
                              f"({want})")
     recipe = recipe_from_parameters(params)
+    check_regenerable(dataset_id, recipe.solver)
     if (recipe.box_families is None) != (variant is None):
         raise ValueError(f"parameters: {dataset_id!r} needs "
                          f"{'no ' if variant is None else ''}box_families")

@@ -27,7 +27,9 @@ is of the size of the run's ``mse_test``.
 :func:`generate_ood_curve_dataset` reads them from there: a published id is made from its
 manifest entry's parameters (written back unchanged); absent keys mean the version that wrote
 the file (:data:`kcpo_gym.experts.generation.ABSENT_PARAMETERS`,
-:data:`kcpo_gym.experts.mpc.ABSENT_CURVE_PARAMETERS`).
+:data:`kcpo_gym.experts.mpc.ABSENT_CURVE_PARAMETERS`). A curve made by the retired torch solver
+(every published one) is re-certified, not generated again
+(:func:`kcpo_gym.experts.generation.check_regenerable`).
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ from kcpo_gym.data.schema import format_dataset_id, parse_dataset_id
 from kcpo_gym.envs import canonical_env_id, system
 from kcpo_gym.experts.box_ddp_expert import BoxDDPExpert
 from kcpo_gym.experts.generation import (
+    ABSENT_PARAMETERS,
     DEFAULT_COUNTS,
     SOLVER,
+    check_regenerable,
     draw_initial_states,
     expert_from_parameters,
     published_parameters,
@@ -181,6 +185,8 @@ def generate_ood_curve_dataset(dataset_id: str, path: str | os.PathLike, *,
     meta: dict[str, Any] = {"dataset_id": dataset_id, "env_id": env_id,
                             "horizon": name.horizon, "seed": name.seed}
     recorded = parameters if parameters is not None else published_parameters(dataset_id)
+    if recorded is not None:  # (a curve's absent solver: the retired one, as a dataset's)
+        check_regenerable(dataset_id, recorded.get("solver", ABSENT_PARAMETERS["solver"]))
     if name.plan_horizon is not None:
         split, params, source = _mpc_curve_split(env_id, name.plan_horizon, name.horizon,
                                                  name.seed, name.version, boxes, progress,

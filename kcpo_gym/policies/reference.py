@@ -56,10 +56,12 @@ class ExpertPolicy(BasePolicy):
     Args:
         env_id: the env.
         horizon: planning horizon T (10 is the datasets' default).
-        solver: the Box-DDP that plans: ``"kcpo_gym.control.box_ddp"`` (the torch one, the
-            default) or ``"kcpo_gym.control.compiled_box_ddp"`` (the compiled one, analytic
-            envs only: :func:`kcpo_gym.experts.label.label` without its re-solves, one
-            warm-started solve per step as the torch one). The same algorithm and certificate.
+        solver: the solver a recipe names (:data:`kcpo_gym.experts.generation.SOLVERS`; None:
+            none recorded). The package's one Box-DDP plans either way, one warm-started solve
+            per step: through :class:`~kcpo_gym.experts.BoxDDPExpert` (``last_plan`` its
+            result), or for :data:`~kcpo_gym.experts.generation.SOLVER` through
+            :func:`kcpo_gym.experts.label.label` without its re-solves (``last_plan`` a
+            :class:`~kcpo_gym.experts.label.LabelResult`).
         **expert_kwargs: passed to :class:`kcpo_gym.experts.BoxDDPExpert` (``tol``,
             ``max_iter``, ``decrease_tol``).
     """
@@ -70,18 +72,14 @@ class ExpertPolicy(BasePolicy):
                  **expert_kwargs: Any):
         super().__init__(env_id)
         from kcpo_gym.experts import BoxDDPExpert
-        from kcpo_gym.experts.generation import SOLVER
-        from kcpo_gym.experts.mpc import COMPILED_SOLVER
+        from kcpo_gym.experts.generation import RETIRED_SOLVER, SOLVER, SOLVERS
 
-        self.solver = SOLVER if solver is None else solver
-        if self.solver not in (SOLVER, COMPILED_SOLVER):
-            raise ValueError(f"solver: expected {SOLVER!r} or {COMPILED_SOLVER!r}, got "
+        self.solver = RETIRED_SOLVER if solver is None else solver
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {', '.join(map(repr, SOLVERS))}, got "
                              f"{solver!r}")
         self.expert = BoxDDPExpert(self.env_id, horizon=horizon, **expert_kwargs)
-        if self.solver == COMPILED_SOLVER and not self.system.differentiable:
-            raise ValueError(f"solver: {COMPILED_SOLVER} serves the analytic envs, not "
-                             f"{self.env_id}")
-        self._compiled = self.solver == COMPILED_SOLVER
+        self._compiled = self.solver == SOLVER
         self.horizon = self.expert.horizon
         self._warm: np.ndarray | None = None
         self.last_plan = None  #: the Box-DDP result of the latest step (diagnostics)
@@ -90,7 +88,7 @@ class ExpertPolicy(BasePolicy):
     def from_dataset_metadata(cls, metadata: dict[str, Any]) -> ExpertPolicy:
         """The closed-loop expert of a dataset: its env, horizon, tolerance, iteration cap and
         solver (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`; a recipe without
-        ``solver`` was made by the torch ``box_ddp``). For a Box-DDP dataset the
+        ``solver`` was made by the retired torch Box-DDP, and the one solver plans for it). For a Box-DDP dataset the
         horizon is the dataset's T; for a receding-horizon dataset (expert ``"mpc"``, ids
         ``<env>/mpc-H<H>-T<T>-v0``) it is the MPC's H (``parameters["horizon"]``), so this is
         the H-step MPC that labelled it. The ``BoxDDPExpert`` entry point of the
