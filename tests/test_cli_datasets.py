@@ -25,13 +25,21 @@ def small_protocol(monkeypatch, tmp_path):
     kd.set_generator(previous)
 
 
+def _one(dataset_id):
+    """The published recipe of ``dataset_id`` run by the one solver (as it stands it names the
+    retired torch solver, which is not run again)."""
+    return {**generation.published_parameters(dataset_id), "solver": generation.SOLVER,
+            "counts": SMALL}
+
+
 def test_generate_publish_writes_file_and_manifest(small_protocol, capsys):
     out = small_protocol / "pub"
-    assert main(["datasets", "generate", "pendulum/boxddp-T10-v0", "--publish", str(out),
+    # (an id that is not published: a published boxddp id's recipe names the retired solver)
+    assert main(["datasets", "generate", "pendulum/boxddp-T7-v0", "--publish", str(out),
                  "--no-progress"]) == 0
-    assert "pendulum/boxddp-T10-v0" in capsys.readouterr().out
+    assert "pendulum/boxddp-T7-v0" in capsys.readouterr().out
     manifest = json.loads((out / "manifest.json").read_text())
-    entry = manifest["datasets"]["pendulum/boxddp-T10-v0"]
+    entry = manifest["datasets"]["pendulum/boxddp-T7-v0"]
     path = out / entry["file"]
     assert entry["size"] == path.stat().st_size
     assert entry["sha256"] == sha256_file(path)
@@ -65,7 +73,7 @@ def test_export_minari_round_trip(small_protocol, capsys):
     import minari
 
     src = generation.generate_dataset("reacher/boxddp-T10-v0", small_protocol / "r.h5",
-                                      progress=False)
+                                      parameters=_one("reacher/boxddp-T10-v0"), progress=False)
     assert main(["datasets", "export-minari", str(src), "--episodes", "2", "--steps", "6",
                  "--no-progress"]) == 0
     assert "kcpo-gym/reacher-boxddp-T10-v0" in capsys.readouterr().out
@@ -96,6 +104,7 @@ def test_export_minari_takes_the_acting_policy(small_protocol):
     import minari
 
     src = generation.generate_dataset("pendulum/boxddp-T10-v0", small_protocol / "p.h5",
+                                      parameters=_one("pendulum/boxddp-T10-v0"),
                                       counts={"train": 2, "val": 2, "test": 2}, progress=False)
     with kd.open_dataset(src) as ds:
         out = export_minari(ds, FeedbackController(ds.env_id), "kcpo-gym/pendulum-fb-v0",
