@@ -44,6 +44,7 @@ the cold starts (t = 0), the dearest of an episode, so the ratio is the one on t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import tempfile
@@ -404,8 +405,10 @@ def run_boxes(envs: list[str] | None, publish: str | None) -> None:
 
 def run_compiled(envs: list[str] | None, anchor_steps: int) -> None:
     """The ``--compiled`` mode (module docstring)."""
+    from torch_anchor import mpc_planner
+
     from kcpo_gym.experts import mpc
-    from kcpo_gym.experts.generation import SOLVER, published_parameters
+    from kcpo_gym.experts.generation import published_parameters
 
     torch.set_num_threads(1)
     ids = [i for i in mpc.mpc_dataset_ids(version=mpc.DENSE_VERSION)
@@ -427,12 +430,13 @@ def run_compiled(envs: list[str] | None, anchor_steps: int) -> None:
                 conv = min(v["converged_fraction"] for v in ds.summary().values())
         n = sum(counts.values())
         anchor = {}
-        for name, solver in (("torch", SOLVER), ("compiled", mpc.COMPILED_SOLVER)):
+        for name in ("torch", "compiled"):  # the torch one: the retired solver, the oracle
             recipe = mpc.recipe_from_parameters({**params, "steps": anchor_steps,
-                                                 "solver": solver})
+                                                 "solver": mpc.COMPILED_SOLVER})
             t = time.perf_counter()
-            out, _ = mpc.run_mpc_episodes(env_id, H, T, seed, keep=1, recipe=recipe,
-                                          progress=False)
+            with mpc_planner() if name == "torch" else contextlib.nullcontext():
+                out, _ = mpc.run_mpc_episodes(env_id, H, T, seed, keep=1, recipe=recipe,
+                                              progress=False)
             anchor[name] = (sum(v["cost"].shape[0] for v in out.values()),
                             time.perf_counter() - t)
         (tn, ts), (cn, cs) = anchor["torch"], anchor["compiled"]

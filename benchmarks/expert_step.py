@@ -13,7 +13,8 @@ Parts, all in one run (results in ``results/expert_step.*`` with the machine):
   the mpc protocol (:func:`kcpo_gym.experts.mpc.split_starts`), driven by
   :func:`kcpo_gym.experts.label` (the compiled Box-DDP, the family's certificate and retry rule),
   each step warm-started from the previous plan shifted by one step (last control repeated).
-  Today's solver (:func:`kcpo_gym.experts.mpc.certified_plans`, torch ``box_ddp``) is timed on
+  The retired torch solver (the tests' oracle ``tests/torch_box_ddp.py`` in the mpc family's
+  planner of its time, :func:`torch_anchor.certified_plans`) is timed on
   the very same (state, warm start) pairs. Medians over the warm steps (t ≥ 1); the JIT compile
   is excluded (one solve before timing); the ratio is today / compiled.
 - **Labels per second** (2 threads, then 1): the same closed loop batched over ``--batch``
@@ -186,9 +187,11 @@ def _shift(u: np.ndarray) -> np.ndarray:
 
 def warm_steps(env_id: str, H: int, steps: int) -> dict:
     """Our closed loop at batch 1; today's solver timed on the same (state, warm) pairs."""
+    from torch_anchor import certified_plans  # benchmarks/ is the script's dir
+
     from kcpo_gym.envs import system
     from kcpo_gym.experts import label
-    from kcpo_gym.experts.mpc import certified_plans, split_starts
+    from kcpo_gym.experts.mpc import split_starts
 
     s = system(env_id)
     x0, goal = split_starts(env_id, 0, {"train": 1})["train"]
