@@ -8,8 +8,9 @@ An engine system is a :class:`~kcpo_gym.envs.system.ControlSystem` whose
 * :meth:`EngineSystem.step_one` steps one system on Python floats (what ``env.step`` calls) and
   gives exactly what :meth:`dynamics` gives for that row;
 * :meth:`EngineSystem.jacobians` linearises :meth:`dynamics` by the engine's own finite
-  differences (torch autograd does not reach an engine: ``differentiable`` is False and the
-  expert hands these Jacobians to :func:`kcpo_gym.control.box_ddp`).
+  differences (torch autograd does not reach an engine: ``differentiable`` is False; the
+  compiled :func:`kcpo_gym.control.box_ddp` calls :meth:`step_one` and these Jacobians back one
+  row at a time, :func:`kcpo_gym.envs.compiled.engine_dynamics`).
 
 The engine is imported lazily: ``import kcpo_gym`` works without it, and the first use of the
 system (``gym.make``, ``dynamics``, ...) raises :class:`gymnasium.error.DependencyNotInstalled`
