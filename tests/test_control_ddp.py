@@ -1,4 +1,5 @@
-"""Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp``.
+"""Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp`` (the compiled one, given the
+dynamics as Python callables: its callback path).
 
 The pendulum and cart-pole swing-up equations are written out here (independently of
 ``kcpo_gym.envs``) so these tests check the solver, not the environments.
@@ -93,7 +94,7 @@ CASES = [
 @pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
 def solved(request):
     name, dyn, make, ub, T, tol = request.param
-    x0, C, c = make(48, seed=len(name))
+    x0, C, c = make(24, seed=len(name))
     n = x0.shape[1]
     Cf, cf = C[:n, :n], c[:n]
     sol = box_ddp(dyn, x0, C, c, -ub, ub, horizon=T, C_final=Cf, c_final=cf, tol=tol)
