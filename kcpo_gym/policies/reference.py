@@ -88,11 +88,12 @@ class ExpertPolicy(BasePolicy):
     def from_dataset_metadata(cls, metadata: dict[str, Any]) -> ExpertPolicy:
         """The closed-loop expert of a dataset: its env, horizon, tolerance, iteration cap and
         solver (``metadata`` as :attr:`kcpo_gym.data.Dataset.metadata`; a recipe without
-        ``solver`` was made by the retired torch Box-DDP, and the one solver plans for it). For a Box-DDP dataset the
-        horizon is the dataset's T; for a receding-horizon dataset (expert ``"mpc"``, ids
-        ``<env>/mpc-H<H>-T<T>-v0``) it is the MPC's H (``parameters["horizon"]``), so this is
-        the H-step MPC that labelled it. The ``BoxDDPExpert`` entry point of the
-        ``kcpo_gym.dataset_policies`` group (the Minari export uses it)."""
+        ``solver`` was made by the retired torch Box-DDP, and the one solver plans for it).
+        For a Box-DDP dataset the horizon is the dataset's T; for a receding-horizon dataset
+        (expert ``"mpc"``, ids ``<env>/mpc-H<H>-T<T>-v0``) it is the MPC's H
+        (``parameters["horizon"]``), so this is the H-step MPC that labelled it. The
+        ``BoxDDPExpert`` entry point of the ``kcpo_gym.dataset_policies`` group (the Minari
+        export uses it)."""
         expert = metadata["expert"]
         params = expert["parameters"]
         horizon = params["horizon"] if expert.get("name") == "mpc" else metadata["horizon"]
