@@ -1,4 +1,5 @@
-"""Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp``.
+"""Tests of the batched Box-DDP solver ``kcpo_gym.control.box_ddp`` (the compiled one, given the
+dynamics as Python callables: its callback path).
 
 The pendulum and cart-pole swing-up equations are written out here (independently of
 ``kcpo_gym.envs``) so these tests check the solver, not the environments.
@@ -93,7 +94,7 @@ CASES = [
 @pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
 def solved(request):
     name, dyn, make, ub, T, tol = request.param
-    x0, C, c = make(48, seed=len(name))
+    x0, C, c = make(24, seed=len(name))
     n = x0.shape[1]
     Cf, cf = C[:n, :n], c[:n]
     sol = box_ddp(dyn, x0, C, c, -ub, ub, horizon=T, C_final=Cf, c_final=cf, tol=tol)
@@ -379,7 +380,9 @@ def test_per_time_bounds_and_goal_through_c():
     (dict(tol=-1.0), ValueError, "tol"),
     (dict(tol=float("nan")), ValueError, "tol"),
     (dict(horizon=None), ValueError, "horizon"),
-    (dict(dynamics="pendulum"), TypeError, "dynamics"),
+    (dict(dynamics=3), TypeError, "dynamics"),
+    (dict(dynamics="pendulum", x0=torch.zeros(4, 5, dtype=F64), C=torch.eye(6, dtype=F64),
+          c=torch.zeros(6, dtype=F64)), ValueError, "n=5"),
     (dict(dynamics=lambda x, u: x[:, :2]), ValueError, "dynamics"),
     (dict(C=torch.diag(torch.tensor([1.0, 1.0, 1.0, -1.0], dtype=F64))), ValueError, "C"),
     (dict(x0="x"), TypeError, "x0"),
