@@ -416,7 +416,7 @@ def _plain_words(section: str) -> str:
     if section == "paper-T10":
         body = page.split("## The paper preset")[1].split("## The mpc preset")[0]
     else:
-        body = page.split("## The mpc preset")[1].split("```{include} ../README.md")[0]
+        body = page.split("## The mpc preset")[1].split("<!-- dense-board: start -->")[0]
     return "In plain words" + body.split("In plain words", 1)[1]
 
 
