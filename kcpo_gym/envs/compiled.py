@@ -18,7 +18,7 @@ from ``step_fn`` on every process start (:func:`compiled_dynamics` caches it per
 process). Constants print as their exact float (``repr``), so ``f`` agrees with the numpy and
 torch evaluation of ``step_fn`` to round-off (the order of the floating operations may differ:
 sympy folds constants and reorders sums), and ``A``, ``B`` with torch autograd likewise
-(``tests/test_control_ddp_compiled.py``).
+(``tests/test_control_ddp_oracle.py``).
 
 **Dynamics that only Python can evaluate** (:func:`callback_dynamics`): a physics engine
 (:func:`compile_system` of an :class:`~kcpo_gym.envs.engine.EngineSystem`: its one-row
