@@ -1338,7 +1338,8 @@ def box_board_words(board_dir: str | os.PathLike[str], subject: str) -> str:
     families), every number generated from its ``leaderboard.json``: outside the training
     range (the families :func:`~kcpo_gym.envs.box_families.outside_training`), per family and
     env, which row keeps its success (the leader, bold or the tie as in the table) and
-    ``subject``'s success where it is not among them; how often ``subject`` leads; by how
+    ``subject``'s success where it is not among them (and the data's MPC's where it fails
+    there); how often ``subject`` leads; by how
     much reading the box changes each blind row's gap; and ``subject``'s gap against the
     best box-reading row's, said whichever way they fall."""
     from kcpo_gym.envs.box_families import outside_training
@@ -1398,6 +1399,9 @@ def box_board_words(board_dir: str | os.PathLike[str], subject: str) -> str:
                        else "behind"].append(where)
                 if mark is None:
                     text += f" ({subject} {pct(subj, metric)})"
+            meta = next(m for m in rows[0]["families"] if m["family"] == family)
+            if meta["expert_fails"]:
+                text += f"; the MPC itself {_percent(meta['expert_success'])}, failing"
             parts.append(f"{ENV_NAMES.get(env_id, env_id)}: {text}")
         if parts:
             lines.append(f"- **Success under `{family}`**: " + "; ".join(parts) + ".")
