@@ -35,9 +35,29 @@ def _check_summary(summary: dict, values: list, where: str) -> None:
     np.testing.assert_allclose(summary["std"], std, rtol=RTOL, atol=1e-300, err_msg=where)
 
 
+def _expected_runs(protocol: dict) -> int:
+    """The runs of a whole board: every (env, policy, seed), and the control's at its seeds."""
+    control = protocol.get("control") or {}
+    return len(protocol["envs"]) * (len(protocol["policies"]) * len(protocol["seeds"])
+                                    + len(control.get("policies", []))
+                                    * len(control.get("seeds", [])))
+
+
+def test_every_published_board_is_whole():
+    """A board published by name holds every run of its protocol (no ``partial``)."""
+    from kcpo_gym.core.published import PUBLISHED_BOARDS
+
+    for name in PUBLISHED_BOARDS:
+        protocol = json.loads((ROOT / "leaderboards" / name / "leaderboard.json").read_text())[
+            "protocol"]
+        assert not protocol.get("partial"), name
+        runs = list((ROOT / "leaderboards" / name / "runs").glob("*.json"))
+        assert protocol["runs"] == len(runs) == _expected_runs(protocol), (name, len(runs))
+
+
 def test_the_committed_boards_are_found():
     names = {p.parent.relative_to(ROOT / "leaderboards").as_posix() for p in BOARDS}
-    assert {"paper-T10", "mpc-T10", "mpc-T10-v1", "mpc-T10-v1/budget/K10",
+    assert {"paper-T10", "mpc-T10", "mpc-T10-v1", "mpc-boxes-T10-v0", "mpc-T10-v1/budget/K10",
             "mpc-T10-v1/budget/K30"} <= names
 
 
@@ -60,8 +80,7 @@ def test_a_committed_board_recomputes_from_its_run_files(path):
     protocol = board["protocol"]
     assert protocol["runs"] == len(files) > 0
     if not protocol.get("partial"):  # a complete board: every (env, policy, seed) has its file
-        assert len(files) == len(protocol["envs"]) * len(protocol["policies"]) * len(
-            protocol["seeds"])
+        assert len(files) == _expected_runs(protocol)
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
         groups.setdefault((run["env_id"], run["policy"], run["horizon"]), []).append(run)

@@ -178,6 +178,7 @@ def test_every_published_board_resolves_by_name_with_its_whole_protocol():
     assert dense == build_protocol("mpc-dense")
     assert sweep_protocol(baseline="paper-T10") == build_protocol("paper")
     assert sweep_protocol(baseline="mpc-T10").data == "mpc"
+    assert sweep_protocol(baseline="mpc-boxes-T10-v0") == build_protocol("mpc-boxes")
 
 
 # -- failures are never dropped; rescore is one transaction --------------------------------------

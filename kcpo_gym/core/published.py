@@ -21,7 +21,7 @@ from pathlib import Path
 __all__ = ["PUBLISHED_BOARDS", "boards_dir", "board_dir", "resolve_board"]
 
 #: The names of the published boards.
-PUBLISHED_BOARDS = ("paper-T10", "mpc-T10", "mpc-T10-v1")
+PUBLISHED_BOARDS = ("paper-T10", "mpc-T10", "mpc-T10-v1", "mpc-boxes-T10-v0")
 
 _PACKAGE_DIR = Path(__file__).resolve().parent.parent  # .../kcpo_gym
 
