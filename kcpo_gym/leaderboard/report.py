@@ -339,10 +339,8 @@ def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
     else ``"tie"`` on the leader and on every row whose interval overlaps the leader's; None
     on the rest. A column with a single value marks nothing (there is nothing to be separated
     from). Rows are compared on the seeds each has (``(n=k)`` says so)."""
-    higher = _higher_is_better(metric)
     shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
-    ranked = sorted((i for i, s in enumerate(shown) if s is not None),
-                    key=lambda i: -shown[i][0] if higher else shown[i][0])
+    ranked = _ranked(rows, metric)
     marks: list[str | None] = [None] * len(rows)
     if len(ranked) < 2:
         return marks
@@ -354,6 +352,15 @@ def column_marks(rows: list[dict[str, Any]], metric: str) -> list[str | None]:
     for i in (ranked[0], *tied):
         marks[i] = "tie"
     return marks
+
+
+def _ranked(rows: list[dict[str, Any]], metric: str) -> list[int]:
+    """The indices of the rows with a value of ``metric``, best first (the order of
+    :func:`column_marks`; ties keep the rows' order)."""
+    higher = _higher_is_better(metric)
+    shown = [cell_interval(r["metrics"].get(metric)) for r in rows]
+    return sorted((i for i, s in enumerate(shown) if s is not None),
+                  key=lambda i: -shown[i][0] if higher else shown[i][0])
 
 
 def _marked(text: str, mark: str | None) -> str:
@@ -1267,12 +1274,8 @@ def _box_pairs(rows: list[dict[str, Any]]) -> list[tuple[dict[str, Any], dict[st
 
 def _leader(rows: list[dict[str, Any]], metric: str) -> int | None:
     """The index of the row with the best value of ``metric`` (:func:`column_marks`' leader)."""
-    higher = _higher_is_better(metric)
-    have = [i for i, r in enumerate(rows) if cell_interval(r["metrics"].get(metric))]
-    if not have:
-        return None
-    return sorted(have, key=lambda i: (-1 if higher else 1)
-                  * cell_interval(rows[i]["metrics"][metric])[0])[0]
+    ranked = _ranked(rows, metric)
+    return ranked[0] if ranked else None
 
 
 def _best_reading(rows: list[dict[str, Any]], tag: str) -> dict[str, Any] | None:
